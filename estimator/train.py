@@ -122,6 +122,7 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global gradient norm (0 = off)
     model_preset: str = "small"
     backbone_weights: str | None = None  # local DINOv2 / timm checkpoint (large preset)
+    init_weights: str | None = None  # model.safetensors to start from (fresh optimizer); ignored when resuming
     train_backbone: bool | None = None  # None: train it iff it is not loaded from --backbone-weights
     templates_per_step: int = 8  # K
     near_templates: int | None = None  # among K: views nearest the crop's viewpoint (default ceil(K / 2))
@@ -819,6 +820,23 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             dist.destroy_process_group()
 
 
+def _load_init_weights(model: OPFormer, path: str | Path) -> None:
+    """Copy the weights of a model file (estimator/checkpoint.py) into ``model``: a run that continues an earlier
+    one whose optimizer state is not at hand (a model file is ~11 MB, the training state ~70 MB). The
+    architectures must match exactly. A file saved without its backbone needs --backbone-weights as well."""
+    from .checkpoint import load_model
+
+    src = model.backbone.weights_source
+    other, _ = load_model(path, backbone_weights=src["path"] if src else None)
+    if other.config.to_dict() != model.config.to_dict():
+        raise ValueError(f"{path}: another architecture ({other.config.backbone.name}, d={other.config.dim}) than "
+                         f"--model-preset gives ({model.config.backbone.name}, d={model.config.dim})")
+    with torch.no_grad():
+        own = model.state_dict()
+        for k, v in other.state_dict().items():
+            own[k].copy_(v.to(own[k].dtype))
+
+
 def _train(cfg: TrainConfig, info: DistInfo, device: torch.device) -> dict[str, Any]:
     from tqdm.auto import tqdm
 
@@ -848,6 +866,10 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device) -> dict[str, 
 
     start = 0
     history: list[dict[str, Any]] = []
+    if cfg.init_weights and not (cfg.resume and ckpt_path.is_file()):
+        _load_init_weights(model, cfg.init_weights)
+        if info.main:
+            log.info("initialised from %s", cfg.init_weights)
     if cfg.resume and ckpt_path.is_file():
         st = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         if st.get("format") != STATE_FORMAT or st.get("version") != STATE_VERSION:
@@ -991,8 +1013,8 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device) -> dict[str, 
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec.get('acc_i2t', 0):.2f}",
                                 ips=f"{rec['images_per_s']:.1f}")  # fmt: skip
             acc, n_log, t_log = {}, 0, time.perf_counter()
-        if validator is not None and (step % cfg.val_every == 0 or step == cfg.steps):
-            last_val = validate(step)
+        if validator is not None and (step % cfg.val_every == 0 or step == cfg.steps or stop):
+            last_val = validate(step)  # also when --max-minutes stops the run: the shipped model's numbers
         redraw = step % (10 * cfg.log_every) == 0 or (validator is not None and step % cfg.val_every == 0)
         if info.main and redraw:
             draw_plot(run / "plot.png", history, f"({cfg.model_preset}, {size} px)")
@@ -1085,6 +1107,8 @@ A rerun with the same --out continues from checkpoints/last.pt (--no-resume star
                    help="tiny: tests (0.26 M params); small: ViT-192x6 from scratch + d=144 (5.8 M, 11 MiB fp16); "
                    f"large: the paper, frozen DINOv2 ViT-L + d=576 (needs --backbone-weights) (default {d.model_preset})")  # fmt: skip
     g.add_argument("--backbone-weights", default=None, help="local DINOv2 / timm ViT checkpoint (frozen by default)")
+    g.add_argument("--init-weights", default=None, help="start from this model.safetensors (same --model-preset; "
+                   "fresh optimizer and warm-up): continues a run whose training state is elsewhere")  # fmt: skip
     g.add_argument("--train-backbone", action=argparse.BooleanOptionalAction, default=None,
                    help="train the ViT too (default: yes unless --backbone-weights is given)")  # fmt: skip
     g.add_argument("--templates-per-step", type=int, default=d.templates_per_step, help="K templates per sample "
@@ -1139,7 +1163,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
         data=args.data, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, min_lr=args.min_lr,
         warmup=args.warmup, weight_decay=args.weight_decay, grad_clip=args.grad_clip, model_preset=args.model_preset,
-        backbone_weights=args.backbone_weights, train_backbone=args.train_backbone,
+        backbone_weights=args.backbone_weights, init_weights=args.init_weights, train_backbone=args.train_backbone,
         templates_per_step=args.templates_per_step, near_templates=args.near_templates, tau=args.tau,
         gamma=args.gamma, lambdas=tuple(args.lambdas), tol_factor=args.tol_factor, loss_layers=args.loss_layers,
         augment=args.augment, amp=args.amp, batched=args.batched,
