@@ -4,6 +4,7 @@
 # (fresh optimizer, short warm-up). Stage limits keep a slow stage from starving the export.
 #   TRAIN_MIN (default 5.5)  DATA_MIN (default 1.4)  OBJECTS (default 250)  SEED (default 0)
 source benchmarks/device_setup.sh
+cd /tmp/pkg  # the repo root would shadow the package shim (device_setup.sh)
 set -o pipefail
 mkdir -p $OUT
 TRAIN_MIN=${TRAIN_MIN:-5.5}; DATA_MIN=${DATA_MIN:-1.4}; OBJECTS=${OBJECTS:-250}; SEED=${SEED:-0}
