@@ -2,13 +2,19 @@
 
 Latency: OPFormer with the paper's architecture (DINOv2 ViT-L/14-reg backbone, d = 576), RANDOM weights, 420 px
 crops and 42 templates (icosphere level 1) with the template embedding cached; per image of 1 and of 10 instances,
-split into crop / backbone / adapter / decoder / matching / PnP, plus the one-off template embedding per object.
-CUDA uses bf16 autocast and synchronises at every stage boundary (so the split is real). The scene is analytic
-(ray-cast textured spheres), so no renderer is needed on the GPU machine. With random weights the matches are
-arbitrary, so the PnP time of a trained model is also estimated on synthetic correspondences ("pnp_synthetic":
-7 templates x 300 matches, 60 % inliers).
+split into crop / backbone / adapter / decoder / matching / PnP, per image and per instance, for each PnP backend
+(OpenCV in a thread pool; the batched torch RANSAC on the estimator's device; on CUDA also torch with float32
+instead of TF32 voting), plus the one-off template embedding per object. CUDA uses bf16 autocast.
 
-    python benchmarks/bench_estimator.py                     # CUDA if present: ViT-L, 420 px, 42 templates
+Timing: the stage split is host wall clock with ``torch.cuda.synchronize`` at every stage boundary (the estimator's
+``sync_timing``), so each stage's number is its full latency, launch overhead included; "e2e" repeats the same
+calls without the intermediate synchronize calls (synchronised before and after): the latency an application sees.
+Also counted: host syncs of one call (``torch.cuda.set_sync_debug_mode``). The scene is analytic (ray-cast textured
+spheres), so no renderer is needed on the GPU machine. With random weights the matches are arbitrary (few inliers:
+every RANSAC runs all 800 iterations), so the PnP time of a trained model is also measured on synthetic
+correspondences ("pnp_trained_like": 10 instances x 7 templates x 300 matches, 60 % inliers; see bench_pnp.py).
+
+    python benchmarks/bench_estimator.py --json out.json     # CUDA if present: ViT-L, 420 px, 42 templates
     python benchmarks/bench_estimator.py --small --device cpu  # tiny ViT, 112 px: a CPU smoke run
     python benchmarks/bench_estimator.py --oracle-accuracy   # CPU + renderer: pose error of the oracle chain
 
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import statistics
 import sys
@@ -28,9 +35,9 @@ from pathlib import Path
 
 
 def _bootstrap() -> None:
-    """Import the repo without installing it (the GPU machine has no editable install): the subpackages live in
-    top-level folders that setuptools maps under ``opformer_mf``; adding the repo root to the package path does the
-    same mapping."""
+    """Use the installed package (``opformer_mf`` on the path, as on the GPU machine after device_setup.sh); only
+    without one fall back to this checkout (setuptools maps its top-level folders under ``opformer_mf``; adding the
+    repo root to the package path does the same mapping)."""
     try:
         import opformer_mf.estimator  # noqa: F401
     except ImportError:
@@ -136,40 +143,65 @@ def _median_timings(runs: list[dict[str, float]]) -> dict[str, float]:
     return {k: statistics.median(r.get(k, 0.0) for r in runs) for k in keys}
 
 
-def _pnp_synthetic(repeats: int = 20) -> float:
-    """Seconds per instance of the PnP stage on 7 x 300 synthetic matches with 60 % inliers (trained-model load)."""
-    from scipy.spatial.transform import Rotation
+def _host_syncs(fn) -> int | None:
+    """Host syncs of one call on CUDA (torch.cuda.set_sync_debug_mode warnings); None off CUDA."""
+    import warnings
+
+    if not torch.cuda.is_available():
+        return None
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("warn")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            fn()
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    return sum("synchroniz" in str(w.message).lower() for w in caught)
+
+
+def _pnp_trained_like(backend: str, device: torch.device, repeats: int) -> dict:
+    """PnP of one image of 10 instances x 7 templates x 300 synthetic matches with 60 % inliers (a trained model's
+    load; random weights give few inliers, so their RANSACs all run 800 iterations): per-template RANSAC + the refit
+    on all templates' inliers, as the estimator does."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from bench_pnp import make_problems
 
     from opformer_mf.estimator.pnp import PnPConfig, refine_on_inliers, solve_pnp_ransac
+    from opformer_mf.estimator.pnp_batched import solve_pnp_ransac_batched
 
-    rng = np.random.default_rng(0)
-    K = make_K(600.0, 600.0, 209.5, 209.5)
-    R = Rotation.random(random_state=0).as_matrix()
-    t = np.array([0, 0, 700.0])
-    groups = []
-    for _ in range(7):
-        X = rng.uniform(-50, 50, (300, 3))
-        cam = X @ R.T + t
-        uv = (cam @ K.T)[:, :2] / cam[:, 2:3] + rng.normal(0, 3, (300, 2))
-        bad = rng.random(300) > 0.6
-        uv[bad] = rng.uniform(0, 420, (int(bad.sum()), 2))
-        groups.append((X, uv))
+    n_inst, n_tmpl = 10, 7
+    probs, _ = make_problems(n_inst, n_tmpl, 300, 0.6, 1.0, False)
     cfg = PnPConfig()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        best = None
-        for X, uv in groups:
-            r = solve_pnp_ransac(X, uv, K, cfg)
-            if r.success and (best is None or r.num_inliers > best.num_inliers):
-                best = r
-        allX = np.concatenate([g[0] for g in groups])
-        alluv = np.concatenate([g[1] for g in groups])
-        refine_on_inliers(allX, alluv, K, best.R, best.t, cfg.reprojection_error)
-    return (time.perf_counter() - t0) / repeats
+
+    def one_image(pool):
+        if backend == "torch":
+            res = solve_pnp_ransac_batched(probs, cfg, device)
+        else:
+            res = list(pool.map(lambda p: solve_pnp_ransac(*p, cfg), probs))
+        for i in range(n_inst):
+            group = list(range(i * n_tmpl, (i + 1) * n_tmpl))
+            best = max((res[k] for k in group if res[k].success), key=lambda r: r.num_inliers)
+            X = np.concatenate([probs[k][0] for k in group])
+            uv = np.concatenate([probs[k][1] for k in group])
+            refine_on_inliers(X, uv, probs[0][2], best.R, best.t, cfg.reprojection_error)
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+        one_image(pool)
+        ts = []
+        for _ in range(repeats):
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            one_image(pool)
+            ts.append(time.perf_counter() - t0)
+    return {"per_image_s": statistics.median(ts), "per_instance_s": statistics.median(ts) / n_inst}
 
 
 def bench_latency(args) -> dict:
     from opformer_mf.estimator.backbone import vit_large_reg4, vit_tiny_reg4
+    from opformer_mf.estimator.matching import MatchConfig
     from opformer_mf.estimator.model import OPFormer, OPFormerConfig
 
     dev = torch.device(args.device)
@@ -217,9 +249,12 @@ def bench_latency(args) -> dict:
         est.add_templates(ts)
         cached.append(time.perf_counter() - t0)
 
+    import opformer_mf
+
     out: dict = {
         "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
         "torch": torch.__version__,
+        "package": str(Path(opformer_mf.__file__).parent),
         "small": bool(args.small),
         "crop": args.crop,
         "templates": len(objects[0]),
@@ -230,54 +265,86 @@ def bench_latency(args) -> dict:
         "embed_encode_s": statistics.median(enc),
         "embed_add_templates_s": statistics.median(add),
         "add_templates_cached_s": statistics.median(cached),
-        "images": {},
-    }
+        "timing": "per-stage: host wall clock with torch.cuda.synchronize at every stage boundary (sync_timing); "
+                  "end_to_end: the same calls with no intermediate synchronize, synchronised before and after",
+        "variants": {},
+    }  # fmt: skip
+    # The same estimator (model, cached embeddings) for every variant; only the PnP backend / voting precision change.
+    variants = [("opencv", "opencv", MatchConfig()), ("torch", "torch", MatchConfig())]
+    if dev.type == "cuda":
+        variants.append(("torch, fp32 voting", "torch", MatchConfig(vote_tf32=False)))
+    base_cfg = est.config
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
-    for n in sorted({1, args.instances}):
-        img, K, dets = sphere_scene(n, args.objects)
-        for _ in range(args.warmup):
-            est.estimate(img, K, dets)
-        runs, ncorr, nsucc = [], [], []
-        for _ in range(args.repeats):
-            res = est.estimate(img, K, dets)
-            t = dict(est.last_timings)
-            t["other"] = t["total"] - sum(v for k, v in t.items() if k != "total")  # untimed glue
-            runs.append(t)
-            ncorr.append(np.mean([r.num_correspondences for r in res]))
-            nsucc.append(sum(r.success for r in res))
-        med = _median_timings(runs)
-        out["images"][str(n)] = {
-            "instances": n,
-            "per_image_s": med,
-            "per_instance_s": {k: v / n for k, v in med.items()},
-            "mean_correspondences": float(np.mean(ncorr)),
-            "successes": float(np.mean(nsucc)),
-        }
+    scenes = {n: sphere_scene(n, args.objects) for n in sorted({1, args.instances})}
+    for name, backend, mcfg in variants:
+        est.pnp_backend = backend
+        est.config = dataclasses.replace(base_cfg, match=mcfg)
+        res_v: dict = {}
+        for n, (img, K, dets) in scenes.items():
+            if name.endswith("fp32 voting") and n == 1:
+                continue
+            est.provider.sync_timing = True
+            for _ in range(args.warmup):
+                est.estimate(img, K, dets)
+            runs, ncorr, nsucc = [], [], []
+            for _ in range(args.repeats):
+                res = est.estimate(img, K, dets)
+                t = dict(est.last_timings)
+                t["other"] = t["total"] - sum(v for k, v in t.items() if k != "total")  # untimed glue
+                runs.append(t)
+                ncorr.append(np.mean([r.num_correspondences for r in res]))
+                nsucc.append(sum(r.success for r in res))
+            est.provider.sync_timing = False
+            e2e = []
+            for _ in range(args.repeats):
+                sync()
+                t0 = time.perf_counter()
+                est.estimate(img, K, dets)
+                sync()
+                e2e.append(time.perf_counter() - t0)
+            med = _median_timings(runs)
+            res_v[str(n)] = {
+                "instances": n,
+                "per_image_s": med,
+                "per_instance_s": {k: v / n for k, v in med.items()},
+                "total_p90_s": float(np.percentile([r["total"] for r in runs], 90)),
+                "end_to_end_s": statistics.median(e2e),
+                "end_to_end_per_instance_s": statistics.median(e2e) / n,
+                "host_syncs": _host_syncs(lambda: est.estimate(img, K, dets)),
+                "mean_correspondences": float(np.mean(ncorr)),
+                "successes": float(np.mean(nsucc)),
+            }
+        out["variants"][name] = res_v
+    est.config = base_cfg
+    est.provider.sync_timing = True
     if dev.type == "cuda":
         out["peak_gpu_mem_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
-    out["pnp_synthetic_per_instance_s"] = _pnp_synthetic()
+    out["pnp_trained_like"] = {b: _pnp_trained_like(b, dev, 10) for b in ("opencv", "torch")}
     return out
 
 
 def print_latency(r: dict) -> None:
     print(f"device: {r['device']}  torch {r['torch']}  {'SMALL (tiny ViT)' if r['small'] else 'ViT-L/14 + d=576'}  "
-          f"crop {r['crop']} px  {r['templates']} templates ({r['template_patches']} patches)  {r['objects']} object(s)")
-    print(f"template embedding per object: encode {r['embed_encode_s'] * 1e3:.1f} ms, add_templates "
+          f"crop {r['crop']} px  {r['templates']} templates ({r['template_patches']} patches)  {r['objects']} object(s)"
+          f"  package {r['package']}")
+    print(f"template embedding per object (one-off): encode {r['embed_encode_s'] * 1e3:.1f} ms, add_templates "
           f"{r['embed_add_templates_s'] * 1e3:.1f} ms (cached: {r['add_templates_cached_s'] * 1e3:.1f} ms); "
           f"weights fingerprint once {r['weights_fingerprint_s'] * 1e3:.0f} ms")
-    head = "instances | " + " | ".join(f"{s:>9}" for s in STAGES)
-    print("per image (ms), median:")
-    print(head)
-    for n, d in r["images"].items():
-        print(f"{n:>9} | " + " | ".join(f"{d['per_image_s'].get(s, 0.0) * 1e3:9.1f}" for s in STAGES))
-    print("per instance (ms):")
-    print(head)
-    for n, d in r["images"].items():
-        print(f"{n:>9} | " + " | ".join(f"{d['per_instance_s'].get(s, 0.0) * 1e3:9.1f}" for s in STAGES)
-              + f"   ({d['mean_correspondences']:.0f} matches/instance with random weights)")  # fmt: skip
-    print(f"PnP on synthetic trained-like matches (7 x 300, 60% inliers): {r['pnp_synthetic_per_instance_s'] * 1e3:.1f} "
-          f"ms/instance")
+    cols = STAGES + ("e2e",)
+    print("| PnP | instances | per | " + " | ".join(cols) + " | host syncs | matches/inst | solved |")
+    print("|---|---|---|" + "---|" * (len(cols) + 3))
+    for name, v in r["variants"].items():
+        for n, d in v.items():
+            for per, key, div in (("image", "per_image_s", 1), ("instance", "per_instance_s", int(n))):
+                vals = [d[key].get(s, 0.0) * 1e3 for s in STAGES] + [d["end_to_end_s"] * 1e3 / div]
+                syncs = d["host_syncs"] if d["host_syncs"] is not None else "-"
+                print(f"| {name} | {n} | {per} | " + " | ".join(f"{x:.1f}" for x in vals)
+                      + f" | {syncs} | {d['mean_correspondences']:.0f} | {d['successes']:.0f}/{n} |")  # fmt: skip
+    print("(ms, medians; stage split with a synchronize at each stage boundary, e2e = end to end without them)")
+    p = r["pnp_trained_like"]
+    print("PnP on synthetic trained-like matches (10 instances x 7 x 300, 60% inliers), per instance: "
+          + ", ".join(f"{b} {d['per_instance_s'] * 1e3:.2f} ms" for b, d in p.items()))
     if "peak_gpu_mem_gib" in r:
         print(f"peak GPU memory: {r['peak_gpu_mem_gib']:.2f} GiB")
 

@@ -19,20 +19,31 @@ nearest neighbours). Decisions where the paper is silent:
   descriptors are trained so that a softmax of cosine similarity / 0.01 puts its mass on the true match, so the dual
   softmax at that temperature is calibrated) and ``threshold = 0.2`` (LoFTR's; two equally good neighbouring
   candidates on both sides still give 0.5 * 0.5 = 0.25).
-* Everything is computed in float32 (bf16 similarities would move tau = 0.01 logits by ~0.4).
+* Everything is computed in float32 (bf16 similarities would move tau = 0.01 logits by ~0.4). The one exception
+  is the voting similarity on CUDA (``MatchConfig.vote_tf32``): TF32 tensor cores (10-bit mantissa inputs, float32
+  accumulation, error ~1e-4 on a cosine) for the B x P x (N * Pt) matmul, the largest of the estimator after the
+  network (1.2 TFLOP for 10 instances x 42 templates of 420 px); voting only takes an argmax over templates, and the
+  dual softmax (the tau-sensitive part) stays in strict float32.
+* Output: one :class:`BatchedMatches` for all instances (flat index tensors + per-instance votes / kept templates),
+  read back to the host in one copy (``to_numpy``) or split into per-instance :class:`Matches` (``split``); no
+  per-instance host syncs.
 
 Shapes: B instances, L layers, P test patches, N templates of Pt patches each, M = N * Pt, D = L * d.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
+
+import numpy as np
 
 import torch
 from torch import Tensor
 
-__all__ = ["MatchConfig", "Matches", "match_descriptors", "neighbour_table", "similarity"]
+__all__ = ["BatchedMatches", "MatchConfig", "Matches", "match_descriptors", "match_descriptors_batched",
+           "neighbour_table", "similarity"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +53,7 @@ class MatchConfig:
     use_neighbours: bool = True  # keep the top template's icosphere neighbours (paper: yes)
     layers: tuple[int, ...] | None = None  # indices into the descriptors' layer axis; None = all (= decoder 2, 3, 4)
     max_sim_elements: int = 2**27  # cap on B * P * M similarities held at once during voting (512 MB in float32)
+    vote_tf32: bool = True  # CUDA only: TF32 tensor cores for the voting matmul (see the module notes)
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -71,6 +83,76 @@ class Matches:
         """(test_patch [k], template_patch [k]) of the matches with template ``view``."""
         sel = self.template == view
         return self.test_patch[sel], self.template_patch[sel]
+
+
+@dataclass
+class BatchedMatches:
+    """Correspondences of B instances as flat tensors (on the descriptors' device), ordered by instance.
+
+    Row k of the flat tensors is one mutual nearest neighbour of instance ``instance[k]``.
+    """
+
+    instance: Tensor  # [K] long
+    test_patch: Tensor  # [K] long
+    template: Tensor  # [K] long, template (view) index
+    template_patch: Tensor  # [K] long
+    prob: Tensor  # [K] float32
+    sim: Tensor  # [K] float32
+    votes: Tensor  # [B, N] long
+    top: Tensor  # [B] long, -1 when nothing voted
+    kept: Tensor  # [B, Kk] long, top template then its neighbours, -1 padded (all -1 when nothing voted)
+    num_fg: Tensor  # [B] long, test patches that voted
+
+    def _host(self) -> dict[str, np.ndarray]:
+        """The index tensors on the host, through one device -> host copy."""
+        B, N = self.votes.shape
+        cols = torch.stack([self.instance, self.test_patch, self.template, self.template_patch]).reshape(-1)
+        flat = torch.cat([cols, self.votes.reshape(-1), self.top, self.kept.reshape(-1), self.num_fg]).cpu().numpy()
+        K, Kk = self.instance.numel(), self.kept.shape[1]
+        o = 4 * K
+        cols = flat[:o].reshape(4, K)
+        votes = flat[o : o + B * N].reshape(B, N)
+        o += B * N
+        top = flat[o : o + B]
+        kept = flat[o + B : o + B + B * Kk].reshape(B, Kk)
+        num_fg = flat[o + B + B * Kk :]
+        return {"instance": cols[0], "test_patch": cols[1], "template": cols[2], "template_patch": cols[3],
+                "votes": votes, "top": top, "kept": kept, "num_fg": num_fg}  # fmt: skip
+
+    def to_numpy(self) -> list[dict]:
+        """Per instance: test_patch, template, template_patch (int64 arrays), votes, top, kept (list), num_fg."""
+        h = self._host()
+        bounds = np.searchsorted(h["instance"], np.arange(len(h["top"]) + 1))
+        return [{"test_patch": h["test_patch"][a:b], "template": h["template"][a:b],
+                 "template_patch": h["template_patch"][a:b], "votes": h["votes"][i], "top": int(h["top"][i]),
+                 "kept": [int(v) for v in h["kept"][i] if v >= 0], "num_fg": int(h["num_fg"][i])}
+                for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]  # fmt: skip
+
+    def split(self) -> list[Matches]:
+        """Per-instance :class:`Matches` (device tensors; one host copy for the bookkeeping)."""
+        h = self._host()
+        counts = np.bincount(h["instance"], minlength=len(h["top"])).tolist()
+        parts = [torch.split(x, counts) for x in (self.test_patch, self.template, self.template_patch, self.prob,
+                                                  self.sim)]  # fmt: skip
+        return [Matches(test_patch=parts[0][i], template=parts[1][i], template_patch=parts[2][i], prob=parts[3][i],
+                        sim=parts[4][i], votes=self.votes[i], top_template=int(h["top"][i]),
+                        kept_templates=[int(v) for v in h["kept"][i] if v >= 0],
+                        num_fg_test_patches=int(h["num_fg"][i]))
+                for i in range(len(counts))]  # fmt: skip
+
+
+@contextmanager
+def _tf32(enabled: bool) -> Iterator[None]:
+    """TF32 float32 matmuls inside the block (the precision setting both of torch's TF32 APIs agree with)."""
+    if not enabled:
+        yield
+        return
+    old = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("high")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(old)
 
 
 def neighbour_table(neighbours: Sequence[Sequence[int]], device: torch.device | str | None = None) -> Tensor:
@@ -123,6 +205,19 @@ def match_descriptors(
     config: MatchConfig | None = None,
 ) -> list[Matches]:
     """Vote for a template, keep it and its neighbours, and match each kept template by dual-softmax MNN."""
+    return match_descriptors_batched(image, templates, template_fg, n_templates, neighbours, test_fg, config).split()
+
+
+def match_descriptors_batched(
+    image: Tensor,  # [B, L, P, d] unit-norm test-crop descriptors
+    templates: Tensor,  # [B or 1, L, N * Pt, d] unit-norm template descriptors
+    template_fg: Tensor,  # [N * Pt] bool
+    n_templates: int,
+    neighbours: Tensor | Sequence[Sequence[int]],  # [N, deg] long padded with -1, or TemplateSet.neighbours
+    test_fg: Tensor | None = None,  # [B, P] bool; None = every test patch is foreground
+    config: MatchConfig | None = None,
+) -> BatchedMatches:
+    """:func:`match_descriptors` for all instances at once, as one :class:`BatchedMatches`."""
     cfg = config or MatchConfig()
     dev = image.device
     B, L, P, d = image.shape
@@ -155,12 +250,13 @@ def match_descriptors(
     votes = torch.zeros(B, N, dtype=torch.long, device=dev)
     vote_sim = torch.zeros(B, N, dtype=torch.float32, device=dev)
     step = max(1, cfg.max_sim_elements // max(1, P * M))
-    neg_inf = torch.tensor(float("-inf"), device=dev)
+    bg = ~template_fg
     for s in range(0, B, step):
         e = min(B, s + step)
         ts = t if t.shape[0] == 1 else t[s:e]
-        sim = _layer_sum(a[s:e], ts)  # [b, P, M]
-        sim = torch.where(template_fg[None, None], sim, neg_inf)
+        with _tf32(cfg.vote_tf32 and dev.type == "cuda"):
+            sim = _layer_sum(a[s:e], ts)  # [b, P, M]
+        sim.masked_fill_(bg, float("-inf"))
         best, idx = sim.max(dim=2)  # [b, P]
         del sim
         view = idx // Pt
@@ -184,7 +280,7 @@ def match_descriptors(
     t_view = t.reshape(t.shape[0], t.shape[1], N, Pt, d)  # [Bt, L', N, Pt, d] (a view, no copy)
     fg_all = template_fg.reshape(N, Pt)
     ar_P = torch.arange(P, device=dev)
-    out: list[Matches] = []
+    parts: list[tuple[Tensor, ...]] = []
     step = max(1, cfg.max_sim_elements // max(1, Kk * P * Pt))
     for s in range(0, B, step):
         e = min(B, s + step)
@@ -210,23 +306,13 @@ def match_descriptors(
         del prob
         keep = (col_i.gather(-1, row_j) == ar_P) & (row_p > cfg.threshold) & tf[:, None, :] & kval[..., None]
         keep &= valid.gather(-1, row_j[..., None])[..., 0]
-        bi, ki, pi = keep.nonzero(as_tuple=True)
-        for bb in range(e - s):
-            b = s + bb
-            sel = bi == bb
-            k_b, p_b = ki[sel], pi[sel]
-            j_b = row_j[bb, k_b, p_b]
-            out.append(
-                Matches(
-                    test_patch=p_b,
-                    template=kept[b, k_b],
-                    template_patch=j_b,
-                    prob=row_p[bb, k_b, p_b],
-                    sim=S[bb, k_b, p_b, j_b],
-                    votes=votes[b],
-                    top_template=int(top[b]) if bool(has_votes[b]) else -1,
-                    kept_templates=[int(v) for v in kept[b].tolist() if v >= 0],
-                    num_fg_test_patches=int(tf[bb].sum()),
-                )
-            )
-    return out
+        bi, ki, pi = keep.nonzero(as_tuple=True)  # row-major: ordered by instance (the chunk's one host sync)
+        j = row_j[bi, ki, pi]
+        parts.append((bi + s, pi, kept[bi + s, ki], j, row_p[bi, ki, pi], S[bi, ki, pi, j]))
+    if not parts:  # no instances
+        empty = torch.zeros(0, dtype=torch.long, device=dev)
+        parts.append((empty, empty, empty, empty, empty.float(), empty.float()))
+    inst, test_patch, view, tpatch, prob_k, sim_k = (torch.cat(c) for c in zip(*parts))
+    return BatchedMatches(instance=inst, test_patch=test_patch, template=view, template_patch=tpatch, prob=prob_k,
+                          sim=sim_k, votes=votes, top=torch.where(has_votes, top, -1), kept=kept,
+                          num_fg=test_fg.sum(1))  # fmt: skip

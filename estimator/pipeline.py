@@ -3,9 +3,10 @@
 ``PoseEstimator`` owns the per-object template data (embedding + patch 3D points), computed once per
 (TemplateSet fingerprint, weights fingerprint) and cached in memory and optionally next to the TemplateSet on disk
 (:mod:`.embedding_cache`). ``estimate`` handles one image: instances are grouped by object, and the crops of one
-object go through ONE network forward (in chunks of ``max_batch``), one batched matching, then the PnP problems of
-all instances x kept templates in a thread pool (OpenCV releases the GIL), or, with ``PnPConfig.backend`` "torch"
-(the "auto" default on CUDA), in one batched RANSAC on the device (:mod:`.pnp_batched`).
+object go through ONE network forward (in chunks of ``max_batch``), one batched matching (read back in one copy),
+then the PnP problems of all instances x kept templates either in one batched RANSAC on the device
+(:mod:`.pnp_batched`; ``PnPConfig.backend`` "torch", what the default "auto" picks on CUDA) or in a thread pool of
+OpenCV RANSACs (OpenCV releases the GIL; "opencv", what "auto" picks on the CPU).
 
 The network is behind a *descriptor provider* seam: ``ModelProvider`` wraps an ``OPFormer``; ``OracleProvider``
 replaces it with descriptors that encode each patch's true object coordinate (random Fourier features of NOCS, so
@@ -26,7 +27,8 @@ Decisions:
   descriptors this halves the quantisation-limited pose error (benchmarks/bench_estimator.py --oracle-accuracy).
   ``score`` = fraction of the foreground test patches that the pose explains (distinct inlier test patches).
 * Timings (seconds) of the last call are in ``last_timings``: crop, backbone, adapter, decoder (network parts, CUDA
-  synchronised at each boundary when ``sync_timing``), matching, pnp, total.
+  synchronised at each boundary when ``sync_timing``), matching and pnp (each ends with a device -> host copy, so
+  they are synchronised anyway), total.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_cro
 from opformer_mf.templates.template_set import TemplateSet
 
 from .embedding_cache import EmbeddingCache
-from .matching import MatchConfig, Matches, match_descriptors, neighbour_table
+from .matching import MatchConfig, match_descriptors_batched, neighbour_table
 from .model import Descriptors
 from .pnp import (
     PnPConfig,
@@ -640,10 +642,9 @@ class PoseEstimator:
         desc = self.provider.describe(x, oracle, entry.embedding, timings)
 
         t0 = time.perf_counter()
-        matches = match_descriptors(desc.image, desc.templates, entry.template_fg, entry.n_templates, entry.neighbours,
-                                    test_fg, self.config.match)  # fmt: skip
-        matches_np = [_to_numpy(m) for m in matches]
-        _sync(dev)
+        matches = match_descriptors_batched(desc.image, desc.templates, entry.template_fg, entry.n_templates,
+                                            entry.neighbours, test_fg, self.config.match)  # fmt: skip
+        matches_np = matches.to_numpy()  # one device -> host copy for the chunk
         timings["matching"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -769,18 +770,6 @@ def _safe_pnp_batched(problems: list, cfg: PnPConfig, device: torch.device) -> l
         log.exception("solve_pnp_ransac_batched raised")
         return [PnPResult(False, np.eye(3), np.zeros(3), np.zeros(0, np.int64), f"{type(e).__name__}: {e}")
                 for _ in problems]
-
-
-def _to_numpy(m: Matches) -> dict:
-    return {
-        "test_patch": m.test_patch.cpu().numpy(),
-        "template": m.template.cpu().numpy(),
-        "template_patch": m.template_patch.cpu().numpy(),
-        "votes": m.votes.cpu().numpy(),
-        "top": m.top_template,
-        "kept": list(m.kept_templates),
-        "num_fg": m.num_fg_test_patches,
-    }
 
 
 def estimates_to_bop_rows(scene_id: int, im_id: int, estimates: Sequence[PoseEstimate], time_s: float = -1.0

@@ -130,10 +130,11 @@ class PnPConfig:
     per_template: bool = True  # paper: each kept template independently, best by inliers; False = pool all matches
     refit_all: bool = True  # per_template: final LM fit on the inliers among ALL kept templates' matches
     # "opencv": solvePnPRansac per problem in a thread pool; "torch": all problems x hypotheses batched on the
-    # estimator's device (.pnp_batched, DLT-6 + LM); "auto": torch on CUDA, OpenCV on the CPU. The default stays
-    # "opencv" until the batched solver is timed and validated on a GPU: its 6-point DLT samples are degenerate when
-    # every correspondence lies on one plane (a box seen face-on), which SQPnP handles.
-    backend: str = "opencv"
+    # estimator's device (.pnp_batched: P3P + 4th point, MSAC ranking, LM refit; planar objects fine); "auto"
+    # (default): torch on CUDA, where it replaces ~20 ms of CPU RANSAC per instance, OpenCV on the CPU, where its C++
+    # RANSAC beats batched tensor ops (the torch LM refines 8 candidates per problem in float64). Both return the
+    # same PnPResult contract and agree on synthetic planar and non-planar problems (test_pnp_batched.py).
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if self.backend not in ("auto", "opencv", "torch"):

@@ -5,36 +5,41 @@ iterations); here all problems of an image chunk are padded into one batch and s
 
 Algorithm (same contract as :func:`.pnp.solve_pnp_ransac`, one :class:`.pnp.PnPResult` per problem):
 
-1. Screening per problem (CPU, numpy): shape mismatch raises ValueError; fewer than ``max(4, min_correspondences)``
-   correspondences, non-finite values or 3D points that are (nearly) collinear / coincident fail with a reason.
-   Problems with 4 or 5 correspondences (too few for the 6-point minimal solver) go to the OpenCV path unchanged.
-2. Minimal samples: up to ``iterations`` samples of 6 DISTINCT correspondences per problem, drawn on the device
-   (sequential "shift past the earlier draws" sampling, so no rejection loop and no [B, H, N] random keys), in rounds
-   of ``round_size``; after each round the problems that meet OpenCV's adaptive stop (``confidence``: drawn >=
-   log(1 - confidence) / log(1 - w^6), w = best inlier ratio so far) drop out, as solvePnPRansac stops early.
-3. Hypotheses: DLT-6 in normalised camera coordinates (K^-1 applied, Hartley normalisation of both sides), the
-   12 x 12 normal matrix's smallest eigenvector (batched ``eigh``, float64), sign fixed by det(M) > 0, rotation by
-   SVD orthonormalisation, translation re-solved in closed form for that rotation (3 x 3 least squares on the sample's
-   rays). DLT was chosen over P3P / EPnP because it is branch-free (one eigh + one 3x3 SVD per hypothesis) and so
-   vectorises without per-root bookkeeping; ``dlt6_poses_fast`` reduces the 12 unknowns to 4 with adjugates so no
-   LAPACK call is made per hypothesis. Each hypothesis is then polished by ``sample_gn`` (3) Levenberg-Marquardt steps
-   on its own 6 points (calibrated 6-dof: DLT alone is very noise-sensitive). Coplanar samples give poor hypotheses
-   that simply lose the vote (see "Limits").
-4. Scoring: inlier count at ``reprojection_error`` px for every hypothesis in one batched projection, division-free
-   (|u z - P_u X|^2 < thr^2 z^2, z > 0), float32, chunked over hypotheses to bound memory. Best per problem = most
-   inliers (first on ties).
-5. Refinement (``refine``): the ``local_opt`` (8) best hypotheses of each problem (by inliers) are each refined by
-   Levenberg-Marquardt on se(3) (left rotation increment, additive translation), float64, batched over all
-   problems x candidates, on their inliers (10 iterations; inliers recomputed and refitted once more: two rounds,
-   as the OpenCV path's SQPnP + LM refit), and the one with most inliers after refinement wins (LO-RANSAC). The
-   reported inliers are those of the returned pose (float64 threshold test on the CPU), as in the OpenCV path.
-6. Final checks per problem: >= ``max(4, min_inliers)`` inliers, finite pose, t_z > 0 and median inlier depth > 0,
-   inlier 3D points not collinear.
+1. Screening (CPU, numpy, batched): shape mismatch raises ValueError; fewer than ``max(4, min_correspondences)``
+   correspondences, non-finite values, a singular K or 3D points that are (nearly) collinear / coincident fail with
+   a reason. The rest is packed into one padded float64 array and sent to the device in one copy.
+2. Minimal samples: up to ``iterations`` samples of distinct correspondences per problem, drawn on the device
+   (sequential "shift past the earlier draws" sampling, so no rejection loop and no [B, H, N] random keys), in
+   rounds (``round_size``); after each round the problems that meet OpenCV's adaptive stop (``confidence``: drawn >=
+   log(1 - confidence) / log(1 - w^s), w = best inlier ratio so far, s = sample size) drop out, as solvePnPRansac
+   stops early.
+3. Hypotheses, ``minimal="p3p"`` (default): 4 points, P3P (Lambda Twist, :mod:`.pnp_minimal`) on three of them and the
+   fourth picks one of the up to four solutions: planar point sets are fine, all-inlier samples come with
+   probability w^4 (OpenCV's EPnP-5 kernel: w^5). ``minimal="dlt6"``: the earlier kernel, 6-point DLT in normalised
+   coordinates without LAPACK (``dlt6_poses_fast``) + ``sample_gn`` LM steps on the sample; degenerate for planar
+   sets (kept for comparison).
+4. Scoring: inlier count and MSAC cost (sum of min(e^2, thr^2)) at ``reprojection_error`` px for every hypothesis in
+   one batched projection, float32, chunked over hypotheses to bound memory. Hypotheses are ranked by MSAC cost
+   (the inlier count alone let the mirror pose of a face-on plane win by one stray outlier); the adaptive stop uses
+   the best inlier count, as OpenCV.
+5. Refinement (``refine``): the ``local_opt`` (8) best hypotheses of each problem are each refined by
+   Levenberg-Marquardt on se(3) (Cayley-map rotation increments), float64, batched over all problems x candidates,
+   on their inliers (``lo_iterations`` = 4 then 2 iterations, inliers recomputed between: two rounds, as the OpenCV
+   path's SQPnP + LM refit), and the candidate with the lowest MSAC cost after refinement wins (LO-RANSAC). The
+   reported inliers are those of the returned pose, as in the OpenCV path.
+6. Final checks per problem: >= ``max(5, min_inliers)`` inliers (4 for a 4-point problem: OpenCV accepts a model
+   only with at least as many inliers as its kernel's sample, 5 points, or 4 when n = 4), finite pose, t_z > 0 and
+   the inliers in front of the camera, inlier 3D points not collinear.
 
-Limits: a DLT-6 sample is all-inlier with probability w^6 (w = inlier ratio) versus w^5 for OpenCV's EPnP-5 kernel;
-at w = 0.25 and 3 px noise it found 16/20 poses within 2 deg where OpenCV found 17/20 (800 iterations); on a GPU
-raise ``iterations``. Planar objects (every correspondence on one plane) make every DLT sample degenerate; use the
-OpenCV backend for them. A vectorised P3P (Lambda Twist) kernel would remove both limits.
+Host syncs (CUDA): one per adaptive-stop round after the first (which problems are still active) and one
+device -> host copy of all results; none per problem or hypothesis. K is inverted by its adjugate and the 6x6 LM
+systems by ``solve_ex`` (neither checks errors on the host); inputs go up in one pinned, non-blocking copy. On a GPU
+the cost is the ~1300 small kernel launches of a call (one round), not the arithmetic, so "auto" runs all
+hypotheses in one round there (``_round_sizes``).
+
+Validation (tests/estimator/test_pnp_batched.py, CPU): on non-planar and planar synthetic problems with 40-70 %
+outliers the P3P solver recovers the pose as well as OpenCV SQPnP (rotation within 0.5 deg of each other at 1 px
+noise, inlier sets within 2 %), and at low inlier ratios more often.
 """
 
 from __future__ import annotations
@@ -46,12 +51,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .pnp import PnPConfig, PnPResult, _fail, _reproj, solve_pnp_ransac
+from .pnp import PnPConfig, PnPResult, _fail, solve_pnp_ransac
+from .pnp_minimal import _adj3, _det3, p3p4_poses
 
-__all__ = ["SAMPLE_SIZE", "resolve_backend", "solve_pnp_ransac_batched", "draw_distinct_samples", "dlt6_poses",
-           "dlt6_poses_fast", "count_inliers", "refine_lm", "reprojection_errors"]  # fmt: skip
+__all__ = ["SAMPLE_SIZE", "P3P_SAMPLE_SIZE", "resolve_backend", "solve_pnp_ransac_batched", "draw_distinct_samples",
+           "dlt6_poses", "dlt6_poses_fast", "score_hypotheses", "refine_lm", "reprojection_errors"]  # fmt: skip
 
 SAMPLE_SIZE = 6  # DLT minimal set
+P3P_SAMPLE_SIZE = 4  # P3P on three points + one to choose among its solutions
 _COLLINEAR_TOL = 1e-6  # second / first singular value of the centred 3D points below this = a line (or a point)
 _SCORE_CHUNK = 1 << 23  # hypotheses x points per scoring chunk (x 3 floats ~ 100 MB)
 
@@ -90,27 +97,6 @@ def draw_distinct_samples(n: Tensor, hypotheses: int, size: int, generator: torc
                 r = r + (r >= prev[..., j]).long()
         out.append(r)
     return torch.stack(out, -1)
-
-
-def _skew(w: Tensor) -> Tensor:
-    """[..., 3] -> [..., 3, 3] cross-product matrix."""
-    z = torch.zeros_like(w[..., 0])
-    return torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1),
-                        torch.stack([w[..., 2], z, -w[..., 0]], -1),
-                        torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)  # fmt: skip
-
-
-def _so3_exp(w: Tensor) -> Tensor:
-    """Rodrigues, [..., 3] -> [..., 3, 3], stable at 0."""
-    th2 = (w * w).sum(-1)
-    th = th2.sqrt()
-    small = th2 < 1e-12
-    ths = torch.where(small, torch.ones_like(th), th)
-    a = torch.where(small, 1 - th2 / 6, torch.sin(ths) / ths)
-    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(ths)) / (ths * ths))
-    S = _skew(w)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(S.shape)
-    return eye + a[..., None, None] * S + b[..., None, None] * (S @ S)
 
 
 def dlt6_poses(X: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -167,19 +153,6 @@ def dlt6_poses(X: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     R = torch.where(ok[..., None, None], R, torch.eye(3, dtype=dt, device=X.device))
     t = torch.where(ok[..., None], t, torch.zeros_like(t))
     return R, t, ok
-
-
-def _det3(M: Tensor) -> Tensor:
-    """[..., 3, 3] -> [...] by the rule of Sarrus (no LAPACK: one fused elementwise pass over the batch)."""
-    return (M[..., 0, 0] * (M[..., 1, 1] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 1])
-            - M[..., 0, 1] * (M[..., 1, 0] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 0])
-            + M[..., 0, 2] * (M[..., 1, 0] * M[..., 2, 1] - M[..., 1, 1] * M[..., 2, 0]))  # fmt: skip
-
-
-def _adj3(M: Tensor) -> Tensor:
-    """Adjugate of [..., 3, 3] (adj(M) M = det(M) I)."""
-    c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
-    return torch.stack([torch.cross(c1, c2, dim=-1), torch.cross(c2, c0, dim=-1), torch.cross(c0, c1, dim=-1)], -2)
 
 
 def _adj4(M: Tensor) -> tuple[Tensor, Tensor]:
@@ -264,11 +237,15 @@ def dlt6_poses_fast(X: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return R, t, ok
 
 
-def count_inliers(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, valid: Tensor, K: Tensor, threshold: float,
-                  dtype: torch.dtype = torch.float32) -> Tensor:
-    """Inliers per hypothesis: R [B, H, 3, 3], t [B, H, 3], X [B, N, 3], uv [B, N, 2], valid [B, N], K [B, 3, 3].
+def score_hypotheses(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, valid: Tensor, K: Tensor, threshold: float,
+                     dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+    """Inlier count and MSAC cost per hypothesis: R [B, H, 3, 3], t [B, H, 3], X [B, N, 3], uv [B, N, 2],
+    valid [B, N], K [B, 3, 3].
 
-    Returns [B, H] int64. Division-free test |(P X)_uv - uv z|^2 < thr^2 z^2 with z > 0.
+    Returns (counts [B, H] int64, cost [B, H] float: sum over the valid points of min(e^2, thr^2), e in px).
+    Inlier test division-free: |(P X)_uv - uv z|^2 < thr^2 z^2 with z > 0. Why MSAC for ranking: with a 14 px
+    threshold a wrong pose can catch one outlier more than the right one (the mirror pose of a planar object seen
+    nearly face-on, a few px worse on every inlier); the truncated squared error ranks it below the right pose.
     """
     B, H = R.shape[:2]
     N = X.shape[1]
@@ -276,36 +253,57 @@ def count_inliers(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, valid: Tensor, K:
     Xd, uvd = X.to(dtype), uv.to(dtype)
     thr2 = float(threshold) ** 2
     step = max(1, _SCORE_CHUNK // max(1, B * N))
-    counts = []
+    counts, costs = [], []
     Xt = Xd.transpose(1, 2)  # [B, 3, N]
     for h0 in range(0, H, step):
         Pc = P[:, h0 : h0 + step]  # [B, h, 3, 4]
         h = Pc.shape[1]
         # one bmm per chunk, laid out [B, h, 3, N] so the three rows are contiguous planes (no permute copy)
-        p = (Pc[..., :3].reshape(B, h * 3, 3) @ Xt).view(B, h, 3, N) + Pc[..., 3, None]
+        p = torch.baddbmm(Pc[..., 3].reshape(B, h * 3, 1), Pc[..., :3].reshape(B, h * 3, 3), Xt).view(B, h, 3, N)
         z = p[:, :, 2]
         du = p[:, :, 0] - uvd[:, None, :, 0] * z
         dv = p[:, :, 1] - uvd[:, None, :, 1] * z
-        inl = (du * du + dv * dv < thr2 * z * z) & (z > 0) & valid[:, None]
+        e2z = du * du + dv * dv  # e^2 z^2
+        z2 = z * z
+        inl = (e2z < thr2 * z2) & (z > 0) & valid[:, None]
         counts.append(inl.sum(-1))
-    return torch.cat(counts, 1)
+        costs.append(torch.where(inl, e2z / torch.where(inl, z2, 1.0), thr2).mul_(valid[:, None]).sum(-1))
+    return torch.cat(counts, 1), torch.cat(costs, 1)
+
+
+def _project(R: Tensor, t: Tensor, X: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(p [B, N, 3] camera points, xy [B, N, 2] normalised image points, 1/z [B, N] (0 behind), z > 0 [B, N])."""
+    p = torch.baddbmm(t[:, None, :], X, R.transpose(-1, -2))
+    z = p[..., 2]
+    front = z > 1e-9
+    iz = torch.where(front, z, 1.0).reciprocal() * front
+    return p, p[..., :2] * iz[..., None], iz, front
 
 
 def _residuals(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, K: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """(r [B, N, 2] px, p [B, N, 3] camera points, z>0 [B, N]); float64."""
-    p = X @ R.transpose(-1, -2) + t[:, None]
-    z = p[..., 2]
-    front = z > 1e-9
-    zs = torch.where(front, z, torch.ones_like(z))
-    u = K[:, None, 0, 0] * p[..., 0] / zs + K[:, None, 0, 1] * p[..., 1] / zs + K[:, None, 0, 2]
-    v = K[:, None, 1, 1] * p[..., 1] / zs + K[:, None, 1, 2]
-    return torch.stack([u - uv[..., 0], v - uv[..., 1]], -1), p, front
+    p, xy, _, front = _project(R, t, X)
+    # pixel = [[fx, s], [0, fy]] xy + (cx, cy): one small bmm
+    return torch.baddbmm(K[:, None, :2, 2] - uv, xy, K[:, :2, :2].transpose(-1, -2)), p, front
 
 
 def reprojection_errors(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, K: Tensor) -> Tensor:
     """[B, N] px (inf behind the camera)."""
     r, _, front = _residuals(R, t, X, uv, K)
-    return torch.where(front, r.norm(dim=-1), torch.full_like(r[..., 0], math.inf))
+    return torch.where(front, r.norm(dim=-1), math.inf)
+
+
+def _cayley(w: Tensor) -> Tensor:
+    """Rotation [B, 3, 3] of the Cayley map of [B, 3] w: ((1 - c.c) I + 2 c c^T + 2 [c]x) / (1 + c.c), c = w / 2.
+
+    A retraction with the same first order as exp([w]x) (what LM needs), without trigonometry or a small-angle branch.
+    """
+    c = 0.5 * w
+    cc = (c * c).sum(-1)[:, None, None]
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    # column j of [c]x is c x e_j
+    S = torch.linalg.cross(c[:, None, :].expand(-1, 3, 3), eye.expand(len(c), 3, 3)).transpose(-1, -2)
+    return ((1.0 - cc) * eye + 2.0 * (c[:, :, None] * c[:, None, :] + S)) / (1.0 + cc)
 
 
 def refine_lm(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, w: Tensor, K: Tensor, iterations: int = 10
@@ -313,56 +311,63 @@ def refine_lm(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, w: Tensor, K: Tensor,
     """Levenberg-Marquardt on se(3) of the squared reprojection error over the points with w [B, N] True, float64.
 
     R [B, 3, 3], t [B, 3], X [B, N, 3], uv [B, N, 2], K [B, 3, 3]. A step is kept only where it lowers the cost.
+    Written for a small, fixed number of tensor ops per iteration (~70, no host sync): on a GPU this loop is
+    launch-bound, not arithmetic-bound. Rotation increments go through the Cayley map (left-multiplied), the
+    Jacobian of the pixel residual r w.r.t. the rotation increment is q x (dr/dp) with q = R X.
     """
     dt = torch.float64
     R, t, X, uv, K = R.to(dt), t.to(dt), X.to(dt), uv.to(dt), K.to(dt)
+    B, N = X.shape[:2]
     wf = w.to(dt)
-    B = R.shape[0]
-    lam = torch.full((B,), 1e-3, dtype=dt, device=R.device)
-    fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
-
-    def cost_of(R_: Tensor, t_: Tensor) -> Tensor:
-        r_, _, front_ = _residuals(R_, t_, X, uv, K)
-        c = ((r_ * r_).sum(-1) * wf)
-        # A point pushed behind the camera costs a lot (keeps LM from jumping through z = 0).
-        return torch.where(front_ | ~w, c, torch.full_like(c, 1e12)).sum(-1)
-
-    cost = cost_of(R, t)
+    not_w = ~w
+    A = K[:, :2, :2]  # [[fx, s], [0, fy]]
+    At = A.transpose(-1, -2)
+    off = K[:, None, :2, 2] - uv  # [B, N, 2]: residual = A xy + c - uv
     eye6 = torch.eye(6, dtype=dt, device=R.device)
+    lam = torch.full((B, 1, 1), 1e-3, dtype=dt, device=R.device)
+
+    def evaluate(R_: Tensor, t_: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        p, xy, iz, front = _project(R_, t_, X)
+        r = torch.baddbmm(off, xy, At)
+        c = (r * r).sum(-1) * wf
+        # A point pushed behind the camera costs a lot (keeps LM from jumping through z = 0).
+        return p, xy, iz, r, torch.where(front | not_w, c, 1e12).sum(-1)
+
+    p, xy, iz, r, cost = evaluate(R, t)
     for _ in range(iterations):
-        r, p, front = _residuals(R, t, X, uv, K)
-        m = wf * front.to(dt)
-        iz = torch.where(front, 1.0 / torch.where(front, p[..., 2], torch.ones_like(p[..., 2])), torch.zeros_like(m))
-        x_, y_ = p[..., 0] * iz, p[..., 1] * iz
-        zero = torch.zeros_like(iz)
-        Jp = torch.stack([torch.stack([fx * iz, s * iz, -(fx * x_ + s * y_) * iz], -1),
-                          torch.stack([zero, fy * iz, -fy * y_ * iz], -1)], -2)  # [B, N, 2, 3]  # fmt: skip
-        RX = p - t[:, None]
-        J = torch.cat([-(Jp @ _skew(RX)), Jp], -1)  # [B, N, 2, 6]: d r / d (omega, dt)
-        # explicit [B, 2N, 6] products: the 3-operand einsum picks a strided bmm that is ~50x slower on the CPU
-        J2 = J.reshape(B, -1, 6)
-        Jw = (J * m[..., None, None]).reshape(B, -1, 6).transpose(1, 2).contiguous()  # [B, 6, 2N]
-        Hm = Jw @ J2
-        g = (Jw @ r.reshape(B, -1, 1))[..., 0]
-        Hd = Hm + lam[:, None, None] * torch.diag_embed(torch.diagonal(Hm, dim1=-2, dim2=-1)) + 1e-12 * eye6
-        delta, info = torch.linalg.solve_ex(Hd, -g[..., None])
+        # d r / d p = (1/z) [A | -A xy]; d r / d omega = q x (d r / d p) row-wise; d r / d t = d r / d p
+        G = torch.cat([A[:, None].expand(B, N, 2, 2), -(xy @ At)[..., None]], -1) * iz[..., None, None]
+        q = (p - t[:, None])[:, :, None, :].expand(B, N, 2, 3)
+        J = torch.cat([torch.linalg.cross(q, G), G], -1) * (wf * (iz > 0))[..., None, None]  # [B, N, 2, 6]
+        J2 = J.reshape(B, 2 * N, 6)
+        Jt = J2.transpose(1, 2)
+        Hm = Jt @ J2
+        g = Jt @ r.reshape(B, 2 * N, 1)
+        delta, info = torch.linalg.solve_ex(Hm * (1.0 + lam * eye6) + 1e-12 * eye6, -g)
         delta = delta[..., 0]
         good = (info == 0) & torch.isfinite(delta).all(-1)
-        delta = torch.where(good[:, None], delta, torch.zeros_like(delta))
-        R_new = _so3_exp(delta[:, :3]) @ R
+        delta = torch.where(good[:, None], delta, 0.0)
+        R_new = _cayley(delta[:, :3]) @ R
         t_new = t + delta[:, 3:]
-        new_cost = cost_of(R_new, t_new)
-        acc = good & (new_cost < cost)
-        R = torch.where(acc[:, None, None], R_new, R)
+        p_n, xy_n, iz_n, r_n, cost_n = evaluate(R_new, t_new)
+        acc = good & (cost_n < cost)
+        a3 = acc[:, None, None]
+        R = torch.where(a3, R_new, R)
         t = torch.where(acc[:, None], t_new, t)
-        cost = torch.where(acc, new_cost, cost)
-        lam = torch.where(acc, (lam * 0.1).clamp_min(1e-9), (lam * 10.0).clamp_max(1e9))
+        p, r = torch.where(a3, p_n, p), torch.where(a3, r_n, r)
+        xy, iz = torch.where(a3, xy_n, xy), torch.where(acc[:, None], iz_n, iz)
+        cost = torch.where(acc, cost_n, cost)
+        lam = torch.where(a3, (lam * 0.1).clamp_min(1e-9), (lam * 10.0).clamp_max(1e9))
     return R, t
 
 
 # --------------------------------------------------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------------------------------------------------
+# minimal solver -> (sample size, solver(X [..., s, 3], m [..., s, 2]) -> (R, t, ok), default sample_gn)
+_MINIMAL = {"p3p": (P3P_SAMPLE_SIZE, p3p4_poses, 0), "dlt6": (SAMPLE_SIZE, dlt6_poses_fast, 3)}
+
+
 def _collinear(X: np.ndarray) -> bool:
     """3D points on one line (or one point), relative to their spread."""
     c = X - X.mean(0)
@@ -370,37 +375,85 @@ def _collinear(X: np.ndarray) -> bool:
     return bool(s[0] <= 1e-12 or s[1] <= _COLLINEAR_TOL * s[0])
 
 
-def _screen(X: np.ndarray, x: np.ndarray, cfg: PnPConfig) -> PnPResult | None:
-    n = len(X)
-    need = max(4, cfg.min_correspondences)
-    if n < need:
-        return _fail(f"only {n} correspondences (need {need})")
-    if not (np.isfinite(X).all() and np.isfinite(x).all()):
-        return _fail("non-finite correspondences")
-    if _collinear(X):
-        return _fail("degenerate correspondences: the 3D points are collinear")
-    return None
+def _collinear_batch(X: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """[B] bool: the points X [B, N, 3] with w [B, N] True lie on one line (or one point); one batched eigvalsh."""
+    wf = w.astype(np.float64)[..., None]
+    n = np.maximum(wf.sum(1), 1.0)  # [B, 1]
+    c = (X - (X * wf).sum(1, keepdims=True) / n[:, None]) * wf
+    ev = np.linalg.eigvalsh(np.einsum("bni,bnj->bij", c, c))  # ascending = squared singular values of c
+    s0, s1 = np.sqrt(np.maximum(ev[:, 2], 0.0)), np.sqrt(np.maximum(ev[:, 1], 0.0))
+    return (s0 <= 1e-12) | (s1 <= _COLLINEAR_TOL * s0)
+
+
+def _round_sizes(total: int, round_size: int | str | Sequence[int] | None, device: torch.device) -> list[int]:
+    """Hypotheses per adaptive-stop round: ``None`` = one round of ``total``; an int = rounds of that size; a sequence
+    = those rounds (the last one repeated until ``total``); "auto": on CUDA one round (a round costs a fixed ~600
+    kernel launches plus a host sync whatever its size, and 800 hypotheses x a few hundred points are nothing to an
+    H100, so stopping early saves less than a second round costs), on the CPU rounds of 100 (cost ~ hypotheses)."""
+    if round_size is None:
+        return [total]
+    if isinstance(round_size, str):
+        if round_size != "auto":
+            raise ValueError(f"round_size must be None, 'auto', an int or a sequence of ints, got {round_size!r}")
+        if device.type == "cuda":
+            return [total]
+        round_size = 100
+    steps = [max(1, int(r)) for r in ([round_size] if isinstance(round_size, int) else round_size)] or [total]
+    out: list[int] = []
+    while sum(out) < total:
+        out.append(min(steps[min(len(out), len(steps) - 1)], total - sum(out)))
+    return out
+
+
+def _repeat_rows(a: Tensor, k: int) -> Tensor:
+    """Each row of a k times in a row ([B, ...] -> [B * k, ...]); expand + reshape (repeat_interleave with an int
+    builds a device tensor from a host scalar, a sync under torch.cuda.set_sync_debug_mode)."""
+    return a[:, None].expand(a.shape[0], k, *a.shape[1:]).reshape(a.shape[0] * k, *a.shape[1:])
+
+
+def _upload(arrays: Sequence[np.ndarray], device: torch.device) -> list[Tensor]:
+    """float64 numpy arrays -> device tensors through ONE copy (pinned + non_blocking on CUDA: no host sync)."""
+    flat = np.concatenate([np.ascontiguousarray(a, dtype=np.float64).reshape(-1) for a in arrays])
+    buf = torch.from_numpy(flat)
+    if device.type == "cuda":
+        buf = buf.pin_memory().to(device, non_blocking=True)
+    else:
+        buf = buf.to(device)
+    out, o = [], 0
+    for a in arrays:
+        out.append(buf[o : o + a.size].view(a.shape))
+        o += a.size
+    return out
 
 
 def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
                              config: PnPConfig | None = None, device: torch.device | str | None = None,
-                             round_size: int | None = 100, local_opt: int = 8, sample_gn: int = 3) -> list[PnPResult]:
+                             round_size: int | str | Sequence[int] | None = "auto", local_opt: int = 8,
+                             sample_gn: int | None = None,
+                             minimal: str = "p3p", lo_iterations: tuple[int, int] = (4, 2)) -> list[PnPResult]:
     """RANSAC PnP of many problems at once; one PnPResult per (points3d [n, 3] mm, points2d [n, 2] px, K [3, 3]).
 
-    round_size: hypotheses per problem and round before the adaptive-stop test (None = all ``iterations`` at once).
+    minimal: "p3p" (default; P3P on 3 points + a 4th to pick the solution, planar sets fine) or "dlt6" (6-point DLT
+    + ``sample_gn`` LM steps; fails on planar sets; problems with 4-5 correspondences go to OpenCV).
+    round_size: hypotheses per problem and round before the adaptive-stop test ("auto": see ``_round_sizes``;
+    None = all ``iterations`` at once). Host syncs: one per round after the first plus one for the results, none per
+    problem or hypothesis.
     local_opt: with ``refine``, the top-k hypotheses per problem are each LM-refined on their inliers and re-scored,
-    the best after refinement wins (LO-RANSAC; it makes up for the noise sensitivity of DLT-6 hypotheses).
-    sample_gn: LM iterations of every hypothesis on its own 6 sample points before scoring (0 = raw DLT). DLT fits
-    an uncalibrated 11-dof camera, so at 1-3 px noise its minimal poses are often tens of degrees off; a few
-    calibrated 6-dof steps on the same 6 points fix that (inlier ratio 0.25, 3 px: 16/20 poses within 2 deg with
-    3 steps vs 7/20 without; OpenCV 17/20).
+    the best after refinement wins (LO-RANSAC). lo_iterations: LM iterations of the two refit rounds.
+    sample_gn: LM iterations of every hypothesis on its own sample points before scoring (None = the solver's default:
+    3 for DLT-6, whose 11-dof fit is very noise-sensitive, 0 for P3P, which is exact on its three points).
 
     Same contract as :func:`.pnp.solve_pnp_ransac` (never raises on bad geometry; success=False with a reason).
     """
     cfg = config or PnPConfig()
+    if minimal not in _MINIMAL:
+        raise ValueError(f"minimal solver must be one of {sorted(_MINIMAL)}, got {minimal!r}")
+    size, solver, gn_default = _MINIMAL[minimal]
+    gn = gn_default if sample_gn is None else int(sample_gn)
     dev = torch.device(device) if device is not None else torch.device("cpu")
     thr = float(cfg.reprojection_error)
     min_inl = max(4, cfg.min_inliers)
+    need_n = max(4, cfg.min_correspondences)
     out: list[PnPResult | None] = [None] * len(problems)
     batch: list[int] = []
     data = []
@@ -410,37 +463,50 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
         if len(x) != len(X):
             raise ValueError(f"solve_pnp_ransac_batched: problem {i} has {len(X)} 3D points but {len(x)} 2D points")
-        bad = _screen(X, x, cfg)
-        if bad is not None:
-            out[i] = bad
+        if len(X) < need_n:
+            out[i] = _fail(f"only {len(X)} correspondences (need {need_n})")
+        elif not (np.isfinite(X).all() and np.isfinite(x).all()):
+            out[i] = _fail("non-finite correspondences")
         elif not np.isfinite(K).all() or abs(np.linalg.det(K)) < 1e-12:
             out[i] = _fail("non-finite or singular K")
-        elif len(X) < SAMPLE_SIZE:
-            out[i] = solve_pnp_ransac(X, x, K, cfg)  # too few for DLT-6; tiny, so OpenCV is cheap
         else:
             batch.append(i)
             data.append((X, x, K))
+    if data:
+        N = max(len(d[0]) for d in data)
+        Xp = np.zeros((len(data), N, 3))
+        valid = np.zeros((len(data), N), bool)
+        for b, (X, _, _) in enumerate(data):
+            Xp[b, : len(X)], valid[b, : len(X)] = X, True
+        line = _collinear_batch(Xp, valid)
+        keep = []
+        for b, i in enumerate(batch):
+            if line[b]:
+                out[i] = _fail("degenerate correspondences: the 3D points are collinear")
+            elif len(data[b][0]) < size:
+                out[i] = solve_pnp_ransac(*data[b], cfg)  # too few for the minimal sample; tiny, so OpenCV is cheap
+            else:
+                keep.append(b)
+        batch = [batch[b] for b in keep]
+        data = [data[b] for b in keep]
     if not batch:
         return out  # type: ignore[return-value]
 
     B = len(batch)
     N = max(len(d[0]) for d in data)
-    Xp = np.zeros((B, N, 3))
-    xp = np.zeros((B, N, 2))
-    valid = np.zeros((B, N), bool)
-    Ks = np.stack([d[2] for d in data])
+    pts = np.zeros((B, N, 6))  # X (3), uv (2), valid (1)
     for b, (X, x, _) in enumerate(data):
-        Xp[b, : len(X)], xp[b, : len(X)], valid[b, : len(X)] = X, x, True
+        pts[b, : len(X), :3], pts[b, : len(X), 3:5], pts[b, : len(X), 5] = X, x, 1.0
+    Ks = np.stack([d[2] for d in data])
     f64 = torch.float64
-    Xt = torch.from_numpy(Xp).to(dev, f64)
-    xt = torch.from_numpy(xp).to(dev, f64)
-    vt = torch.from_numpy(valid).to(dev)
-    Kt = torch.from_numpy(Ks).to(dev, f64)
+    pts_t, Kt = _upload([pts, Ks], dev)
+    Xt, xt, vt = pts_t[..., :3], pts_t[..., 3:5], pts_t[..., 5] > 0
     n = vt.sum(1)  # [B]
 
-    # normalised camera coordinates K^-1 [u, v, 1]
+    # normalised camera coordinates K^-1 [u, v, 1] (adjugate inverse: no LAPACK error check, so no sync)
+    Kinv = _adj3(Kt) / _det3(Kt)[:, None, None]
     xh = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)
-    mt = (xh @ torch.linalg.inv(Kt).transpose(-1, -2))
+    mt = xh @ Kinv.transpose(-1, -2)
     mt = mt[..., :2] / mt[..., 2:3]
 
     gen = None
@@ -448,92 +514,94 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
         gen = torch.Generator(device=dev)
         gen.manual_seed(int(cfg.seed))
     H = max(1, int(cfg.iterations))
-    step = H if round_size is None else max(1, int(round_size))
     k_lo = max(1, int(local_opt)) if cfg.refine else 1
-    # running top-k hypotheses per problem (k = local_opt candidates for the LM stage)
-    top_c = torch.full((B, k_lo), -1, dtype=torch.long, device=dev)
-    top_R = torch.eye(3, dtype=f64, device=dev).repeat(B, k_lo, 1, 1)
+    # running top-k hypotheses per problem by MSAC cost (k = local_opt candidates for the LM stage), and the most
+    # inliers of any hypothesis so far (for the adaptive stop, as OpenCV's)
+    top_s = torch.full((B, k_lo), math.inf, dtype=torch.float32, device=dev)
+    best_c = torch.zeros(B, dtype=torch.long, device=dev)
+    top_R = torch.eye(3, dtype=f64, device=dev).expand(B, k_lo, 3, 3).clone()
     top_t = torch.zeros(B, k_lo, 3, dtype=f64, device=dev)
     # OpenCV's adaptive stop: a problem is done once drawn >= log(1 - confidence) / log(1 - w^s) for its best inlier
-    # ratio w; rounds of ``step`` hypotheses run on the problems not done yet (one host sync per round).
+    # ratio w and sample size s; each round runs on the problems not done yet (one host sync per round).
     log_fail = math.log(1.0 - cfg.confidence) if cfg.confidence < 1.0 else -math.inf
     active = torch.arange(B, device=dev)
     drawn = 0
-    while active.numel() and drawn < H:
-        h = min(step, H - drawn)
-        idx = draw_distinct_samples(n[active], h, SAMPLE_SIZE, gen)  # [A, h, 6]
+    for h in _round_sizes(H, round_size, dev):
+        if drawn:
+            w = best_c[active].to(f64) / n[active].to(f64)
+            p = w.pow(size).clamp(max=1.0)
+            need = torch.where(p >= 1.0, torch.zeros_like(p), log_fail / torch.log1p(-p))  # p = 0 -> inf
+            active = active[drawn < need]  # the round's one host sync
+            if not active.numel():
+                break
+        idx = draw_distinct_samples(n[active], h, size, gen)  # [A, h, s]
         ai = active[:, None, None]
-        Xs, xs = Xt[ai, idx], xt[ai, idx]  # [A, h, 6, ...]
-        Rh, th, ok = dlt6_poses_fast(Xs, mt[ai, idx])  # [A, h, ...]
-        if sample_gn:
+        Xs = Xt[ai, idx]  # [A, h, s, 3]
+        Rh, th, ok = solver(Xs, mt[ai, idx])  # [A, h, ...]
+        if gn:
             A_, h_ = Rh.shape[:2]
-            R6, t6 = refine_lm(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), Xs.reshape(-1, SAMPLE_SIZE, 3),
-                               xs.reshape(-1, SAMPLE_SIZE, 2), torch.ones(A_ * h_, SAMPLE_SIZE, dtype=torch.bool,
-                               device=dev), Kt[active].repeat_interleave(h_, 0), iterations=sample_gn)  # fmt: skip
+            R6, t6 = refine_lm(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), Xs.reshape(-1, size, 3),
+                               xt[ai, idx].reshape(-1, size, 2), torch.ones(A_ * h_, size, dtype=torch.bool,
+                               device=dev), _repeat_rows(Kt[active], h_), iterations=gn)  # fmt: skip
             Rh, th = R6.reshape(A_, h_, 3, 3), t6.reshape(A_, h_, 3)
-        counts = count_inliers(Rh, th, Xt[active], xt[active], vt[active], Kt[active], thr)
-        counts = torch.where(ok, counts, torch.full_like(counts, -1))
+        counts, cost = score_hypotheses(Rh, th, Xt[active], xt[active], vt[active], Kt[active], thr)
+        best_c[active] = torch.maximum(best_c[active], torch.where(ok, counts, 0).amax(1))
         # merge with the running top-k (earlier entries first, so ties keep the earlier hypothesis)
-        c_all = torch.cat([top_c[active], counts], 1)
-        sel = torch.sort(c_all, dim=1, descending=True, stable=True).indices[:, :k_lo]  # [A, k]
+        s_all = torch.cat([top_s[active], torch.where(ok, cost, math.inf)], 1)
+        sel = torch.sort(s_all, dim=1, stable=True).indices[:, :k_lo]  # [A, k]
         R_all = torch.cat([top_R[active], Rh], 1)
         t_all = torch.cat([top_t[active], th], 1)
-        top_c[active] = torch.gather(c_all, 1, sel)
+        top_s[active] = torch.gather(s_all, 1, sel)
         top_R[active] = torch.gather(R_all, 1, sel[..., None, None].expand(-1, -1, 3, 3))
         top_t[active] = torch.gather(t_all, 1, sel[..., None].expand(-1, -1, 3))
         drawn += h
-        w = top_c[active, 0].clamp(min=0).to(f64) / n[active].to(f64)
-        p = w.pow(SAMPLE_SIZE).clamp(max=1.0)
-        need = torch.where(p >= 1.0, torch.zeros_like(p), log_fail / torch.log1p(-p))  # p = 0 -> inf
-        active = active[drawn < need]
-    best_count = top_c[:, 0]
     # Candidates = problems x top-k, flattened; local optimisation: each is refined and re-scored, best wins.
     C = B * k_lo
     R, t = top_R.reshape(C, 3, 3), top_t.reshape(C, 3)
-    rep = lambda a: a.repeat_interleave(k_lo, 0)  # noqa: E731
+    rep = lambda a: _repeat_rows(a, k_lo)  # noqa: E731
     Xc, xc, vc, Kc = rep(Xt), rep(xt), rep(vt), rep(Kt)
     err = reprojection_errors(R, t, Xc, xc, Kc)
-    inl = (err < thr) & vc & (top_c.reshape(C) >= 0)[:, None]
+    cand = torch.isfinite(top_s.reshape(C))  # slots that hold a hypothesis
+    inl = (err < thr) & vc & cand[:, None]
     if cfg.refine:
-        for _ in range(2):
+        for iters in lo_iterations:
             enough = inl.sum(1) >= min_inl
-            R2, t2 = refine_lm(R, t, Xc, xc, inl & enough[:, None], Kc)
+            R2, t2 = refine_lm(R, t, Xc, xc, inl & enough[:, None], Kc, iterations=int(iters))
             keep = enough & torch.isfinite(R2).flatten(1).all(1) & torch.isfinite(t2).all(1) & (t2[:, 2] > 0)
             R = torch.where(keep[:, None, None], R2, R)
             t = torch.where(keep[:, None], t2, t)
             err = reprojection_errors(R, t, Xc, xc, Kc)
             new = (err < thr) & vc
             inl = torch.where((new.sum(1) >= min_inl)[:, None], new, inl)
-    # best candidate: most inliers, then lower inlier error
-    cnt = inl.sum(1).to(f64)
-    mean_err = torch.where(inl, err, torch.zeros_like(err)).sum(1) / cnt.clamp_min(1)
-    score = (cnt - mean_err.clamp(max=thr) / (2 * thr)).reshape(B, k_lo)  # err < thr: never outweighs one inlier
-    win = score.argmax(1) + torch.arange(B, device=dev) * k_lo
-    R, t, inl = R[win], t[win], inl[win]
+    # best candidate: lowest MSAC cost among those with enough inliers (see score_hypotheses for why not the count)
+    msac = torch.where(vc, err.clamp(max=thr).square(), 0.0).sum(1)
+    msac = torch.where(cand & (inl.sum(1) >= min_inl), msac, math.inf).reshape(B, k_lo)
+    win = msac.argmin(1) + torch.arange(B, device=dev) * k_lo
+    R, t, inl, err = R[win], t[win], inl[win], err[win]
+    # The reported inliers are those of the returned pose (as the OpenCV path); keep the refit's set if too few.
+    now = (err < thr) & vt
+    inl = torch.where((now.sum(1) >= min_inl)[:, None], now, inl)
+    k = inl.sum(1).to(f64)
+    e_mean = torch.where(inl, err, torch.zeros_like(err)).sum(1) / k.clamp_min(1)
+    front = (torch.isfinite(err) & inl).sum(1).to(f64) / k.clamp_min(1)  # inliers in front of the camera
+    res = torch.cat([R.reshape(B, 9), t, best_c[:, None].to(f64), e_mean[:, None], front[:, None],
+                     inl.to(f64)], 1).cpu().numpy()  # the one device -> host copy  # fmt: skip
 
-    R_np, t_np = R.cpu().numpy(), t.cpu().numpy()
-    inl_np, best_count = inl.cpu().numpy(), best_count.cpu().numpy()
+    inl_np = res[:, 15:] > 0.5
+    line = _collinear_batch(pts[..., :3], inl_np)
     for b, i in enumerate(batch):
-        X, x, K = data[b]
-        nb = len(X)
-        k = inl_np[b, :nb]
-        if best_count[b] < min_inl or k.sum() < min_inl:
-            out[i] = _fail(f"RANSAC found no pose with >= {min_inl} inliers ({int(max(best_count[b], 0))} inliers, "
-                           f"{nb} matches)")  # fmt: skip
-            continue
-        Rb, tb = R_np[b], t_np[b]
-        if not (np.isfinite(Rb).all() and np.isfinite(tb).all()):
+        nb = len(data[b][0])
+        Rb, tb = res[b, :9].reshape(3, 3), res[b, 9:12].copy()
+        best, kb = int(res[b, 12]), inl_np[b, :nb]
+        need = max(min_inl, 4 if nb == 4 else 5)  # OpenCV: as many inliers as its kernel samples (5; 4 if n = 4)
+        if best < need or kb.sum() < need:
+            out[i] = _fail(f"RANSAC found no pose with >= {need} inliers ({max(best, 0)} inliers, {nb} matches)")
+        elif not (np.isfinite(Rb).all() and np.isfinite(tb).all()):
             out[i] = _fail("PnP returned a non-finite pose")
-            continue
-        e, z = _reproj(X, x, K, Rb, tb)  # float64 on the CPU: the inliers reported are exactly the threshold test
-        sel = np.nonzero(e < thr)[0]
-        if len(sel) < min_inl:
-            sel = np.nonzero(k)[0]
-        if tb[2] <= 0 or np.median(z[sel]) <= 0:
+        elif tb[2] <= 0 or res[b, 14] <= 0.5:
             out[i] = _fail(f"PnP put the object behind the camera (t_z = {tb[2]:.1f} mm)")
-            continue
-        if _collinear(X[sel]):
+        elif line[b]:
             out[i] = _fail("degenerate inliers: the inlier 3D points are collinear")
-            continue
-        out[i] = PnPResult(True, Rb, tb, sel.astype(np.int64), None, float(np.mean(e[sel])))
+        else:
+            out[i] = PnPResult(True, Rb.copy(), tb, np.nonzero(kb)[0].astype(np.int64), None, float(res[b, 13]))
     return out  # type: ignore[return-value]

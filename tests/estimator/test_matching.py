@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from opformer_mf.estimator import pnp as pnp_mod
-from opformer_mf.estimator.matching import MatchConfig, match_descriptors, neighbour_table, similarity
+from opformer_mf.estimator.matching import (
+    MatchConfig,
+    _tf32,
+    match_descriptors,
+    match_descriptors_batched,
+    neighbour_table,
+    similarity,
+)
 from opformer_mf.estimator.pnp import (
     PnPConfig,
     patch_centres,
@@ -116,6 +123,35 @@ def test_batched_equals_one_by_one_and_per_instance_templates():
             torch.testing.assert_close(m.template, single.template)
             torch.testing.assert_close(m.template_patch, single.template_patch)
             torch.testing.assert_close(m.votes, single.votes)
+
+
+def test_batched_result_host_copy_equals_its_split():
+    """The pipeline reads BatchedMatches.to_numpy (one device -> host copy); it must hold what split() gives."""
+    N, Pt, P = 12, 16, 10
+    image, templates, views, _ = _planted(B=4, N=N, Pt=Pt, P=P, seed=8)
+    fg = torch.rand(N * Pt, generator=torch.Generator().manual_seed(2)) > 0.2
+    test_fg = torch.rand(4, P, generator=torch.Generator().manual_seed(3)) > 0.3
+    test_fg[2] = False  # an instance with nothing to vote
+    bm = match_descriptors_batched(image, templates, fg, N, icosphere(0).neighbours, test_fg)
+    assert (bm.instance[1:] >= bm.instance[:-1]).all()  # ordered by instance
+    split, host = bm.split(), bm.to_numpy()
+    assert len(split) == len(host) == 4
+    for m, h in zip(split, host):
+        for key in ("test_patch", "template", "template_patch"):
+            np.testing.assert_array_equal(getattr(m, key).numpy(), h[key])
+        np.testing.assert_array_equal(m.votes.numpy(), h["votes"])
+        assert (m.top_template, m.kept_templates, m.num_fg_test_patches) == (h["top"], h["kept"], h["num_fg"])
+    assert host[2]["top"] == -1 and host[2]["kept"] == [] and len(host[2]["test_patch"]) == 0
+    assert sum(len(m) for m in split) == bm.instance.numel() > 0
+
+
+def test_tf32_voting_switch_restores_the_global_precision():
+    before = torch.get_float32_matmul_precision()
+    with _tf32(True):
+        assert torch.get_float32_matmul_precision() == "high"
+    with _tf32(False):
+        assert torch.get_float32_matmul_precision() == before
+    assert torch.get_float32_matmul_precision() == before
 
 
 def test_background_template_patches_never_vote_or_match():
@@ -318,8 +354,9 @@ def test_matching_on_cuda_equals_cpu():
     fg = torch.ones(N * Pt, dtype=torch.bool)
     nb = icosphere(0).neighbours
     cpu = match_descriptors(image, templates, fg, N, nb)
-    gpu = match_descriptors(image.cuda(), templates.cuda(), fg.cuda(), N, nb)
-    for a, b in zip(cpu, gpu):
-        assert a.top_template == b.top_template and a.kept_templates == b.kept_templates
-        torch.testing.assert_close(a.test_patch, b.test_patch.cpu())
-        torch.testing.assert_close(a.template_patch, b.template_patch.cpu())
+    for tf32 in (True, False):  # TF32 voting (the CUDA default) and strict float32
+        gpu = match_descriptors(image.cuda(), templates.cuda(), fg.cuda(), N, nb, None, MatchConfig(vote_tf32=tf32))
+        for a, b in zip(cpu, gpu):
+            assert a.top_template == b.top_template and a.kept_templates == b.kept_templates
+            torch.testing.assert_close(a.test_patch, b.test_patch.cpu())
+            torch.testing.assert_close(a.template_patch, b.template_patch.cpu())

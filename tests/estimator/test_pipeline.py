@@ -187,6 +187,22 @@ def test_voting_picks_the_template_nearest_in_viewpoint(random_runs, objects):
         assert int(np.argmax(dbg["votes"])) == res.top_template
 
 
+def test_torch_pnp_backend_gives_the_opencv_poses(random_runs, objects):
+    """The batched torch RANSAC (the CUDA default) in the full chain, here on the CPU: same poses as OpenCV's."""
+    cfg = dataclasses.replace(EstimatorConfig(crop_size=SIZE), pnp=PnPConfig(backend="torch"))
+    est = PoseEstimator(provider=OracleProvider(), config=cfg)
+    assert est.pnp_backend == "torch"
+    for _, ts in objects.values():
+        est.add_templates(ts)
+    image = np.zeros((480, 640, 3), np.uint8)  # the oracle reads the detections' NOCS, not the pixels
+    for obj_id, T, det, ref, _ in random_runs:
+        (res,) = est.estimate(image, K_IMG, [det])
+        assert res.success, res.reason
+        assert rotation_angle_deg(res.R, T[:3, :3]) < 3.0 and np.linalg.norm(res.t - T[:3, 3]) < 0.02 * T[2, 3]
+        assert rotation_angle_deg(res.R, ref.R) < 1.0 and abs(res.inliers - ref.inliers) <= 0.05 * ref.inliers
+        assert res.top_template == ref.top_template and res.template_index in res.kept_templates
+
+
 def test_batched_instances_equal_single_runs(renderer, objects, oracle):
     rng = np.random.default_rng(5)
     (m1, ts1), (m2, ts2) = objects[1], objects[2]

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from opformer_mf.estimator.pipeline import EstimatorConfig, OracleProvider, PoseEstimator
 from opformer_mf.estimator.pnp import PnPConfig, solve_pnp_ransac
 from opformer_mf.estimator.pnp_batched import (
+    P3P_SAMPLE_SIZE,
     SAMPLE_SIZE,
     dlt6_poses,
     dlt6_poses_fast,
@@ -31,6 +32,23 @@ def _problem(seed: int, n: int = 300, inlier_ratio: float = 0.6, noise: float = 
     R = Rotation.random(random_state=seed).as_matrix()
     t = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(450, 700)])
     X = rng.uniform(-70, 70, (n, 3))
+    cam = X @ R.T + t
+    uv = (cam @ K.T)[:, :2] / cam[:, 2:3] + rng.normal(0, noise, (n, 2))
+    good = rng.random(n) < inlier_ratio
+    uv[~good] = rng.uniform(0, 420, (int((~good).sum()), 2))
+    return X, uv, R, t, good
+
+
+def _planar_problem(seed: int, n: int = 200, inlier_ratio: float = 0.5, noise: float = 1.0):
+    """A 140 mm square face (object z = 0) tilted 20-70 deg from facing the camera; outliers uniform over the crop."""
+    rng = np.random.default_rng(seed)
+    tilt, az = np.radians(rng.uniform(20, 70)), rng.uniform(0, 2 * np.pi)
+    spin = Rotation.from_rotvec([0, 0, rng.uniform(0, 2 * np.pi)]).as_matrix()
+    # diag(1, -1, -1): the face's normal (object +z) points at the camera
+    R = Rotation.from_rotvec(tilt * np.array([np.cos(az), np.sin(az), 0.0])).as_matrix() @ spin @ np.diag([1.0, -1, -1])
+    t = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(450, 700)])
+    X = np.zeros((n, 3))
+    X[:, :2] = rng.uniform(-70, 70, (n, 2))
     cam = X @ R.T + t
     uv = (cam @ K.T)[:, :2] / cam[:, 2:3] + rng.normal(0, noise, (n, 2))
     good = rng.random(n) < inlier_ratio
@@ -99,14 +117,17 @@ def test_degenerate_problems_fail_cleanly_and_alone():
         solve_pnp_ransac_batched([(X, uv[:10], K)])
 
 
-def test_pure_outliers_fail_and_small_problems_use_opencv():
+def test_pure_outliers_fail_and_tiny_problems_are_solved():
     rng = np.random.default_rng(3)
     X = rng.uniform(-70, 70, (200, 3))
     uv = rng.uniform(0, 420, (200, 2))
     Xs, uvs, Rs, ts, _ = _problem(4, n=5, inlier_ratio=1.0, noise=0.0)
     cfg = PnPConfig(min_inliers=60)
-    res = solve_pnp_ransac_batched([(X, uv, K), (Xs, uvs, K)], dataclasses.replace(cfg, min_inliers=4))
-    assert res[1].success and _rot_deg(Rs, res[1].R) < 1e-3  # 5 points: handed to OpenCV
+    for minimal in ("p3p", "dlt6"):  # 5 points: P3P samples them, DLT-6 hands them to OpenCV
+        res = solve_pnp_ransac_batched([(X, uv, K), (Xs, uvs, K), (Xs[:4], uvs[:4], K)],
+                                       dataclasses.replace(cfg, min_inliers=4), minimal=minimal)  # fmt: skip
+        assert res[1].success and _rot_deg(Rs, res[1].R) < 1e-3 and res[1].num_inliers == 5
+        assert res[2].success and _rot_deg(Rs, res[2].R) < 1e-3  # 4 points: the minimum
     res = solve_pnp_ransac_batched([(X, uv, K)], cfg)
     assert not res[0].success and "no pose" in res[0].reason
 
@@ -120,10 +141,12 @@ def test_seeded_runs_are_reproducible_and_independent_of_the_batch():
         assert np.array_equal(a.inliers, r.inliers) and np.allclose(a.R, r.R, atol=1e-9) and np.allclose(a.t, r.t)
 
 
-def test_samples_are_distinct_and_in_range():
-    n = torch.tensor([6, 7, 300])
-    idx = draw_distinct_samples(n, 2000, SAMPLE_SIZE, torch.Generator().manual_seed(0))
-    assert idx.shape == (3, 2000, SAMPLE_SIZE)
+@pytest.mark.parametrize("size", [P3P_SAMPLE_SIZE, SAMPLE_SIZE])
+def test_samples_are_distinct_and_in_range(size):
+    n = torch.tensor([size, 7, 300])
+    hyp = 12000 // size  # 40 draws per index of the 300
+    idx = draw_distinct_samples(n, hyp, size, torch.Generator().manual_seed(0))
+    assert idx.shape == (3, hyp, size)
     s = idx.sort(-1).values
     assert (s[..., 1:] != s[..., :-1]).all()
     assert (idx >= 0).all() and (idx < n[:, None, None]).all()
@@ -148,6 +171,71 @@ def test_dlt6_is_exact_without_noise(solver):
     assert torch.isfinite(R6).all() and torch.isfinite(t6).all()
     if solver is dlt6_poses_fast:
         assert not ok.any()
+
+
+def test_planar_and_non_planar_problems_match_opencv_sqpnp():
+    """One batch of tilted planes (where DLT-6 is degenerate) and general point sets, 50 % inliers, 1 px noise: both
+    backends recover every pose, their rotations agree to 0.5 deg and their inlier sets to 2 %."""
+    probs = [_planar_problem(s) for s in range(6)] + [_problem(s, inlier_ratio=0.5) for s in range(20, 24)]
+    cfg = PnPConfig()
+    res = solve_pnp_ransac_batched([(X, uv, K) for X, uv, *_ in probs], cfg)
+    for k, ((X, uv, R, t, good), a) in enumerate(zip(probs, res)):
+        b = solve_pnp_ransac(X, uv, K, cfg)
+        for r in (a, b):
+            assert r.success, (k, r.reason)
+            assert _rot_deg(R, r.R) < 2.0 and np.linalg.norm(r.t - t) < 0.01 * t[2], k
+        assert _rot_deg(a.R, b.R) < 0.5, k
+        ia, ib = np.isin(np.arange(len(X)), a.inliers), np.isin(np.arange(len(X)), b.inliers)
+        assert (ia == ib).mean() >= 0.98 and (ia & good).sum() >= 0.95 * good.sum(), k
+
+
+def test_dlt6_cannot_pose_a_plane():
+    """Why P3P is the default: every 6-point DLT sample of a planar set is rank deficient."""
+    X, uv, R, t, _ = _planar_problem(2)
+    cfg = PnPConfig(iterations=200)
+    bad = solve_pnp_ransac_batched([(X, uv, K)], cfg, minimal="dlt6")[0]
+    good = solve_pnp_ransac_batched([(X, uv, K)], cfg)[0]
+    assert not (bad.success and _rot_deg(R, bad.R) < 5.0)
+    assert good.success and _rot_deg(R, good.R) < 2.0
+    with pytest.raises(ValueError):
+        solve_pnp_ransac_batched([(X, uv, K)], cfg, minimal="epnp")
+
+
+class _SyncCounter(torch.overrides.TorchFunctionMode):
+    """Counts the calls that make a CUDA host sync (value reads, device -> host copies, data-dependent shapes,
+    LAPACK wrappers that check errors on the host): a CPU stand-in for torch.cuda.set_sync_debug_mode."""
+
+    SYNCS = {"item", "tolist", "cpu", "__bool__", "__int__", "__float__", "__index__", "nonzero", "masked_select",
+             "unique", "bincount", "inv", "solve", "cholesky", "eigh", "eigvalsh", "svd", "det", "lstsq"}  # fmt: skip
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: list[str] = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = getattr(func, "__name__", "")
+        if name in ("__getitem__", "__setitem__"):
+            idx = args[1] if isinstance(args[1], tuple) else (args[1],)
+            if any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in idx):
+                self.calls.append("bool index")
+        elif name in self.SYNCS:
+            self.calls.append(name)
+        return func(*args, **(kwargs or {}))
+
+
+def test_no_host_sync_per_problem_or_hypothesis():
+    # hard problems (10 % inliers): every round runs, so the count is the worst case
+    probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=60, inlier_ratio=0.1) for s in range(12))]
+    calls = {}
+    for name, (n_probs, iters, rs) in {"one round": (12, 200, None), "one round, 3x": (4, 600, None),
+                                       "2 rounds": (12, 200, 100), "4 rounds": (12, 400, 100)}.items():  # fmt: skip
+        with _SyncCounter() as c:
+            solve_pnp_ransac_batched(probs[:n_probs], PnPConfig(iterations=iters), round_size=rs)
+        calls[name] = c.calls
+    # the result copy, plus one "which problems are still active" test per extra round; nothing per hypothesis
+    assert calls["one round"] == ["cpu"] and calls["one round, 3x"] == ["cpu"]
+    assert sorted(calls["2 rounds"]) == ["bool index", "cpu"]
+    assert sorted(calls["4 rounds"]) == ["bool index"] * 3 + ["cpu"]
 
 
 def test_lm_converges_from_a_perturbed_pose():
@@ -180,3 +268,22 @@ def test_cuda_matches_cpu(synthetic):
         ia, ib = np.zeros(len(X), bool), np.zeros(len(X), bool)
         ia[a.inliers], ib[b.inliers] = True, True
         assert (ia == ib).mean() >= 0.98
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
+def test_cuda_host_syncs_are_per_round_not_per_hypothesis():
+    import warnings
+
+    probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=60, inlier_ratio=0.1) for s in range(12))]
+    solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda")  # warm-up: allocator, pinned pool, kernels
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("warn")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            res = solve_pnp_ransac_batched(probs, PnPConfig(iterations=400), device="cuda", round_size=100)
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    syncs = [str(w.message)[:120] for w in caught if "synchroniz" in str(w.message).lower()]
+    assert len(res) == len(probs)
+    assert len(syncs) <= 4, syncs  # 3 "still active" tests (4 rounds) + the result copy
