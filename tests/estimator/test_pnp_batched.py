@@ -277,13 +277,22 @@ def test_cuda_host_syncs_are_per_round_not_per_hypothesis():
     probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=60, inlier_ratio=0.1) for s in range(12))]
     solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda")  # warm-up: allocator, pinned pool, kernels
     torch.cuda.synchronize()
-    torch.cuda.set_sync_debug_mode("warn")
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            res = solve_pnp_ransac_batched(probs, PnPConfig(iterations=400), device="cuda", round_size=100)
-    finally:
-        torch.cuda.set_sync_debug_mode(0)
-    syncs = [str(w.message)[:120] for w in caught if "synchroniz" in str(w.message).lower()]
-    assert len(res) == len(probs)
-    assert len(syncs) <= 4, syncs  # 3 "still active" tests (4 rounds) + the result copy
+
+    def count(iterations: int, round_size: int) -> int:
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                res = solve_pnp_ransac_batched(probs, PnPConfig(iterations=iterations), device="cuda",
+                                               round_size=round_size)  # fmt: skip
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+        assert len(res) == len(probs)
+        return sum("synchroniz" in str(w.message).lower() for w in caught)
+
+    # 10% inliers: no early stop, so both run 4 rounds; twice the hypotheses per round must not add syncs. The H200
+    # run of 2026-12-12 saw 20 for 4 rounds (a handful per round: stop test, refinement, result copy), so the bound
+    # is per round, loose enough for other torch versions, and far below one per hypothesis (400-800 here).
+    small, large = count(400, 100), count(800, 200)
+    assert large == small, (small, large)
+    assert small <= 8 * 4, small
