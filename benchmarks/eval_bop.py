@@ -123,14 +123,57 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{kind} templates of {len(tsets[kind])} objects at {tsize} px, level {args.level}: "
               f"{t_tmpl[kind]:.1f} s", flush=True)  # fmt: skip
 
+    from opformer_mf.files import atomic_write_json
+
+    def f(v) -> str:
+        return "     -" if v is None else f"{100.0 * v:6.2f}"
+
+    def write_report(rows: list[dict], full: dict, done: bool) -> str:
+        ar_note = " (AR = mean of MSSD, MSPD: VSD skipped)" if args.no_vsd else ""
+        lines = [f"BOP19 on {args.dataset} ({args.split}), weights {args.weights}{ar_note}",
+                 f"{'method':<10} {'dets':<8} {'tmpl':<5} {'AR':>6} {'VSD':>6} {'MSSD':>6} {'MSPD':>6} {'est':>5} "
+                 f"{'tgt':>5} {'s/img':>6}"]  # fmt: skip
+        for r in rows:
+            lines.append(f"{r['method']:<10} {r['detections']:<8} {r['templates']:<5} {f(r['AR'])} {f(r['AR_VSD'])} "
+                         f"{f(r['AR_MSSD'])} {f(r['AR_MSPD'])} {r['n_estimates']:>5} {r['n_targets']:>5} "
+                         f"{r['time_per_image_s']:>6.3f}")  # fmt: skip
+        table = "\n".join(lines)
+        out = {"dataset": str(args.dataset), "split": args.split, "weights": str(args.weights), "model_config": cfg,
+               "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+               "template_seconds": t_tmpl, "rows": rows, "scores": full, "table": table, "complete": done,
+               "seconds": time.perf_counter() - t_start}  # fmt: skip
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(args.out / "eval_bop.json", out)  # after every pass: a run cut short keeps what it scored
+        return table
+
+    # A pass (templates x detections) is kept in {out}/{templates}/{detections}/pass.json and reused by a rerun with
+    # the same settings, so an interrupted evaluation resumes instead of starting over.
+    wstat = args.weights.stat()
+    key = {"weights": str(args.weights.resolve()), "weights_size": wstat.st_size, "weights_mtime": wstat.st_mtime,
+           "methods": methods, "split": args.split, "vsd": not args.no_vsd, "crop_size": args.crop_size,
+           "seed": args.seed, "max_images": args.max_images, "level": args.level, "template_size": tsize}  # fmt: skip
     rows, full = [], {}
     for kind, tdirs in tsets.items():
         for det in _both(args.detections, ("gt", "default")):
             t0 = time.perf_counter()
-            res = evaluate_methods(args.dataset, tdirs, args.weights, methods, detections=det,
-                                   out_dir=args.out / kind / det, split=args.split, use_vsd=not args.no_vsd,
-                                   device=args.device, crop_size=args.crop_size, seed=args.seed,
-                                   max_images=args.max_images, progress=args.progress)  # fmt: skip
+            pass_dir = args.out / kind / det
+            cached = pass_dir / "pass.json"
+            res = None
+            if cached.is_file():
+                try:
+                    prev = json.loads(cached.read_text())
+                    res = prev["scores"] if prev.get("key") == {**key, "templates": kind} else None
+                except (json.JSONDecodeError, KeyError):
+                    res = None
+            if res is None:
+                res = evaluate_methods(args.dataset, tdirs, args.weights, methods, detections=det,
+                                       out_dir=pass_dir, split=args.split, use_vsd=not args.no_vsd,
+                                       device=args.device, crop_size=args.crop_size, seed=args.seed,
+                                       max_images=args.max_images, progress=args.progress)  # fmt: skip
+                atomic_write_json(cached, {"key": {**key, "templates": kind}, "scores": res})
+                how = ""
+            else:
+                how = " (reused " + str(cached) + ")"
             dt = time.perf_counter() - t0
             for m in methods:
                 r = res[m]
@@ -139,30 +182,11 @@ def main(argv: list[str] | None = None) -> int:
                        "time_per_image_s": r["bop19_average_time_per_image"], "result_csv": r["result_csv"]}  # fmt: skip
                 rows.append(row)
                 full[f"{kind}/{det}/{m}"] = r
-            print(f"  {kind} / {det}: {dt:.1f} s", flush=True)
+            write_report(rows, full, done=False)
+            print(f"  {kind} / {det}: {dt:.1f} s{how}", flush=True)
 
-    def f(v) -> str:
-        return "     -" if v is None else f"{100.0 * v:6.2f}"
-
-    ar_note = " (AR = mean of MSSD, MSPD: VSD skipped)" if args.no_vsd else ""
-    lines = [f"BOP19 on {args.dataset} ({args.split}), weights {args.weights}{ar_note}",
-             f"{'method':<10} {'dets':<8} {'tmpl':<5} {'AR':>6} {'VSD':>6} {'MSSD':>6} {'MSPD':>6} {'est':>5} "
-             f"{'tgt':>5} {'s/img':>6}"]  # fmt: skip
-    for r in rows:
-        lines.append(f"{r['method']:<10} {r['detections']:<8} {r['templates']:<5} {f(r['AR'])} {f(r['AR_VSD'])} "
-                     f"{f(r['AR_MSSD'])} {f(r['AR_MSPD'])} {r['n_estimates']:>5} {r['n_targets']:>5} "
-                     f"{r['time_per_image_s']:>6.3f}")  # fmt: skip
-    table = "\n".join(lines)
-    print(table)
-    out = {"dataset": str(args.dataset), "split": args.split, "weights": str(args.weights), "model_config": cfg,
-           "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-           "template_seconds": t_tmpl, "rows": rows, "scores": full, "table": table,
-           "seconds": time.perf_counter() - t_start}  # fmt: skip
-    args.out.mkdir(parents=True, exist_ok=True)
-    from opformer_mf.files import atomic_write_json
-
-    atomic_write_json(args.out / "eval_bop.json", out)
-    print(f"wrote {args.out / 'eval_bop.json'} ({out['seconds']:.1f} s)")
+    print(write_report(rows, full, done=True))
+    print(f"wrote {args.out / 'eval_bop.json'} ({time.perf_counter() - t_start:.1f} s)")
     return 0
 
 

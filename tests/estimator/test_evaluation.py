@@ -175,3 +175,12 @@ def test_cli_table_and_json(setup, tmp_path, capsys):
     for r in res["rows"]:
         assert r["AR_VSD"] is None and 0.0 <= r["AR"] <= 1.0 and Path(r["result_csv"]).is_file()
         assert Path(r["result_csv"]).parent == out / "cad" / r["detections"]
+    assert res["complete"] is True
+    # A rerun with the same settings reuses every finished pass (an interrupted evaluation resumes) and scores the same.
+    rc = mod.main(["--dataset", str(ds_dir), "--weights", str(weights), "--level", "0", "--template-size", "56",
+                   "--templates", "cad", "--detections", "both", "--methods", "model,retrieval", "--no-vsd",
+                   "--device", "cpu", "--template-cache", str(root / "tcache"), "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    assert capsys.readouterr().out.count("reused") == 2
+    again = json.loads((out / "eval_bop.json").read_text())
+    assert [r["AR"] for r in again["rows"]] == [r["AR"] for r in res["rows"]]
