@@ -2,6 +2,10 @@
 
 Presets (``NerfConfig.preset(name, **overrides)``):
     fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal.
+    turbo    - ``fast`` with throughput knobs only (same samples, same losses): early termination evaluates density
+               in rounds of 8, 16, 32, ... occupied samples instead of 32, 64, ... (an opaque surface stops a ray
+               within a few samples, so a first round of 32 mostly evaluates points behind it), and 2^18-ray render
+               chunks (fewer rounds per template). Meant for a time budget (``max_seconds``); ``steps`` is a cap.
     default  - 5000 steps, 1024 marching steps (Instant-NGP's step for a unit box).
     quality  - 20000 steps, 1024 marching steps, 2^19 samples per batch.
     tiny     - CPU (tests, debugging, 64 px views): 400 steps, 6 levels, 2^14 table, N_max 128, 64^3 occupancy,
@@ -23,6 +27,7 @@ __all__ = ["NerfConfig", "PRESETS", "ARCH_FIELDS"]
 class NerfConfig:
     preset_name: str = "default"  # which preset this config started from (informational)
     steps: int = 5000
+    max_seconds: float | None = None  # training wall-clock budget (loop time over resumes; None: off), see train_nerf
     seed: int = 0
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
 
@@ -43,6 +48,7 @@ class NerfConfig:
     early_stop_eps: float = 1e-4
     alpha_thre: float = 0.0
     sampler: str = "auto"  # auto (nerfacc on CUDA when usable) | torch | nerfacc
+    march_first_round: int = 32  # our sampler's early termination: occupied samples per ray in its first round
 
     # occupancy grid + visual hull
     occ_resolution: int = 128
@@ -97,9 +103,12 @@ class NerfConfig:
 
     def __post_init__(self) -> None:
         self.betas = tuple(self.betas)  # type: ignore[assignment]
-        for name in ("steps", "render_steps", "occ_resolution", "target_samples", "init_rays", "min_rays", "max_rays"):
+        for name in ("steps", "render_steps", "occ_resolution", "target_samples", "init_rays", "min_rays", "max_rays",
+                     "march_first_round"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"NerfConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.max_seconds is not None and not (math.isfinite(self.max_seconds) and self.max_seconds > 0):
+            raise ValueError(f"NerfConfig.max_seconds must be positive (or None), got {self.max_seconds}")
         if not 0.0 < self.fg_fraction <= 1.0:
             raise ValueError(f"NerfConfig.fg_fraction must be in (0, 1], got {self.fg_fraction}")
         if self.sampler not in ("auto", "torch", "nerfacc"):
@@ -133,6 +142,7 @@ class NerfConfig:
 
 PRESETS: dict[str, dict] = {
     "fast": dict(steps=2000, render_steps=512),
+    "turbo": dict(steps=2000, render_steps=512, march_first_round=8, render_chunk_rays=2**18),
     "default": dict(),
     "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17),
     "tiny": dict(

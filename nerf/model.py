@@ -71,7 +71,7 @@ class NerfModel(nn.Module):
             c = self.config
             self._renderer = RayRenderer(
                 self.field, self.grid, c.step_size, sampler=c.sampler, cone_angle=c.cone_angle,
-                early_stop_eps=c.early_stop_eps, alpha_thre=c.alpha_thre,
+                early_stop_eps=c.early_stop_eps, alpha_thre=c.alpha_thre, first_round=c.march_first_round,
             )  # fmt: skip
         return self._renderer
 

@@ -9,12 +9,24 @@ are never evaluated and never occupied.
 
 from __future__ import annotations
 
-from typing import Callable
+import math
+from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["OccupancyGrid"]
+__all__ = ["OccupancyGrid", "OccupiedRegion"]
+
+
+class OccupiedRegion(NamedTuple):
+    """Where a grid's occupied cells lie (normalised frame): a box and a sphere about its centre, both holding every
+    occupied cell whole."""
+
+    lo: Tensor  # [3] on the grid's device
+    hi: Tensor  # [3]
+    center: Tensor  # [3]
+    radius: float
+    chord: float  # longest segment of a line inside box and sphere: min(box diagonal, 2 radius)
 
 
 class OccupancyGrid(nn.Module):
@@ -68,6 +80,48 @@ class OccupancyGrid(nn.Module):
 
     def occupied_fraction(self) -> Tensor:
         return self.binary.float().mean()
+
+    def occupied_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...], float] | None:
+        """(lo [3], hi [3], centre [3], radius) in the normalised frame as host floats: the box of the occupied cells
+        and a sphere about the box centre holding every occupied cell whole (both padded by 1e-3), or None when no
+        cell is occupied. See ``occupied_region``."""
+        self.occupied_region()
+        return self._bounds_cache[2]
+
+    @torch.no_grad()
+    def occupied_region(self) -> OccupiedRegion | None:
+        """``occupied_bounds`` as tensors on the grid's device (what the sampler uses: no host-to-device copy, which
+        would sync), plus the longest chord of the region. One sync to compute, then cached until ``binary``
+        changes: the cache keeps the tensor itself and its version counter, so an in-place edit from anywhere
+        (update, load_state_dict, ``binary[...] = ``) or a move to another device invalidates it."""
+        b = self.binary
+        cached = getattr(self, "_bounds_cache", None)
+        if cached is not None and cached[0] is b and cached[1] == b._version:
+            return cached[3]
+        R = self.resolution
+        ar = torch.arange(R, device=b.device)
+        axes = [b.any(dim=(1, 2)), b.any(dim=(0, 2)), b.any(dim=(0, 1))]  # [R] each: x, y, z occupied somewhere
+        first = torch.stack([torch.where(a, ar, R).amin() for a in axes])  # [3] cell index (R: none)
+        last = torch.stack([torch.where(a, ar, -1).amax() for a in axes])
+        cell = 2.0 / R
+        lo = first.float() * cell - 1.0
+        hi = (last.float() + 1.0) * cell - 1.0
+        c = 0.5 * (lo + hi)
+        # Farthest corner of each cell from c, per axis the farther face (separable), over the occupied cells.
+        faces = ar.float() * cell - 1.0
+        far = [torch.maximum((faces - c[a]).abs(), (faces + cell - c[a]).abs()) ** 2 for a in range(3)]  # [R] each
+        d2 = far[0][:, None, None] + far[1][None, :, None] + far[2][None, None, :]
+        r = torch.where(b, d2, torch.zeros_like(d2)).amax().sqrt()
+        pad = 1e-3  # far below a cell: float error at the box faces cannot drop an occupied sample
+        lo, hi, r = lo - pad, hi + pad, r + pad
+        vals = torch.cat([lo, hi, c, r.reshape(1)]).tolist()  # the one sync
+        host = region = None
+        if vals[0] <= vals[3]:  # some cell is occupied
+            host = (tuple(vals[0:3]), tuple(vals[3:6]), tuple(vals[6:9]), vals[9])
+            chord = min(math.dist(host[0], host[1]), 2.0 * vals[9])
+            region = OccupiedRegion(lo=lo, hi=hi, center=c, radius=vals[9], chord=chord)
+        self._bounds_cache = (b, b._version, host, region)
+        return region
 
     @torch.no_grad()
     def update(

@@ -94,7 +94,7 @@ class RayRenderer:
     """Sampler + field + compositing for rays in the normalised frame.
 
     sampler: "auto" (nerfacc for CUDA tensors when usable, else ours; logged), "torch" (ours) or "nerfacc"
-    (raises if unusable)."""
+    (raises if unusable). ``first_round``: our sampler's first early-termination round (occupied samples per ray)."""
 
     def __init__(
         self,
@@ -107,6 +107,7 @@ class RayRenderer:
         early_stop_eps: float = 1e-4,
         alpha_thre: float = 0.0,
         near: float = 0.0,
+        first_round: int = 32,
     ) -> None:
         if sampler not in ("auto", "torch", "nerfacc"):
             raise ValueError(f"RayRenderer: sampler must be 'auto', 'torch' or 'nerfacc', got {sampler!r}")
@@ -118,6 +119,7 @@ class RayRenderer:
         self.early_stop_eps = early_stop_eps
         self.alpha_thre = alpha_thre
         self.near = near
+        self.first_round = first_round
         self._nerfacc: NerfaccSampler | None = None
         self._resolved: str | None = None
 
@@ -157,7 +159,8 @@ class RayRenderer:
         if backend == "nerfacc":
             assert self._nerfacc is not None
             return self._nerfacc(origins, dirs, self.step_size, **kw)
-        return march_rays(origins, dirs, self.grid, self.step_size, generator=generator, **kw)
+        return march_rays(origins, dirs, self.grid, self.step_size, generator=generator, first_round=self.first_round,
+                          **kw)  # fmt: skip
 
     def render(
         self,

@@ -4,11 +4,15 @@ Two samplers produce the same packed format (``RaySamples``: samples sorted by r
 
 * ``march_rays`` (ours, pure torch, CPU and CUDA). Phase A marches every ray through the box at once with a fixed
   step (per ray dt = clip(t_near * cone_angle, step, max_step): constant along a ray, "cone-ish"), looks each sample
-  up in the occupancy grid and packs the occupied ones (one ``nonzero``). Phase B, when a ``sigma_fn`` is given,
-  terminates rays early without grad: it evaluates density in rounds over each ray's k-th occupied sample, k in
-  [0, 32), [32, 96), [96, 224), ... (doubling), only for rays whose transmittance is still above ``early_stop_eps``,
-  and keeps the samples seen with T > eps. A ray whose occupied samples are exhausted drops out, so the number of
-  rounds is logarithmic in the samples per ray and the density evaluated is close to what inline marching sees.
+  up in the occupancy grid and packs the occupied ones (one ``nonzero``). Only the stretch of each ray's lattice that
+  crosses the occupied region (box of the occupied cells, cut with their bounding sphere; the grid caches it per
+  update) is materialised: the same samples as the whole box's lattice, about half the points to look up.
+  Phase B, when a ``sigma_fn`` is given, terminates rays early without grad: it evaluates density in rounds over each
+  ray's k-th occupied sample, k in [0, f), [f, 3f), [3f, 7f), ... (doubling; f = ``first_round``, 32 by default),
+  only for rays whose transmittance is still above ``early_stop_eps``, and keeps the samples seen with T > eps. A ray
+  whose occupied samples are exhausted drops out, so the number of rounds is logarithmic in the samples per ray. The
+  kept samples do not depend on f (up to float rounding of T at the threshold); f trades density evaluated behind
+  a ray's surface (large f) against rounds, each one sync (small f).
 * ``NerfaccSampler``: nerfacc's ``OccGridEstimator.sampling`` (CUDA only) over the same binary grid.
 
 No Python loop runs over rays; syncs are one ``nonzero`` per phase/round.
@@ -113,18 +117,38 @@ def march_rays(
         t_near = t_near + torch.rand(n, device=dev, generator=generator) * dt
     # The box diagonal bounds every ray's steps: a host-side constant, no sync.
     max_steps = int(math.ceil(2.0 * math.sqrt(3.0) / step_size)) + 1
+    # Only the occupied region can hold samples: each ray's lattice (k = 0 .. max_steps - 1 from t_near, unchanged)
+    # is looked at from the step k0 before that region (box of the occupied cells and their bounding sphere) for
+    # `n_cols` steps, the longest chord of the region. The packed samples are exactly those of the whole lattice.
+    region = grid.occupied_region() if grid is not None else None
+    k0, n_cols = None, max_steps
+    if region is not None:
+        w = min(max_steps, int(math.ceil(region.chord / step_size)) + 4)  # + the early step and rounding margins
+        if w < max_steps:
+            t_in, _ = ray_aabb(origins, dirs, region.lo, region.hi)
+            oc = origins - region.center
+            bq = (oc * dirs).sum(-1)
+            disc = bq * bq - ((oc * oc).sum(-1) - region.radius**2)
+            t_in = torch.maximum(t_in, torch.where(disc > 0, -bq - disc.clamp(min=0).sqrt(), torch.inf))
+            # first lattice step whose midpoint can lie in the region, one step early for rounding
+            k0 = (torch.floor((t_in - t_near) / dt - 0.5) - 1.0).clamp(min=0.0, max=float(max_steps))
+            n_cols = w
 
     ray_chunks, step_chunks = [], []
-    rays_per_chunk = max(1, max_points_per_chunk // max_steps)
-    k = torch.arange(max_steps, device=dev, dtype=torch.float32)
+    rays_per_chunk = max(1, max_points_per_chunk // n_cols)
+    k_half = torch.arange(n_cols, device=dev, dtype=torch.float32) + 0.5
     for r0 in range(0, n, rays_per_chunk):
         sl = slice(r0, min(n, r0 + rays_per_chunk))
-        t_mid = t_near[sl, None] + (k[None, :] + 0.5) * dt[sl, None]  # [R, S]
+        # global lattice step + 1/2 (exact in float); a step >= max_steps lies past t_far, as on the whole lattice
+        kk = k_half[None, :] if k0 is None else k0[sl, None] + k_half[None, :]
+        t_mid = t_near[sl, None] + kk * dt[sl, None]  # [R, S]
         valid = t_mid < t_far[sl, None]
         if grid is not None:
             x = origins[sl, None, :] + t_mid[..., None] * dirs[sl, None, :]
             valid &= grid.query(x)
         ray, step = torch.nonzero(valid, as_tuple=True)
+        if k0 is not None:
+            step = step + k0[sl][ray].long()
         ray_chunks.append(ray + r0)
         step_chunks.append(step)
     ray = torch.cat(ray_chunks)

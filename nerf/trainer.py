@@ -13,11 +13,18 @@ and early termination, the field on the packed samples, volume rendering, and th
 with a random background colour bg per ray (so empty space must be transparent), Adam (eps 1e-15), warm-up then
 exponential lr decay, fp16 autocast and grad scaling on CUDA. The batch adapts its ray count to hold about
 ``target_samples`` samples (Instant-NGP). The hot path has no ``.item()``: the loss/PSNR are read every
-``log_every`` steps; the marching's ``nonzero`` calls are its only syncs.
+``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the
+occupied region's bounds, and one at each eval callback and at the time budget's end).
 
 Checkpoints (``out_dir/checkpoints/step_XXXXXXX.pt``, every ``checkpoint_every`` steps and at the end, written
 atomically, loaded with ``weights_only=True``) hold the model, optimiser, scheduler, scaler, RNG and batch-size
 state, so a resumed run continues exactly. The final model is ``out_dir/nerf.pt`` (``NerfModel.load``).
+
+Time budget: with ``config.max_seconds`` training stops after that much loop time (set-up, checkpoints and eval
+callbacks excluded; summed over resumes through the checkpoint), writing the checkpoint of the step it reached; the
+lr decay then follows whichever of the step and time fractions is further, so a stopped run still ends at
+``lr * lr_final_factor``. ``eval_at`` / ``on_eval`` call back at given training times (the clock is paused, and
+synchronised with the GPU, around each call). The returned model carries ``train_stats`` (steps, seconds, samples).
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -162,14 +170,20 @@ def _check_resumable(ckpt: dict, path: Path, config: NerfConfig, fingerprint: st
 # --------------------------------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------------------------------
-def _lr_lambda(config: NerfConfig):
+_clock = time.perf_counter  # the trainer's clock (tests drive a fake one)
+
+
+def _lr_lambda(config: NerfConfig, clock: dict | None = None):
+    """Warm-up, then exponential decay over the run's progress: the step fraction or, with a time budget, the
+    elapsed fraction ``clock["frac"]`` when that is further."""
     warm = max(config.lr_warmup_steps, 0)
     steps = max(config.steps, 1)
     log_final = math.log(max(config.lr_final_factor, 1e-8))
 
     def f(step: int) -> float:
         w = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
-        return w * math.exp(log_final * min(step, steps) / steps)
+        frac = min(clock["frac"], 1.0) if clock is not None else 0.0
+        return w * math.exp(log_final * max(min(step, steps) / steps, frac))
 
     return f
 
@@ -234,8 +248,15 @@ def train_nerf(
     progress: bool = True,
     box: np.ndarray | None = None,
     experimental_unmasked: bool = False,
+    eval_at: Sequence[float] = (),
+    on_eval: Callable[[NerfModel, dict], object] | None = None,
 ) -> NerfModel:
     """Train a NeRF on posed masked views; returns the model (and writes checkpoints + nerf.pt under out_dir).
+
+    ``eval_at`` (seconds of training time) with ``on_eval(model, info)``: called once per time, after the first step
+    that reaches it (times passed within one step share a call), the model in eval mode; ``info`` holds ``step``,
+    ``seconds`` (training time), ``target_s`` (the times due) and ``samples`` (field samples trained so far). Time
+    spent in the callback does not count as training time.
 
     ``box``: [2, 3] min/max corners (object frame, mm): the work frame and occupancy hull come from the box instead
     of the masks' visual hull, and the field is empty outside it exactly (not just up to grid cells). With real
@@ -315,19 +336,24 @@ def train_nerf(
         groups,
         lr=config.lr, betas=config.betas, eps=config.eps, fused=dev.type == "cuda",
     )  # fmt: skip
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config))
+    clock = {"frac": 0.0}  # elapsed fraction of config.max_seconds (0 without a budget)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, clock))
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp, init_scale=2.0**10)
     gen = torch.Generator(device=dev)
     gen.manual_seed(config.seed)
     n_rays = config.init_rays
     spr: float | None = None  # EMA of samples per ray
+    prior_elapsed = 0.0  # training seconds of earlier runs of this out_dir
+    budget = config.max_seconds
     if ckpt is not None:
+        prior_elapsed = float(ckpt["trainer"].get("elapsed_s", 0.0))
+        clock["frac"] = prior_elapsed / budget if budget else 0.0
         opt.load_state_dict(ckpt["optimizer"])
         for g in opt.param_groups:
             g["fused"] = dev.type == "cuda"
-            g["lr"] = config.lr * _lr_lambda(config)(start)
+            g["lr"] = config.lr * _lr_lambda(config, clock)(start)
         sched.load_state_dict(ckpt["scheduler"])
-        sched.lr_lambdas = [_lr_lambda(config)] * len(opt.param_groups)
+        sched.lr_lambdas = [_lr_lambda(config, clock)] * len(opt.param_groups)
         sched.base_lrs = [config.lr] * len(opt.param_groups)
         if use_amp and ckpt.get("scaler"):
             scaler.load_state_dict(ckpt["scaler"])
@@ -343,19 +369,31 @@ def train_nerf(
     def checkpoint(step: int) -> None:
         if out is None:
             return
+        t_ck, seconds = _clock(), elapsed()
         payload = model.payload()
         payload.update(
             format=CKPT_FORMAT, step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
             scaler=scaler.state_dict(), rng=gen.get_state(), views_fingerprint=fp,
-            trainer={"n_rays": n_rays, "samples_per_ray": -1.0 if spr is None else spr, "device": dev.type},
+            trainer={"n_rays": n_rays, "samples_per_ray": -1.0 if spr is None else spr, "device": dev.type,
+                     "elapsed_s": seconds},
         )  # fmt: skip
         if bgf is not None:
             payload["background"] = bgf.state_dict()
         path = _save_checkpoint(out, step, payload, config.keep_checkpoints)
+        paused[0] += _clock() - t_ck  # checkpoints are not training time
         log.debug("checkpoint %s", path)
 
-    if start >= config.steps:
-        log.info("checkpoint is at step %d >= %d steps: nothing to train", start, config.steps)
+    paused = [0.0]  # seconds of checkpoints and callbacks inside the loop
+    t_loop = _clock()  # reset when the loop starts
+
+    def elapsed() -> float:  # training seconds over every run of this out_dir
+        return prior_elapsed + (_clock() - t_loop) - paused[0]
+
+    model.train_stats = {"steps": start, "seconds": prior_elapsed, "samples": 0, "stopped_by": "steps"}
+    if start >= config.steps or (budget is not None and prior_elapsed >= budget):
+        log.info("checkpoint is at step %d (%.1f s): nothing to train (%d steps, budget %s s)", start, prior_elapsed,
+                 config.steps, budget)  # fmt: skip
+        model.train_stats["stopped_by"] = "steps" if start >= config.steps else "time"
         model.eval()
         return model
 
@@ -377,7 +415,12 @@ def train_nerf(
     step_size = config.step_size
     sum_mse = torch.zeros((), device=dev)
     n_log = 0
+    pending = sorted(float(t) for t in eval_at if float(t) > prior_elapsed) if on_eval is not None else []
+    n_samples_total = 0
+    stopped_by = "steps"
+    done = start
     bar = tqdm(total=config.steps, initial=start, disable=not progress, desc="nerf", dynamic_ncols=True, leave=False)
+    t_loop = _clock()  # set-up above is not training time
     for step in range(start, config.steps):
         if step % config.occ_update_every == 0:
             with model.autocast():
@@ -413,9 +456,12 @@ def train_nerf(
         scaler.scale(loss).backward()
         scaler.step(opt)
         scaler.update()
+        if budget is not None:  # host clock, no sync: the step's nonzero calls keep the host within a step of the GPU
+            clock["frac"] = elapsed() / budget
         sched.step()
 
         # Batch size for ~target_samples samples; n_samples is a host int (the packed tensor's length).
+        n_samples_total += r["n_samples"]
         s = max(r["n_samples"], 1) / n_rays
         spr = s if spr is None else 0.8 * spr + 0.2 * s
         n_rays = int(min(config.max_rays, max(config.min_rays, config.target_samples / spr)) // 64 * 64)
@@ -433,12 +479,37 @@ def train_nerf(
             sum_mse.zero_()
             n_log = 0
         bar.update(1)
+        if budget is not None or pending:
+            now = elapsed()
+            if (budget is not None and now >= budget) or (pending and now >= pending[0]):
+                _sync(dev)  # the host runs ahead of the GPU: count the queued work before deciding
+                now = elapsed()
+            if pending and now >= pending[0]:
+                due = [t for t in pending if t <= now]
+                pending = pending[len(due):]
+                t_cb = _clock()
+                model.eval()
+                on_eval(model, {"step": done, "seconds": now, "target_s": due, "samples": n_samples_total})
+                model.train()
+                _sync(dev)
+                paused[0] += _clock() - t_cb
+            if budget is not None and now >= budget:
+                stopped_by = "time"
+                break
         if out is not None and config.checkpoint_every > 0 and done % config.checkpoint_every == 0 and done < config.steps:
             checkpoint(done)
     bar.close()
+    _sync(dev)
+    model.train_stats = {"steps": done, "seconds": elapsed(), "samples": n_samples_total, "stopped_by": stopped_by}
     model.eval()
     if out is not None:
-        checkpoint(config.steps)
+        checkpoint(done)
         model.save(out / "nerf.pt")
-    log.info("NeRF onboarding done in %.1f s", time.perf_counter() - t0)
+    log.info("NeRF onboarding done in %.1f s (%d steps, %.1f s training, stopped by %s)", time.perf_counter() - t0,
+             done, model.train_stats["seconds"], stopped_by)  # fmt: skip
     return model
+
+
+def _sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)

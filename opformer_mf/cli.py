@@ -123,9 +123,14 @@ def _add_onboard(sub) -> None:
     p.add_argument("--scale-mm", type=float, default=None,
                    help="millimetres per unit of transforms.json / COLMAP poses (1000 for metres); required there")
     p.add_argument("--out", type=Path, required=True, help="output folder (NeRF checkpoints, templates, report)")
-    p.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="default",
-                   help="NeRF preset: tiny (CPU, minutes), fast, default, quality (GPU)")
+    p.add_argument("--preset", choices=["tiny", "fast", "turbo", "default", "quality"], default="default",
+                   help="NeRF preset: tiny (CPU, minutes), fast, turbo (fast with quicker marching), default, "
+                        "quality (GPU)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the preset)")
+    p.add_argument("--max-seconds", type=float, default=None, metavar="S",
+                   help="training time budget: stop after S seconds of training (whichever of --steps and this comes "
+                        "first; the lr decay follows the elapsed time) and write the checkpoint; a run resumed with "
+                        "the same --out counts the time already spent")  # fmt: skip
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
     p.add_argument("--size", type=int, default=420, help="template size in pixels")
@@ -163,7 +168,7 @@ def _cmd_onboard(args) -> int:
                 raise CliError("--colmap needs --images")
             views = readers.read_colmap(args.colmap, args.images, args.masks, args.scale_mm, obj_id=args.obj_id,
                                         max_views=args.max_views, image_scale=args.image_scale)  # fmt: skip
-    overrides = {"device": args.device}
+    overrides = {"device": args.device, "max_seconds": args.max_seconds}
     if args.steps is not None:
         overrides["steps"] = args.steps
     config = NerfConfig.preset(args.preset, **overrides)
@@ -175,6 +180,9 @@ def _cmd_onboard(args) -> int:
     if "psnr" in q:
         extra = (f"; held-out PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE {q['depth_mae_mm']:.2f} mm "
                  f"({q['depth_mae_pct_diameter']:.2f}% of diameter)")
+    st = q.get("train", {})
+    if st:
+        extra = f"; {st['steps']} steps, {st['seconds']:.1f} s training (stopped by {st['stopped_by']})" + extra
     print(f"onboarded obj {views.obj_id} from {len(views)} views: NeRF {res.seconds_train:.1f} s, "
           f"{len(res.templates)} templates {res.seconds_templates:.1f} s -> {args.out}{extra}")
     return 0

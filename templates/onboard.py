@@ -119,7 +119,8 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
     ts.save(out / "templates", overwrite=overwrite)
     save_contact_sheet(ts, out / "contact_sheet.png")
     quality: dict = {"seconds_train": t1 - t0, "seconds_templates": t2 - t1, "templates": len(ts), "size": size,
-                     "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict()}  # fmt: skip
+                     "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict(),
+                     "train": dict(getattr(model, "train_stats", {}))}  # fmt: skip
     if heldout is not None:
         q = quality_report(model, heldout, out / "heldout.png")
         quality.update(q)

@@ -113,6 +113,60 @@ def test_sampler_with_occupancy_grid_skips_empty_space():
     torch.testing.assert_close(out["rgb"], ref_rgb, atol=0.01, rtol=0)
 
 
+@pytest.mark.parametrize("stratified,cone_angle", [(False, 0.0), (True, 0.01)])
+def test_marching_only_the_occupied_region_keeps_every_sample(stratified, cone_angle):
+    """Phase A looks only at the stretch of each ray crossing the occupied cells' box and sphere: exactly the samples
+    (and early-termination decisions) of the whole box's lattice, whatever the first round's size."""
+    o, d = camera_rays(600, seed=5, dist=2.5)
+    step = 2 * math.sqrt(3) / 512
+    grid = OccupancyGrid(64)
+    for i in range(3):
+        grid.update(1000 + i, compact_sigma, step, threshold=1e-2, warmup_steps=10_000)
+    lo, hi, c, r = grid.occupied_bounds()
+    cells = grid.cell_centers(torch.nonzero(grid.binary.reshape(-1))[:, 0])
+    half = 1.0 / 64
+    assert torch.all(cells - half >= torch.tensor(lo)) and torch.all(cells + half <= torch.tensor(hi))
+    corners = torch.tensor([[(i >> a & 1) * 2.0 - 1.0 for a in range(3)] for i in range(8)]) * half  # [8, 3]
+    assert torch.all((cells[:, None] + corners - torch.tensor(c)).norm(dim=-1) <= r)  # every cell whole
+    assert min(math.dist(lo, hi), 2 * r) < 0.5 * 2 * math.sqrt(3)  # the stretch is well under the box diagonal
+
+    def sfn(ts, te, ri):
+        return compact_sigma(o[ri] + (0.5 * (ts + te))[:, None] * d[ri])
+
+    def march(first_round=32, whole_box=False):
+        g = torch.Generator().manual_seed(7)
+        if whole_box:
+            grid.occupied_region = lambda: None  # instance override: the full lattice over [-1, 1]^3
+        try:
+            return march_rays(o, d, grid, step, sigma_fn=sfn, stratified=stratified, generator=g,
+                              cone_angle=cone_angle, first_round=first_round)  # fmt: skip
+        finally:
+            grid.__dict__.pop("occupied_region", None)
+
+    ref = march(whole_box=True)
+    assert ref.n_samples > 1000
+    for s in (march(), march(first_round=8), march(first_round=8, whole_box=True)):
+        assert torch.equal(s.ray_indices, ref.ray_indices)
+        assert torch.equal(s.t_starts, ref.t_starts) and torch.equal(s.t_ends, ref.t_ends)
+
+
+def test_occupied_bounds_follow_the_grid():
+    grid = OccupancyGrid(16)
+    assert grid.occupied_bounds()[0] == pytest.approx((-1.001,) * 3)  # everything occupied: the whole box
+    grid.binary.zero_()
+    assert grid.occupied_bounds() is None  # an in-place edit invalidates the cache
+    grid.binary[3, 4, 5] = True
+    lo, hi, c, r = grid.occupied_bounds()
+    cell = 2.0 / 16
+    assert lo == pytest.approx((-1 + 3 * cell - 1e-3, -1 + 4 * cell - 1e-3, -1 + 5 * cell - 1e-3))
+    assert hi == pytest.approx((-1 + 4 * cell + 1e-3, -1 + 5 * cell + 1e-3, -1 + 6 * cell + 1e-3))
+    assert r == pytest.approx(cell * math.sqrt(3) / 2 + 1e-3, rel=1e-5)
+    o = torch.tensor([[-3.0, -1 + 4.5 * cell, -1 + 5.5 * cell]])
+    d = torch.tensor([[1.0, 0.0, 0.0]])
+    s = march_rays(o, d, grid, 0.01)  # a ray through the one cell finds its samples
+    assert s.n_samples == pytest.approx(cell / 0.01, abs=1)
+
+
 def test_solid_sphere_depth_is_intersection():
     r = 0.5
     o, d = camera_rays(500, seed=2, dist=2.5)

@@ -169,13 +169,87 @@ def test_cuda_training_smoke(views, backend, sampler):
 
 
 def test_config_presets_and_round_trip():
-    for name in ("fast", "default", "quality", "tiny"):
+    for name in ("fast", "turbo", "default", "quality", "tiny"):
         cfg = NerfConfig.preset(name)
         assert cfg.preset_name == name
         assert NerfConfig.from_dict(cfg.to_dict()) == cfg
     d = NerfConfig().to_dict()
-    assert all(isinstance(v, (int, float, str, bool, list, dict)) for v in d.values())  # weights_only-safe
+    assert all(isinstance(v, (int, float, str, bool, list, dict, type(None))) for v in d.values())  # weights_only-safe
     with pytest.raises(ValueError, match="unknown preset"):
         NerfConfig.preset("ludicrous")
     with pytest.raises(ValueError, match="sampler"):
         NerfConfig(sampler="magic")
+
+
+class FakeClock:
+    """Stands in for the trainer's clock: every reading advances by ``tick`` seconds (deterministic budgets)."""
+
+    def __init__(self, tick: float) -> None:
+        self.t = 0.0
+        self.tick = tick
+
+    def __call__(self) -> float:
+        self.t += self.tick
+        return self.t
+
+
+def test_time_budget_stops_writes_checkpoint_and_resumes(views, tmp_path, monkeypatch):
+    import opformer_mf.nerf.trainer as trainer
+
+    monkeypatch.setattr(trainer, "_clock", FakeClock(0.1))
+    cfg = micro_config(steps=100_000, max_seconds=3.0, lr_final_factor=0.1, checkpoint_every=0)
+    model = train_nerf(views, cfg, out_dir=tmp_path, progress=False)
+    st = model.train_stats
+    assert st["stopped_by"] == "time" and 0 < st["steps"] < 100 and st["samples"] > 0
+    assert 3.0 <= st["seconds"] < 3.5
+    ck_path = latest_checkpoint(tmp_path)
+    assert ck_path.name == f"step_{st['steps']:07d}.pt" and (tmp_path / "nerf.pt").is_file()
+    ck = torch.load(ck_path, weights_only=True)
+    assert ck["trainer"]["elapsed_s"] >= 3.0
+    # the lr decay followed the clock: a run stopped by time ends near lr * lr_final_factor (its step fraction is
+    # ~0.001, which alone would leave the lr at ~lr)
+    assert cfg.lr * cfg.lr_final_factor <= ck["optimizer"]["param_groups"][0]["lr"] < 1.2 * cfg.lr * cfg.lr_final_factor
+
+    # the same budget again: already spent, nothing trains and the checkpoint stays
+    again = train_nerf(views, cfg, out_dir=tmp_path, progress=False)
+    assert again.train_stats["stopped_by"] == "time" and again.train_stats["steps"] == st["steps"]
+    assert latest_checkpoint(tmp_path) == ck_path
+    for k, v in _params(again).items():
+        assert torch.equal(v, _params(model)[k]), k
+
+    # a larger budget continues from the checkpoint, counting the time already spent
+    more = train_nerf(views, micro_config(steps=100_000, max_seconds=5.0, lr_final_factor=0.1, checkpoint_every=0),
+                      out_dir=tmp_path, progress=False)  # fmt: skip
+    st2 = more.train_stats
+    assert st2["stopped_by"] == "time" and st2["steps"] > st["steps"] and 5.0 <= st2["seconds"] < 5.5
+    assert st2["steps"] - st["steps"] < st["steps"]  # 2 more seconds train fewer steps than the first 3
+    assert torch.load(latest_checkpoint(tmp_path), weights_only=True)["step"] == st2["steps"]
+
+
+def test_time_budget_on_the_real_clock(views):
+    model = train_nerf(views, micro_config(steps=10**7, max_seconds=0.5), progress=False)  # returns: it stopped
+    assert model.train_stats["stopped_by"] == "time" and model.train_stats["seconds"] >= 0.5
+    assert 0 < model.train_stats["steps"] < 10**7
+    with pytest.raises(ValueError, match="max_seconds"):
+        NerfConfig(max_seconds=0.0)
+
+
+def test_eval_callback_at_training_times(views, monkeypatch):
+    import opformer_mf.nerf.trainer as trainer
+
+    clock = FakeClock(0.1)
+    monkeypatch.setattr(trainer, "_clock", clock)
+    calls = []
+
+    def on_eval(model, info):
+        calls.append(dict(info, training=model.training))
+        clock.t += 100.0  # a slow evaluation: must not count as training time
+
+    model = train_nerf(views, micro_config(steps=100_000, max_seconds=2.0), progress=False,
+                       eval_at=(0.5, 1.0, 1.02, 5.0), on_eval=on_eval)  # fmt: skip
+    assert [t for c in calls for t in c["target_s"]] == [0.5, 1.0, 1.02]  # 5.0 lies past the budget
+    assert all(c["seconds"] >= max(c["target_s"]) and c["seconds"] < max(c["target_s"]) + 0.5 for c in calls)
+    assert all(not c["training"] for c in calls) and model.training is False
+    steps = [c["step"] for c in calls]
+    assert steps == sorted(steps) and steps[0] > 0 and calls[-1]["samples"] > calls[0]["samples"] > 0
+    assert model.train_stats["stopped_by"] == "time" and model.train_stats["seconds"] < 2.5

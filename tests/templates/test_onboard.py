@@ -48,3 +48,20 @@ def test_onboard_needs_scale_for_transforms(tmp_path, capsys):
     (tmp_path / "transforms.json").write_text("{}")
     assert main(["onboard", "--transforms", str(tmp_path / "transforms.json"), "--out", str(tmp_path / "o")]) == 2
     assert "--scale-mm" in capsys.readouterr().err
+
+
+def test_onboard_cli_time_budget(capture, tmp_path, capsys, monkeypatch):
+    import opformer_mf.nerf.trainer as trainer
+
+    clock = iter(range(10**9))  # a clock that reads 10 ms later at every look: the budget ends after ~100 steps
+    monkeypatch.setattr(trainer, "_clock", lambda: 0.01 * next(clock))
+    out = tmp_path / "onb"
+    rc = main(["onboard", "--bop-onboarding", str(capture), "--obj-id", "1", "--out", str(out), "--preset", "tiny",
+               "--device", "cpu", "--level", "0", "--size", "32", "--steps", "1000000",
+               "--max-seconds", "2"])  # fmt: skip
+    assert rc == 0
+    assert "stopped by time" in capsys.readouterr().out
+    q = json.loads((out / "quality.json").read_text())
+    assert q["train"]["stopped_by"] == "time" and 50 < q["train"]["steps"] < 1000 and q["train"]["seconds"] >= 2.0
+    assert q["nerf_config"]["max_seconds"] == 2.0
+    assert (out / "nerf" / "checkpoints" / f"step_{q['train']['steps']:07d}.pt").is_file()

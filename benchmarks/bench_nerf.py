@@ -1,0 +1,921 @@
+"""NeRF onboarding benchmark (issue 3): quality against training time, onboarding wall time, hash-grid and sampler
+throughput, peak GPU memory. One call gives every figure the issue asks for.
+
+    python benchmarks/bench_nerf.py --out /tmp/bench_nerf               # GPU, the issue's setting (~4-5 min, H100)
+    python benchmarks/bench_nerf.py --out /tmp/bench_nerf --nerfacc     # + nerfacc's sampler (its JIT build ~1 min)
+    python benchmarks/bench_nerf.py --smoke --out /tmp/bench_smoke      # CPU, tiny sizes: the script end to end
+
+Needs ``import opformer_mf`` (an install, or PYTHONPATH as ``benchmarks/device_setup.sh`` sets it); runs from any
+directory. Sections, in order (the JSON is rewritten after each, so a run cut short keeps what it measured):
+
+1. capture: ``make_synthetic_capture(make_textured_object(seed=1))``: 50 up + 50 down views at 512 x 512, 8 held-out
+   views with ground truth, read back as ``opformer-mf onboard`` reads them (``read_bop_onboarding`` + ``HeldOut``).
+2. hashgrid: forward + backward of 2^18 points (L 16, F 2, T 2^19) per backend (torch, Triton, tinycudann when
+   importable), fp32 and under fp16 autocast; the first call of each is timed on its own (Triton's JIT compile).
+3. warmup: the field's Triton kernels in every specialisation training and rendering use, then a 30-step training
+   run and one render: compile and CUDA start-up costs land here, never in the timed runs below.
+4. curves: per ``--presets``, training with ``max_seconds = --curve-seconds`` (the lr decay follows the clock) and the
+   held-out quality (``templates.onboard.quality_report``: masked PSNR / SSIM, depth MAE mm and % of the diameter,
+   NOCS error) at ``--eval-at`` seconds of training; the training clock is paused and synchronised while evaluating.
+5. profile: on a copy of the last curve's model: marching time against the early-termination first round (and
+   Phase A over the occupied region against the whole box), one training step split into CUDA-synchronised phases,
+   an occupancy update, one 420 px template render per (chunk, first round), and torch.profiler's top kernels.
+6. onboarding: per budget S (``--budgets``, then one at the curve's time to 32 dB): ``train_nerf`` with
+   ``max_seconds = S`` (checkpoint written) + ``templates_from_nerf`` (object frame from the density and 162 templates
+   at 420 px). Onboarding wall time = the whole ``train_nerf`` call (set-up, training, checkpoint) + templates.
+7. nerfacc (``--nerfacc``, CUDA): the extension's build time (before the profile, which then times nerfacc's
+   sampler on the same rays as ours) and, last, a curve with it.
+
+Writes four files to OUT: bench_nerf.json, psnr_vs_time.png (held-out PSNR against training seconds, a line per
+curve, stars for the onboarding runs), heldout.png (the best onboarding run's held-out GT | NeRF | depths | error)
+and torch_profile.txt (CUDA); scratch (capture, checkpoints) goes to --work. Prints a summary, the last line as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import importlib.util
+import json
+import logging
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch
+
+T_START = time.perf_counter()
+
+TARGETS = {"psnr_db": 32.0, "depth_mae_pct_diameter": 0.5, "onboarding_s": 20.0, "peak_gpu_gb": 8.0}
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------------------------------------------------
+def say(msg: str) -> None:
+    print(f"[+{time.perf_counter() - T_START:6.1f} s] {msg}", flush=True)
+
+
+def sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+
+
+def reset_peak(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+
+
+def peak_gb(dev: torch.device) -> dict | None:
+    if dev.type != "cuda":
+        return None
+    return {"allocated_gb": torch.cuda.max_memory_allocated(dev) / 2**30,
+            "reserved_gb": torch.cuda.max_memory_reserved(dev) / 2**30}  # fmt: skip
+
+
+def timed_mean(fn, dev: torch.device, repeats: int, warmup: int = 2) -> float:
+    """Mean seconds of fn() over repeats calls after warm-ups, synchronised."""
+    for _ in range(warmup):
+        fn()
+    sync(dev)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    sync(dev)
+    return (time.perf_counter() - t0) / repeats
+
+
+class Deadline:
+    """Optional sections are skipped once the run has used this many seconds (a device call has a hard limit)."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+
+    def left(self) -> float:
+        return self.seconds - (time.perf_counter() - T_START)
+
+    def allows(self, need_s: float, what: str, results: dict) -> bool:
+        if self.left() >= need_s:
+            return True
+        say(f"skipping {what}: needs ~{need_s:.0f} s, {self.left():.0f} s left before --deadline-s")
+        results.setdefault("skipped", []).append(what)
+        return False
+
+
+def env_info(dev: torch.device) -> dict:
+    from importlib import metadata
+
+    def version(pkg: str) -> str | None:
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return None
+
+    info = {"python": platform.python_version(), "torch": torch.__version__, "device": str(dev),
+            "triton": version("triton"), "nerfacc": version("nerfacc"),
+            "tinycudann": importlib.util.find_spec("tinycudann") is not None, "cpu_count": os.cpu_count()}  # fmt: skip
+    if dev.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(dev)
+        info["cuda"] = torch.version.cuda
+        try:
+            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                                            capture_output=True, text=True, timeout=20).stdout.strip()  # fmt: skip
+        except (OSError, subprocess.SubprocessError):
+            pass
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        info["commit"] = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                        timeout=20, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=20).stdout.strip()  # fmt: skip
+        info["dirty"] = bool(dirty)
+    except (OSError, subprocess.SubprocessError):
+        info["commit"] = None
+    return info
+
+
+def settings(args) -> dict:
+    """Sizes of the run: the issue's (GPU) or tiny ones (--smoke, CPU)."""
+    if args.smoke:
+        return dict(size=64, n_up=8, n_down=8, n_heldout=2, faces=3000, level=0, tsize=64, hash_points=2**12,
+                    hash_repeats=2, warmup_steps=5, repeats=2, profile_steps=2, template_renders=1)  # fmt: skip
+    return dict(size=512, n_up=50, n_down=50, n_heldout=8, faces=None, level=2, tsize=420, hash_points=2**18,
+                hash_repeats=20, warmup_steps=30, repeats=10, profile_steps=5, template_renders=3)  # fmt: skip
+
+
+def nerf_config(preset: str, dev: torch.device, **kw):
+    from opformer_mf.nerf.config import NerfConfig
+
+    # steps is only a cap: every timed run is bounded by max_seconds. sampler "torch" unless asked: "auto" would
+    # JIT-build nerfacc (~1 min) on first use.
+    base = dict(steps=10**7, device=str(dev), sampler="torch", log_every=10**9, checkpoint_every=0)
+    base.update(kw)
+    return NerfConfig.preset(preset, **base)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# sections
+# ----------------------------------------------------------------------------------------------------------------------
+def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
+    from opformer_mf.readers import read_bop_onboarding
+    from opformer_mf.templates.onboard import HeldOut
+    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+
+    t0 = time.perf_counter()
+    mesh = make_textured_object(seed=1, faces_target=s["faces"])
+    cap = make_synthetic_capture(mesh, root, obj_id=1, n_up=s["n_up"], n_down=s["n_down"], width=s["size"],
+                                 height=s["size"], n_heldout=s["n_heldout"], seed=0, overwrite=True)  # fmt: skip
+    t1 = time.perf_counter()
+    views = read_bop_onboarding(root / "onboarding_static", 1)
+    held = HeldOut.from_synthetic_capture(root)
+    t2 = time.perf_counter()
+    info = {"views": len(views), "size": s["size"], "heldout": len(held.views), "diameter_mm": cap.diameter,
+            "mesh_faces": int(len(mesh.faces)), "generate_s": t1 - t0, "read_s": t2 - t1,
+            "fg_fraction": float(np.mean([m.mean() for m in views.masks]))}  # fmt: skip
+    return views, held, info
+
+
+def bench_hashgrid(dev: torch.device, s: dict) -> dict:
+    from opformer_mf.nerf.hashgrid import BackendUnavailableError, HashGridEncoding, tcnn_available, triton_available
+
+    out: dict = {"points": s["hash_points"], "levels": 16, "features": 2, "log2_T": 19, "rows": []}
+    n = s["hash_points"]
+    for backend in ("torch", "triton", "tcnn"):
+        if backend != "torch" and dev.type != "cuda":
+            out["rows"].append({"backend": backend, "skipped": "needs CUDA"})
+            continue
+        if backend == "triton" and not triton_available():
+            out["rows"].append({"backend": backend, "skipped": "triton not importable"})
+            continue
+        if backend == "tcnn" and not tcnn_available():
+            out["rows"].append({"backend": backend, "skipped": "tinycudann not installed"})
+            continue
+        try:
+            enc = HashGridEncoding(16, 2, 19, 16, 2048.0, backend=backend).to(dev)
+        except BackendUnavailableError as e:
+            out["rows"].append({"backend": backend, "skipped": str(e)})
+            continue
+        g = torch.Generator(device=dev).manual_seed(0)
+        x = torch.rand(n, 3, device=dev, generator=g)
+        for mode in ("fp32", "fp16-autocast"):
+            if mode != "fp32" and dev.type != "cuda":
+                continue
+            ctx = (lambda: torch.autocast("cuda", dtype=torch.float16)) if mode != "fp32" else None
+
+            def fwd_bwd():
+                enc.params.grad = None
+                if ctx is None:
+                    y = enc(x)
+                else:
+                    with ctx():
+                        y = enc(x)
+                y.backward(torch.ones_like(y))
+
+            def fwd():
+                with torch.no_grad():
+                    if ctx is None:
+                        enc(x)
+                    else:
+                        with ctx():
+                            enc(x)
+
+            sync(dev)
+            t0 = time.perf_counter()
+            fwd_bwd()  # first call: JIT compile for Triton
+            sync(dev)
+            first = time.perf_counter() - t0
+            t_fb = timed_mean(fwd_bwd, dev, s["hash_repeats"], warmup=3)
+            t_f = timed_mean(fwd, dev, s["hash_repeats"], warmup=3)
+            out["rows"].append({
+                "backend": backend, "mode": mode, "first_call_s": first, "fwd_bwd_ms": 1e3 * t_fb,
+                "fwd_bwd_Mpts_per_s": n / t_fb / 1e6, "fwd_ms": 1e3 * t_f, "fwd_Mpts_per_s": n / t_f / 1e6,
+            })  # fmt: skip
+            r = out["rows"][-1]
+            say(f"hash grid {backend:6s} {mode:13s}: fwd+bwd {r['fwd_bwd_ms']:.2f} ms = {r['fwd_bwd_Mpts_per_s']:.1f} "
+                f"M points/s, fwd {r['fwd_ms']:.2f} ms (first call {first:.2f} s)")  # fmt: skip
+        del enc
+    return out
+
+
+def warm_up(views, held, preset: str, dev: torch.device, s: dict) -> dict:
+    """Compile and start up everything the timed runs use, outside their clocks."""
+    from opformer_mf.nerf.config import NerfConfig
+    from opformer_mf.nerf.field import NerfField
+    from opformer_mf.nerf.trainer import train_nerf
+
+    info: dict = {}
+    cfg = nerf_config(preset, dev)
+    t0 = time.perf_counter()
+    if dev.type == "cuda":
+        # Triton specialises integer arguments on divisibility by 16: both kinds of point count, fp16 (autocast:
+        # training, rendering) and fp32 outputs (the backend's first-use check), forward and backward.
+        c = NerfConfig.preset(preset)
+        field = NerfField(c.n_levels, c.n_features_per_level, c.log2_hashmap_size, c.base_resolution, c.max_resolution,
+                          c.hidden_dim, c.geo_feat_dim, c.sh_degree, backend=c.hashgrid_backend).to(dev)  # fmt: skip
+        info["hashgrid_backend"] = field.encoding.resolved_backend(dev)
+        for n in (4096, 4099):
+            for amp in (True, False):
+                x = torch.rand(n, 3, device=dev) * 2 - 1
+                d = torch.nn.functional.normalize(torch.randn(n, 3, device=dev), dim=-1)
+                with torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+                    sigma, rgb = field(x, d)
+                (sigma.sum() + rgb.sum()).backward()
+                with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16, enabled=amp):
+                    field.density(x)
+        sync(dev)
+        del field
+    info["kernels_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    model = train_nerf(views, nerf_config(preset, dev, steps=s["warmup_steps"]), progress=False)
+    v = held.views
+    model.render(v.K[0], v.T_cam_from_obj[0], v.images.shape[2], v.images.shape[1])
+    sync(dev)
+    info["train_and_render_s"] = time.perf_counter() - t1
+    info["sampler"] = model.renderer().resolved_sampler()
+    say(f"warm-up: kernels {info['kernels_s']:.1f} s, {s['warmup_steps']}-step training + a render "
+        f"{info['train_and_render_s']:.1f} s (backend {info.get('hashgrid_backend', 'torch')}, sampler "
+        f"{info['sampler']})")  # fmt: skip
+    del cfg
+    return info
+
+
+def evaluate(model, held) -> dict:
+    from opformer_mf.templates.onboard import quality_report
+
+    t0 = time.perf_counter()
+    q = quality_report(model, held)
+    q["eval_s"] = time.perf_counter() - t0
+    return q
+
+
+def median_depth_mae(model, held) -> dict:
+    """Depth MAE of the median-depth estimate (transmittance crossing 0.5), for comparison with the report's
+    opacity-gated expected depth."""
+    from opformer_mf.image_metrics import depth_errors
+
+    v = held.views
+    H, W = v.images.shape[1:3]
+    errs = []
+    for i in range(len(v)):
+        r = model.render(v.K[i], v.T_cam_from_obj[i], W, H)
+        errs.append(depth_errors(r["depth_median"], held.depth[i], held.diameter))
+    return {"median_" + k: float(np.nanmean([e[k] for e in errs])) for k in errs[0]}
+
+
+def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_at: list[float], **overrides) -> tuple:
+    from opformer_mf.nerf.trainer import train_nerf
+
+    cfg = nerf_config(preset, dev, max_seconds=seconds, **overrides)
+    points: list[dict] = []
+
+    def on_eval(model, info):
+        q = evaluate(model, held)
+        points.append({"target_s": info["target_s"], "seconds": info["seconds"], "step": info["step"],
+                       "samples": info["samples"], **q})  # fmt: skip
+        say(f"  {preset}: {info['seconds']:5.1f} s, step {info['step']:5d}: PSNR {q['psnr']:.2f} dB, SSIM "
+            f"{q['ssim']:.3f}, depth MAE {q['depth_mae_mm']:.2f} mm ({q['depth_mae_pct_diameter']:.2f}%), "
+            f"eval {q['eval_s']:.1f} s")  # fmt: skip
+
+    reset_peak(dev)
+    t0 = time.perf_counter()
+    model = train_nerf(views, cfg, progress=False, eval_at=eval_at, on_eval=on_eval)
+    wall = time.perf_counter() - t0
+    mem = peak_gb(dev)
+    st = dict(model.train_stats)
+    final = evaluate(model, held)
+    final.update(median_depth_mae(model, held))
+    res = {
+        "preset": preset, "overrides": {k: v for k, v in overrides.items()}, "config": cfg.to_dict(),
+        "train_stats": st, "call_wall_s": wall, "setup_and_eval_s": wall - st["seconds"],
+        "steps_per_s": st["steps"] / max(st["seconds"], 1e-9),
+        "samples_per_s": st["samples"] / max(st["seconds"], 1e-9),
+        "samples_per_step": st["samples"] / max(st["steps"], 1), "peak_memory": mem, "points": points, "final": final,
+        "time_to_target_s": time_to_psnr(points, TARGETS["psnr_db"]),
+    }  # fmt: skip
+    say(f"curve {preset}: {st['steps']} steps in {st['seconds']:.1f} s = {res['steps_per_s']:.1f} steps/s, "
+        f"{res['samples_per_s'] / 1e6:.2f} M samples/s; final PSNR {final['psnr']:.2f} dB, depth MAE "
+        f"{final['depth_mae_pct_diameter']:.2f}% (median depth {final['median_depth_mae_pct_diameter']:.2f}%); "
+        f"peak {fmt_mem(mem)}; time to {TARGETS['psnr_db']:.0f} dB: {fmt_s(res['time_to_target_s'])}")  # fmt: skip
+    return res, model
+
+
+def time_to_psnr(points: list[dict], target: float) -> float | None:
+    """Training seconds at which the held-out PSNR first reaches target, interpolated linearly between evaluations."""
+    prev = None
+    for p in points:
+        if p["psnr"] >= target:
+            if prev is None or prev["psnr"] >= target:
+                return float(p["seconds"])
+            f = (target - prev["psnr"]) / (p["psnr"] - prev["psnr"])
+            return float(prev["seconds"] + f * (p["seconds"] - prev["seconds"]))
+        prev = p
+    return None
+
+
+def _jsonable(v):
+    if isinstance(v, (np.generic,)):
+        return v.item()
+    if isinstance(v, (np.ndarray, torch.Tensor)):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    return repr(v)
+
+
+def fmt_s(v: float | None) -> str:
+    return "not reached" if v is None else f"{v:.1f} s"
+
+
+def fmt_mem(m: dict | None) -> str:
+    return "n/a (CPU)" if m is None else f"{m['allocated_gb']:.2f} GB allocated ({m['reserved_gb']:.2f} GB reserved)"
+
+
+class _CountingDensity:
+    """Wraps field.density to count the points the sampler's early termination evaluates (host ints: no sync)."""
+
+    def __init__(self, field) -> None:
+        self.field, self.fn, self.points, self.calls = field, field.density, 0, 0
+
+    def __enter__(self):
+        def counted(x):
+            self.points += int(x.shape[0])
+            self.calls += 1
+            return self.fn(x)
+
+        self.field.density = counted
+        return self
+
+    def __exit__(self, *exc):
+        del self.field.density  # the instance override goes; the method is back
+
+
+def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfacc: bool) -> dict:
+    """Where a training step's and a template render's time goes, on a copy of a trained model."""
+    from opformer_mf.nerf.rays import Cameras, PixelPool
+    from opformer_mf.nerf.rendering import composite
+    from opformer_mf.nerf.sampling import march_rays
+    from opformer_mf.nerf.trainer import _view_arrays
+    from opformer_mf.templates.views import template_cameras
+
+    model = copy.deepcopy(model)
+    cfg = model.config
+    images, masks, K, T, _ = _view_arrays(views)
+    cams = Cameras.create(K, T, model.frame, dev)
+    pool = PixelPool.build(images, masks, dev, band_rel=cfg.band_rel, band_min_px=cfg.band_min_px)
+    rnd = model.renderer()
+    field = model.field
+    gen = torch.Generator(device=dev).manual_seed(123)
+    res: dict = {}
+
+    def batch(n_rays: int):
+        idx, is_fg = pool.sample(n_rays, cfg.fg_fraction, gen)
+        u, v = pool.u[idx], pool.v[idx]
+        jit = torch.rand(2, n_rays, device=dev, generator=gen) - 0.5
+        o, d, _ = cams.rays(pool.view[idx], u + jit[0], v + jit[1])
+        bg = torch.rand(n_rays, 3, device=dev, generator=gen)
+        target = torch.where(is_fg[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
+        return o, d, is_fg, bg, target
+
+    # batch size as the trainer would pick it for this model: ~target_samples kept samples
+    model.train()
+    o, d, *_ = batch(4096)
+    with model.autocast():
+        spr = max(rnd.sample(o, d, stratified=True, generator=gen).n_samples, 1) / 4096
+    n_rays = int(min(cfg.max_rays, max(cfg.min_rays, cfg.target_samples / spr)) // 64 * 64)
+    res["batch"] = {"samples_per_ray": spr, "n_rays": n_rays}
+    o, d, is_fg, bg, target = batch(n_rays)
+
+    # marching: early-termination first round; Phase A over the occupied region vs the whole box
+    rows = []
+    for fr in (4, 8, 16, 32, 64):
+        rnd.first_round = fr
+        with _CountingDensity(field) as cnt, model.autocast():
+            kept = rnd.sample(o, d, stratified=True, generator=gen).n_samples
+        evals, rounds = cnt.points, cnt.calls
+
+        def go():
+            with model.autocast():
+                rnd.sample(o, d, stratified=True, generator=gen)
+
+        ms = 1e3 * timed_mean(go, dev, s["repeats"])
+        rows.append({"first_round": fr, "ms": ms, "density_points": evals, "rounds": rounds, "kept_samples": kept})
+        say(f"  march, first round {fr:2d}: {ms:6.2f} ms, {rounds} rounds, {evals / 1e3:.1f} k density points for "
+            f"{kept / 1e3:.1f} k kept samples ({n_rays} rays)")  # fmt: skip
+    rnd.first_round = cfg.march_first_round
+    res["march"] = rows
+    grid = model.grid
+
+    def phase_a(whole_box: bool):
+        if whole_box:
+            grid.occupied_region = lambda: None
+        try:
+            return march_rays(o, d, grid, cfg.step_size, stratified=True, generator=gen)
+        finally:
+            grid.__dict__.pop("occupied_region", None)
+
+    res["phase_a"] = {
+        "occupied_region_ms": 1e3 * timed_mean(lambda: phase_a(False), dev, s["repeats"]),
+        "whole_box_ms": 1e3 * timed_mean(lambda: phase_a(True), dev, s["repeats"]),
+        "occupied_samples": phase_a(False).n_samples, "bounds": grid.occupied_bounds(),
+        "occupied_fraction": float(grid.occupied_fraction()),
+    }  # fmt: skip
+    say(f"  phase A (occupancy lookups, no density): occupied region {res['phase_a']['occupied_region_ms']:.2f} ms, "
+        f"whole box {res['phase_a']['whole_box_ms']:.2f} ms")  # fmt: skip
+    if with_nerfacc and dev.type == "cuda":
+        from opformer_mf.nerf.sampling import NerfaccSampler, nerfacc_status
+
+        ok, why = nerfacc_status(dev)
+        if ok:
+            sampler = NerfaccSampler(grid)
+
+            def sigma_fn(ts, te, ri):
+                return field.density(o[ri] + (0.5 * (ts + te))[:, None] * d[ri])
+
+            def nacc():
+                with model.autocast():
+                    return sampler(o, d, cfg.step_size, sigma_fn=sigma_fn, early_stop_eps=cfg.early_stop_eps,
+                                   alpha_thre=cfg.alpha_thre, stratified=True, cone_angle=cfg.cone_angle)  # fmt: skip
+
+            res["nerfacc_march"] = {"ms": 1e3 * timed_mean(nacc, dev, s["repeats"]), "kept_samples": nacc().n_samples}
+            nm = res["nerfacc_march"]
+            say(f"  march, nerfacc: {nm['ms']:.2f} ms, {nm['kept_samples'] / 1e3:.1f} k kept samples")
+        else:
+            res["nerfacc_march"] = {"skipped": why}
+
+    # one training step, phase by phase (a re-implementation of the trainer's step; syncs between phases)
+    groups = [{"params": [field.encoding.params], "weight_decay": 0.0},
+              {"params": field.mlp_parameters(), "weight_decay": cfg.mlp_weight_decay}]  # fmt: skip
+    opt = torch.optim.Adam(groups, lr=1e-4, betas=cfg.betas, eps=cfg.eps, fused=dev.type == "cuda")
+    use_amp = dev.type == "cuda" and cfg.amp
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp, init_scale=2.0**10)
+
+    def step(phases: dict | None):
+        def mark(name):
+            if phases is not None:
+                sync(dev)
+                phases[name] = phases.get(name, 0.0) + time.perf_counter() - mark.t
+                mark.t = time.perf_counter()
+
+        mark.t = time.perf_counter()
+        o, d, is_fg, bg, target = batch(n_rays)
+        mark("rays")
+        with model.autocast():
+            samples = rnd.sample(o, d, stratified=True, generator=gen)
+        mark("march")
+        with model.autocast():
+            ri = samples.ray_indices
+            sig, rgb = field(o[ri] + samples.t_mid[:, None] * d[ri], d[ri])
+            r = composite(samples, sig, rgb, backend=rnd.resolved_sampler())
+        pred = r["rgb"] + (1.0 - r["opacity"])[:, None] * bg
+        loss = torch.nn.functional.mse_loss(pred, target)
+        if cfg.opacity_loss_weight > 0:
+            bce = torch.nn.functional.binary_cross_entropy(r["opacity"].clamp(1e-5, 1 - 1e-5), is_fg.float())
+            loss = loss + cfg.opacity_loss_weight * bce
+        mark("forward")
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        mark("backward")
+        scaler.step(opt)
+        scaler.update()
+        mark("optimizer")
+
+    for _ in range(2):
+        step(None)
+    phases: dict = {}
+    for _ in range(s["repeats"]):
+        step(phases)
+    res["step_phases_ms"] = {k: 1e3 * v / s["repeats"] for k, v in phases.items()}
+    res["step_phases_ms"]["sum"] = sum(res["step_phases_ms"].values())
+    res["step_ms_unsynced"] = 1e3 * timed_mean(lambda: step(None), dev, s["repeats"])
+
+    def occ():
+        with model.autocast():
+            grid.update(10**6, field.density, cfg.step_size, threshold=cfg.occ_threshold, decay=cfg.occ_decay,
+                        warmup_steps=cfg.occ_warmup_steps, generator=gen)  # fmt: skip
+        grid.occupied_region()  # the next march recomputes the region: part of an update's cost
+
+    res["occupancy_update_ms"] = 1e3 * timed_mean(occ, dev, s["repeats"])
+    res["occupancy_update_ms_per_step"] = res["occupancy_update_ms"] / cfg.occ_update_every
+    ph = res["step_phases_ms"]
+    say("  training step (synced phases): " + ", ".join(f"{k} {v:.2f}" for k, v in ph.items()) + f" ms; unsynced "
+        f"{res['step_ms_unsynced']:.2f} ms; occupancy update {res['occupancy_update_ms']:.2f} ms every "
+        f"{cfg.occ_update_every} steps")  # fmt: skip
+
+    if dev.type == "cuda":
+        try:
+            from torch.profiler import ProfilerActivity
+            from torch.profiler import profile as tprofile
+
+            with tprofile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+                for _ in range(s["profile_steps"]):
+                    step(None)
+                sync(dev)
+            ka = prof.key_averages()
+            table = None
+            for key in ("self_device_time_total", "self_cuda_time_total"):
+                try:
+                    table = ka.table(sort_by=key, row_limit=30)
+                    break
+                except Exception:  # noqa: BLE001  (the key's name changed across torch versions)
+                    continue
+            (out_dir / "torch_profile.txt").write_text(f"{s['profile_steps']} training steps, {n_rays} rays\n{table}\n")
+            res["torch_profile"] = str(out_dir / "torch_profile.txt")
+        except Exception as e:  # noqa: BLE001  (CUPTI missing etc.: the rest of the profile stands)
+            res["torch_profile"] = f"failed: {type(e).__name__}: {e}"
+
+    # one template: render chunk size and first round
+    model.eval()
+    frame, _ = object_frame(model)
+    Kt, poses, _ = template_cameras(frame, 1, s["tsize"])
+    rows = []
+    for chunk in (2**16, 2**18):
+        for fr in (8, 32):
+            rnd.first_round = fr
+
+            def render():
+                for i in range(s["template_renders"]):
+                    model.render(Kt, poses[i * 7 % len(poses)], s["tsize"], s["tsize"], chunk_rays=chunk)
+
+            ms = 1e3 * timed_mean(render, dev, 1, warmup=1) / s["template_renders"]
+            rows.append({"chunk_rays": chunk, "first_round": fr, "ms_per_template": ms})
+            say(f"  template render {s['tsize']} px, chunk 2^{int(math.log2(chunk))}, first round {fr:2d}: {ms:.1f} ms")
+    rnd.first_round = cfg.march_first_round
+    res["template_render"] = rows
+    return res
+
+
+def object_frame(model) -> tuple[object, bool]:
+    """The object frame from the density (what ``templates_from_nerf`` does), or, when a barely trained model (the
+    CPU smoke run) has no solid cell yet, its work frame, flagged."""
+    try:
+        return model.estimate_object_frame(), False
+    except RuntimeError as e:
+        say(f"  object frame: {e}; using the work frame instead (flagged frame_fallback)")
+        return model.frame, True
+
+
+def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s: dict, work: Path,
+                   png: Path | None) -> dict:
+    from opformer_mf.nerf.trainer import train_nerf
+    from opformer_mf.templates.from_nerf import templates_from_nerf
+    from opformer_mf.templates.onboard import quality_report
+
+    cfg = nerf_config(preset, dev, max_seconds=budget)
+    run_dir = work / f"onboard_{preset}_{budget:g}s"
+    shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: an old checkpoint would resume
+    reset_peak(dev)
+    t0 = time.perf_counter()
+    model = train_nerf(views, cfg, out_dir=run_dir / "nerf", progress=False)  # checkpoint + nerf.pt written
+    sync(dev)
+    t1 = time.perf_counter()
+    frame, fallback = object_frame(model)
+    ts = templates_from_nerf(model, obj_id=1, level=s["level"], size=s["tsize"], frame=frame, progress=False)
+    sync(dev)
+    t2 = time.perf_counter()
+    mem = peak_gb(dev)
+    q = quality_report(model, held, png)
+    st = dict(model.train_stats)
+    res = {
+        "preset": preset, "budget_s": budget, "train_stats": st, "train_call_s": t1 - t0,
+        "setup_and_checkpoint_s": (t1 - t0) - st["seconds"], "templates": len(ts), "template_size": s["tsize"],
+        "templates_s": t2 - t1, "templates_render_s_reported": ts.render_settings.get("seconds"),
+        "onboarding_s": t2 - t0, "peak_memory": mem, "quality": q, "frame_fallback": fallback,
+        "frame_center_error_mm": float(np.linalg.norm(ts.frame.center - held.frame.center)),
+        "frame_radius_error_pct": float(100 * abs(ts.frame.radius - held.frame.radius) / held.frame.radius),
+        "checkpoint_mb": sum(f.stat().st_size for f in (run_dir / "nerf").rglob("*") if f.is_file()) / 2**20,
+    }  # fmt: skip
+    shutil.rmtree(run_dir / "nerf", ignore_errors=True)
+    say(f"onboarding {preset} {budget:g} s: {st['steps']} steps, train_nerf {t1 - t0:.1f} s + {len(ts)} templates "
+        f"{t2 - t1:.1f} s = {t2 - t0:.1f} s; PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE "
+        f"{q['depth_mae_mm']:.2f} mm ({q['depth_mae_pct_diameter']:.2f}%), NOCS {q['nocs_error_mm']:.2f} mm; "
+        f"peak {fmt_mem(mem)}")  # fmt: skip
+    return res
+
+
+def plot(path: Path, curves: dict, onboard: list[dict]) -> None:
+    """PSNR against training seconds (cv2 drawing: no matplotlib on the device)."""
+    import cv2
+
+    from opformer_mf.files import write_png
+
+    series = [(name, [(p["seconds"], p["psnr"]) for p in c["points"]]) for name, c in curves.items() if c.get("points")]
+    marks = [(o["train_stats"]["seconds"], o["quality"]["psnr"], o["preset"]) for o in onboard]
+    pts = [xy for _, s in series for xy in s] + [(x, y) for x, y, _ in marks]
+    if not pts:
+        return
+    W, H, L, R, T, B = 900, 560, 70, 30, 40, 60
+    img = np.full((H, W, 3), 255, np.uint8)
+    xmax = max(x for x, _ in pts) * 1.05
+    ylo = math.floor(min(min(y for _, y in pts), TARGETS["psnr_db"]) - 1)
+    yhi = math.ceil(max(max(y for _, y in pts), TARGETS["psnr_db"]) + 1)
+
+    def px(x, y):
+        return int(L + x / xmax * (W - L - R)), int(H - B - (y - ylo) / (yhi - ylo) * (H - T - B))
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for yv in range(ylo, yhi + 1, max(1, (yhi - ylo) // 8)):
+        cv2.line(img, px(0, yv), px(xmax, yv), (225, 225, 225), 1)
+        cv2.putText(img, f"{yv}", (8, px(0, yv)[1] + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    step = 5 if xmax > 20 else 1
+    for xv in np.arange(0, xmax, step):
+        cv2.line(img, px(xv, ylo), px(xv, yhi), (235, 235, 235), 1)
+        cv2.putText(img, f"{xv:g}", (px(xv, ylo)[0] - 8, H - B + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.line(img, px(0, TARGETS["psnr_db"]), px(xmax, TARGETS["psnr_db"]), (200, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(img, "training seconds", (W // 2 - 70, H - 15), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "held-out masked PSNR (dB)", (L, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (214, 39, 40)]
+    for i, (name, s) in enumerate(series):
+        col = colours[i % len(colours)]
+        cv2.polylines(img, [np.array([px(x, y) for x, y in s], np.int32)], False, col, 2, cv2.LINE_AA)
+        for x, y in s:
+            cv2.circle(img, px(x, y), 4, col, -1, cv2.LINE_AA)
+        cv2.putText(img, name, (W - R - 260, H - B - 20 - 22 * (len(series) - i)), font, 0.55, col, 2, cv2.LINE_AA)
+    for x, y, _ in marks:
+        cx, cy = px(x, y)
+        cv2.drawMarker(img, (cx, cy), (0, 0, 0), cv2.MARKER_STAR, 14, 2)
+    if marks:
+        cv2.putText(img, "* onboarding runs (own budget)", (W - R - 260, H - B - 20), font, 0.5, (0, 0, 0), 1,
+                    cv2.LINE_AA)  # fmt: skip
+    write_png(path, img)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True, help="results folder (JSON, PNGs, profile)")
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "bench_nerf_work",
+                    help="scratch folder for the capture, checkpoints and full-size PNGs (default: TMPDIR/"
+                         "bench_nerf_work; not under --out: a device call brings back at most 8 files)")  # fmt: skip
+    ap.add_argument("--smoke", action="store_true", help="CPU-sized run (64 px, 16 views, tiny preset, 3 s curve)")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    ap.add_argument("--presets", nargs="+", default=None,
+                    help="presets for the PSNR-vs-time curves (default: fast turbo; smoke: tiny)")
+    ap.add_argument("--curve-seconds", type=float, default=None, help="training budget of each curve (default 40)")
+    ap.add_argument("--eval-at", type=float, nargs="+", default=None,
+                    help="training seconds of the curve's held-out evaluations (default 2.5 5 7.5 10 15 20 30 40)")
+    ap.add_argument("--budgets", type=float, nargs="*", default=None,
+                    help="training budgets (s) of the onboarding runs (default 10 15; one at the curve's time to "
+                         "32 dB, rounded up, is added after them)")  # fmt: skip
+    ap.add_argument("--onboard-preset", default=None,
+                    help="preset of the onboarding runs (default: the curve preset with the best PSNR at 10 s)")
+    ap.add_argument("--nerfacc", action="store_true", help="also nerfacc's sampler (CUDA; its JIT build takes ~1 min)")
+    ap.add_argument("--no-profile", action="store_true", help="skip the step / marching / render profile")
+    ap.add_argument("--deadline-s", type=float, default=400.0,
+                    help="skip optional work (extra budget, nerfacc, profile) once the run has taken this long")
+    args = ap.parse_args()
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stdout)
+    logging.getLogger("opformer_mf.nerf").setLevel(logging.INFO)
+    from opformer_mf.files import atomic_write_bytes
+    from opformer_mf.nerf.model import resolve_device
+
+    dev = resolve_device(args.device)
+    s = settings(args)
+    presets = args.presets or (["tiny"] if args.smoke else ["fast", "turbo"])
+    curve_s = args.curve_seconds or (3.0 if args.smoke else 40.0)
+    eval_at = args.eval_at or ([1.0, 2.0, 3.0] if args.smoke else [2.5, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0])
+    eval_at = sorted(t for t in eval_at if t <= curve_s)
+    budgets = args.budgets if args.budgets is not None else ([2.0] if args.smoke else [10.0, 15.0])
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    deadline = Deadline(args.deadline_s)
+    if dev.type != "cuda" and not args.smoke:
+        say("WARNING: no CUDA device; the issue's sizes on a CPU take hours. Use --smoke here.")
+
+    results: dict = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                     "settings": s, "targets": TARGETS, "env": env_info(dev), "errors": {}}  # fmt: skip
+    json_path = out / "bench_nerf.json"
+
+    def save() -> None:
+        results["total_s"] = time.perf_counter() - T_START
+        atomic_write_bytes(json_path, json.dumps(results, indent=1, default=_jsonable).encode())
+
+    def section(name: str, fn):
+        try:
+            return fn()
+        except Exception as e:  # noqa: BLE001  (one failed section must not lose the others' numbers)
+            say(f"{name} FAILED: {type(e).__name__}: {e}")
+            results["errors"][name] = traceback.format_exc()
+            return None
+        finally:
+            save()
+
+    say(f"bench_nerf on {results['env'].get('gpu', dev)}; presets {presets}, curve {curve_s:g} s, budgets {budgets}")
+    cap = section("capture", lambda: make_capture(work / "capture", s))
+    if cap is None:
+        return 1
+    views, held, results["capture"] = cap
+    say(f"capture: {len(views)} views + {len(held.views)} held-out at {s['size']} px in "
+        f"{results['capture']['generate_s']:.1f} s (+ {results['capture']['read_s']:.1f} s reading back)")
+    results["hashgrid"] = section("hashgrid", lambda: bench_hashgrid(dev, s))
+    results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
+
+    curves: dict = {}
+    models: dict = {}
+    results["curves"] = curves
+    for p in presets:
+        r = section(f"curve_{p}", lambda p=p: run_curve(views, held, p, dev, curve_s, eval_at))
+        if r is not None:
+            curves[p], models[p] = r
+            save()
+        r = None  # the models live in `models` only (freed before the onboarding runs' memory peaks)
+
+    nerfacc_ok = False
+    if args.nerfacc:
+        def nerfacc_build():
+            from opformer_mf.nerf.sampling import nerfacc_status
+
+            t0 = time.perf_counter()
+            ok, why = nerfacc_status(dev)
+            info = {"usable": ok, "why": why, "build_or_load_s": time.perf_counter() - t0}
+            say(f"nerfacc: {why} ({info['build_or_load_s']:.1f} s to build / load its extension)")
+            return info
+
+        results["nerfacc"] = section("nerfacc_build", nerfacc_build) or {}
+        nerfacc_ok = bool(results["nerfacc"].get("usable"))
+
+    if models and not args.no_profile and deadline.allows(25, "profile", results):
+        last = list(models)[-1]
+        results["profile"] = section("profile", lambda: {"preset": last, **profile(models[last], views, dev, s, out,
+                                                                                    nerfacc_ok)})  # fmt: skip
+
+    # onboarding runs: the preset that was ahead at 10 s (or the one asked for)
+    def psnr_at(c: dict, t: float) -> float:
+        before = [q for q in c["points"] if q["seconds"] <= t * 1.05]
+        return before[-1]["psnr"] if before else -1.0
+
+    ob_preset = args.onboard_preset or (max(curves, key=lambda k: psnr_at(curves[k], min(10.0, curve_s)))
+                                        if curves else presets[0])  # fmt: skip
+    t32 = curves.get(ob_preset, {}).get("time_to_target_s")
+    todo = sorted(set(budgets))
+    extra = [] if t32 is None or not todo else [float(math.ceil(t32))]  # its own schedule: likely >= 32 dB there
+    todo += [b for b in extra if b not in todo]
+    onboard: list[dict] = []
+    results["onboarding"] = onboard
+    models.clear()
+    for i, b in enumerate(todo):
+        need = b + 30 + (0 if args.smoke else 15)
+        if i >= len(set(budgets)) and not deadline.allows(need, f"onboarding {b:g} s", results):
+            continue
+        r = section(f"onboarding_{b:g}", lambda b=b: run_onboarding(views, held, ob_preset, dev, b, s, work,
+                                                                     work / f"heldout_{b:g}s.png"))  # fmt: skip
+        if r is not None:
+            onboard.append(r)
+            save()
+
+    if nerfacc_ok and deadline.allows(curve_s + 30, "nerfacc curve", results):
+        r = section("curve_nerfacc",
+                    lambda: run_curve(views, held, ob_preset, dev, curve_s, eval_at, sampler="nerfacc"))  # fmt: skip
+        if r is not None:
+            curves[f"{ob_preset}+nerfacc"] = r[0]
+
+    section("plot", lambda: plot(out / "psnr_vs_time.png", curves, onboard))
+    section("heldout_png", lambda: best_heldout_png(onboard, work, out / "heldout.png"))
+    results["summary"] = summary = summarise(curves, onboard, results)
+    save()
+    print_summary(summary, results)
+    return 0 if not results["errors"] else 2
+
+
+def best_run(onboard: list[dict]) -> dict | None:
+    """The quickest onboarding run that reached the PSNR target, else the one with the best PSNR."""
+    ok = [o for o in onboard if o["quality"]["psnr"] >= TARGETS["psnr_db"]]
+    if ok:
+        return min(ok, key=lambda o: o["onboarding_s"])
+    return max(onboard, key=lambda o: o["quality"]["psnr"]) if onboard else None
+
+
+def best_heldout_png(onboard: list[dict], work: Path, dest: Path) -> None:
+    """The best run's held-out comparison (GT | NeRF | GT depth | NeRF depth | error), halved to stay small."""
+    import cv2
+
+    from opformer_mf.files import write_png
+
+    best = best_run(onboard)
+    src = work / f"heldout_{best['budget_s']:g}s.png" if best else None
+    if src is None or not src.is_file():
+        return
+    img = cv2.imread(str(src), cv2.IMREAD_COLOR)[..., ::-1]
+    if img.shape[1] > 1600:
+        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    write_png(dest, np.ascontiguousarray(img))
+
+
+def summarise(curves: dict, onboard: list[dict], results: dict) -> dict:
+    best = best_run(onboard)
+    summ: dict = {"curves": {}, "onboarding": None}
+    for name, c in curves.items():
+        at = {f"{t:g}": round(p["psnr"], 2) for p in c["points"] for t in p["target_s"]}
+        mem = c["peak_memory"]
+        summ["curves"][name] = {
+            "psnr_at_s": at, "time_to_32db_s": c["time_to_target_s"], "steps_per_s": c["steps_per_s"],
+            "Msamples_per_s": c["samples_per_s"] / 1e6, "final_psnr": c["final"]["psnr"],
+            "final_depth_mae_pct": c["final"]["depth_mae_pct_diameter"],
+            "final_median_depth_mae_pct": c["final"].get("median_depth_mae_pct_diameter"),
+            "peak_gb": None if mem is None else mem["allocated_gb"],
+        }  # fmt: skip
+    if best is not None:
+        q = best["quality"]
+        mem = best["peak_memory"]
+        summ["onboarding"] = {
+            "preset": best["preset"], "budget_s": best["budget_s"], "onboarding_s": best["onboarding_s"],
+            "train_call_s": best["train_call_s"], "templates_s": best["templates_s"], "psnr": q["psnr"],
+            "ssim": q["ssim"], "depth_mae_mm": q["depth_mae_mm"], "depth_mae_pct": q["depth_mae_pct_diameter"],
+            "peak_gb": None if mem is None else mem["allocated_gb"],
+            "meets": {"psnr": q["psnr"] >= TARGETS["psnr_db"],
+                      "depth": q["depth_mae_pct_diameter"] <= TARGETS["depth_mae_pct_diameter"],
+                      "time": best["onboarding_s"] <= TARGETS["onboarding_s"],
+                      "memory": None if mem is None else mem["allocated_gb"] <= TARGETS["peak_gpu_gb"]},
+        }  # fmt: skip
+    hg = (results.get("hashgrid") or {}).get("rows", [])
+    summ["hashgrid_Mpts_per_s"] = {f"{r['backend']}/{r['mode']}": round(r["fwd_bwd_Mpts_per_s"], 1) for r in hg
+                                   if "fwd_bwd_Mpts_per_s" in r}  # fmt: skip
+    summ["triton_first_call_s"] = next((r["first_call_s"] for r in hg if r.get("backend") == "triton"
+                                        and "first_call_s" in r), None)  # fmt: skip
+    return summ
+
+
+def print_summary(summ: dict, results: dict) -> None:
+    print("\n================ bench_nerf summary ================")
+    env = results["env"]
+    print(f"device: {env.get('gpu', env['device'])}  torch {env['torch']}  triton {env['triton']}  commit "
+          f"{env.get('commit')}{' (dirty)' if env.get('dirty') else ''}")  # fmt: skip
+    print(f"hash grid fwd+bwd, {results['settings']['hash_points']} points (M points/s): {summ['hashgrid_Mpts_per_s']}"
+          f"; Triton first call (JIT) {summ['triton_first_call_s']}")  # fmt: skip
+    print("curves (held-out masked PSNR dB at training seconds):")
+    for name, c in summ["curves"].items():
+        pk = "n/a" if c["peak_gb"] is None else f"{c['peak_gb']:.2f} GB"
+        print(f"  {name:14s} {c['psnr_at_s']}  -> 32 dB at {fmt_s(c['time_to_32db_s'])}; {c['steps_per_s']:.1f} "
+              f"steps/s, {c['Msamples_per_s']:.2f} M samples/s; final {c['final_psnr']:.2f} dB, depth MAE "
+              f"{c['final_depth_mae_pct']:.2f}% (median depth {c['final_median_depth_mae_pct']:.2f}%); peak {pk}")
+    o = summ["onboarding"]
+    if o is not None:
+        pk = "n/a" if o["peak_gb"] is None else f"{o['peak_gb']:.2f} GB"
+        print(f"onboarding ({o['preset']}, {o['budget_s']:g} s budget): {o['onboarding_s']:.1f} s = train_nerf "
+              f"{o['train_call_s']:.1f} s + templates {o['templates_s']:.1f} s; PSNR {o['psnr']:.2f} dB, SSIM "
+              f"{o['ssim']:.3f}, depth MAE {o['depth_mae_mm']:.2f} mm ({o['depth_mae_pct']:.2f}%), peak {pk}")
+        print(f"targets met: {o['meets']}")
+    for r in results.get("onboarding", []):
+        print(f"  budget {r['budget_s']:5.1f} s: onboarding {r['onboarding_s']:5.1f} s, PSNR "
+              f"{r['quality']['psnr']:.2f} dB, depth MAE {r['quality']['depth_mae_pct_diameter']:.2f}%, {r['train_stats']['steps']} steps")
+    if results.get("skipped"):
+        print(f"skipped: {results['skipped']}")
+    if results["errors"]:
+        print(f"ERRORS in: {sorted(results['errors'])} (tracebacks in the JSON)")
+    print(f"total {time.perf_counter() - T_START:.1f} s; JSON {results['args']['out']}/bench_nerf.json")
+    print("json: " + json.dumps({"summary": summ}, default=str))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
