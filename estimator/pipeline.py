@@ -116,6 +116,9 @@ class Detection:
 @dataclass(frozen=True)
 class EstimatorConfig:
     crop_size: int = 420  # test crop side (px), a multiple of the patch size
+    # Templates of another size are resampled to this one (TemplateSet.resized) when added: the network sees them at
+    # the scale it was trained with. None = crop_size (the paper: 420 both; the shipped small model: 224 both).
+    template_size: int | None = None
     crop_pad: float = 1.2  # crop = box's larger side x pad
     min_box_px: float = 4.0  # boxes with a smaller side are rejected (a 1 px box would be a 400x zoom of nothing)
     mask_patch_fraction: float = 0.5  # with a detection mask: a patch is foreground when >= this fraction is masked
@@ -489,6 +492,11 @@ class PoseEstimator:
         n = len(ts)
         if n == 0:
             raise ValueError(f"add_templates: TemplateSet of object {ts.obj_id} has no views")
+        want = self.config.template_size or self.config.crop_size
+        if ts.size != (want, want):
+            log.info("add_templates: object %d templates %dx%d resampled to %d px (the network's template size)",
+                     ts.obj_id, *ts.size, want)  # fmt: skip
+            ts = ts.resized(want)
         H, W = ts.size
         if H % self.patch or W % self.patch:
             raise ValueError(f"add_templates: template size {H}x{W} of object {ts.obj_id} is not a multiple of "

@@ -10,6 +10,7 @@ CAD- and NeRF-made sets are written and read by the same code; ``source`` says w
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,6 +83,43 @@ class TemplateSet:
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(str(self.obj_id).encode())
         return h.hexdigest()[:16]
+
+    def resized(self, size: int) -> "TemplateSet":
+        """The same views at ``size`` x ``size`` px (square templates only), as if rendered at that size.
+
+        Colour and mask are area-averaged (mask: coverage > 0.5); depth and NOCS take the source pixel nearest each new
+        pixel centre (averaging would invent surface points across depth edges), zeroed outside the new mask. K is
+        scaled about pixel centres: u' = (u + 0.5) s - 0.5. For a network trained at another template size (the
+        shipped small model: 224 px) given templates made at the default 420 px.
+        """
+        import cv2
+
+        H, W = self.size
+        if H != W:
+            raise ValueError(f"TemplateSet.resized: templates of object {self.obj_id} are {H}x{W}, not square")
+        if size == H:
+            return self
+        if size <= 0:
+            raise ValueError(f"TemplateSet.resized: size must be positive, got {size}")
+        s = size / H
+        area = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+        n = len(self)
+        rgb = np.stack([cv2.resize(self.rgb[i], (size, size), interpolation=area) for i in range(n)])
+        cover = np.stack([cv2.resize(self.mask[i].astype(np.float32), (size, size), interpolation=area)
+                          for i in range(n)])  # fmt: skip
+        mask = cover > 0.5
+        src = np.clip(np.floor((np.arange(size) + 0.5) / s).astype(np.int64), 0, H - 1)  # nearest source pixel
+        depth = self.depth[:, src][:, :, src] * mask
+        nocs = self.nocs[:, src][:, :, src] * mask[..., None]
+        mask &= depth > 0
+        K = self.K.copy()
+        K[:, 0, 0] *= s
+        K[:, 1, 1] *= s
+        K[:, 0, 2] = (K[:, 0, 2] + 0.5) * s - 0.5
+        K[:, 1, 2] = (K[:, 1, 2] + 0.5) * s - 0.5
+        return dataclasses.replace(self, rgb=rgb, depth=depth.astype(np.float32), mask=mask,
+                                   nocs=nocs.astype(np.float32), K=K,
+                                   render_settings={**self.render_settings, "resized_from": [H, W]})  # fmt: skip
 
     # ---------------------------------------------------------------------------------------------------------------
     def validate(self, where: str = "TemplateSet") -> None:

@@ -100,3 +100,36 @@ def test_validate_rejects_inconsistent_arrays():
     ts.mask[0, 0, 0] = ~ts.mask[0, 0, 0]
     with pytest.raises(TemplateSetError, match="mask"):
         ts.validate()
+
+
+def test_resized_matches_rendering_at_that_size():
+    """Templates made at 112 px and resampled to 56 px agree with templates rendered at 56 px (the estimator feeds a
+    network trained at 224 px with 420 px templates this way)."""
+    from opformer_mf.geometry import backproject
+    from opformer_mf.templates.cad import templates_from_mesh
+    from opformer_mf.templates.procedural import make_textured_object
+
+    mesh = make_textured_object(seed=3)
+    big = templates_from_mesh(mesh, obj_id=1, level=0, size=112, progress=False)
+    ref = templates_from_mesh(mesh, obj_id=1, level=0, size=56, progress=False)
+    small = big.resized(56)
+    assert small.size == (56, 56) and big.resized(112) is big
+    np.testing.assert_allclose(small.K, ref.K, atol=1e-9)
+    np.testing.assert_allclose(small.poses, ref.poses)
+    inter = (small.mask & ref.mask).sum()
+    assert inter / (small.mask | ref.mask).sum() > 0.9
+    both = small.mask & ref.mask
+    assert np.median(np.abs(small.depth[both] - ref.depth[both])) < 0.01 * np.median(ref.depth[both])
+    assert np.abs(small.rgb.astype(float) - ref.rgb.astype(float))[both].mean() < 25
+    assert not small.depth[~small.mask].any() and not small.nocs[~small.mask].any()
+    # depth and NOCS stay one surface point: the back-projected depth lands on the NOCS-decoded point (within the half
+    # source pixel that nearest sampling may shift it)
+    v, u = np.nonzero(small.mask[0])
+    cam = backproject(np.stack([u, v], -1).astype(float), small.depth[0][v, u], small.K[0])
+    R, t = small.poses[0][:3, :3], small.poses[0][:3, 3]
+    obj = (cam - t) @ R
+    err = np.linalg.norm(obj - small.object_points(0)[v, u], axis=-1)
+    px_mm = small.depth[0][v, u] / small.K[0][0, 0]  # one 56 px pixel at that depth
+    assert np.median(err / px_mm) < 0.6
+    with pytest.raises(ValueError, match="positive"):
+        big.resized(0)
