@@ -61,6 +61,34 @@ def test_estimate_without_shipped_weights_says_what_to_do(scene, capsys):
     assert rc == 2 and "--random-init" in capsys.readouterr().err
 
 
+def test_estimate_defaults_to_the_shipped_model(scene):
+    """Without --weights the shipped model runs (its 224 px network gets the 112 px templates resampled)."""
+    d, K, box = scene
+    if not SHIPPED_WEIGHTS.is_file():
+        pytest.skip("no model shipped")
+    out = d / "p3.json"
+    rc = main(["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
+               "--bbox", ",".join(str(v) for v in box), "--out", str(out), "--device", "cpu"])  # fmt: skip
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["weights"].endswith(SHIPPED_WEIGHTS.name) and len(res["poses"]) == 1
+
+
+def test_shipped_model_file_and_card_agree():
+    """The model card names the shipped file's SHA-256 and the file is a small-preset model under 15 MB."""
+    import hashlib
+
+    from opformer_mf.estimator.checkpoint import read_model_meta
+
+    if not SHIPPED_WEIGHTS.is_file():
+        pytest.skip("no model shipped")
+    assert SHIPPED_WEIGHTS.stat().st_size < 15e6
+    header = read_model_meta(SHIPPED_WEIGHTS)
+    assert header["includes_backbone"] and header["meta"]["preset"] == "small"
+    card = (SHIPPED_WEIGHTS.parent / "MODEL_CARD.md").read_text()
+    assert hashlib.sha256(SHIPPED_WEIGHTS.read_bytes()).hexdigest() in card
+
+
 def test_parse_K(tmp_path):
     np.testing.assert_allclose(parse_K("1,2,3,4"), make_K(1, 2, 3, 4))
     (tmp_path / "cam.json").write_text(json.dumps({"cam_K": [5, 0, 1, 0, 6, 2, 0, 0, 1]}))
