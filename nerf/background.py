@@ -1,4 +1,20 @@
-"""Background field for box-mode training (NeRF inside a given box, on views without masks).
+"""Background field for box-mode training (NeRF inside a given box, on views without masks): the superseded
+prototype behind ``train_nerf(..., experimental_unmasked=True)``. Masks without user masks now come from
+``object_masks.py`` (explicit object voxels + textured table plane + environment map).
+
+Why this prototype's opacity masks reached only IoU 0.10-0.14 (measured on the synthetic orbit, 36 views of
+160x120, tiny preset; the same with ground-truth poses in the box's own frame, so not a frame or units error):
+
+* the background is sampled only *after* the box exit, so the shell just behind the box is seen only through the
+  box, each part of it from a narrow range of views: it works as a per-view backdrop that can paint the object;
+* training rays come only from the box's silhouette and a band around it, so floaters elsewhere are unconstrained;
+* the object field has view-dependent colour (SH degree 4), free enough to paint the table seen through it;
+* the hash-grid background's coarse levels fit a blurred copy of each image within tens of steps, and the object's
+  opacity then collapses (0.31 -> 0.006 in 20 steps, even with the background pre-trained on pixels outside the
+  box and frozen) and the occupancy grid culls it;
+* the padded box reaches 10% of its height below the table top, so some table is "object";
+* a hash grid + MLP costs ~5-7 us a sample (forward + backward) on two CPU cores: 24 background samples a ray made
+  400 tiny steps take ~160 s, and even then the field is far from converged.
 
 Without masks every pixel is supervised with its real colour, and rays through the object box see the table and
 the room behind it. The object field (``NerfField``, empty outside the box) cannot explain that, so each ray's

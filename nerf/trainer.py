@@ -262,21 +262,21 @@ def train_nerf(
     of the masks' visual hull, and the field is empty outside it exactly (not just up to grid cells). With real
     masks, training is otherwise the usual one.
 
-    Views *without* masks (every mask all True, as the capture pipeline passes them) are refused with
-    NotImplementedError: box-mode training on unmasked views is not validated yet. ``experimental_unmasked=True``
-    runs the prototype: every pixel's real colour is supervised, what lies behind the box (table, room) is explained
-    by a background field (``background.py``), no opacity/mask loss. On the CPU test budget (tiny preset, 24 views
-    of 160x120, 300-400 steps) its opacity masks reached only IoU ~0.1-0.15 against the true masks, so do not use it
-    for masks. Anything inside the box counts as object: its bottom face must lie above the supporting table.
+    Views *without* masks (every mask all True) are refused with NotImplementedError: derive masks first with
+    ``opformer_mf.nerf.object_masks`` (the layered mask field; ``opformer-mf capture`` does), then train on them.
+    ``experimental_unmasked=True`` runs the superseded prototype: every pixel's real colour is supervised, what lies
+    behind the box is explained by a background field (``background.py``, whose docstring says why it fails), no
+    opacity/mask loss; its opacity masks reached only IoU ~0.1-0.2 against the true masks. Anything inside the box
+    counts as object: its bottom face must lie above the supporting table.
     """
     config = config or NerfConfig()
     box = None if box is None else check_box(box)
     unmasked = box is not None and _all_true_masks(views)
     if unmasked and not experimental_unmasked:
         raise NotImplementedError(
-            "train_nerf: the views have no masks (all True). Training inside a box without masks (background "
-            "field behind the box, masks from the rendered opacity) is not validated yet and is off; give real "
-            "masks (e.g. --masks DIR for capture), or pass experimental_unmasked=True to run the prototype"
+            "train_nerf: the views have no masks (all True). Derive them first with "
+            "opformer_mf.nerf.object_masks.train_mask_field (as opformer-mf capture does without --masks) or give "
+            "real masks; experimental_unmasked=True runs the superseded prototype (mask IoU ~0.1)"
         )
     validate_views(views, check_masks=not unmasked)
     images, masks, K, T, names = _view_arrays(views)
