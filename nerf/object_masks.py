@@ -17,13 +17,28 @@ inside the box can only be explained by the object voxels: a view's mask is its 
 the caller). Every training batch mixes rays through the box with rays from anywhere in the frame: the far table and
 the room are pinned by the pixels around the object, and the object cannot be painted onto them.
 
-Why this and not a hash-grid NeRF of the scene (``background.py``, the earlier prototype): on two CPU cores a hash
-grid + MLP costs ~5-7 us per sample (forward + backward), so a CPU budget sees a few hundred thousand rays; the
-prototype's background field (sampled only behind the box, 24 samples a ray) fitted a blurred copy of the object
-within ~20 steps and the object field's opacity collapsed (0.3 -> 0.006 in 20 steps even with the background
-pre-trained and frozen); its opacity masks reached IoU 0.10-0.14. Explicit grids (DVGO / Plenoxels) converge per
-voxel in a few hundred steps at well under a microsecond a sample, and the table plane, which the capture already
-fitted, is one texture lookup per ray instead of dozens of samples.
+Why this and not a hash-grid NeRF of the scene: the earlier prototype (``background.py``, whose docstring lists
+why) reached mask IoU 0.10-0.14, and a whole-ray contracted hash-grid background (sampled in front of and behind the
+box, all pixels) did no better within a CPU budget: on two cores a hash grid + MLP costs ~5-7 us a sample (forward
++ backward), the background's coarse levels fit a blurred copy of every image within tens of steps, and the object
+field's opacity collapsed (0.3 -> 0.006 in 20 steps, even against a pre-trained, frozen background). Explicit grids
+(DVGO / Plenoxels) converge per voxel in a few hundred steps at a fraction of that cost, and the table plane, which
+the capture has already fitted, is one texture lookup a ray instead of dozens of samples.
+
+What can go wrong, and the knobs (measured on 36-frame 320x240 orbits, tiny preset, masks against the truth):
+
+* the table texture must not be much finer than the rays can pin down: a texel few rays see can memorise each
+  view's object as a backdrop (the default preset's table on the CPU proxy: 2048 texels / 6 levels IoU 0.70,
+  512 / 4 levels 0.94);
+* where the table seen *through* the object (a torus hole, a handle) is as well explained by voxels just above
+  it, the voxels win: a lower initial density (``density_init``) or an opacity penalty favour the table (torus
+  0.85 -> 0.92), at some cost on boxes (0.92 -> 0.89 with ``opacity_penalty=0.002`` from half-way); off by default;
+* the object box from sparse points can be ~10% short of the object: the capture grows it by 20% (composite
+  object 0.89 -> 0.94).
+
+Measured, tiny preset (CPU, 300 steps of 2048 rays at 160x120, masks rendered at 320x240, SfM poses and box):
+mean IoU box 0.92-0.94, cylinder 0.94, blob 0.975, composite 0.94 / 0.89, torus 0.92; ~12-20 s on two idle
+cores. The default (GPU) preset on the same 320x240 box orbit, shortened to 300 steps of 4096 rays: 0.93.
 
 Units: the public API is in millimetres with OpenCV cameras (``render(K, T_cam_from_obj, width, height)``); inside,
 the work frame is the box's (centre, radius = half its longest side), as ``NerfModel``'s.
@@ -62,22 +77,29 @@ FORMAT = "opformer-mf-mask-field"
 @dataclass
 class MaskFieldConfig:
     preset_name: str = "default"
-    steps: int = 1500
+    steps: int = 2000
     rays: int = 16384  # per batch
     box_fraction: float = 0.6  # share of rays from pixels whose ray crosses the box; the rest from anywhere
     train_scale: float = 1.0  # images are resized by this before training (the model itself has no resolution)
     # object voxels: `resolution` cells along the box's longest side; `levels` grids at resolution / 2^k summed
-    resolution: int = 128
-    levels: int = 2
+    resolution: int = 160
+    levels: int = 3
     samples_per_cell: float = 1.0  # marching step = cell / this
-    density_init: float = -4.0  # raw value; sigma = density_scale * softplus(raw) per work-frame unit
-    density_scale: float = 10.0
+    density_init: float = -5.0  # raw value; sigma = density_scale * softplus(raw) per work-frame unit
+    density_scale: float = 30.0
     # table texture: a pyramid of `table_levels` textures, the finest `table_resolution` texels a side, over a square
-    # of half side `table_extent` times the largest camera distance from the box centre
-    table_resolution: int = 1024
-    table_levels: int = 5
+    # of half side `table_extent` times the largest camera distance from the box centre. Not too fine: texels that
+    # few rays see can memorise each view's object as a backdrop (2048 texels / 6 levels: IoU 0.70; 512 / 4: 0.94;
+    # 320x240 orbit, 300 steps of 4096 rays)
+    table_resolution: int = 512
+    table_levels: int = 4
     table_extent: float = 1.5
     env_resolution: int = 64  # equirectangular environment: this many rows, twice as many columns
+    # L1 on the object opacity of rays through the box: where the table or the environment explains a pixel as
+    # well as object voxels would (the table seen through a mug handle or a torus hole, just under the box's
+    # bottom face), the object loses
+    opacity_penalty: float = 0.0
+    opacity_penalty_from: float = 0.0  # ... from this fraction of the steps on (the object takes shape first)
     lr: float = 0.1
     lr_final_factor: float = 0.1  # exponential decay from lr to lr * factor over the run
     betas: tuple[float, float] = (0.9, 0.99)
@@ -114,8 +136,8 @@ class MaskFieldConfig:
 
 
 MASK_PRESETS: dict[str, dict] = {
-    # GPU: 640x480 captures; ~1 mm voxels for a 15 cm object
-    "default": dict(steps=2000, resolution=192, table_resolution=2048, table_levels=6),
+    # GPU: 640x480 captures; ~1.3 mm voxels for a 15 cm object (2000 steps of 16384 rays: ~30x the tiny run's rays)
+    "default": dict(),
     # CPU (tests, laptops): half-size images, 64 cells, 300 steps of 2048 rays
     "tiny": dict(steps=300, rays=2048, train_scale=0.5, resolution=64, table_resolution=128, table_levels=3,
                  env_resolution=32, lr_final_factor=0.3, render_chunk_rays=2**13, log_every=50),
@@ -430,10 +452,13 @@ def train_mask_field(views: PosedViews, box: np.ndarray, table_z: float, config:
         rem = flat % (H * W)
         jit = torch.rand(2, flat.numel(), device=dev, generator=gen) - 0.5
         o, d, _ = cams.rays(view, (rem % W).float() + jit[0], (rem // W).float() + jit[1])
-        pred, _ = model(o, d, stratified=True, generator=gen)
+        pred, op = model(o, d, stratified=True, generator=gen)
         mse = F.mse_loss(pred, pix[flat].float() * (1.0 / 255.0))
+        loss = mse
+        if cfg.opacity_penalty > 0 and step >= cfg.opacity_penalty_from * cfg.steps:
+            loss = loss + cfg.opacity_penalty * op[:n_box].mean()
         opt.zero_grad(set_to_none=True)
-        mse.backward()
+        loss.backward()
         opt.step()
         sched.step()
         sum_mse += mse.detach()

@@ -198,9 +198,11 @@ def _add_capture(sub) -> None:
         description="Select sharp, well-spread frames from a video (or an image folder), register them with "
         "pycolmap SfM (SIFT, one shared camera, undistorted to PINHOLE), find the object as the region the cameras "
         "look at, sitting on the table plane, and write its posed views in the BOP onboarding layout (object frame "
-        "at the box centre, z up from the table). With masks (--masks) the views are then onboarded with the NeRF "
-        "into templates, as `opformer-mf onboard` does. Scale: --object-size-mm (largest box side) or --scale-mm "
-        "(mm per SfM unit); without either, poses stay in SfM units and no templates are made.",
+        "at the box centre, z up from the table). Masks: the user's (--masks), else the object opacity of a radiance "
+        "field of the whole scene (object voxels in the box, textured table plane, surroundings) fitted to the "
+        "frames. The masked views are then onboarded with the NeRF into templates, as `opformer-mf onboard` does. "
+        "Scale: --object-size-mm (largest box side) or --scale-mm (mm per SfM unit); without either, poses stay in "
+        "SfM units and no templates are made.",
     )
     p.add_argument("input", type=Path, help="video file or folder of images")
     p.add_argument("--out", type=Path, required=True, help="output folder (must not exist)")
@@ -211,7 +213,8 @@ def _add_capture(sub) -> None:
     p.add_argument("--obj-id", type=int, default=1, help="object id of the output")
     p.add_argument("--poses-only", action="store_true", help="stop after SfM and the object box")
     p.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="default",
-                   help="NeRF preset: tiny (CPU, minutes), fast, default, quality (GPU)")
+                   help="NeRF preset: tiny (CPU, minutes), fast, default, quality (GPU); without --masks, tiny also "
+                        "picks the CPU preset of the mask field, the others its GPU one")
     p.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")
     p.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
     p.add_argument("--size", type=int, default=420, help="template size in pixels")
@@ -222,17 +225,18 @@ def _add_capture(sub) -> None:
 def _cmd_capture(args) -> int:
     from opformer_mf.capture.pipeline import run_capture
 
+    train = None
+    if args.masks is None and not args.poses_only:
+        # No masks: they come from the object opacity of a layered radiance field fitted to the unmasked frames.
+        from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
+
+        train = capture_mask_trainer(MaskFieldConfig.preset("tiny" if args.preset == "tiny" else "default"))
     res = run_capture(args.input, args.out, scale_mm=args.scale_mm, object_size_mm=args.object_size_mm,
-                      masks_dir=args.masks, obj_id=args.obj_id, poses_only=args.poses_only or args.masks is None,
+                      masks_dir=args.masks, obj_id=args.obj_id, poses_only=args.poses_only, train_nerf=train,
                       overwrite=args.overwrite)  # fmt: skip
     for w in res.warnings:
         log.warning(w)
     print(res.summary())
-    if args.masks is None and not args.poses_only:
-        raise NotImplementedError(
-            "masks derived from the NeRF's opacity inside the object box are not wired yet: pass --masks DIR, or "
-            f"--poses-only (the posed frames are in {args.out})"
-        )
     if res.masks is not None and res.units == "mm" and not args.poses_only:
         from opformer_mf.nerf.config import NerfConfig
         from opformer_mf.templates.onboard import onboard_views

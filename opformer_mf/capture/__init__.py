@@ -1,5 +1,6 @@
 """Phone capture: a video or image folder -> sharp, distinct frames -> pycolmap SfM -> the object found
-automatically (where the cameras look, standing on the dominant plane) -> PosedViews in the object frame.
+automatically (where the cameras look, standing on the dominant plane) -> masks (the user's, or a radiance field's
+object opacity) -> PosedViews in the object frame.
 
 ``run_capture`` (pipeline.py) chains it all; the pieces are usable alone: ``select_frames`` (frames.py),
 ``run_sfm`` (sfm.py, needs pycolmap), ``find_object`` (object_roi.py), ``umeyama`` (align.py).
@@ -12,6 +13,8 @@ from opformer_mf.capture.pipeline import (
     CaptureConfig,
     CaptureResult,
     add_masks,
+    clean_mask,
+    mask_box,
     masks_from_opacity,
     metric_scale,
     reconstruct,
@@ -24,5 +27,5 @@ __all__ = [
     "CaptureConfig", "CaptureInputError", "CaptureResult", "FrameSelection", "FrameSelectionConfig", "ObjectROI",
     "ObjectRoiError", "RoiConfig", "SfmConfig", "SfmError", "SfmResult", "Sim3", "align_cameras",
     "axes_convergence_point", "camera_errors", "find_object", "masks_from_opacity", "metric_scale", "run_capture",
-    "run_sfm", "select_frames", "umeyama", "reconstruct", "add_masks", "write_capture",
+    "run_sfm", "select_frames", "umeyama", "reconstruct", "add_masks", "write_capture", "clean_mask", "mask_box",
 ]  # fmt: skip

@@ -4,14 +4,18 @@
 downstream. Where the masks come from:
 
 * ``masks_dir``: the user's masks, one per input frame (see ``_find_mask``), warped like the frames.
-* ``train_nerf``: a callable ``train_nerf(views, box_min_max_mm [2, 3], out_dir) -> model`` that trains a NeRF
-  inside the object box with everything outside it empty, on *unmasked* views (their ``masks`` are all True and must
-  not be used as supervision); the masks are then the model's rendered opacity (``masks_from_opacity``). The core
-  package never imports ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
+* ``train_nerf``: a callable ``train_nerf(views, box [2, 3], table_z, out_dir) -> model`` that fits a radiance field
+  of the whole scene to the *unmasked* views (their ``masks`` are all True and must not be used as supervision),
+  with the object's density confined to ``box`` (the object frame's box, grown by ``nerf_box_pad`` on the sides and
+  top, its bottom cut just above the table plane z = ``table_z``) and the table and surroundings explained outside
+  it; the masks are then the model's rendered object opacity (``masks_from_opacity``: > 0.5, specks and pinholes
+  cleaned). ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one. The core package never imports
+  ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
 * neither: NotImplementedError before any work, unless ``poses_only`` (SfM poses + object box, no masks).
 
 A box projected into the views is *not* used as a mask: it is far larger than the object in most views, and a NeRF
-supervised with it would learn the box.
+supervised with it would learn the box. Nor may the box reach below the table: whatever the box holds counts as
+object, so a box through the table top puts a slab of table into every mask.
 
 Scale: SfM has none. ``object_size_mm`` = the largest side of the found box in mm (measure the object's longest
 side), or ``scale_mm`` = millimetres per SfM unit (known from elsewhere, e.g. a previous capture of the same scene).
@@ -22,10 +26,12 @@ Output folder (written atomically: a failed run leaves nothing)::
 
     images/000000.png ...      undistorted frames (pinhole K), registered frames the object box is in front of
     masks/000000.png ...       when masks are known
+    masks_overview.png         a few frames with their masks, to check at a glance (when masks are known)
     capture.json               per view: source frame, K, T_cam_from_obj; units, scale, box, plane, SfM and frame
                                reports, warnings
     sparse_points.npz          SfM points in the object frame (xyz, rgb, is_object)
     onboarding/obj_XXXXXX_up/  BOP onboarding scene (when masks are known and the units are mm)
+    nerf/                      what the mask trainer saved (derived masks only)
     sfm/                       COLMAP database and model (only with keep_sfm)
 """
 
@@ -56,14 +62,16 @@ from opformer_mf.files import DataError, atomic_dir, read_mask, write_png
 from opformer_mf.posed_views import PosedViews
 
 __all__ = [
-    "CaptureConfig", "CaptureResult", "NerfTrainer", "add_masks", "masks_from_opacity", "metric_scale",
-    "reconstruct", "run_capture", "write_capture",
+    "CaptureConfig", "CaptureResult", "NerfTrainer", "add_masks", "clean_mask", "mask_box", "masks_from_opacity",
+    "metric_scale", "reconstruct", "run_capture", "write_capture",
 ]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
-# (views with all-True masks, box [[xmin, ymin, zmin], [xmax, ymax, zmax]] in the object frame (mm), out_dir) -> model
-NerfTrainer = Callable[[PosedViews, np.ndarray, Path], Any]
+# (views with all-True masks, box [[xmin, ymin, zmin], [xmax, ymax, zmax]] in the object frame, table plane height z in
+# the object frame, out_dir or None) -> a model with render(K, T_cam_from_obj, width, height)["opacity"]; mm, or the
+# capture's units scaled so that the cameras are ~1000 units away when it has no metric scale.
+NerfTrainer = Callable[[PosedViews, np.ndarray, float, Path | None], Any]
 
 
 @dataclass
@@ -71,8 +79,13 @@ class CaptureConfig:
     frames: FrameSelectionConfig = field(default_factory=FrameSelectionConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
     roi: RoiConfig = field(default_factory=RoiConfig)
-    nerf_box_pad: float = 0.1  # the NeRF's box = the object box grown by this fraction of its size on every side
+    # The NeRF's box = the object box grown by this fraction of its size on the sides and top: the box from sparse
+    # points can be ~10% short of the object (percentiles; few points on a curved side)
+    nerf_box_pad: float = 0.2
+    table_cut: float = 0.015  # ... and its bottom this fraction of the box height above the table (>= plane rms)
     opacity_threshold: float = 0.5
+    mask_min_component: float = 0.1  # derived masks: drop blobs smaller than this fraction of the largest
+    mask_max_hole: float = 0.02  # ... and fill holes smaller than this fraction of the mask
     min_views: int = 8  # fewer usable views at the end is an error
 
 
@@ -130,11 +143,35 @@ def metric_scale(box_size: np.ndarray, scale_mm: float | None = None, object_siz
                         "not millimetres; templates and poses estimated from them will not be metric")  # fmt: skip
 
 
-def masks_from_opacity(model, views: PosedViews, threshold: float = 0.5) -> np.ndarray:
-    """[N, H, W] bool masks: the NeRF's rendered opacity > ``threshold`` in each view.
+def clean_mask(mask: np.ndarray, min_component: float = 0.1, max_hole: float = 0.02) -> np.ndarray:
+    """A thresholded opacity mask [H, W] without specks (8-connected blobs under ``min_component`` of the largest)
+    and pinholes (holes under ``max_hole`` of the mask's area; a real hole, like a mug handle's, is larger)."""
+    from scipy import ndimage
+
+    m = np.asarray(mask, bool)
+    if not m.any():
+        return m.copy()
+    lab, k = ndimage.label(m, structure=np.ones((3, 3), bool))
+    if k > 1:
+        sizes = np.bincount(lab.ravel())[1:]
+        m = np.isin(lab, 1 + np.nonzero(sizes >= min_component * sizes.max())[0])
+    holes, k = ndimage.label(~m)  # 4-connected background: the outside plus the holes
+    if k > 1:
+        sizes = np.bincount(holes.ravel())
+        border = np.unique(np.concatenate([holes[0], holes[-1], holes[:, 0], holes[:, -1]]))
+        small = sizes <= max_hole * m.sum()
+        small[0] = False
+        small[border] = False
+        m = m | small[holes]
+    return m
+
+
+def masks_from_opacity(model, views: PosedViews, threshold: float = 0.5, clean: bool = False,
+                       min_component: float = 0.1, max_hole: float = 0.02) -> np.ndarray:
+    """[N, H, W] bool masks: the NeRF's rendered opacity > ``threshold`` in each view (``clean``: ``clean_mask``).
 
     ``model.render(K, T_cam_from_obj, width, height)`` must return a mapping with ``'opacity'`` [H, W] (numpy or
-    torch); a NeRF trained inside the object box with empty space outside gives exactly the object's silhouette.
+    torch); a field whose object density lives only in the object box gives the object's silhouette.
     """
     if model is None:
         raise NotImplementedError("masks from NeRF opacity need a trained NeRF model; none is available")
@@ -152,7 +189,25 @@ def masks_from_opacity(model, views: PosedViews, threshold: float = 0.5) -> np.n
         if op.shape != (H, W):
             raise ValueError(f"{views.name(i)}: rendered opacity has shape {op.shape}, expected {(H, W)}")
         out[i] = op > threshold
+        if clean:
+            out[i] = clean_mask(out[i], min_component, max_hole)
     return out
+
+
+def mask_box(box_size: np.ndarray, pad: float = 0.2, table_cut: float = 0.015, plane_noise: float = 0.0
+             ) -> tuple[np.ndarray, float]:
+    """(box [2, 3], table z) for derived masks, in the object frame (z up, the object box centred at 0 and standing
+    on the table z = -size_z / 2): the object box grown by ``pad`` times its size on the sides and top, with its
+    bottom ``max(table_cut * size_z, plane_noise)`` above the table, so that no table lies inside it. The cut costs
+    the object's lowest sliver; the box's own percentile fit already trims about as much."""
+    size = np.asarray(box_size, np.float64)
+    table_z = -0.5 * float(size[2])
+    lo, hi = -size / 2 - pad * size, size / 2 + pad * size
+    lo[2] = table_z + max(table_cut * float(size[2]), plane_noise)
+    if lo[2] >= hi[2]:
+        raise ValueError(f"mask_box: the table cut ({lo[2] - table_z:.3g}) leaves nothing of the box "
+                         f"(height {size[2]:.3g})")  # fmt: skip
+    return np.stack([lo, hi]), table_z
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -252,19 +307,27 @@ def reconstruct(input: str | os.PathLike, scale_mm: float | None = None, object_
 def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, train_nerf: NerfTrainer | None = None,
               nerf_dir: str | os.PathLike | None = None, config: CaptureConfig | None = None,
               obj_id: int = 1) -> CaptureResult:
-    """Fill ``res.masks`` from the user's masks, else from a NeRF trained inside the object box (in place)."""
+    """Fill ``res.masks`` from the user's masks, else from the object opacity of a radiance field fitted to the
+    unmasked views by ``train_nerf`` (see the module doc), in place. Views whose mask ends up empty or full are
+    dropped, with a warning."""
     cfg = config or CaptureConfig()
     if masks_dir is not None:
         res.masks = _user_masks(Path(masks_dir), res)
         res.mask_source = "user"
     elif train_nerf is not None:
-        size = res.box_size
-        box = np.stack([-size / 2 - cfg.nerf_box_pad * size, size / 2 + cfg.nerf_box_pad * size])
+        noise = res.roi.plane_rms * res.roi.camera_distance * res.scale  # rms of the table's SfM points, res.units
+        box, table_z = mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut, noise)
+        # Without a metric scale, hand the trainer mm-like numbers (PosedViews checks mm); masks do not depend on it.
+        dist = float(np.median(np.linalg.norm(res.T_cam_from_obj[:, :3, 3], axis=1)))
+        f = 1.0 if res.units == "mm" else 1000.0 / dist
+        T = res.T_cam_from_obj.copy()
+        T[:, :3, 3] *= f
         unmasked = PosedViews(images=res.images, masks=np.ones(res.images.shape[:3], bool), K=res.K,
-                              T_cam_from_obj=res.T_cam_from_obj, names=list(res.names), obj_id=obj_id,
+                              T_cam_from_obj=T, names=list(res.names), obj_id=obj_id,
                               source=f"capture:{res.frames.source} (unmasked)")  # fmt: skip
-        model = train_nerf(unmasked, box, Path(nerf_dir) if nerf_dir is not None else None)
-        res.masks = masks_from_opacity(model, unmasked, cfg.opacity_threshold)
+        model = train_nerf(unmasked, box * f, table_z * f, Path(nerf_dir) if nerf_dir is not None else None)
+        res.masks = masks_from_opacity(model, unmasked, cfg.opacity_threshold, clean=True,
+                                       min_component=cfg.mask_min_component, max_hole=cfg.mask_max_hole)  # fmt: skip
         res.mask_source = "nerf"
         res.nerf_box = box
     else:
@@ -287,9 +350,9 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
     return res
 
 
-_NO_MASKS = ("run_capture needs object masks: give masks_dir (one mask per frame), or a NeRF trainer (train_nerf) "
-             "whose rendered opacity gives them; a NeRF trainer that trains inside the object box without masks is "
-             "not available yet. poses_only=True stops after SfM and the object box.")
+_NO_MASKS = ("run_capture needs object masks: give masks_dir (one mask per frame), or a trainer (train_nerf, e.g. "
+             "opformer_mf.nerf.object_masks.capture_mask_trainer()) whose rendered object opacity gives them. "
+             "poses_only=True stops after SfM and the object box.")
 
 
 def run_capture(input: str | os.PathLike, out_dir: str | os.PathLike | None, scale_mm: float | None = None,
@@ -344,6 +407,25 @@ def write_capture(res: CaptureResult, out_dir: str | os.PathLike, obj_id: int = 
     return final
 
 
+def masks_overview(images: np.ndarray, masks: np.ndarray, n: int = 6, cols: int = 3) -> np.ndarray:
+    """[h, w, 3] uint8: ``n`` evenly spread views, outside their mask dimmed and the mask's outline drawn."""
+    import cv2
+
+    idx = np.unique(np.linspace(0, len(images) - 1, min(n, len(images))).round().astype(int))
+    tiles = []
+    for i in idx:
+        img = images[i].astype(np.float32)
+        m = masks[i]
+        out = np.where(m[..., None], img, 0.35 * img).astype(np.uint8)
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, contours, -1, (0, 255, 0), 1)
+        tiles.append(out)
+    while len(tiles) % cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.concatenate(tiles[r : r + cols], axis=1) for r in range(0, len(tiles), cols)]
+    return np.concatenate(rows, axis=0)
+
+
 def _write_contents(tmp: Path, res: CaptureResult, obj_id: int) -> None:
     views = None
     if res.masks is not None and res.units == "mm":
@@ -354,6 +436,7 @@ def _write_contents(tmp: Path, res: CaptureResult, obj_id: int) -> None:
     if res.masks is not None:
         for i, m in enumerate(res.masks):
             write_png(tmp / "masks" / f"{i:06d}.png", m)
+        write_png(tmp / "masks_overview.png", masks_overview(res.images, res.masks))
     T_obj_from_world = res.roi.T_obj_from_world
     pts_obj = (res.sfm.points @ T_obj_from_world[:3, :3].T + T_obj_from_world[:3, 3]) * res.scale
     is_obj = np.zeros(len(pts_obj), bool)

@@ -9,7 +9,7 @@ import pytest
 
 from opformer_mf.capture.align import Sim3, umeyama
 from opformer_mf.capture.object_roi import ObjectRoiError, axes_convergence_point, find_object
-from opformer_mf.capture.pipeline import add_masks, masks_from_opacity, metric_scale
+from opformer_mf.capture.pipeline import add_masks, clean_mask, mask_box, masks_from_opacity, metric_scale
 from opformer_mf.geometry import look_at, make_K, rotation_angle_deg
 from opformer_mf.posed_views import PosedViews
 
@@ -194,20 +194,49 @@ def test_masks_from_opacity():
         masks_from_opacity(None, views)
 
 
+def test_clean_mask_drops_specks_and_pinholes_only():
+    m = np.zeros((60, 80), bool)
+    m[10:50, 10:40] = True  # the object, 1200 px
+    m[20, 20] = m[30:32, 25:27] = False  # pinholes
+    m[20:36, 52:68] = True  # a second part (256 px, > 10% of the largest): kept
+    m[24:32, 56:64] = False  # ... with a real hole (64 px > 2% of the mask): kept
+    m[55, 75] = m[2:4, 70:72] = True  # specks
+    c = clean_mask(m)
+    assert c[20, 20] and c[30:32, 25:27].all() and not c[55, 75] and not c[2:4, 70:72].any()
+    assert c[20:24, 52:68].all() and not c[24:32, 56:64].any()
+    assert not clean_mask(np.zeros((4, 4), bool)).any()
+
+
+def test_mask_box_is_cut_above_the_table():
+    box, table_z = mask_box(np.array([100.0, 60.0, 40.0]), pad=0.1, table_cut=0.05)
+    assert table_z == -20.0
+    np.testing.assert_allclose(box, [[-60.0, -36.0, -18.0], [60.0, 36.0, 24.0]])
+    box, _ = mask_box(np.array([100.0, 60.0, 40.0]), table_cut=0.05, plane_noise=6.0)  # a noisy plane: cut deeper
+    assert box[0, 2] == pytest.approx(-14.0)
+    with pytest.raises(ValueError, match="cut"):
+        mask_box(np.array([100.0, 60.0, 40.0]), table_cut=2.0)
+
+
 def test_nerf_masks_on_the_orbit(orbit_capture):
-    """The NeRF path of add_masks: unmasked views and the padded box go to the trainer, opacity becomes the mask."""
+    """The NeRF path of add_masks: unmasked views, the box cut above the table, opacity becomes the mask."""
     import copy
 
     res = copy.copy(orbit_capture.result)
     seen = {}
 
-    def fake_trainer(views, box, out_dir):
-        seen.update(n=len(views), all_true=bool(views.masks.all()), box=box, out_dir=out_dir)
+    def fake_trainer(views, box, table_z, out_dir):
+        seen.update(n=len(views), all_true=bool(views.masks.all()), box=box, table_z=table_z, out_dir=out_dir)
         return _SphereNerf(float(np.linalg.norm(res.box_size)) / 4)
 
     add_masks(res, train_nerf=fake_trainer)
     assert res.mask_source == "nerf" and seen["n"] == len(res.images) and seen["all_true"]
-    np.testing.assert_allclose(seen["box"][1] - seen["box"][0], 1.2 * res.box_size)
+    size = res.box_size
+    # grown by 20% on the sides and the top; the bottom just above the table plane z = -size_z / 2, never below
+    np.testing.assert_allclose(seen["box"][1], 0.7 * size)
+    np.testing.assert_allclose(seen["box"][0, :2], -0.7 * size[:2])
+    assert seen["table_z"] == pytest.approx(-size[2] / 2)
+    assert seen["table_z"] < seen["box"][0, 2] < seen["table_z"] + 0.1 * size[2]
+    np.testing.assert_allclose(res.nerf_box, seen["box"])
     assert res.masks.shape == res.images.shape[:3] and res.masks.any(axis=(1, 2)).all()
     res.posed_views().validate()
     with pytest.raises(NotImplementedError, match="masks"):
@@ -222,7 +251,7 @@ def test_nerf_masks_on_the_orbit(orbit_capture):
 
     res2 = copy.copy(orbit_capture.result)
     res2.warnings = []
-    add_masks(res2, train_nerf=lambda v, b, d: HidesView2(float(np.linalg.norm(res2.box_size)) / 4))
+    add_masks(res2, train_nerf=lambda v, b, z, d: HidesView2(float(np.linalg.norm(res2.box_size)) / 4))
     n = len(orbit_capture.result.images)
     assert len(res2.images) == len(res2.masks) == len(res2.names) == n - 1
     assert res2.names[2] == orbit_capture.result.names[3] and "dropped" in res2.warnings[-1]

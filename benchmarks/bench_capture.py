@@ -1,0 +1,169 @@
+"""Phone capture without masks, end to end on a generated orbit: frames -> SfM -> object box -> masks derived from
+the layered mask field (``opformer_mf.nerf.object_masks``) -> object NeRF on those masks -> held-out PSNR.
+
+    source benchmarks/device_setup.sh                 # bare GPU machine (carry .gl and .whl)
+    python benchmarks/bench_capture.py --out /tmp/bench_capture            # 80 frames, 640x480, GPU presets
+    python benchmarks/bench_capture.py --frames 36 --width 320 --height 240 --radius 300 --mask-preset tiny \
+        --nerf-preset tiny --device cpu --out /tmp/bench_capture_cpu       # CPU smoke run (minutes)
+
+Imports the installed package (``opformer_mf``), so it runs from any directory. What is measured:
+
+* SfM: registered frames, reprojection error, camera rotation / centre errors after a Sim(3) fit to the truth.
+* Masks: IoU of every derived mask against the true (visible-object) mask of its frame; mean, median, min.
+* Object NeRF: ``train_nerf`` (preset ``--nerf-preset``) on the derived-mask views minus every ``--holdout``-th
+  one; held-out PSNR (``masked_psnr``: rendered vs captured frame over the union of the rendered and the *true*
+  mask, each composited over black). ``--reference`` also trains one on the true masks, for comparison.
+* Wall-clock seconds of each stage (orbit rendering, SfM with frame selection, mask field training, mask rendering,
+  object NeRF training, evaluation), device synchronised.
+
+Issue 8's bars on the GPU: registered >= 90%, rotations <= 1 deg, centres <= 1% of the radius, mask IoU >= 0.9,
+held-out PSNR >= 28 dB. Prints a table and a final JSON line, also written to OUT/bench_capture.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _sync() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one, removed)")
+    ap.add_argument("--frames", type=int, default=80)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--loops", type=int, default=2)
+    ap.add_argument("--radius", type=float, default=400.0, help="orbit radius, mm")
+    ap.add_argument("--object", default="box", help="procedural object kind (box, cylinder, blob, torus, composite)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--mask-preset", default="default", help="MaskFieldConfig preset (default: GPU, tiny: CPU)")
+    ap.add_argument("--mask-steps", type=int, default=None)
+    ap.add_argument("--nerf-preset", default="fast", help="NerfConfig preset of the object NeRF")
+    ap.add_argument("--nerf-steps", type=int, default=1500)
+    ap.add_argument("--holdout", type=int, default=8, help="every k-th registered view is held out of the NeRF")
+    ap.add_argument("--reference", action="store_true", help="also train the object NeRF on the true masks")
+    ap.add_argument("--device", default="auto")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+
+    from opformer_mf.capture import CaptureConfig, SfmConfig, add_masks, align_cameras, camera_errors, reconstruct
+    from opformer_mf.capture.pipeline import write_capture
+    from opformer_mf.image_metrics import mask_iou, masked_psnr
+    from opformer_mf.nerf import NerfConfig, train_nerf
+    from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
+    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+
+    tmp = None
+    if args.out is None:
+        tmp = tempfile.TemporaryDirectory(prefix="bench_capture-")
+        args.out = Path(tmp.name)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+    orbit = make_phone_orbit(args.out / "orbit", n_frames=args.frames, loops=args.loops, width=args.width,
+                             height=args.height, seed=args.seed, radius_mm=args.radius, object_kind=args.object,
+                             write_video=False, overwrite=True)  # fmt: skip
+    t["orbit"] = time.perf_counter() - t0
+
+    # Small frames find fewer features: COLMAP's peak threshold is for full-size photos (as in tests/capture).
+    sfm_cfg = SfmConfig(max_num_features=1536, sift_peak_threshold=0.004) if args.width <= 400 else SfmConfig()
+    cfg = CaptureConfig(sfm=sfm_cfg)
+    t0 = time.perf_counter()
+    res = reconstruct(orbit.out_dir / "images", object_size_mm=float(orbit.object_size.max()), config=cfg)
+    t["sfm"] = time.perf_counter() - t0
+    frames = res.frames.source_index[res.sfm.image_index[res.view_index]]
+    _, T_est = align_cameras(res.sfm.T_cam_from_world[res.view_index], orbit.T_cam_from_world[frames])
+    rot, centre = camera_errors(T_est, orbit.T_cam_from_world[frames])
+
+    overrides = {} if args.mask_steps is None else {"steps": args.mask_steps}
+    mcfg = MaskFieldConfig.preset(args.mask_preset, device=args.device, **overrides)
+    trainer = capture_mask_trainer(mcfg, progress=False)
+    timing = {}
+
+    def timed(views, box, table_z, out_dir):
+        _sync()
+        s = time.perf_counter()
+        model = trainer(views, box, table_z, out_dir)
+        _sync()
+        timing["train"] = time.perf_counter() - s
+        return model
+
+    t0 = time.perf_counter()
+    add_masks(res, train_nerf=timed, nerf_dir=args.out / "mask_field", config=cfg)
+    _sync()
+    t["mask_field_train"] = timing["train"]
+    t["mask_render"] = time.perf_counter() - t0 - timing["train"]
+    frames = res.frames.source_index[res.sfm.image_index[res.view_index]]  # views may have been dropped
+    true = orbit.masks[frames]
+    ious = np.array([mask_iou(m, g) for m, g in zip(res.masks, true)])
+    t0 = time.perf_counter()
+    write_capture(res, args.out / "capture", overwrite=True)
+    t["write"] = time.perf_counter() - t0
+
+    views = res.posed_views()
+    n = len(views)
+    held = np.arange(0, n, args.holdout)
+    train_idx = np.setdiff1d(np.arange(n), held)
+    ncfg = NerfConfig.preset(args.nerf_preset, steps=args.nerf_steps, device=args.device)
+
+    def object_nerf(masks: np.ndarray, tag: str) -> tuple[float, float, float]:
+        v = views.subset(train_idx)
+        v.masks = masks[train_idx]
+        _sync()
+        s = time.perf_counter()
+        model = train_nerf(v, ncfg, out_dir=args.out / f"nerf_{tag}", resume=False, progress=False)
+        _sync()
+        s1 = time.perf_counter()
+        psnr = []
+        H, W = views.images.shape[1:3]
+        for j in held:
+            r = model.render(views.K[j], views.T_cam_from_obj[j], W, H)
+            psnr.append(masked_psnr(r["rgb"], views.images[j], r["mask"], true[j]))
+        _sync()
+        return float(np.mean(psnr)), s1 - s, time.perf_counter() - s1
+
+    psnr, t["nerf_train"], t["nerf_eval"] = object_nerf(res.masks, "derived")
+    out = {
+        "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
+        "frames": args.frames, "size": [args.width, args.height], "radius_mm": args.radius, "object": args.object,
+        "registered": int(res.sfm.n_registered), "input": int(res.sfm.n_input), "views": n,
+        "reprojection_error_px": float(res.sfm.mean_reprojection_error),
+        "rotation_error_max_deg": float(rot.max()),
+        "centre_error_max_pct_radius": float(100 * centre.max() / orbit.radius_mm),
+        "mask_iou_mean": float(ious.mean()), "mask_iou_median": float(np.median(ious)),
+        "mask_iou_min": float(ious.min()),
+        "heldout_views": len(held), "heldout_psnr_db": psnr,
+        "mask_preset": mcfg.preset_name, "mask_steps": mcfg.steps, "nerf_preset": args.nerf_preset,
+        "nerf_steps": args.nerf_steps, "seconds": {k: round(v, 2) for k, v in t.items()},
+    }  # fmt: skip
+    if args.reference:
+        out["heldout_psnr_db_true_masks"], t["nerf_train_true_masks"], _ = object_nerf(true, "true")
+        out["seconds"] = {k: round(v, 2) for k, v in t.items()}
+    out["seconds"]["total"] = round(sum(t.values()), 2)
+    print(f"{'registered':<28}{res.sfm.n_registered}/{res.sfm.n_input} ({res.sfm.mean_reprojection_error:.2f} px)")
+    print(f"{'camera errors (max)':<28}{rot.max():.2f} deg, {100 * centre.max() / orbit.radius_mm:.2f} % radius")
+    print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}")
+    print(f"{'held-out PSNR':<28}{psnr:.2f} dB over {len(held)} views"
+          + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else ""))  # fmt: skip
+    for k, v in out["seconds"].items():
+        print(f"{'  ' + k + ' s':<28}{v:.1f}")
+    (args.out / "bench_capture.json").write_text(json.dumps({**out, "mask_iou": ious.round(4).tolist()}, indent=2))
+    print(json.dumps(out))
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
