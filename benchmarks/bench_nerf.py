@@ -604,12 +604,12 @@ def object_frame(model) -> tuple[object, bool]:
 
 
 def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s: dict, work: Path,
-                   png: Path | None) -> dict:
+                   png: Path | None, **overrides) -> dict:
     from opformer_mf.nerf.trainer import train_nerf
     from opformer_mf.templates.from_nerf import templates_from_nerf
     from opformer_mf.templates.onboard import quality_report
 
-    cfg = nerf_config(preset, dev, max_seconds=budget)
+    cfg = nerf_config(preset, dev, max_seconds=budget, **overrides)
     run_dir = work / f"onboard_{preset}_{budget:g}s"
     shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run: an old checkpoint would resume
     reset_peak(dev)
@@ -625,7 +625,7 @@ def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s
     q = quality_report(model, held, png)
     st = dict(model.train_stats)
     res = {
-        "preset": preset, "budget_s": budget, "train_stats": st, "train_call_s": t1 - t0,
+        "preset": preset, "overrides": overrides, "budget_s": budget, "train_stats": st, "train_call_s": t1 - t0,
         "setup_and_checkpoint_s": (t1 - t0) - st["seconds"], "templates": len(ts), "template_size": s["tsize"],
         "templates_s": t2 - t1, "templates_render_s_reported": ts.render_settings.get("seconds"),
         "onboarding_s": t2 - t0, "peak_memory": mem, "quality": q, "frame_fallback": fallback,
@@ -634,11 +634,30 @@ def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s
         "checkpoint_mb": sum(f.stat().st_size for f in (run_dir / "nerf").rglob("*") if f.is_file()) / 2**20,
     }  # fmt: skip
     shutil.rmtree(run_dir / "nerf", ignore_errors=True)
-    say(f"onboarding {preset} {budget:g} s: {st['steps']} steps, train_nerf {t1 - t0:.1f} s + {len(ts)} templates "
+    say(f"onboarding {preset}{_fmt_overrides(overrides)} {budget:g} s: {st['steps']} steps, train_nerf {t1 - t0:.1f} s + {len(ts)} templates "
         f"{t2 - t1:.1f} s = {t2 - t0:.1f} s; PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE "
         f"{q['depth_mae_mm']:.2f} mm ({q['depth_mae_pct_diameter']:.2f}%), NOCS {q['nocs_error_mm']:.2f} mm; "
         f"peak {fmt_mem(mem)}")  # fmt: skip
     return res
+
+
+def _fmt_overrides(o: dict) -> str:
+    return "".join(f" {k}={v}" for k, v in o.items())
+
+
+def parse_variant(text: str) -> dict:
+    """``"lr_decay_start=0.6,render_chunk_rays=262144"`` -> {"lr_decay_start": 0.6, "render_chunk_rays": 262144}
+    (values parsed as JSON where they can be: numbers, true/false; strings otherwise); ``""`` -> {}."""
+    out: dict = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        k, sep, v = part.partition("=")
+        if not sep:
+            raise SystemExit(f"--variants: expected key=value, got {part!r}")
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v.strip()
+    return out
 
 
 def plot(path: Path, curves: dict, onboard: list[dict]) -> None:
@@ -707,6 +726,11 @@ def main() -> int:
                          "32 dB, rounded up, is added after them)")  # fmt: skip
     ap.add_argument("--onboard-preset", default=None,
                     help="preset of the onboarding runs (default: the curve preset with the best PSNR at 10 s)")
+    ap.add_argument("--variants", nargs="+", default=None, metavar="K=V,K=V",
+                    help="onboarding runs with these NerfConfig overrides, each at every budget (\"\" = the preset "
+                         "as is); e.g. --variants '' lr_decay_start=0.6")  # fmt: skip
+    ap.add_argument("--only-onboarding", action="store_true",
+                    help="skip the hash-grid, curve and profile sections (for --variants sweeps)")
     ap.add_argument("--nerfacc", action="store_true", help="also nerfacc's sampler (CUDA; its JIT build takes ~1 min)")
     ap.add_argument("--no-profile", action="store_true", help="skip the step / marching / render profile")
     ap.add_argument("--deadline-s", type=float, default=400.0,
@@ -758,13 +782,14 @@ def main() -> int:
     views, held, results["capture"] = cap
     say(f"capture: {len(views)} views + {len(held.views)} held-out at {s['size']} px in "
         f"{results['capture']['generate_s']:.1f} s (+ {results['capture']['read_s']:.1f} s reading back)")
-    results["hashgrid"] = section("hashgrid", lambda: bench_hashgrid(dev, s))
+    if not args.only_onboarding:
+        results["hashgrid"] = section("hashgrid", lambda: bench_hashgrid(dev, s))
     results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
 
     curves: dict = {}
     models: dict = {}
     results["curves"] = curves
-    for p in presets:
+    for p in [] if args.only_onboarding else presets:
         r = section(f"curve_{p}", lambda p=p: run_curve(views, held, p, dev, curve_s, eval_at))
         if r is not None:
             curves[p], models[p] = r
@@ -804,15 +829,19 @@ def main() -> int:
     onboard: list[dict] = []
     results["onboarding"] = onboard
     models.clear()
-    for i, b in enumerate(todo):
-        need = b + 30 + (0 if args.smoke else 15)
-        if i >= len(set(budgets)) and not deadline.allows(need, f"onboarding {b:g} s", results):
-            continue
-        r = section(f"onboarding_{b:g}", lambda b=b: run_onboarding(views, held, ob_preset, dev, b, s, work,
-                                                                     work / f"heldout_{b:g}s.png"))  # fmt: skip
-        if r is not None:
-            onboard.append(r)
-            save()
+    variants = [parse_variant(v) for v in args.variants] if args.variants else [{}]
+    for vi, ov in enumerate(variants):
+        for i, b in enumerate(todo):
+            need = b + 30 + (0 if args.smoke else 15)
+            if (i >= len(set(budgets)) or vi > 0) and not deadline.allows(need, f"onboarding {b:g} s", results):
+                continue
+            tag = f"{b:g}s" + (f"_v{vi}" if vi else "")
+            r = section(f"onboarding_{tag}", lambda b=b, ov=ov, tag=tag: run_onboarding(
+                views, held, ob_preset, dev, b, s, work, work / f"heldout_{tag}.png", **ov))  # fmt: skip
+            if r is not None:
+                r["heldout_png"] = str(work / f"heldout_{tag}.png")
+                onboard.append(r)
+                save()
 
     if nerfacc_ok and deadline.allows(curve_s + 30, "nerfacc curve", results):
         r = section("curve_nerfacc",
@@ -843,7 +872,7 @@ def best_heldout_png(onboard: list[dict], work: Path, dest: Path) -> None:
     from opformer_mf.files import write_png
 
     best = best_run(onboard)
-    src = work / f"heldout_{best['budget_s']:g}s.png" if best else None
+    src = Path(best["heldout_png"]) if best else None
     if src is None or not src.is_file():
         return
     img = cv2.imread(str(src), cv2.IMREAD_COLOR)[..., ::-1]
@@ -908,7 +937,8 @@ def print_summary(summ: dict, results: dict) -> None:
         print(f"targets met: {o['meets']}")
     for r in results.get("onboarding", []):
         print(f"  budget {r['budget_s']:5.1f} s: onboarding {r['onboarding_s']:5.1f} s, PSNR "
-              f"{r['quality']['psnr']:.2f} dB, depth MAE {r['quality']['depth_mae_pct_diameter']:.2f}%, {r['train_stats']['steps']} steps")
+              f"{r['quality']['psnr']:.2f} dB, depth MAE {r['quality']['depth_mae_pct_diameter']:.2f}%, "
+              f"{r['train_stats']['steps']} steps, templates {r['templates_s']:.1f} s{_fmt_overrides(r['overrides'])}")
     if results.get("skipped"):
         print(f"skipped: {results['skipped']}")
     if results["errors"]:

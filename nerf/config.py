@@ -84,7 +84,10 @@ class NerfConfig:
     distortion_loss_weight: float = 0.0  # mip-NeRF 360 distortion (t in the normalised frame)
     lr: float = 1e-2
     lr_warmup_steps: int = 100
-    lr_final_factor: float = 0.05  # exponential decay from lr to lr * factor over the run
+    lr_final_factor: float = 0.05  # exponential decay from lr to lr * factor over the run ...
+    # ... starting at this fraction of it (steps or time budget): a hash grid under-fits at a low lr, so a short
+    # budget must not spend its first half decaying (H100, 10 s budget: decay from 0 -> 25.0 dB held-out)
+    lr_decay_start: float = 0.0
     betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-15
     mlp_weight_decay: float = 1e-6
@@ -109,6 +112,8 @@ class NerfConfig:
                 raise ValueError(f"NerfConfig.{name} must be positive, got {getattr(self, name)}")
         if self.max_seconds is not None and not (math.isfinite(self.max_seconds) and self.max_seconds > 0):
             raise ValueError(f"NerfConfig.max_seconds must be positive (or None), got {self.max_seconds}")
+        if not 0.0 <= self.lr_decay_start < 1.0:
+            raise ValueError(f"NerfConfig.lr_decay_start must be in [0, 1), got {self.lr_decay_start}")
         if not 0.0 < self.fg_fraction <= 1.0:
             raise ValueError(f"NerfConfig.fg_fraction must be in (0, 1], got {self.fg_fraction}")
         if self.sampler not in ("auto", "torch", "nerfacc"):

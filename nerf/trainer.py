@@ -22,8 +22,8 @@ state, so a resumed run continues exactly. The final model is ``out_dir/nerf.pt`
 
 Time budget: with ``config.max_seconds`` training stops after that much loop time (set-up, checkpoints and eval
 callbacks excluded; summed over resumes through the checkpoint), writing the checkpoint of the step it reached; the
-lr decay then follows whichever of the step and time fractions is further, so a stopped run still ends at
-``lr * lr_final_factor``. ``eval_at`` / ``on_eval`` call back at given training times (the clock is paused, and
+lr schedule (constant until ``lr_decay_start``, then exponential decay) then follows whichever of the step and time
+fractions is further, so a stopped run still ends at ``lr * lr_final_factor``. ``eval_at`` / ``on_eval`` call back at given training times (the clock is paused, and
 synchronised with the GPU, around each call). The returned model carries ``train_stats`` (steps, seconds, samples).
 """
 
@@ -174,16 +174,19 @@ _clock = time.perf_counter  # the trainer's clock (tests drive a fake one)
 
 
 def _lr_lambda(config: NerfConfig, clock: dict | None = None):
-    """Warm-up, then exponential decay over the run's progress: the step fraction or, with a time budget, the
-    elapsed fraction ``clock["frac"]`` when that is further."""
+    """Warm-up, then constant until ``lr_decay_start`` of the run's progress and exponential decay to
+    ``lr_final_factor`` after it. Progress: the step fraction or, with a time budget, the elapsed fraction
+    ``clock["frac"]`` when that is further."""
     warm = max(config.lr_warmup_steps, 0)
     steps = max(config.steps, 1)
     log_final = math.log(max(config.lr_final_factor, 1e-8))
+    start = float(config.lr_decay_start)
 
     def f(step: int) -> float:
         w = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
         frac = min(clock["frac"], 1.0) if clock is not None else 0.0
-        return w * math.exp(log_final * max(min(step, steps) / steps, frac))
+        progress = max(min(step, steps) / steps, frac)
+        return w * math.exp(log_final * max(progress - start, 0.0) / (1.0 - start))
 
     return f
 

@@ -181,6 +181,25 @@ def test_config_presets_and_round_trip():
         NerfConfig(sampler="magic")
 
 
+def test_lr_schedule_holds_then_decays():
+    """Constant (after warm-up) until lr_decay_start of the run, then exponential to lr_final_factor, on steps or on
+    the time budget's clock, whichever is further."""
+    from opformer_mf.nerf.trainer import _lr_lambda
+
+    cfg = NerfConfig(steps=1000, lr_warmup_steps=10, lr_final_factor=0.01, lr_decay_start=0.6)
+    f = _lr_lambda(cfg, {"frac": 0.0})
+    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0)
+    assert f(300) == pytest.approx(1.0) and f(600) == pytest.approx(1.0)
+    assert f(800) == pytest.approx(0.1)  # half-way through the decay: sqrt(0.01)
+    assert f(1000) == pytest.approx(0.01) and f(5000) == pytest.approx(0.01)
+    clock = {"frac": 0.8}  # a time budget 80% spent at step 100
+    assert _lr_lambda(cfg, clock)(100) == pytest.approx(0.1)
+    old = _lr_lambda(NerfConfig(steps=1000, lr_warmup_steps=0, lr_final_factor=0.01), None)
+    assert old(500) == pytest.approx(0.1)  # lr_decay_start = 0: decay over the whole run
+    with pytest.raises(ValueError, match="lr_decay_start"):
+        NerfConfig(lr_decay_start=1.0)
+
+
 class FakeClock:
     """Stands in for the trainer's clock: every reading advances by ``tick`` seconds (deterministic budgets)."""
 
