@@ -267,22 +267,27 @@ def bench_latency(args) -> dict:
         "add_templates_cached_s": statistics.median(cached),
         "timing": "per-stage: host wall clock with torch.cuda.synchronize at every stage boundary (sync_timing); "
                   "end_to_end: the same calls with no intermediate synchronize, synchronised before and after",
+        "crop_backend": est.crop_backend,
         "variants": {},
     }  # fmt: skip
-    # The same estimator (model, cached embeddings) for every variant; only the PnP backend / voting precision change.
-    variants = [("opencv", "opencv", MatchConfig()), ("torch", "torch", MatchConfig())]
+    # The same estimator (model, cached embeddings) for every variant; only the PnP backend / voting precision / crop
+    # backend change (crops: the estimator's default for the device, i.e. grid_sample on CUDA; "cv2 crops" = OpenCV).
+    crops = est.crop_backend
+    variants = [("opencv", "opencv", MatchConfig(), crops), ("torch", "torch", MatchConfig(), crops)]
     if dev.type == "cuda":
-        variants.append(("torch, fp32 voting", "torch", MatchConfig(vote_tf32=False)))
+        variants.append(("torch, fp32 voting", "torch", MatchConfig(vote_tf32=False), crops))
+        variants.append(("torch, cv2 crops", "torch", MatchConfig(), "opencv"))
     base_cfg = est.config
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
     scenes = {n: sphere_scene(n, args.objects) for n in sorted({1, args.instances})}
-    for name, backend, mcfg in variants:
+    for name, backend, mcfg, crop_backend in variants:
         est.pnp_backend = backend
+        est.crop_backend = crop_backend
         est.config = dataclasses.replace(base_cfg, match=mcfg)
         res_v: dict = {}
         for n, (img, K, dets) in scenes.items():
-            if name.endswith("fp32 voting") and n == 1:
+            if (name.endswith("fp32 voting") or name.endswith("cv2 crops")) and n == 1:
                 continue
             est.provider.sync_timing = True
             for _ in range(args.warmup):
@@ -317,6 +322,7 @@ def bench_latency(args) -> dict:
             }
         out["variants"][name] = res_v
     est.config = base_cfg
+    est.crop_backend = crops
     est.provider.sync_timing = True
     if dev.type == "cuda":
         out["peak_gpu_mem_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30

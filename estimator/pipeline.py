@@ -15,6 +15,10 @@ template lifting, PnP, pose back to the original camera) testable without a trai
 
 Decisions:
 
+* Test crops (``EstimatorConfig.crop_backend``): on CUDA ("auto") the image is uploaded once per call and the crops
+  of a chunk are one bilinear ``grid_sample`` on the device (:mod:`.crops`, same crop camera and border as
+  ``warp_to_crop``); on the CPU one ``cv2.warpPerspective`` per detection. Masks and oracle NOCS are warped with
+  OpenCV either way (the foreground patches decide on the host which instances go on).
 * Test patches that vote/match: every patch whose centre maps inside the original image (patches of the black border
   carry nothing), intersected, when a detection mask is given, with the patches whose fraction of mask pixels is at
   least ``mask_patch_fraction`` (0.5).
@@ -50,6 +54,7 @@ from torch import Tensor
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
+from .crops import image_to_tensor, resolve_crop_backend, warp_to_crops
 from .embedding_cache import EmbeddingCache
 from .matching import MatchConfig, match_descriptors_batched, neighbour_table
 from .model import Descriptors
@@ -128,6 +133,9 @@ class EstimatorConfig:
     autocast: bool = True  # bf16 autocast on CUDA
     sync_timing: bool = True  # cuda.synchronize between network stages so the timing split is real
     pnp_workers: int = field(default_factory=lambda: min(8, os.cpu_count() or 1))  # threads for the RANSACs
+    # Test crops: "opencv" (cv2.warpPerspective per detection, then upload), "torch" (the image uploaded once, all
+    # crops of a chunk in one grid_sample on the device, :mod:`.crops`), "auto" = torch on CUDA, opencv elsewhere.
+    crop_backend: str = "auto"
     match: MatchConfig = field(default_factory=MatchConfig)
     pnp: PnPConfig = field(default_factory=PnPConfig)
 
@@ -473,6 +481,7 @@ class PoseEstimator:
         self._pool = None  # ThreadPoolExecutor for PnP, created on first use
         self.pnp_backend = resolve_backend(cfg.pnp.backend, provider.device)
         log.info("PnP backend: %s (config %r, device %s)", self.pnp_backend, cfg.pnp.backend, provider.device)
+        self.crop_backend = resolve_crop_backend(cfg.crop_backend, provider.device)
         self.last_timings: dict[str, float] = {}
         self.debug = False  # when True, estimate() keeps each instance's crop camera and correspondences
         self.last_debug: dict[int, dict[str, Any]] = {}  # det_index -> {"crop", "points2d", "points3d", ...}
@@ -599,6 +608,7 @@ class PoseEstimator:
             timings["total"] = time.perf_counter() - t_start
             return []
         Himg, Wimg = image.shape[:2]
+        image_t: Tensor | None = None  # [1, 3, H, W] float on the device (torch crops), uploaded on first use
         by_obj: dict[int, list[int]] = {}
         for i, d in enumerate(dets):
             if results[i] is None:
@@ -622,19 +632,29 @@ class PoseEstimator:
                     results[i] = PoseEstimate.failure(obj_id, r, **kw(i))
                 else:
                     insts.append(r)
+            if insts and self.crop_backend == "torch" and image_t is None:
+                image_t = image_to_tensor(image, self.device)  # once per image, whatever the number of objects
             timings["crop"] += time.perf_counter() - t0
             for s in range(0, len(insts), max(1, self.config.max_batch)):
                 chunk = insts[s : s + self.config.max_batch]
-                for inst, est in zip(chunk, self._estimate_chunk(image, entry, chunk, timings)):
+                for inst, est in zip(chunk, self._estimate_chunk(image, entry, chunk, timings, image_t)):
                     results[inst.index] = est
         timings["total"] = time.perf_counter() - t_start
         return [r for r in results if r is not None]
 
     def _estimate_chunk(self, image: np.ndarray, entry: _ObjectEntry, insts: list[_Instance],
-                        timings: dict[str, float]) -> list[PoseEstimate]:  # fmt: skip
+                        timings: dict[str, float], image_t: Tensor | None = None) -> list[PoseEstimate]:  # fmt: skip
+        """One network forward, one matching and one PnP batch for ``insts`` (instances of one object).
+
+        image_t: the image on the device ([1, 3, H, W] float in [0, 1]) for torch crops; None = OpenCV crops.
+        """
         dev = self.device
         t0 = time.perf_counter()
-        crops = np.stack([warp_to_crop(image, inst.crop) for inst in insts])  # [B, S, S, 3] uint8
+        if image_t is not None:
+            x = warp_to_crops(image_t, [inst.crop for inst in insts])  # [B, 3, S, S] float in [0, 1]
+        else:
+            crops = np.stack([warp_to_crop(image, inst.crop) for inst in insts])  # [B, S, S, 3] uint8
+            x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
         oracle = None
         if all(inst.det.nocs is not None for inst in insts):
             nocs = torch.from_numpy(np.stack([self._crop_nocs(inst) for inst in insts])).to(dev)
@@ -643,8 +663,9 @@ class PoseEstimator:
                 c = entry.center
                 vp = torch.from_numpy(np.stack([viewpoint_of(inst.det.pose, c) for inst in insts])).float().to(dev)
             oracle = OracleInputs(nocs, vp)
-        x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
         test_fg = torch.from_numpy(np.stack([inst.test_fg for inst in insts])).to(dev)
+        if image_t is not None and getattr(self.provider, "sync_timing", False):
+            _sync(dev)  # the grid_sample is asynchronous: without this its time would land in the backbone's
         timings["crop"] += time.perf_counter() - t0
 
         desc = self.provider.describe(x, oracle, entry.embedding, timings)
