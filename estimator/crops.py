@@ -42,7 +42,7 @@ def resolve_crop_backend(backend: str, device: torch.device | str) -> str:
 
 def image_to_tensor(image: np.ndarray, device: torch.device | str) -> Tensor:
     """uint8 [H, W, 3] -> float32 [1, 3, H, W] in [0, 1] on ``device``; uploaded as uint8 (4x fewer bytes)."""
-    x = torch.from_numpy(np.ascontiguousarray(image)).to(device, non_blocking=False)  # [H, W, 3] uint8
+    x = torch.from_numpy(np.ascontiguousarray(image)).to(device)  # [H, W, 3] uint8
     return x.permute(2, 0, 1)[None].float().div_(255.0)
 
 
