@@ -12,7 +12,12 @@ Imports the installed package (``opformer_mf``), so it runs from any directory. 
 * Masks: IoU of every derived mask against the true (visible-object) mask of its frame; mean, median, min.
 * Object NeRF: ``train_nerf`` (preset ``--nerf-preset``) on the derived-mask views minus every ``--holdout``-th
   one; held-out PSNR (``masked_psnr``: rendered vs captured frame over the union of the rendered and the *true*
-  mask, each composited over black). ``--reference`` also trains one on the true masks, for comparison.
+  mask, each composited over black). ``--reference`` also trains one on the true masks, for comparison;
+  ``--true-poses`` one on the generator's own frames, K and cameras (brought into the capture's object frame by the
+  Sim(3) fit) with the true masks: the NeRF's quality without any SfM or mask error.
+* Object alignment: the image offset (px) of the object mesh's vertices between each SfM camera (after the Sim(3))
+  and the true one, and the IoU of the true mask with the mesh rendered at the SfM camera (vs. at the true camera):
+  whether the SfM poses and K put the object where the frames show it (what the NeRF's sharpness depends on).
 * Wall-clock seconds of each stage (orbit rendering, SfM with frame selection, mask field training, mask rendering,
   object NeRF training, evaluation), device synchronised.
 
@@ -38,6 +43,38 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
+def object_alignment(orbit, K_est: np.ndarray, T_est: np.ndarray, T_true: np.ndarray, true_masks: np.ndarray,
+                     W: int, H: int) -> dict:
+    """How well the SfM cameras (K_est, T_est: T_cam_from_obj of the true object, true world after the Sim(3)) see the
+    object where it is: IoU of the true mask with the mesh rendered at the SfM camera and at the true camera (the
+    latter only differs by the generator's supersampling), and the image offset (px) of the mesh's vertices."""
+    from opformer_mf.image_metrics import mask_iou
+    from opformer_mf.templates.renderer import Renderer
+
+    def project(K, T, X):
+        Xc = np.einsum("nij,pj->npi", T[:, :3, :3], X) + T[:, None, :3, 3]
+        uv = Xc[..., :2] / Xc[..., 2:3]
+        return uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+
+    X = np.asarray(orbit.mesh.vertices, np.float64)
+    off = np.linalg.norm(project(K_est, T_est, X) - project(orbit.K, T_true, X), axis=-1)  # [N, P]
+    r = Renderer(W, H)
+    try:
+        m_est = np.concatenate([r.render(orbit.mesh, K_est, T_est[i : i + 8]).mask for i in range(0, len(T_est), 8)])
+        m_true = np.concatenate([r.render(orbit.mesh, orbit.K, T_true[i : i + 8]).mask
+                                 for i in range(0, len(T_true), 8)])  # fmt: skip
+    finally:
+        r.close()
+    iou_est = np.array([mask_iou(a, b) for a, b in zip(m_est, true_masks)])
+    iou_true = np.array([mask_iou(a, b) for a, b in zip(m_true, true_masks)])
+    return {"object_offset_px_mean": float(off.mean()), "object_offset_px_max": float(off.max()),
+            "object_offset_px_view_max": off.mean(1).round(3).tolist(),
+            "iou_true_mask_vs_mesh_at_sfm_camera_mean": float(iou_est.mean()),
+            "iou_true_mask_vs_mesh_at_sfm_camera_min": float(iou_est.min()),
+            "iou_true_mask_vs_mesh_at_true_camera_mean": float(iou_true.mean()),
+            "K_sfm": np.asarray(K_est).round(3).tolist(), "K_true": np.asarray(orbit.K).round(3).tolist()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one, removed)")
@@ -54,10 +91,15 @@ def main() -> None:
     ap.add_argument("--nerf-steps", type=int, default=1500)
     ap.add_argument("--holdout", type=int, default=8, help="every k-th registered view is held out of the NeRF")
     ap.add_argument("--reference", action="store_true", help="also train the object NeRF on the true masks")
+    ap.add_argument("--true-poses", action="store_true",
+                    help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
+                         "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
     ap.add_argument("--device", default="auto")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
+    from opformer_mf.capture.align import Sim3
+    from opformer_mf.posed_views import PosedViews
     from opformer_mf.capture import CaptureConfig, SfmConfig, add_masks, align_cameras, camera_errors, reconstruct
     from opformer_mf.capture.pipeline import write_capture
     from opformer_mf.image_metrics import mask_iou, masked_psnr
@@ -114,12 +156,20 @@ def main() -> None:
 
     views = res.posed_views()
     n = len(views)
+    # Do the SfM cameras put the object where the truth does? Render the true mesh at the SfM camera (K and pose in the
+    # true world after the Sim(3) fit) and compare with the generator's mask of that frame; and the pixel offset of
+    # the object's surface points between the SfM camera and the true one.
+    sim_all, T_est_all = align_cameras(res.sfm.T_cam_from_world[res.view_index], orbit.T_cam_from_world[frames])
+    T_est_obj = T_est_all @ orbit.T_world_from_obj[None]
+    T_true_obj = orbit.T_cam_from_world[frames] @ orbit.T_world_from_obj[None]
+    geo = object_alignment(orbit, res.K[0], T_est_obj, T_true_obj, true, args.width, args.height)
     held = np.arange(0, n, args.holdout)
     train_idx = np.setdiff1d(np.arange(n), held)
     ncfg = NerfConfig.preset(args.nerf_preset, steps=args.nerf_steps, device=args.device)
 
-    def object_nerf(masks: np.ndarray, tag: str) -> tuple[float, float, float]:
-        v = views.subset(train_idx)
+    def object_nerf(masks: np.ndarray, tag: str, vs=None) -> tuple[float, float, float]:
+        vs = views if vs is None else vs
+        v = vs.subset(train_idx)
         v.masks = masks[train_idx]
         _sync()
         s = time.perf_counter()
@@ -127,13 +177,15 @@ def main() -> None:
         _sync()
         s1 = time.perf_counter()
         psnr = []
-        H, W = views.images.shape[1:3]
+        H, W = vs.images.shape[1:3]
         for j in held:
-            r = model.render(views.K[j], views.T_cam_from_obj[j], W, H)
-            psnr.append(masked_psnr(r["rgb"], views.images[j], r["mask"], true[j]))
+            r = model.render(vs.K[j], vs.T_cam_from_obj[j], W, H)
+            psnr.append(masked_psnr(r["rgb"], vs.images[j], r["mask"], true[j]))
         _sync()
+        psnrs[tag] = [round(float(x), 3) for x in psnr]
         return float(np.mean(psnr)), s1 - s, time.perf_counter() - s1
 
+    psnrs: dict[str, list[float]] = {}
     psnr, t["nerf_train"], t["nerf_eval"] = object_nerf(res.masks, "derived")
     out = {
         "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
@@ -150,13 +202,28 @@ def main() -> None:
     }  # fmt: skip
     if args.reference:
         out["heldout_psnr_db_true_masks"], t["nerf_train_true_masks"], _ = object_nerf(true, "true")
-        out["seconds"] = {k: round(v, 2) for k, v in t.items()}
+    if args.true_poses:
+        # The true cameras in the capture's object frame: the Sim(3) (SfM world -> true world) inverted, then the
+        # capture's object pose and metric scale, as reconstruct() builds T_cam_from_obj from the SfM cameras.
+        inv = Sim3(s=1.0 / sim_all.s, R=sim_all.R.T, t=-sim_all.R.T @ sim_all.t / sim_all.s)
+        T_tp = inv.apply_to_cam_from_world(orbit.T_cam_from_world[frames]) @ res.roi.T_world_from_obj[None]
+        T_tp[:, :3, 3] *= res.scale
+        tv = PosedViews(images=orbit.images[frames], masks=true, K=np.repeat(orbit.K[None], n, 0),
+                        T_cam_from_obj=T_tp, names=list(views.names), obj_id=1, source="orbit truth")  # fmt: skip
+        out["heldout_psnr_db_true_poses"], t["nerf_train_true_poses"], _ = object_nerf(true, "true_poses", tv)
+    out.update(geo)
+    out["heldout_psnr_db_per_view"] = psnrs
+    out["seconds"] = {k: round(v, 2) for k, v in t.items()}
     out["seconds"]["total"] = round(sum(t.values()), 2)
     print(f"{'registered':<28}{res.sfm.n_registered}/{res.sfm.n_input} ({res.sfm.mean_reprojection_error:.2f} px)")
     print(f"{'camera errors (max)':<28}{rot.max():.2f} deg, {100 * centre.max() / orbit.radius_mm:.2f} % radius")
     print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}")
     print(f"{'held-out PSNR':<28}{psnr:.2f} dB over {len(held)} views"
-          + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else ""))  # fmt: skip
+          + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else "")
+          + (f" (true poses+masks+frames: {out['heldout_psnr_db_true_poses']:.2f} dB)" if args.true_poses else ""))
+    print(f"{'object offset SfM vs true':<28}{geo['object_offset_px_mean']:.2f} px mean, "
+          f"{geo['object_offset_px_max']:.2f} px max; true mask IoU vs mesh at SfM / true camera "
+          f"{geo['iou_true_mask_vs_mesh_at_sfm_camera_mean']:.3f} / {geo['iou_true_mask_vs_mesh_at_true_camera_mean']:.3f}")
     for k, v in out["seconds"].items():
         print(f"{'  ' + k + ' s':<28}{v:.1f}")
     (args.out / "bench_capture.json").write_text(json.dumps({**out, "mask_iou": ious.round(4).tolist()}, indent=2))
