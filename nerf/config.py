@@ -1,7 +1,8 @@
 """``NerfConfig``: every knob of NeRF onboarding, with presets.
 
 Presets (``NerfConfig.preset(name, **overrides)``):
-    fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal.
+    fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal, the lr held for the
+               first half of the run (steps or ``max_seconds``), 2^18-ray render chunks.
     turbo    - ``fast`` with throughput knobs only (same samples, same losses): early termination evaluates density
                in rounds of 8, 16, 32, ... occupied samples instead of 32, 64, ... (an opaque surface stops a ray
                within a few samples, so a first round of 32 mostly evaluates points behind it), and 2^18-ray render
@@ -146,8 +147,10 @@ class NerfConfig:
 
 
 PRESETS: dict[str, dict] = {
-    "fast": dict(steps=2000, render_steps=512),
-    "turbo": dict(steps=2000, render_steps=512, march_first_round=8, render_chunk_rays=2**18),
+    # fast / turbo hold the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out) and
+    # render in 2^18-ray chunks (162 templates at 420 px: 10.1 -> 6.0 s)
+    "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18),
+    "turbo": dict(steps=2000, render_steps=512, march_first_round=8, render_chunk_rays=2**18, lr_decay_start=0.5),
     "default": dict(),
     "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17),
     "tiny": dict(

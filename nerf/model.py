@@ -99,6 +99,21 @@ class NerfModel(nn.Module):
         opacity <= 0.5; ``depth_median`` likewise from the depth where transmittance crosses 0.5; ``xyz`` float32
         [H, W, 3] object coordinates in mm of the ``depth`` surface point, 0 where there is none.
         """
+        t = self.render_tensors(K, T_cam_from_obj, width, height, background, chunk_rays)
+        return {k: v.cpu().numpy() for k, v in t.items()}
+
+    @torch.no_grad()
+    def render_tensors(
+        self,
+        K: np.ndarray,
+        T_cam_from_obj: np.ndarray,
+        width: int,
+        height: int,
+        background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        chunk_rays: int | None = None,
+    ) -> dict[str, Tensor]:
+        """``render`` without the copies to the host: the same keys and shapes as tensors on the model's device
+        (callers that post-process many views, like the template writer, stay on the GPU)."""
         from opformer_mf.geometry import check_K, check_pose  # noqa: PLC0415
 
         K = check_K(K, "NerfModel.render: K")
@@ -146,13 +161,13 @@ class NerfModel(nn.Module):
         if was_training:
             self.train()
         return {
-            "rgb": (rgb_c * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).view(H, W, 3).cpu().numpy(),
-            "rgb_float": rgb_f.view(H, W, 3).cpu().numpy(),
-            "opacity": op.view(H, W).cpu().numpy(),
-            "mask": (op > 0.5).view(H, W).cpu().numpy(),
-            "depth": torch.where(hit, z, torch.zeros_like(z)).view(H, W).cpu().numpy(),
-            "depth_median": z_med.view(H, W).cpu().numpy(),
-            "xyz": xyz.view(H, W, 3).cpu().numpy(),
+            "rgb": (rgb_c * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).view(H, W, 3),
+            "rgb_float": rgb_f.view(H, W, 3),
+            "opacity": op.view(H, W),
+            "mask": (op > 0.5).view(H, W),
+            "depth": torch.where(hit, z, torch.zeros_like(z)).view(H, W),
+            "depth_median": z_med.view(H, W),
+            "xyz": xyz.view(H, W, 3),
         }
 
     # ----------------------------------------------------------------------------------------------------------------

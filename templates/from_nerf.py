@@ -33,12 +33,23 @@ def templates_from_nerf(model, obj_id: int = 1, level: int = 1, size: int = 420,
     t0 = time.perf_counter()
     frame = frame or model.estimate_object_frame()
     K, poses, vertex = template_cameras(frame, level, size)
-    r = render_views(model, K, poses, size, size, progress=progress, desc="templates")
-    depth = r["depth"].astype(np.float32)
-    mask = depth > 0
-    nocs = np.clip(frame.to_nocs(r["xyz"]), 0.0, 1.0).astype(np.float32) * mask[..., None]
-    rgb = (r["rgb"] * mask[..., None]).astype(np.uint8)  # black background, as CAD templates
     n = len(poses)
+    rgb = np.empty((n, size, size, 3), np.uint8)
+    depth = np.empty((n, size, size), np.float32)
+    nocs = np.empty((n, size, size, 3), np.float32)
+    # NOCS, masking and the black background on the model's device, one template at a time: the host only receives
+    # the final arrays (on the host these passes cost seconds for 162 templates at 420 px, in float64 temporaries)
+    centre, scale = None, 1.0 / (2.0 * frame.radius)
+    for i in tqdm(range(n), desc="templates", unit="view", disable=not progress):
+        r = model.render_tensors(K, poses[i], size, size)
+        if centre is None:
+            centre = r["xyz"].new_tensor(np.asarray(frame.center, np.float64))
+        d = r["depth"]
+        hit = (d > 0)[..., None]
+        depth[i] = d.cpu().numpy()
+        rgb[i] = (r["rgb"] * hit).cpu().numpy()  # black background, as CAD templates
+        nocs[i] = (((r["xyz"] - centre) * scale + 0.5).clamp(0.0, 1.0) * hit).cpu().numpy()
+    mask = depth > 0
     return TemplateSet(
         obj_id=obj_id, rgb=rgb, depth=depth, mask=mask, nocs=nocs, K=np.repeat(K[None], n, 0), poses=poses,
         frame=frame, level=level, view_vertex=vertex, source={"type": "nerf", "from": str(source)},

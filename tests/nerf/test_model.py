@@ -107,3 +107,23 @@ def test_save_load_roundtrip(tmp_path):
     torch.save({"format": "something-else"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not an opformer-mf NeRF"):
         NerfModel.load(tmp_path / "bad.pt", device="cpu")
+
+
+def test_templates_from_nerf_match_per_view_renders():
+    """The template writer's device-side NOCS / masking equals the definition on render()'s host arrays."""
+    from opformer_mf.templates.from_nerf import templates_from_nerf
+
+    model = make_model()
+    c_mm, r_mm = sphere_mm()
+    frame = ObjectFrame(center=c_mm, radius=r_mm * 1.05)
+    ts = templates_from_nerf(model, level=0, size=28, frame=frame, progress=False)
+    assert len(ts) == 12 and ts.mask.any(axis=(1, 2)).all()
+    for i in (0, 5, 11):
+        r = model.render(ts.K[i], ts.poses[i], 28, 28)
+        m = r["depth"] > 0
+        np.testing.assert_array_equal(ts.mask[i], m)
+        np.testing.assert_array_equal(ts.depth[i], r["depth"])
+        np.testing.assert_array_equal(ts.rgb[i], r["rgb"] * m[..., None])
+        want = np.clip(frame.to_nocs(r["xyz"]), 0, 1) * m[..., None]
+        np.testing.assert_allclose(ts.nocs[i], want, atol=1e-6)
+        assert ts.nocs[i][~m].max() == 0 and 0.0 < ts.nocs[i][m].min() and ts.nocs[i][m].max() < 1.0
