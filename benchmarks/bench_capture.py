@@ -88,6 +88,8 @@ def main() -> None:
     ap.add_argument("--mask-preset", default="default", help="MaskFieldConfig preset (default: GPU, tiny: CPU)")
     ap.add_argument("--mask-steps", type=int, default=None)
     ap.add_argument("--nerf-preset", default="fast", help="NerfConfig preset of the object NeRF")
+    ap.add_argument("--sampler", default="auto", choices=["auto", "torch", "nerfacc"],
+                    help="the object NeRF's ray sampler (auto: nerfacc on CUDA, whose first use JIT-builds ~1 min)")
     ap.add_argument("--nerf-steps", type=int, default=1500)
     ap.add_argument("--holdout", type=int, default=8, help="every k-th registered view is held out of the NeRF")
     ap.add_argument("--reference", action="store_true", help="also train the object NeRF on the true masks")
@@ -165,7 +167,7 @@ def main() -> None:
     geo = object_alignment(orbit, res.K[0], T_est_obj, T_true_obj, true, args.width, args.height)
     held = np.arange(0, n, args.holdout)
     train_idx = np.setdiff1d(np.arange(n), held)
-    ncfg = NerfConfig.preset(args.nerf_preset, steps=args.nerf_steps, device=args.device)
+    ncfg = NerfConfig.preset(args.nerf_preset, steps=args.nerf_steps, device=args.device, sampler=args.sampler)
 
     def object_nerf(masks: np.ndarray, tag: str, vs=None) -> tuple[float, float, float]:
         vs = views if vs is None else vs
