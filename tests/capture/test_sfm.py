@@ -158,7 +158,7 @@ def test_video_orbit_sequential_matching(tmp_path):
     orbit = make_phone_orbit(tmp_path / "orbit", n_frames=60, width=480, height=360, seed=0, radius_mm=300.0)
     if orbit.video_path is None:
         pytest.skip("no video writer")
-    cfg = CaptureConfig(sfm=SfmConfig(max_num_features=3000, sift_peak_threshold=0.004))
+    cfg = CaptureConfig(sfm=SfmConfig(max_num_features=3000, sift_peak_threshold=0.004, exhaustive_max_images=40))
     res = run_capture(orbit.video_path, tmp_path / "out", object_size_mm=float(orbit.object_size.max()),
                       masks_dir=orbit.out_dir / "gt" / "masks", config=cfg)  # fmt: skip
     assert res.sfm.n_input > cfg.sfm.exhaustive_max_images and res.sfm.n_registered >= 0.9 * res.sfm.n_input
