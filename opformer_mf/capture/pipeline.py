@@ -27,6 +27,7 @@ Output folder (written atomically: a failed run leaves nothing)::
     images/000000.png ...      undistorted frames (pinhole K), registered frames the object box is in front of
     masks/000000.png ...       when masks are known
     masks_overview.png         a few frames with their masks, to check at a glance (when masks are known)
+    cameras_overview.png       the registered cameras around the object box, top and side views
     capture.json               per view: source frame, K, T_cam_from_obj; units, scale, box, plane, SfM and frame
                                reports, warnings
     sparse_points.npz          SfM points in the object frame (xyz, rgb, is_object)
@@ -62,8 +63,8 @@ from opformer_mf.files import DataError, atomic_dir, read_mask, write_png
 from opformer_mf.posed_views import PosedViews
 
 __all__ = [
-    "CaptureConfig", "CaptureResult", "NerfTrainer", "add_masks", "clean_mask", "mask_box", "masks_from_opacity",
-    "metric_scale", "reconstruct", "run_capture", "write_capture",
+    "CaptureConfig", "CaptureResult", "NerfTrainer", "add_masks", "cameras_overview", "clean_mask", "mask_box",
+    "masks_from_opacity", "masks_overview", "metric_scale", "reconstruct", "run_capture", "write_capture",
 ]  # fmt: skip
 
 log = logging.getLogger(__name__)
@@ -426,6 +427,60 @@ def masks_overview(images: np.ndarray, masks: np.ndarray, n: int = 6, cols: int 
     return np.concatenate(rows, axis=0)
 
 
+CAMERA_COLOUR = (40, 90, 230)  # RGB of the camera dots in cameras_overview
+BOX_COLOUR = (0, 170, 0)
+
+
+def cameras_overview(T_cam_from_obj: np.ndarray, box_size: np.ndarray, points: np.ndarray | None = None,
+                     is_object: np.ndarray | None = None, size: int = 420) -> np.ndarray:
+    """[size, 2 size, 3] uint8: the registered cameras around the object box, from the top (left: x right, y up) and
+    from the side (right: x right, z up), in the object frame.
+
+    T_cam_from_obj: [N, 4, 4]; box_size: [3] (the box is centred at 0, standing on the table z = -size_z / 2);
+    points: [M, 3] sparse SfM points in the object frame (object points orange, the rest grey). Cameras are blue
+    dots with a tick along their optical axis; the box is green, the table line brown.
+    """
+    import cv2
+
+    T = np.asarray(T_cam_from_obj, np.float64)
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    centres = -np.einsum("nji,nj->ni", R, t)  # [N, 3] = -R^T t
+    axes = R[:, 2, :]  # [N, 3] optical axis (camera z) in the object frame
+    half = np.asarray(box_size, np.float64) / 2
+    extent = max(float(np.abs(centres).max()), float(half.max())) * 1.15
+    scale = (size / 2) / extent
+    tick = 0.08 * extent
+
+    def px(a: np.ndarray, b: np.ndarray, x0: int) -> np.ndarray:  # plane coordinates -> pixel (up = +b)
+        return np.stack([x0 + size / 2 + a * scale, size / 2 - b * scale], -1).round().astype(np.int32)
+
+    img = np.full((size, 2 * size, 3), 255, np.uint8)
+    cv2.line(img, (size, 0), (size, size - 1), (200, 200, 200), 1)
+    for x0, (i, j) in ((0, (0, 1)), (size, (0, 2))):
+        if points is not None and len(points):
+            pts = np.asarray(points, np.float64)
+            obj = np.zeros(len(pts), bool) if is_object is None else np.asarray(is_object, bool)
+            for sel, colour in ((~obj, (170, 170, 170)), (obj, (255, 140, 0))):
+                q = px(pts[sel, i], pts[sel, j], x0)
+                ok = (q[:, 0] >= x0) & (q[:, 0] < x0 + size) & (q[:, 1] >= 0) & (q[:, 1] < size)
+                img[q[ok, 1], q[ok, 0]] = colour
+        if j == 2:  # side view: the table
+            y = int(px(np.zeros(1), np.array([-half[2]]), x0)[0, 1])
+            cv2.line(img, (x0, y), (x0 + size - 1, y), (150, 100, 50), 1)
+        lo, hi = px(np.array([-half[i]]), np.array([-half[j]]), x0)[0], px(np.array([half[i]]), np.array([half[j]]), x0)[0]
+        cv2.rectangle(img, (int(lo[0]), int(hi[1])), (int(hi[0]), int(lo[1])), BOX_COLOUR, 2)
+        c = px(centres[:, i], centres[:, j], x0)
+        e = px(centres[:, i] + tick * axes[:, i], centres[:, j] + tick * axes[:, j], x0)
+        for a, b in zip(c, e):
+            cv2.line(img, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), (90, 90, 90), 1, cv2.LINE_AA)
+        for a in c:
+            cv2.circle(img, (int(a[0]), int(a[1])), 3, CAMERA_COLOUR, -1)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(img, f"top (x, y): {len(T)} cameras", (8, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "side (x, z)", (size + 8, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
 def _write_contents(tmp: Path, res: CaptureResult, obj_id: int) -> None:
     views = None
     if res.masks is not None and res.units == "mm":
@@ -443,6 +498,7 @@ def _write_contents(tmp: Path, res: CaptureResult, obj_id: int) -> None:
     is_obj[res.roi.object_points] = True
     np.savez_compressed(tmp / "sparse_points.npz", xyz=pts_obj.astype(np.float32), rgb=res.sfm.point_colors,
                         is_object=is_obj)  # fmt: skip
+    write_png(tmp / "cameras_overview.png", cameras_overview(res.T_cam_from_obj, res.box_size, pts_obj, is_obj))
     if views is not None:
         try:
             from opformer_mf.readers import write_bop_onboarding

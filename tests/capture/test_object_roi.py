@@ -281,3 +281,27 @@ def test_object_box_on_the_orbit(orbit_capture):
     assert np.abs(Rz[:, :2].T @ R_w[:, 0]).max() > np.cos(np.radians(10))
     # the metric result: its box has the given largest side, and the object frame is the box's
     assert res.units == "mm" and res.box_size.max() == pytest.approx(true.max())
+
+
+def test_cameras_overview_shows_the_orbit():
+    """A ring of cameras at one height: in the top view their dots lie on a circle around the box, in the side view
+    on one row above the table line."""
+    from opformer_mf.capture.pipeline import BOX_COLOUR, CAMERA_COLOUR, cameras_overview
+
+    n, r, h = 12, 400.0, 150.0
+    T = np.stack([look_at(np.array([r * np.cos(a), r * np.sin(a), h]), np.zeros(3))
+                  for a in np.linspace(0, 2 * np.pi, n, endpoint=False)])  # fmt: skip
+    box = np.array([120.0, 80.0, 60.0])
+    S = 300
+    img = cameras_overview(T, box, points=np.random.default_rng(0).normal(0, 30, (50, 3)), size=S)
+    assert img.shape == (S, 2 * S, 3) and img.dtype == np.uint8
+    top, side = img[:, :S], img[:, S:]
+    ys, xs = np.nonzero(np.all(top == CAMERA_COLOUR, -1))
+    by, bx = np.nonzero(np.all(top == BOX_COLOUR, -1))
+    centre = np.array([bx.mean(), by.mean()])
+    assert np.abs(np.array([xs.mean(), ys.mean()]) - centre).max() < 3  # the ring is centred on the box
+    d = np.hypot(xs - centre[0], ys - centre[1])
+    assert d.min() > 0.6 * d.max() and d.max() < S / 2  # on a circle, inside the frame
+    sy, _ = np.nonzero(np.all(side == CAMERA_COLOUR, -1))
+    gy, _ = np.nonzero(np.all(side == BOX_COLOUR, -1))
+    assert sy.max() - sy.min() <= 8 and sy.max() < gy.min()  # one row, above the box (image y grows down)

@@ -39,6 +39,8 @@ def test_capture_folder_and_posed_views(orbit_capture):
     assert rep["units"] == "mm" and rep["mask_source"] == "user" and len(rep["views"]) == n
     assert rep["sfm"]["registered"] == res.sfm.n_registered
     assert len(list((out / "images").glob("*.png"))) == n == len(list((out / "masks").glob("*.png")))
+    for png in ("cameras_overview.png", "masks_overview.png"):  # the at-a-glance checks
+        assert (out / png).stat().st_size > 1000, png
     T0 = np.array(rep["views"][0]["T_cam_from_obj"])
     np.testing.assert_allclose(T0, res.T_cam_from_obj[0])
     views = res.posed_views()
