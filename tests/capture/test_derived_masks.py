@@ -1,8 +1,10 @@
 """Masks without user masks: run_capture with the layered mask field (CPU preset) on the shared synthetic orbit,
-against the true masks; and a failed mask step leaves no output.
+against the true masks; the object NeRF trained on the derived masks, held-out PSNR (issue 8's number, CPU-sized with
+a looser bar than benchmarks/bench_capture.py); and a failed mask step leaves no output.
 
 SfM is the session's shared reconstruction (conftest.py): ``reconstruct`` is replaced by a copy of its result, so
-these tests cost only the mask field (trained at 160 x 120, masks rendered at the frames' 320 x 240).
+these tests cost the mask field (trained once per module at 160 x 120, masks rendered at the frames' 320 x 240) and
+one tiny object NeRF.
 """
 
 from __future__ import annotations
@@ -41,12 +43,21 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
 
-def test_capture_without_masks(orbit_capture, tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline, "reconstruct", lambda *a, **k: _without_masks(orbit_capture.result))
-    out = tmp_path / "capture"
+@pytest.fixture(scope="module")
+def derived_capture(orbit_capture, tmp_path_factory):
+    """run_capture without masks (tiny mask field, CPU), once for this module: (CaptureResult, output folder)."""
+    out = tmp_path_factory.mktemp("derived") / "capture"
     cfg = MaskFieldConfig.preset("tiny", device="cpu")
-    res = run_capture(orbit_capture.root / "images", out, object_size_mm=float(orbit_capture.orbit.object_size.max()),
-                      train_nerf=capture_mask_trainer(cfg, progress=False))  # fmt: skip
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "reconstruct", lambda *a, **k: _without_masks(orbit_capture.result))
+        res = run_capture(orbit_capture.root / "images", out,
+                          object_size_mm=float(orbit_capture.orbit.object_size.max()),
+                          train_nerf=capture_mask_trainer(cfg, progress=False))  # fmt: skip
+    return res, out
+
+
+def test_capture_without_masks(orbit_capture, derived_capture):
+    res, out = derived_capture
     assert res.mask_source == "nerf" and res.masks.shape == res.images.shape[:3]
     true = _true_masks(orbit_capture, res)
     ious = np.array([_iou(m, t) for m, t in zip(res.masks, true)])
@@ -67,6 +78,40 @@ def test_capture_without_masks(orbit_capture, tmp_path, monkeypatch):
     H, W = res.images.shape[1:3]
     r = model.render(res.K[0], res.T_cam_from_obj[0], W, H)
     assert _iou(r["mask"], res.masks[0]) > 0.95  # the saved field is the one the masks came from (before cleaning)
+
+
+# Object NeRF on the derived masks, held out: measured 17.7 and 18.4 dB mean in two runs (17.2 .. 19.0 per view; 14.1
+# dB after 150 steps), rendered-vs-true mask IoU 0.89 .. 0.94; ~21 s on 2 idle cores (training 18 s, 4 renders 2.5 s).
+HOLDOUT = 9  # every k-th registered view is held out of the object NeRF
+NERF_STEPS = 400
+MIN_HELDOUT_PSNR = 15.0  # dB, mean over the held-out views (the GPU benchmark's bar is 28 dB at 640 x 480)
+MIN_HELDOUT_IOU = 0.8
+
+
+def test_object_nerf_on_derived_masks(orbit_capture, derived_capture, tmp_path):
+    """Issue 8's held-out PSNR, small: the object NeRF (tiny preset) on the derived-mask views minus every HOLDOUT-th
+    one, rendered at the held-out cameras; ``masked_psnr`` as in benchmarks/bench_capture.py (rendered vs captured
+    frame over the union of the rendered and the *true* mask of the frame, each composited over black)."""
+    from opformer_mf.image_metrics import mask_iou, masked_psnr
+    from opformer_mf.nerf import NerfConfig, train_nerf
+
+    res, _ = derived_capture
+    views = res.posed_views()
+    true = _true_masks(orbit_capture, res)
+    n = len(views)
+    held = np.arange(0, n, HOLDOUT)
+    train = views.subset(np.setdiff1d(np.arange(n), held))
+    model = train_nerf(train, NerfConfig.preset("tiny", device="cpu", steps=NERF_STEPS), out_dir=tmp_path / "nerf",
+                       resume=False, progress=False)  # fmt: skip
+    H, W = views.images.shape[1:3]
+    psnr, iou = [], []
+    for j in held:
+        r = model.render(views.K[j], views.T_cam_from_obj[j], W, H)
+        psnr.append(masked_psnr(r["rgb"], views.images[j], r["mask"], true[j]))
+        iou.append(mask_iou(r["mask"], true[j]))
+    psnr, iou = np.array(psnr), np.array(iou)
+    assert psnr.mean() >= MIN_HELDOUT_PSNR, np.round(psnr, 2)
+    assert iou.min() >= MIN_HELDOUT_IOU, np.round(iou, 3)
 
 
 def test_failed_mask_step_leaves_no_output(orbit_capture, tmp_path, monkeypatch):
