@@ -60,6 +60,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from opformer_mf.files import atomic_write_bytes
+from opformer_mf.geometry import rescale_K
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews
 
@@ -381,13 +382,8 @@ def _resized(views: PosedViews, scale: float) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(views.images), K
     H, W = views.images.shape[1:3]
     w, h = max(8, int(round(W * scale))), max(8, int(round(H * scale)))
-    sx, sy = w / W, h / H
     imgs = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in views.images])
-    K[:, 0, :] *= sx
-    K[:, 1, :] *= sy
-    K[:, 0, 2] += 0.5 * sx - 0.5
-    K[:, 1, 2] += 0.5 * sy - 0.5
-    return imgs, K
+    return imgs, rescale_K(K, w / W, h / H)
 
 
 @torch.no_grad()

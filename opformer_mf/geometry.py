@@ -14,6 +14,7 @@ import numpy as np
 
 __all__ = [
     "make_K",
+    "rescale_K",
     "K_to_fxfycxcy",
     "check_K",
     "check_pose",
@@ -42,6 +43,14 @@ __all__ = [
 def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """Pinhole intrinsics [3, 3] float64."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def rescale_K(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
+    """Intrinsics ([3, 3] or [N, 3, 3]) of an image resized by (sx, sy) under OpenCV pixel centres:
+    u' = sx (u + 0.5) - 0.5."""
+    sy = sx if sy is None else sy
+    A = np.array([[sx, 0.0, 0.5 * (sx - 1.0)], [0.0, sy, 0.5 * (sy - 1.0)], [0.0, 0.0, 1.0]])
+    return A @ np.asarray(K, dtype=np.float64)
 
 
 def K_to_fxfycxcy(K: np.ndarray) -> tuple[float, float, float, float]:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from opformer_mf.files import DataError, atomic_dir, atomic_write_json, inside, read_image, read_json, read_mask, write_png
-from opformer_mf.geometry import check_K, check_pose, invert_pose, make_K
+from opformer_mf.geometry import check_K, check_pose, invert_pose, make_K, rescale_K
 from opformer_mf.posed_views import PosedViews, PosedViewsError
 
 __all__ = [
@@ -70,13 +70,6 @@ class _Frame:
     K: np.ndarray  # [3, 3] OpenCV pixel centres
     T: np.ndarray  # [4, 4] T_cam_from_obj, mm
     size: tuple[int, int] | None = None  # (W, H) the source says the image has, checked on load
-
-
-def rescale_K(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
-    """Intrinsics of an image resized by (sx, sy) under OpenCV pixel centres: u' = sx (u + 0.5) - 0.5."""
-    sy = sx if sy is None else sy
-    A = np.array([[sx, 0.0, 0.5 * (sx - 1.0)], [0.0, sy, 0.5 * (sy - 1.0)], [0.0, 0.0, 1.0]])
-    return A @ np.asarray(K, dtype=np.float64)
 
 
 def rescale_view(image: np.ndarray, mask: np.ndarray, K: np.ndarray, scale: float

@@ -27,7 +27,7 @@ from opformer_mf.files import (
     write_png,
     write_png16,
 )
-from opformer_mf.geometry import check_K, check_pose, icosphere
+from opformer_mf.geometry import check_K, check_pose, icosphere, rescale_K
 from opformer_mf.nocs import ObjectFrame
 
 __all__ = ["TemplateSet", "TemplateSetError", "FORMAT_VERSION"]
@@ -112,11 +112,7 @@ class TemplateSet:
         depth = self.depth[:, src][:, :, src] * mask
         nocs = self.nocs[:, src][:, :, src] * mask[..., None]
         mask &= depth > 0
-        K = self.K.copy()
-        K[:, 0, 0] *= s
-        K[:, 1, 1] *= s
-        K[:, 0, 2] = (K[:, 0, 2] + 0.5) * s - 0.5
-        K[:, 1, 2] = (K[:, 1, 2] + 0.5) * s - 0.5
+        K = rescale_K(self.K, s)
         return dataclasses.replace(self, rgb=rgb, depth=depth.astype(np.float32), mask=mask,
                                    nocs=nocs.astype(np.float32), K=K,
                                    render_settings={**self.render_settings, "resized_from": [H, W]})  # fmt: skip
