@@ -67,6 +67,7 @@ from opformer_mf.posed_views import PosedViews
 from .model import resolve_device
 from .rays import Cameras
 from .sampling import ray_aabb
+from .trainer import check_box
 
 __all__ = ["MASK_PRESETS", "MaskFieldConfig", "LayeredScene", "train_mask_field", "capture_mask_trainer"]
 
@@ -150,10 +151,7 @@ class LayeredScene(nn.Module):
 
     def __init__(self, config: MaskFieldConfig, box: np.ndarray, table_z: float, extent_mm: float) -> None:
         super().__init__()
-        box = np.asarray(box, np.float64).reshape(2, 3)
-        if not (np.isfinite(box).all() and (box[1] > box[0]).all()):
-            raise ValueError(f"LayeredScene: box must be finite [[xmin, ymin, zmin], [xmax, ymax, zmax]] (mm) with "
-                             f"min < max, got {box.tolist()}")  # fmt: skip
+        box = check_box(box, "LayeredScene")
         if not table_z < box[0, 2]:
             raise ValueError(f"LayeredScene: the table plane z = {table_z} must lie below the box (bottom at "
                              f"z = {box[0, 2]})")  # fmt: skip

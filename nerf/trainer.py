@@ -191,11 +191,11 @@ def _lr_lambda(config: NerfConfig, clock: dict | None = None):
     return f
 
 
-def check_box(box) -> np.ndarray:
+def check_box(box, where: str = "train_nerf") -> np.ndarray:
     """[2, 3] float64 min/max corners (mm), or ValueError."""
     b = np.asarray(box, dtype=np.float64)
     if b.shape != (2, 3) or not np.isfinite(b).all() or not (b[1] > b[0]).all():
-        raise ValueError(f"train_nerf: box must be finite [[xmin, ymin, zmin], [xmax, ymax, zmax]] (mm) with "
+        raise ValueError(f"{where}: box must be finite [[xmin, ymin, zmin], [xmax, ymax, zmax]] (mm) with "
                          f"min < max, got {np.asarray(box).tolist()}")  # fmt: skip
     return b
 
