@@ -9,7 +9,8 @@ nearest neighbours). Decisions where the paper is silent:
   similarity, ``S = (1/L) sum_l <a_l(p), t_l(m)>``. The descriptors are unit norm per layer, so this is the cosine
   similarity of the concatenated descriptors (norm sqrt(L)) and costs one matmul over ``L * d`` channels.
 * Voting: only foreground test patches vote (all patches, or those inside the detection mask when one is given);
-  background template patches (``template_fg`` False) are set to -inf so they never win. Vote ties are broken by the
+  background template patches (``template_fg`` False) take no part: descriptors of every patch are reduced to the
+  foreground ones (the decoder already returns only those), so they never win. Vote ties are broken by the
   summed winning similarity, then by the lower template index (deterministic).
 * Kept templates: the top-voted one first, then its one-ring icosphere neighbours (6, or 5 at the 12 original
   icosahedron vertices; views missing from the set are dropped), in ``TemplateSet.neighbours`` order.
@@ -21,14 +22,15 @@ nearest neighbours). Decisions where the paper is silent:
   candidates on both sides still give 0.5 * 0.5 = 0.25).
 * Everything is computed in float32 (bf16 similarities would move tau = 0.01 logits by ~0.4). The one exception
   is the voting similarity on CUDA (``MatchConfig.vote_tf32``): TF32 tensor cores (10-bit mantissa inputs, float32
-  accumulation, error ~1e-4 on a cosine) for the B x P x (N * Pt) matmul, the largest of the estimator after the
+  accumulation, error ~1e-4 on a cosine) for the B x P x M_fg matmul, the largest of the estimator after the
   network (1.2 TFLOP for 10 instances x 42 templates of 420 px); voting only takes an argmax over templates, and the
   dual softmax (the tau-sensitive part) stays in strict float32.
 * Output: one :class:`BatchedMatches` for all instances (flat index tensors + per-instance votes / kept templates),
   read back to the host in one copy (``to_numpy``) or split into per-instance :class:`Matches` (``split``); no
   per-instance host syncs.
 
-Shapes: B instances, L layers, P test patches, N templates of Pt patches each, M = N * Pt, D = L * d.
+Shapes: B instances, L layers, P test patches, N templates of Pt patches each, M = N * Pt (M_fg of them foreground),
+D = L * d.
 """
 
 from __future__ import annotations
@@ -197,7 +199,7 @@ def similarity(image: Tensor, templates: Tensor, layers: tuple[int, ...] | None 
 
 def match_descriptors(
     image: Tensor,  # [B, L, P, d] unit-norm test-crop descriptors
-    templates: Tensor,  # [B or 1, L, N * Pt, d] unit-norm template descriptors
+    templates: Tensor,  # [B or 1, L, N * Pt or M_fg, d] unit-norm template descriptors (all or foreground patches)
     template_fg: Tensor,  # [N * Pt] bool
     n_templates: int,
     neighbours: Tensor | Sequence[Sequence[int]],  # [N, deg] long padded with -1, or TemplateSet.neighbours
@@ -210,7 +212,7 @@ def match_descriptors(
 
 def match_descriptors_batched(
     image: Tensor,  # [B, L, P, d] unit-norm test-crop descriptors
-    templates: Tensor,  # [B or 1, L, N * Pt, d] unit-norm template descriptors
+    templates: Tensor,  # [B or 1, L, N * Pt or M_fg, d] unit-norm template descriptors (all or foreground patches)
     template_fg: Tensor,  # [N * Pt] bool
     n_templates: int,
     neighbours: Tensor | Sequence[Sequence[int]],  # [N, deg] long padded with -1, or TemplateSet.neighbours
@@ -223,14 +225,18 @@ def match_descriptors_batched(
     B, L, P, d = image.shape
     if templates.dim() != 4 or templates.shape[0] not in (1, B) or templates.shape[1] != L or templates.shape[3] != d:
         raise ValueError(f"template descriptors {tuple(templates.shape)} do not fit image descriptors {tuple(image.shape)}")
-    M = templates.shape[2]
+    template_fg = template_fg.to(dev).bool().reshape(-1)
+    M = template_fg.numel()
+    fg_index = template_fg.nonzero().squeeze(1)  # [M_fg]
+    if templates.shape[2] not in (M, fg_index.numel()):
+        raise ValueError(f"{templates.shape[2]} template descriptors fit neither the {M} template patches of "
+                         f"template_fg nor their {fg_index.numel()} foreground ones")
     N = int(n_templates)
     if N <= 0 or M % N:
         raise ValueError(f"{M} template patches are not a whole number of patches for {N} templates")
     Pt = M // N
-    template_fg = template_fg.to(dev).bool().reshape(-1)
-    if template_fg.numel() != M:
-        raise ValueError(f"template_fg has {template_fg.numel()} entries for {M} template patches")
+    if templates.shape[2] == M:  # descriptors at every patch: keep the foreground ones
+        templates = templates.index_select(2, fg_index)
     if test_fg is None:
         test_fg = torch.ones(B, P, dtype=torch.bool, device=dev)
     test_fg = test_fg.to(dev).bool().reshape(B, P)
@@ -246,20 +252,19 @@ def match_descriptors_batched(
     t = _select_layers(templates, cfg.layers)  # [Bt, L', M, d]
     a = a / a.shape[1]  # fold the layer average into one side once
 
-    # ---- voting, in chunks of instances so B * P * M stays bounded
+    # ---- voting over the foreground template patches, in chunks of instances so B * P * M_fg stays bounded
     votes = torch.zeros(B, N, dtype=torch.long, device=dev)
     vote_sim = torch.zeros(B, N, dtype=torch.float32, device=dev)
-    step = max(1, cfg.max_sim_elements // max(1, P * M))
-    bg = ~template_fg
-    for s in range(0, B, step):
+    m_fg = fg_index.numel()
+    step = max(1, cfg.max_sim_elements // max(1, P * m_fg))
+    for s in range(0, B if m_fg else 0, step):
         e = min(B, s + step)
         ts = t if t.shape[0] == 1 else t[s:e]
         with _tf32(cfg.vote_tf32 and dev.type == "cuda"):
-            sim = _layer_sum(a[s:e], ts)  # [b, P, M]
-        sim.masked_fill_(bg, float("-inf"))
+            sim = _layer_sum(a[s:e], ts)  # [b, P, M_fg]
         best, idx = sim.max(dim=2)  # [b, P]
         del sim
-        view = idx // Pt
+        view = fg_index[idx] // Pt
         ok = test_fg[s:e] & torch.isfinite(best)
         w = ok.long()
         votes[s:e].scatter_add_(1, view, w)
@@ -277,8 +282,14 @@ def match_descriptors_batched(
     kept_idx = kept.clamp_min(0)
 
     # ---- dual softmax per (instance, kept template), in chunks of instances: S [b, K, P, Pt]
-    t_view = t.reshape(t.shape[0], t.shape[1], N, Pt, d)  # [Bt, L', N, Pt, d] (a view, no copy)
+    # Each kept template's patches are gathered from the foreground descriptors; a background patch reads row 0
+    # (any row: it is masked out by fg_k below).
+    slot = torch.zeros(M, dtype=torch.long, device=dev)
+    slot[fg_index] = torch.arange(m_fg, device=dev)
+    slot = slot.reshape(N, Pt)
     fg_all = template_fg.reshape(N, Pt)
+    if m_fg == 0:
+        t = t.new_zeros(*t.shape[:2], 1, d)
     ar_P = torch.arange(P, device=dev)
     parts: list[tuple[Tensor, ...]] = []
     step = max(1, cfg.max_sim_elements // max(1, Kk * P * Pt))
@@ -286,11 +297,12 @@ def match_descriptors_batched(
         e = min(B, s + step)
         kidx = kept_idx[s:e]
         kval = kept_valid[s:e]
+        sk = slot[kidx]  # [b, K, Pt]
         if t.shape[0] == 1:
-            tk = t_view[0][:, kidx]  # [L', b, K, Pt, d]
+            tk = t[0][:, sk]  # [L', b, K, Pt, d]
         else:
-            tk = t_view[torch.arange(s, e, device=dev)[:, None], :, kidx]  # [b, K, L', Pt, d]
-            tk = tk.permute(2, 0, 1, 3, 4)
+            tk = t[torch.arange(s, e, device=dev)[:, None, None], :, sk]  # [b, K, Pt, L', d]
+            tk = tk.permute(3, 0, 1, 2, 4)
         fg_k = fg_all[kidx] & kval[..., None]  # [b, K, Pt]
         tf = test_fg[s:e]
         S = torch.matmul(a[s:e, 0, None], tk[0].transpose(-1, -2))  # [b, K, P, Pt]

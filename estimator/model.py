@@ -11,9 +11,10 @@ Decisions where the paper is silent (METHOD.md lists the rest):
 * Adapter: concat of all layers per patch (layer-major) -> Linear -> (d, Hp, Wp) -> four 3x3 convs with dilation
   1, 2, 3, 4 and zero "same" padding, no activation -> sum -> LayerNorm.
 * Template patch NOCS = mean NOCS of the foreground pixels inside the 14 x 14 patch; a patch with no foreground pixel
-  is background: it is never used as a key (encoder self-attention, image -> template cross-attention). It is still a
-  query, so every template token has an output, but nothing that matters can see it: image descriptors and
-  foreground template descriptors do not depend on background tokens (tested).
+  is background: it is never used as a key (encoder self-attention, image -> template cross-attention). In the encoder
+  it is still a query (its output is cached with the rest); the decoder drops it, so :class:`Descriptors` hold
+  foreground template patches only. Image descriptors and foreground template descriptors do not depend on
+  background tokens (tested).
 * Masking is done by selecting the foreground keys (``index_select``) rather than by a boolean attention mask: it is
   exact (masked keys get weight exactly 0), keeps SDPA on its fused kernels (flash / memory-efficient, no [L, S]
   mask), and skips projecting background keys. All images of a batch share one template set, so the key set is
@@ -167,12 +168,18 @@ class Descriptors:
     """L2-normalised float32 descriptors of the selected decoder layers."""
 
     image: Tensor  # [B, n_out, P, d]
-    templates: Tensor  # [B, n_out, M, d]
+    templates: Tensor  # [B or 1, n_out, M_fg, d]: the foreground template patches only, in template_fg's order
     template_fg: Tensor  # [M] bool
     image_grid: tuple[int, int]
     template_grid: tuple[int, int]
     n_templates: int
     layers: tuple[int, ...]  # 1-based decoder layers, e.g. (2, 3, 4)
+
+    def full_templates(self) -> Tensor:  # [B or 1, n_out, M, d], zeros at background patches
+        """Template descriptors at every patch position (background patches have none: zeros)."""
+        t = self.templates
+        full = t.new_zeros(*t.shape[:2], self.template_fg.numel(), t.shape[-1])
+        return full.index_copy_(2, self.template_fg.nonzero().squeeze(1).to(t.device), t)
 
 
 # ---------------------------------------------------------------------------------------------------- blocks
@@ -212,8 +219,11 @@ class MultiHeadAttention(nn.Module):
             q = apply_rope(q, rope_q)
         if rope_k is not None:
             k = apply_rope(k, rope_k)
-        if k.shape[0] != q.shape[0]:  # one template set shared by a batch of images
+        # One template set shared by a batch of images: project the shared side once, then broadcast it.
+        if k.shape[0] != q.shape[0] and k.shape[0] == 1:
             k, v = k.expand(q.shape[0], -1, -1, -1), v.expand(q.shape[0], -1, -1, -1)
+        elif q.shape[0] != k.shape[0] and q.shape[0] == 1:
+            q = q.expand(k.shape[0], -1, -1, -1)
         return q, k, v
 
     def forward(
@@ -454,12 +464,15 @@ class OPFormer(nn.Module):
         if not bool(templates.fg.any()):
             raise ValueError("decode: the template embedding has no foreground patch")
         rope = rope_table(grid_positions(hp, wp, device=image_tokens.device), self.freqs2d)
-        keys = templates.fg_index.to(image_tokens.device)
         img = image_tokens
-        tmpl = templates.tokens.to(dtype=image_tokens.dtype).expand(b, -1, -1)
+        # Only foreground template tokens enter the decoder: background ones are never keys, and as queries their
+        # outputs reach nothing (no template self-attention here), so dropping them is exact and saves their share of
+        # the template-side work. The set starts as [1, M_fg, d], shared by the batch: layer 1 projects it once.
+        tmpl = templates.tokens.index_select(1, templates.fg_index.to(templates.tokens.device))
+        tmpl = tmpl.to(device=image_tokens.device, dtype=image_tokens.dtype)
         outs_img, outs_tmpl = [], []
         for i, layer in enumerate(self.decoder, start=1):
-            img, tmpl = layer(img, tmpl, rope, keys)
+            img, tmpl = layer(img, tmpl, rope, None)
             if i in self.config.output_layers:
                 outs_img.append(F.normalize(img.float(), dim=-1))
                 outs_tmpl.append(F.normalize(tmpl.float(), dim=-1))

@@ -342,7 +342,7 @@ def oracle_descriptors(
             img.append(torch.cat([fc, w * fv[:, None].expand(B, P, cfg.dim)], dim=-1) / norm)
     return Descriptors(
         image=torch.stack(img, dim=1),
-        templates=feats.to(dev),
+        templates=feats.to(dev).index_select(2, templates.fg.to(dev).nonzero().squeeze(1)),
         template_fg=templates.fg.to(dev),
         image_grid=tuple(image_grid),
         template_grid=templates.grid,

@@ -250,7 +250,7 @@ def sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], 
     """One sample through the model's own API: img_tok [1, P, d], tmpl_tok [1, M, d] -> ([L, P, d], [L, M, d])."""
     enc = model.encode(tmpl_tok, nocs, fg)
     desc = model.decode(img_tok, grid, TemplateEmbedding(enc, nocs, fg, n_templates, grid))
-    return desc.image[0], desc.templates[0]
+    return desc.image[0], desc.full_templates()[0]
 
 
 class TrainStep(nn.Module):
@@ -674,9 +674,8 @@ class Validator:
                 img = torch.from_numpy(self.samples["rgb"][i]).to(dev).permute(2, 0, 1)[None].float() / 255.0
                 with self._amp():
                     desc = model(img, emb)
-                sim = similarity(desc.image, desc.templates)[0]  # [P, M]
-                sim[:, ~fg] = -float("inf")
-                best = sim.argmax(1)
+                sim = similarity(desc.image, desc.templates)[0]  # [P, M_fg]: foreground template patches only
+                best = fg.nonzero().squeeze(1)[sim.argmax(1)]  # [P] index into the M template patches
                 ip, iv, _ = patch_points(torch.from_numpy(self.samples["nocs"][i].astype(np.float32)).to(dev),
                                          torch.from_numpy(self.samples["mask"][i]).to(dev), ts.frame.center,
                                          ts.frame.radius)  # fmt: skip

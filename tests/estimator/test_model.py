@@ -23,6 +23,7 @@ from opformer_mf.estimator.model import (
     TemplateEmbedding,
     patchify_template_nocs,
 )
+from opformer_mf.estimator.rope import grid_positions, rope_table
 
 TINY_BB = dataclasses.replace(vit_tiny_reg4(), depth=2)
 SMALL_D = dict(dim=48, heads=2, ffn_hidden=96)  # head dim 24: RoPE-valid, cheap on 2 CPU cores
@@ -81,11 +82,16 @@ def test_real_width_config_every_block_shapes():
         assert te.fg.dtype == torch.bool and torch.equal(te.fg, fg)
         img = torch.rand(2, 3, 126, 98)
         out = m(img, te)
-    assert out.image.shape == (2, 3, 63, 576) and out.templates.shape == (2, 3, 192, 576)
+    n_fg = int(te.fg.sum())
+    assert 0 < n_fg < 192  # the decoder returns the foreground template patches only
+    assert out.image.shape == (2, 3, 63, 576) and out.templates.shape == (2, 3, n_fg, 576)
     assert out.image.dtype == torch.float32 and out.templates.dtype == torch.float32
     assert out.image_grid == (9, 7) and out.template_grid == (8, 8) and out.layers == (2, 3, 4)
     torch.testing.assert_close(out.image.norm(dim=-1), torch.ones(2, 3, 63))
-    torch.testing.assert_close(out.templates.norm(dim=-1), torch.ones(2, 3, 192))
+    torch.testing.assert_close(out.templates.norm(dim=-1), torch.ones(2, 3, n_fg))
+    full = out.full_templates()
+    assert full.shape == (2, 3, 192, 576) and torch.all(full[:, :, ~te.fg] == 0)
+    torch.testing.assert_close(full[:, :, te.fg], out.templates)
     # The three layers are different descriptors, and the two crops get different ones.
     assert (out.image[:, 0] - out.image[:, 2]).abs().max() > 1e-3
     assert (out.image[0] - out.image[1]).abs().max() > 1e-3
@@ -106,9 +112,9 @@ def test_42_templates_at_420px(small_model):
         n_fg = int(te.fg.sum())
         assert 0 < n_fg < 37800 // 2
         out = m(torch.rand(1, 3, 420, 420), te)
-    assert out.image.shape == (1, 3, 900, 48) and out.templates.shape == (1, 3, 37800, 48)
+    assert out.image.shape == (1, 3, 900, 48) and out.templates.shape == (1, 3, n_fg, 48)
     assert torch.isfinite(out.templates).all()
-    torch.testing.assert_close(out.templates.norm(dim=-1), torch.ones(1, 3, 37800))
+    torch.testing.assert_close(out.templates.norm(dim=-1), torch.ones(1, 3, n_fg))
 
 
 def test_masked_keys_get_zero_attention_weight():
@@ -153,7 +159,30 @@ def test_background_template_tokens_cannot_leak(small_model):
         te2.tokens[0, bg] = 5 * torch.randn(int(bg.sum()), 48)
         o1, o2 = m(img, te), m(img, te2)
     torch.testing.assert_close(o1.image, o2.image, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(o1.templates[:, :, te.fg], o2.templates[:, :, te.fg], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(o1.templates, o2.templates, atol=1e-5, rtol=1e-5)
+
+
+def test_decoder_on_foreground_templates_equals_the_full_sequence(small_model):
+    """The decoder runs on foreground template tokens only; the same layers run on every template token (background
+    ones as queries, foreground ones as keys, the set expanded per image) give the same descriptors."""
+    m = small_model
+    rgb, nocs, mask = _templates(4, 84, 25)
+    with torch.no_grad():
+        te = m.encode_templates(rgb, nocs, mask)
+        assert (~te.fg).any()
+        img = torch.rand(3, 3, 84, 70, generator=torch.Generator().manual_seed(2))
+        out = m(img, te)
+        tok, grid = m.embed_images(img)
+        rope = rope_table(grid_positions(*grid), m.freqs2d)
+        x, t = tok, te.tokens.expand(3, -1, -1)
+        ref_img, ref_t = [], []
+        for i, layer in enumerate(m.decoder, start=1):
+            x, t = layer(x, t, rope, te.fg_index)
+            if i in m.config.output_layers:
+                ref_img.append(F.normalize(x, dim=-1))
+                ref_t.append(F.normalize(t, dim=-1))
+    torch.testing.assert_close(out.image, torch.stack(ref_img, 1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out.templates, torch.stack(ref_t, 1)[:, :, te.fg], atol=1e-5, rtol=1e-5)
 
 
 def test_positions_matter(small_model):
@@ -206,7 +235,7 @@ def test_gradients_reach_trainable_parts_only():
     rgb, nocs, mask = _templates(2, 56, 20)
     te = m.encode_templates(rgb, nocs, mask)
     out = m(torch.rand(1, 3, 56, 56), te)
-    img, tmpl = out.image[0, -1], out.templates[0, -1]  # [16, d], [32, d]
+    img, tmpl = out.image[0, -1], out.full_templates()[0, -1]  # [16, d], [32, d]
     t2i = torch.full((32,), -1)
     t2i[te.fg.nonzero().squeeze(1)[:6]] = torch.arange(6)
     i2t = torch.zeros(16, 32, dtype=torch.bool)
