@@ -185,12 +185,21 @@ def run(args) -> dict:
                 sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
                 where = (torch.cuda.get_device_name(dev) if dev.type == "cuda"
                          else f"cpu, {torch.get_num_threads()} threads")  # fmt: skip
-                for rs in args.round_size:
+                # on CUDA, one round runs as a CUDA graph by default: time it eagerly too
+                variants = [(rs, g) for rs in args.round_size
+                            for g in ((False, None) if dev.type == "cuda" and rs in ("auto", "all") else (None,))]
+                for rs, graph in variants:
                     rsv = None if rs == "all" else (rs if rs == "auto" else [int(v) for v in rs.split(",")])
-                    fn = lambda: solve_pnp_ransac_batched(probs, cfg, dev, round_size=rsv)  # noqa: E731
+                    fn = lambda: solve_pnp_ransac_batched(probs, cfg, dev, round_size=rsv, cuda_graph=graph)  # noqa: E731
+                    t0 = time.perf_counter()
+                    fn()
+                    sync()
+                    first_s = time.perf_counter() - t0  # with a graph: its capture
                     timing, res = _time(fn, args.repeats, sync)
-                    row = {"backend": "torch", "where": where, "round_size": rs, **timing, **_accuracy(res, gts),
-                           **_agreement(res, ref, probs), "aten_ops": count_ops(fn)}  # fmt: skip
+                    one_round_cuda = dev.type == "cuda" and rs in ("auto", "all")
+                    label = f"{rs}, eager" if graph is False else (f"{rs}, graph" if one_round_cuda else rs)
+                    row = {"backend": "torch", "where": where, "round_size": label, "first_call_s": first_s, **timing,
+                           **_accuracy(res, gts), **_agreement(res, ref, probs), "aten_ops": count_ops(fn)}  # fmt: skip
                     if dev.type == "cuda":
                         row["host_syncs"] = count_host_syncs(fn)
                     rows.append(row)

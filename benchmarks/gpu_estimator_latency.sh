@@ -15,6 +15,7 @@ cd /tmp/pkg || exit 1
 } 2>&1 | tee "$OUT/env.txt"
 T0=$(date +%s)
 timeout 120 python -m pytest "$REPO/tests/estimator/test_pnp_batched.py" "$REPO/tests/estimator/test_matching.py" \
+  "$REPO/tests/estimator/test_model.py" \
   -p no:cacheprovider -k cuda -rs 2>&1 | tail -15 | tee "$OUT/pytest_cuda.txt"
 echo "CUDA tests done at +$(( $(date +%s) - T0 )) s"
 timeout 150 python "$REPO/benchmarks/bench_pnp.py" --json "$OUT/pnp.json" 2>&1 | tail -20 | tee "$OUT/pnp.txt"

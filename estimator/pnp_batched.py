@@ -44,8 +44,11 @@ noise, inlier sets within 2 %), and at low inlier ratios more often.
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -53,6 +56,8 @@ from torch import Tensor
 
 from .pnp import PnPConfig, PnPResult, _fail, solve_pnp_ransac
 from .pnp_minimal import _adj3, _det3, p3p4_poses
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["SAMPLE_SIZE", "P3P_SAMPLE_SIZE", "resolve_backend", "solve_pnp_ransac_batched", "draw_distinct_samples",
            "dlt6_poses", "dlt6_poses_fast", "score_hypotheses", "refine_lm", "reprojection_errors"]  # fmt: skip
@@ -76,8 +81,12 @@ def resolve_backend(backend: str, device: torch.device | str | None) -> str:
 # --------------------------------------------------------------------------------------------------------------------
 # pieces (public for tests)
 # --------------------------------------------------------------------------------------------------------------------
-def draw_distinct_samples(n: Tensor, hypotheses: int, size: int, generator: torch.Generator | None = None) -> Tensor:
+def draw_distinct_samples(n: Tensor, hypotheses: int, size: int, generator: torch.Generator | None = None,
+                          uniforms: Tensor | None = None) -> Tensor:
     """[B, H, size] int64 indices, each row ``size`` distinct values in [0, n_b) (needs n_b >= size).
+
+    uniforms: [size, H] float64 in [0, 1) to use instead of drawing from ``generator`` (the same numbers, in the same
+    order, as ``torch.rand(1, H, generator=generator)`` drawn ``size`` times: see :func:`sample_uniforms`).
 
     The k-th draw is uniform in [0, n - k) and then shifted past every earlier draw it reaches (in ascending order),
     which maps it uniformly onto the not-yet-drawn indices. The uniforms are shared by all problems (scaled by each
@@ -88,8 +97,10 @@ def draw_distinct_samples(n: Tensor, hypotheses: int, size: int, generator: torc
     dev = n.device
     nn = n.to(torch.float64)[:, None]  # [B, 1]
     out: list[Tensor] = []
+    if uniforms is None:
+        uniforms = sample_uniforms(hypotheses, size, dev, generator)
     for k in range(size):
-        u = torch.rand(1, hypotheses, generator=generator, device=dev, dtype=torch.float64).expand(B, hypotheses)
+        u = uniforms[k : k + 1].expand(B, hypotheses)
         r = torch.minimum((u * (nn - k)).long(), (n[:, None] - k - 1).clamp(min=0))
         if out:
             prev = torch.sort(torch.stack(out, -1), dim=-1).values
@@ -97,6 +108,13 @@ def draw_distinct_samples(n: Tensor, hypotheses: int, size: int, generator: torc
                 r = r + (r >= prev[..., j]).long()
         out.append(r)
     return torch.stack(out, -1)
+
+
+def sample_uniforms(hypotheses: int, size: int, device: torch.device | str,
+                    generator: torch.Generator | None = None) -> Tensor:  # [size, hypotheses] float64
+    """The uniforms of one round of minimal samples, one row per sample slot."""
+    return torch.cat([torch.rand(1, hypotheses, generator=generator, device=device, dtype=torch.float64)
+                      for _ in range(size)])  # fmt: skip
 
 
 def dlt6_poses(X: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -426,11 +444,180 @@ def _upload(arrays: Sequence[np.ndarray], device: torch.device) -> list[Tensor]:
     return out
 
 
+def _bucket(n: int, step: int) -> int:
+    return max(step, -(-n // step) * step)
+
+
+@dataclass(frozen=True)
+class _DeviceOptions:
+    """Everything of a call that shapes the device computation besides its tensors (a CUDA graph's cache key)."""
+
+    size: int  # minimal sample size
+    solver: str  # key of _MINIMAL
+    gn: int  # LM iterations on each sample
+    thr: float  # inlier threshold, px
+    min_inl: int
+    refine: bool
+    k_lo: int  # hypotheses per problem kept for local optimisation
+    lo_iterations: tuple[int, ...]
+    confidence: float
+
+
+def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOptions,
+                  generator: torch.Generator | None = None, uniforms: Tensor | None = None) -> Tensor:
+    """RANSAC + LO on the device: pts_t [B, N, 6] float64 (X, uv, valid; valid points first), Kt [B, 3, 3] ->
+    [B, 15 + N] float64 (R (9), t (3), best hypothesis inlier count, mean inlier error, fraction of inliers in front,
+    inlier flags (N)). Host syncs: one per round after the first; none with one round (so it can be graph-captured,
+    given that round's ``uniforms`` [size, H]).
+    """
+    dev = pts_t.device
+    f64 = torch.float64
+    solver = _MINIMAL[o.solver][1]
+    size, thr, k_lo, min_inl = o.size, o.thr, o.k_lo, o.min_inl
+    B = pts_t.shape[0]
+    Xt, xt, vt = pts_t[..., :3], pts_t[..., 3:5], pts_t[..., 5] > 0
+    n = vt.sum(1)  # [B]
+
+    # normalised camera coordinates K^-1 [u, v, 1] (adjugate inverse: no LAPACK error check, so no sync)
+    Kinv = _adj3(Kt) / _det3(Kt)[:, None, None]
+    xh = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)
+    mt = xh @ Kinv.transpose(-1, -2)
+    mt = mt[..., :2] / mt[..., 2:3]
+
+    # running top-k hypotheses per problem by MSAC cost (k = local_opt candidates for the LM stage), and the most
+    # inliers of any hypothesis so far (for the adaptive stop, as OpenCV's)
+    top_s = torch.full((B, k_lo), math.inf, dtype=torch.float32, device=dev)
+    best_c = torch.zeros(B, dtype=torch.long, device=dev)
+    top_R = torch.eye(3, dtype=f64, device=dev).expand(B, k_lo, 3, 3).clone()
+    top_t = torch.zeros(B, k_lo, 3, dtype=f64, device=dev)
+    # OpenCV's adaptive stop: a problem is done once drawn >= log(1 - confidence) / log(1 - w^s) for its best inlier
+    # ratio w and sample size s; each round runs on the problems not done yet (one host sync per round).
+    log_fail = math.log(1.0 - o.confidence) if o.confidence < 1.0 else -math.inf
+    active = torch.arange(B, device=dev)
+    drawn = 0
+    for h in rounds:
+        if drawn:
+            w = best_c[active].to(f64) / n[active].to(f64)
+            p = w.pow(size).clamp(max=1.0)
+            need = torch.where(p >= 1.0, torch.zeros_like(p), log_fail / torch.log1p(-p))  # p = 0 -> inf
+            active = active[drawn < need]  # the round's one host sync
+            if not active.numel():
+                break
+        idx = draw_distinct_samples(n[active], h, size, generator, uniforms if len(rounds) == 1 else None)
+        ai = active[:, None, None]
+        Xs = Xt[ai, idx]  # [A, h, s, 3]
+        Rh, th, ok = solver(Xs, mt[ai, idx])  # [A, h, ...]
+        if o.gn:
+            A_, h_ = Rh.shape[:2]
+            R6, t6 = refine_lm(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), Xs.reshape(-1, size, 3),
+                               xt[ai, idx].reshape(-1, size, 2), torch.ones(A_ * h_, size, dtype=torch.bool,
+                               device=dev), _repeat_rows(Kt[active], h_), iterations=o.gn)  # fmt: skip
+            Rh, th = R6.reshape(A_, h_, 3, 3), t6.reshape(A_, h_, 3)
+        counts, cost = score_hypotheses(Rh, th, Xt[active], xt[active], vt[active], Kt[active], thr)
+        best_c[active] = torch.maximum(best_c[active], torch.where(ok, counts, 0).amax(1))
+        # merge with the running top-k (earlier entries first, so ties keep the earlier hypothesis)
+        s_all = torch.cat([top_s[active], torch.where(ok, cost, math.inf)], 1)
+        sel = torch.sort(s_all, dim=1, stable=True).indices[:, :k_lo]  # [A, k]
+        R_all = torch.cat([top_R[active], Rh], 1)
+        t_all = torch.cat([top_t[active], th], 1)
+        top_s[active] = torch.gather(s_all, 1, sel)
+        top_R[active] = torch.gather(R_all, 1, sel[..., None, None].expand(-1, -1, 3, 3))
+        top_t[active] = torch.gather(t_all, 1, sel[..., None].expand(-1, -1, 3))
+        drawn += h
+    # Candidates = problems x top-k, flattened; local optimisation: each is refined and re-scored, best wins.
+    C = B * k_lo
+    R, t = top_R.reshape(C, 3, 3), top_t.reshape(C, 3)
+    rep = lambda a: _repeat_rows(a, k_lo)  # noqa: E731
+    Xc, xc, vc, Kc = rep(Xt), rep(xt), rep(vt), rep(Kt)
+    err = reprojection_errors(R, t, Xc, xc, Kc)
+    cand = torch.isfinite(top_s.reshape(C))  # slots that hold a hypothesis
+    inl = (err < thr) & vc & cand[:, None]
+    if o.refine:
+        for iters in o.lo_iterations:
+            enough = inl.sum(1) >= min_inl
+            R2, t2 = refine_lm(R, t, Xc, xc, inl & enough[:, None], Kc, iterations=int(iters))
+            keep = enough & torch.isfinite(R2).flatten(1).all(1) & torch.isfinite(t2).all(1) & (t2[:, 2] > 0)
+            R = torch.where(keep[:, None, None], R2, R)
+            t = torch.where(keep[:, None], t2, t)
+            err = reprojection_errors(R, t, Xc, xc, Kc)
+            new = (err < thr) & vc
+            inl = torch.where((new.sum(1) >= min_inl)[:, None], new, inl)
+    # best candidate: lowest MSAC cost among those with enough inliers (see score_hypotheses for why not the count)
+    msac = torch.where(vc, err.clamp(max=thr).square(), 0.0).sum(1)
+    msac = torch.where(cand & (inl.sum(1) >= min_inl), msac, math.inf).reshape(B, k_lo)
+    win = msac.argmin(1) + torch.arange(B, device=dev) * k_lo
+    R, t, inl, err = R[win], t[win], inl[win], err[win]
+    # The reported inliers are those of the returned pose (as the OpenCV path); keep the refit's set if too few.
+    now = (err < thr) & vt
+    inl = torch.where((now.sum(1) >= min_inl)[:, None], now, inl)
+    k = inl.sum(1).to(f64)
+    e_mean = torch.where(inl, err, torch.zeros_like(err)).sum(1) / k.clamp_min(1)
+    front = (torch.isfinite(err) & inl).sum(1).to(f64) / k.clamp_min(1)  # inliers in front of the camera
+    return torch.cat([R.reshape(B, 9), t, best_c[:, None].to(f64), e_mean[:, None], front[:, None], inl.to(f64)], 1)
+
+
+class _Graph:
+    """One captured :func:`_solve_device` call: static inputs, the graph, its output."""
+
+    def __init__(self, pts: Tensor, K: Tensor, uniforms: Tensor, hypotheses: int, o: _DeviceOptions) -> None:
+        self.pts, self.K, self.uniforms = pts.clone(), K.clone(), uniforms.clone()
+        side = torch.cuda.Stream(device=pts.device)
+        side.wait_stream(torch.cuda.current_stream(pts.device))
+        with torch.cuda.stream(side):  # warm-up off the capture stream (workspaces, lazy kernel loading)
+            _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
+        torch.cuda.current_stream(pts.device).wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.out = _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
+
+    def __call__(self, pts: Tensor, K: Tensor, uniforms: Tensor) -> Tensor:
+        self.pts.copy_(pts)
+        self.K.copy_(K)
+        self.uniforms.copy_(uniforms)
+        self.graph.replay()
+        return self.out.clone()  # the next replay overwrites out
+
+
+_GRAPHS: OrderedDict[tuple, _Graph | None] = OrderedDict()  # key -> graph (None: capture failed, run eagerly)
+_GRAPHS_MAX = 8  # each holds its own memory pool (~100 MB at 72 problems x 800 hypotheses x 512 points)
+_UNIFORMS: dict[tuple, Tensor] = {}  # (seed, H, size, device) -> the seeded uniforms (the same every call)
+
+
+def _graph_solve(pts_t: Tensor, Kt: Tensor, hypotheses: int, seed: int | None, o: _DeviceOptions) -> Tensor | None:
+    """:func:`_solve_device` in one round through a cached CUDA graph; None if it cannot be captured (then the
+    caller runs it eagerly; the failure is logged once per shape)."""
+    dev = pts_t.device
+    if seed is None:
+        uniforms = sample_uniforms(hypotheses, o.size, dev)
+    else:
+        ukey = (int(seed), hypotheses, o.size, str(dev))
+        if ukey not in _UNIFORMS:
+            gen = torch.Generator(device=dev)
+            gen.manual_seed(int(seed))
+            _UNIFORMS[ukey] = sample_uniforms(hypotheses, o.size, dev, gen)
+        uniforms = _UNIFORMS[ukey]
+    key = (str(dev), tuple(pts_t.shape), hypotheses, o)
+    if key not in _GRAPHS:
+        try:
+            _GRAPHS[key] = _Graph(pts_t, Kt, uniforms, hypotheses, o)
+        except Exception as e:  # noqa: BLE001 - any capture problem means: run eagerly
+            _log.warning("PnP: CUDA graph capture failed for shape %s (%s: %s); running eagerly",
+                         tuple(pts_t.shape), type(e).__name__, e)  # fmt: skip
+            _GRAPHS[key] = None
+            torch.cuda.synchronize(dev)
+        while len(_GRAPHS) > _GRAPHS_MAX:
+            _GRAPHS.popitem(last=False)
+    _GRAPHS.move_to_end(key)
+    g = _GRAPHS[key]
+    return None if g is None else g(pts_t, Kt, uniforms)
+
+
 def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
                              config: PnPConfig | None = None, device: torch.device | str | None = None,
                              round_size: int | str | Sequence[int] | None = "auto", local_opt: int = 8,
                              sample_gn: int | None = None,
-                             minimal: str = "p3p", lo_iterations: tuple[int, int] = (4, 2)) -> list[PnPResult]:
+                             minimal: str = "p3p", lo_iterations: tuple[int, int] = (4, 2),
+                             cuda_graph: bool | None = None) -> list[PnPResult]:
     """RANSAC PnP of many problems at once; one PnPResult per (points3d [n, 3] mm, points2d [n, 2] px, K [3, 3]).
 
     minimal: "p3p" (default; P3P on 3 points + a 4th to pick the solution, planar sets fine) or "dlt6" (6-point DLT
@@ -442,13 +629,15 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
     the best after refinement wins (LO-RANSAC). lo_iterations: LM iterations of the two refit rounds.
     sample_gn: LM iterations of every hypothesis on its own sample points before scoring (None = the solver's default:
     3 for DLT-6, whose 11-dof fit is very noise-sensitive, 0 for P3P, which is exact on its three points).
+    cuda_graph: replay the device part as a CUDA graph captured once per (padded) shape (None = on CUDA whenever it
+    runs in one round). Why: that part is ~1,300 small kernels whose launches, not their work, cost the time.
 
     Same contract as :func:`.pnp.solve_pnp_ransac` (never raises on bad geometry; success=False with a reason).
     """
     cfg = config or PnPConfig()
     if minimal not in _MINIMAL:
         raise ValueError(f"minimal solver must be one of {sorted(_MINIMAL)}, got {minimal!r}")
-    size, solver, gn_default = _MINIMAL[minimal]
+    size, _, gn_default = _MINIMAL[minimal]
     gn = gn_default if sample_gn is None else int(sample_gn)
     dev = torch.device(device) if device is not None else torch.device("cpu")
     thr = float(cfg.reprojection_error)
@@ -494,98 +683,33 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
 
     B = len(batch)
     N = max(len(d[0]) for d in data)
-    pts = np.zeros((B, N, 6))  # X (3), uv (2), valid (1)
+    rounds = _round_sizes(max(1, int(cfg.iterations)), round_size, dev)
+    graph = cuda_graph if cuda_graph is not None else dev.type == "cuda"
+    graph = graph and dev.type == "cuda" and len(rounds) == 1
+    # a CUDA graph is captured per padded shape; padding problems copy problem 0 and padding points are invalid, and
+    # neither changes a real problem's result (its samples depend only on its own n and the seed)
+    Bp, Np = (_bucket(B, 8), _bucket(N, 64)) if graph else (B, N)
+    pts = np.zeros((Bp, Np, 6))  # X (3), uv (2), valid (1)
     for b, (X, x, _) in enumerate(data):
         pts[b, : len(X), :3], pts[b, : len(X), 3:5], pts[b, : len(X), 5] = X, x, 1.0
-    Ks = np.stack([d[2] for d in data])
-    f64 = torch.float64
+    Ks = np.stack([d[2] for d in data] + [data[0][2]] * (Bp - B))
+    pts[B:] = pts[0]
     pts_t, Kt = _upload([pts, Ks], dev)
-    Xt, xt, vt = pts_t[..., :3], pts_t[..., 3:5], pts_t[..., 5] > 0
-    n = vt.sum(1)  # [B]
-
-    # normalised camera coordinates K^-1 [u, v, 1] (adjugate inverse: no LAPACK error check, so no sync)
-    Kinv = _adj3(Kt) / _det3(Kt)[:, None, None]
-    xh = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)
-    mt = xh @ Kinv.transpose(-1, -2)
-    mt = mt[..., :2] / mt[..., 2:3]
-
-    gen = None
-    if cfg.seed is not None:
-        gen = torch.Generator(device=dev)
-        gen.manual_seed(int(cfg.seed))
-    H = max(1, int(cfg.iterations))
-    k_lo = max(1, int(local_opt)) if cfg.refine else 1
-    # running top-k hypotheses per problem by MSAC cost (k = local_opt candidates for the LM stage), and the most
-    # inliers of any hypothesis so far (for the adaptive stop, as OpenCV's)
-    top_s = torch.full((B, k_lo), math.inf, dtype=torch.float32, device=dev)
-    best_c = torch.zeros(B, dtype=torch.long, device=dev)
-    top_R = torch.eye(3, dtype=f64, device=dev).expand(B, k_lo, 3, 3).clone()
-    top_t = torch.zeros(B, k_lo, 3, dtype=f64, device=dev)
-    # OpenCV's adaptive stop: a problem is done once drawn >= log(1 - confidence) / log(1 - w^s) for its best inlier
-    # ratio w and sample size s; each round runs on the problems not done yet (one host sync per round).
-    log_fail = math.log(1.0 - cfg.confidence) if cfg.confidence < 1.0 else -math.inf
-    active = torch.arange(B, device=dev)
-    drawn = 0
-    for h in _round_sizes(H, round_size, dev):
-        if drawn:
-            w = best_c[active].to(f64) / n[active].to(f64)
-            p = w.pow(size).clamp(max=1.0)
-            need = torch.where(p >= 1.0, torch.zeros_like(p), log_fail / torch.log1p(-p))  # p = 0 -> inf
-            active = active[drawn < need]  # the round's one host sync
-            if not active.numel():
-                break
-        idx = draw_distinct_samples(n[active], h, size, gen)  # [A, h, s]
-        ai = active[:, None, None]
-        Xs = Xt[ai, idx]  # [A, h, s, 3]
-        Rh, th, ok = solver(Xs, mt[ai, idx])  # [A, h, ...]
-        if gn:
-            A_, h_ = Rh.shape[:2]
-            R6, t6 = refine_lm(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), Xs.reshape(-1, size, 3),
-                               xt[ai, idx].reshape(-1, size, 2), torch.ones(A_ * h_, size, dtype=torch.bool,
-                               device=dev), _repeat_rows(Kt[active], h_), iterations=gn)  # fmt: skip
-            Rh, th = R6.reshape(A_, h_, 3, 3), t6.reshape(A_, h_, 3)
-        counts, cost = score_hypotheses(Rh, th, Xt[active], xt[active], vt[active], Kt[active], thr)
-        best_c[active] = torch.maximum(best_c[active], torch.where(ok, counts, 0).amax(1))
-        # merge with the running top-k (earlier entries first, so ties keep the earlier hypothesis)
-        s_all = torch.cat([top_s[active], torch.where(ok, cost, math.inf)], 1)
-        sel = torch.sort(s_all, dim=1, stable=True).indices[:, :k_lo]  # [A, k]
-        R_all = torch.cat([top_R[active], Rh], 1)
-        t_all = torch.cat([top_t[active], th], 1)
-        top_s[active] = torch.gather(s_all, 1, sel)
-        top_R[active] = torch.gather(R_all, 1, sel[..., None, None].expand(-1, -1, 3, 3))
-        top_t[active] = torch.gather(t_all, 1, sel[..., None].expand(-1, -1, 3))
-        drawn += h
-    # Candidates = problems x top-k, flattened; local optimisation: each is refined and re-scored, best wins.
-    C = B * k_lo
-    R, t = top_R.reshape(C, 3, 3), top_t.reshape(C, 3)
-    rep = lambda a: _repeat_rows(a, k_lo)  # noqa: E731
-    Xc, xc, vc, Kc = rep(Xt), rep(xt), rep(vt), rep(Kt)
-    err = reprojection_errors(R, t, Xc, xc, Kc)
-    cand = torch.isfinite(top_s.reshape(C))  # slots that hold a hypothesis
-    inl = (err < thr) & vc & cand[:, None]
-    if cfg.refine:
-        for iters in lo_iterations:
-            enough = inl.sum(1) >= min_inl
-            R2, t2 = refine_lm(R, t, Xc, xc, inl & enough[:, None], Kc, iterations=int(iters))
-            keep = enough & torch.isfinite(R2).flatten(1).all(1) & torch.isfinite(t2).all(1) & (t2[:, 2] > 0)
-            R = torch.where(keep[:, None, None], R2, R)
-            t = torch.where(keep[:, None], t2, t)
-            err = reprojection_errors(R, t, Xc, xc, Kc)
-            new = (err < thr) & vc
-            inl = torch.where((new.sum(1) >= min_inl)[:, None], new, inl)
-    # best candidate: lowest MSAC cost among those with enough inliers (see score_hypotheses for why not the count)
-    msac = torch.where(vc, err.clamp(max=thr).square(), 0.0).sum(1)
-    msac = torch.where(cand & (inl.sum(1) >= min_inl), msac, math.inf).reshape(B, k_lo)
-    win = msac.argmin(1) + torch.arange(B, device=dev) * k_lo
-    R, t, inl, err = R[win], t[win], inl[win], err[win]
-    # The reported inliers are those of the returned pose (as the OpenCV path); keep the refit's set if too few.
-    now = (err < thr) & vt
-    inl = torch.where((now.sum(1) >= min_inl)[:, None], now, inl)
-    k = inl.sum(1).to(f64)
-    e_mean = torch.where(inl, err, torch.zeros_like(err)).sum(1) / k.clamp_min(1)
-    front = (torch.isfinite(err) & inl).sum(1).to(f64) / k.clamp_min(1)  # inliers in front of the camera
-    res = torch.cat([R.reshape(B, 9), t, best_c[:, None].to(f64), e_mean[:, None], front[:, None],
-                     inl.to(f64)], 1).cpu().numpy()  # the one device -> host copy  # fmt: skip
+    opts = _DeviceOptions(size=size, solver=minimal, gn=gn, thr=thr, min_inl=min_inl, refine=bool(cfg.refine),
+                          k_lo=max(1, int(local_opt)) if cfg.refine else 1, lo_iterations=tuple(lo_iterations),
+                          confidence=float(cfg.confidence))  # fmt: skip
+    res_t = None
+    if graph:
+        res_t = _graph_solve(pts_t, Kt, rounds[0], cfg.seed, opts)
+    if res_t is None:
+        gen = None
+        if cfg.seed is not None:
+            gen = torch.Generator(device=dev)
+            gen.manual_seed(int(cfg.seed))
+        res_t = _solve_device(pts_t, Kt, rounds, opts, generator=gen)
+    res = res_t[:B].cpu().numpy()  # the one device -> host copy
+    pts = pts[:B, :N]
+    res = np.concatenate([res[:, :15], res[:, 15 : 15 + N]], 1)
 
     inl_np = res[:, 15:] > 0.5
     line = _collinear_batch(pts[..., :3], inl_np)

@@ -296,3 +296,47 @@ def test_cuda_host_syncs_are_per_round_not_per_hypothesis():
     small, large = count(400, 100), count(800, 200)
     assert large == small, (small, large)
     assert small <= 8 * 4, small
+
+
+def _device_inputs(problems, B: int, N: int):
+    """The driver's padded device inputs: problems first, then copies of problem 0; padding points invalid."""
+    pts = np.zeros((B, N, 6))
+    for b in range(B):
+        X, uv = problems[b if b < len(problems) else 0][:2]
+        pts[b, : len(X), :3], pts[b, : len(X), 3:5], pts[b, : len(X), 5] = X, uv, 1.0
+    return torch.from_numpy(pts), torch.from_numpy(np.stack([K] * B))
+
+
+def test_padding_problems_and_points_changes_no_result():
+    """What the CUDA graph path relies on: a problem's result does not depend on padding rows or padding points."""
+    from opformer_mf.estimator.pnp_batched import _DeviceOptions, _solve_device, sample_uniforms
+
+    probs = [_problem(s, n=n, inlier_ratio=0.4) for s, n in ((3, 90), (4, 130), (5, 70))]
+    o = _DeviceOptions(size=P3P_SAMPLE_SIZE, solver="p3p", gn=0, thr=14.0, min_inl=4, refine=True, k_lo=8,
+                       lo_iterations=(4, 2), confidence=0.99)  # fmt: skip
+    u = sample_uniforms(300, P3P_SAMPLE_SIZE, "cpu", torch.Generator().manual_seed(0))
+    tight = _solve_device(*_device_inputs(probs, 3, 130), [300], o, uniforms=u)
+    padded = _solve_device(*_device_inputs(probs, 8, 192), [300], o, uniforms=u)
+    assert tight.shape == (3, 15 + 130) and padded.shape == (8, 15 + 192)
+    torch.testing.assert_close(padded[:3, :15], tight[:, :15], atol=1e-9, rtol=1e-9)
+    assert torch.equal(padded[:3, 15 : 15 + 130], tight[:, 15:]) and not padded[:3, 15 + 130 :].any()
+    # the uniforms are exactly those a seeded generator would draw in the sampler itself
+    n = torch.tensor([90, 130])
+    a = draw_distinct_samples(n, 300, P3P_SAMPLE_SIZE, torch.Generator().manual_seed(0))
+    assert torch.equal(a, draw_distinct_samples(n, 300, P3P_SAMPLE_SIZE, uniforms=u))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
+def test_cuda_graph_equals_eager():
+    from opformer_mf.estimator import pnp_batched
+
+    probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=50 + 20 * s, inlier_ratio=0.4) for s in range(11))]
+    eager = solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda", cuda_graph=False)
+    pnp_batched._GRAPHS.clear()
+    graph = solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda", cuda_graph=True)
+    assert len(pnp_batched._GRAPHS) == 1 and next(iter(pnp_batched._GRAPHS.values())) is not None, "not captured"
+    again = solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda", cuda_graph=True)  # a replay
+    for a, b, c in zip(eager, graph, again):
+        assert a.success and b.success and c.success
+        assert np.allclose(a.R, b.R, atol=1e-9) and np.allclose(a.t, b.t, atol=1e-6)
+        assert np.array_equal(a.inliers, b.inliers) and np.array_equal(b.inliers, c.inliers)
