@@ -324,6 +324,36 @@ def _cayley(w: Tensor) -> Tensor:
     return ((1.0 - cc) * eye + 2.0 * (c[:, :, None] * c[:, None, :] + S)) / (1.0 + cc)
 
 
+def _solve_spd(A: Tensor, b: Tensor, tensor_ops: bool | None = None) -> tuple[Tensor, Tensor]:
+    """x [B, n] with A x = b for symmetric positive definite A [B, n, n], b [B, n]; ok [B] False where A is not.
+
+    LAPACK's batched solve (``solve_ex``, no error check on the host) eagerly; while a CUDA graph is being captured, a
+    Cholesky factorisation written in tensor ops instead (n = 6 here: ~90 tiny kernels that the graph replays at no
+    launch cost), since the LAPACK backends are not all capturable. ``tensor_ops`` forces one or the other.
+    """
+    if tensor_ops is None:
+        tensor_ops = A.is_cuda and torch.cuda.is_current_stream_capturing()
+    if not tensor_ops:
+        x, info = torch.linalg.solve_ex(A, b[..., None])
+        return x[..., 0], info == 0
+    n = A.shape[-1]
+    L = torch.zeros_like(A)
+    ok = torch.ones(A.shape[0], dtype=torch.bool, device=A.device)
+    for j in range(n):
+        s = A[:, j:, j] - (L[:, j:, :j] @ L[:, j, :j, None])[..., 0]  # [B, n - j]
+        ok = ok & (s[:, 0] > 0)
+        d = torch.sqrt(torch.where(s[:, 0] > 0, s[:, 0], torch.ones_like(s[:, 0])))
+        L[:, j, j] = d
+        L[:, j + 1 :, j] = s[:, 1:] / d[:, None]
+    y = b.new_zeros(b.shape)
+    for i in range(n):  # L y = b
+        y[:, i] = (b[:, i] - (L[:, i, :i] * y[:, :i]).sum(-1)) / L[:, i, i]
+    x = b.new_zeros(b.shape)
+    for i in reversed(range(n)):  # L^T x = y
+        x[:, i] = (y[:, i] - (L[:, i + 1 :, i] * x[:, i + 1 :]).sum(-1)) / L[:, i, i]
+    return x, ok
+
+
 def refine_lm(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, w: Tensor, K: Tensor, iterations: int = 10
               ) -> tuple[Tensor, Tensor]:
     """Levenberg-Marquardt on se(3) of the squared reprojection error over the points with w [B, N] True, float64.
@@ -361,9 +391,8 @@ def refine_lm(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, w: Tensor, K: Tensor,
         Jt = J2.transpose(1, 2)
         Hm = Jt @ J2
         g = Jt @ r.reshape(B, 2 * N, 1)
-        delta, info = torch.linalg.solve_ex(Hm * (1.0 + lam * eye6) + 1e-12 * eye6, -g)
-        delta = delta[..., 0]
-        good = (info == 0) & torch.isfinite(delta).all(-1)
+        delta, good = _solve_spd(Hm * (1.0 + lam * eye6) + 1e-12 * eye6, -g[..., 0])
+        good &= torch.isfinite(delta).all(-1)
         delta = torch.where(good[:, None], delta, 0.0)
         R_new = _cayley(delta[:, :3]) @ R
         t_new = t + delta[:, 3:]

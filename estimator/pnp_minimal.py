@@ -178,9 +178,11 @@ def _refine_depths(l1: Tensor, l2: Tensor, l3: Tensor, a12: Tensor, a13: Tensor,
     a = torch.stack([v.expand(shape) for v in (a12, a13, a23)], -1)
     b = torch.stack([v.expand(shape) for v in (b12, b13, b23)], -1)
     lam = torch.stack([l1, l2, l3], -1)
-    first, second = [0, 0, 1], [1, 2, 2]
     for _ in range(steps):
-        li, lj = lam[..., first], lam[..., second]
+        # (l1, l1, l2) and (l2, l3, l3) by slicing: an index list would be a host -> device copy (a sync, and
+        # not allowed in CUDA graph capture)
+        li = torch.cat([lam[..., :1], lam[..., :2]], -1)
+        lj = torch.cat([lam[..., 1:], lam[..., 2:]], -1)
         r = li * (li - 2.0 * b * lj) + lj * lj - a  # [..., 3]
         xi, xj = li - b * lj, lj - b * li  # (x11, x21, x32), (x12, x23, x33)
         x11, x21, x32 = xi.unbind(-1)

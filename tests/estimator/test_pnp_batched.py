@@ -340,3 +340,22 @@ def test_cuda_graph_equals_eager():
         assert a.success and b.success and c.success
         assert np.allclose(a.R, b.R, atol=1e-9) and np.allclose(a.t, b.t, atol=1e-6)
         assert np.array_equal(a.inliers, b.inliers) and np.array_equal(b.inliers, c.inliers)
+
+
+def test_tensor_op_cholesky_equals_lapack():
+    """The 6x6 solve the CUDA graph captures (Cholesky in tensor ops) = LAPACK's; non-SPD systems are flagged."""
+    from opformer_mf.estimator.pnp_batched import _solve_spd
+
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(50, 40, 6, generator=g, dtype=torch.float64)
+    A = J.transpose(1, 2) @ J + 1e-3 * torch.eye(6, dtype=torch.float64)
+    A[0] = 1e-12 * torch.eye(6, dtype=torch.float64)  # an LM system with no points: still solvable
+    b = torch.randn(50, 6, generator=g, dtype=torch.float64)
+    x1, ok1 = _solve_spd(A, b, tensor_ops=False)
+    x2, ok2 = _solve_spd(A, b, tensor_ops=True)
+    assert ok1.all() and ok2.all()
+    torch.testing.assert_close(x2, x1, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close((A @ x2[..., None])[..., 0], b, rtol=1e-8, atol=1e-9)
+    bad = A.clone()
+    bad[3] = -torch.eye(6, dtype=torch.float64)
+    assert not _solve_spd(bad, b, tensor_ops=True)[1][3] and _solve_spd(bad, b, tensor_ops=True)[1][4]
