@@ -28,6 +28,7 @@ held-out PSNR >= 28 dB. Prints a table and a final JSON line, also written to OU
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import tempfile
@@ -93,6 +94,9 @@ def main() -> None:
     ap.add_argument("--nerf-steps", type=int, default=1500)
     ap.add_argument("--holdout", type=int, default=8, help="every k-th registered view is held out of the NeRF")
     ap.add_argument("--reference", action="store_true", help="also train the object NeRF on the true masks")
+    ap.add_argument("--edge-band-px", type=float, nargs="+", default=None,
+                    help="NerfConfig.edge_band_px of the derived-mask NeRF (default: the preset's); more values train "
+                         "one more NeRF each (0 = trust the derived masks up to their edges)")
     ap.add_argument("--true-poses", action="store_true",
                     help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
@@ -169,13 +173,14 @@ def main() -> None:
     train_idx = np.setdiff1d(np.arange(n), held)
     ncfg = NerfConfig.preset(args.nerf_preset, steps=args.nerf_steps, device=args.device, sampler=args.sampler)
 
-    def object_nerf(masks: np.ndarray, tag: str, vs=None) -> tuple[float, float, float]:
+    def object_nerf(masks: np.ndarray, tag: str, vs=None, cfg=None) -> tuple[float, float, float]:
         vs = views if vs is None else vs
         v = vs.subset(train_idx)
-        v.masks = masks[train_idx]
+        if masks is not vs.masks:  # other masks (the true ones): the derived masks' backgrounds do not apply
+            v.masks, v.backgrounds = masks[train_idx], None
         _sync()
         s = time.perf_counter()
-        model = train_nerf(v, ncfg, out_dir=args.out / f"nerf_{tag}", resume=False, progress=False)
+        model = train_nerf(v, cfg or ncfg, out_dir=args.out / f"nerf_{tag}", resume=False, progress=False)
         _sync()
         s1 = time.perf_counter()
         psnr = []
@@ -188,7 +193,13 @@ def main() -> None:
         return float(np.mean(psnr)), s1 - s, time.perf_counter() - s1
 
     psnrs: dict[str, list[float]] = {}
-    psnr, t["nerf_train"], t["nerf_eval"] = object_nerf(res.masks, "derived")
+    edges = args.edge_band_px or [ncfg.edge_band_px]
+    ncfg = dataclasses.replace(ncfg, edge_band_px=edges[0])
+    psnr, t["nerf_train"], t["nerf_eval"] = object_nerf(views.masks, "derived")
+    extra_edges = {}
+    for e in edges[1:]:
+        extra_edges[e], t[f"nerf_train_edge_{e:g}"], _ = object_nerf(
+            views.masks, f"derived_edge_{e:g}", cfg=dataclasses.replace(ncfg, edge_band_px=e))
     out = {
         "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
         "frames": args.frames, "size": [args.width, args.height], "radius_mm": args.radius, "object": args.object,
@@ -201,6 +212,8 @@ def main() -> None:
         "heldout_views": len(held), "heldout_psnr_db": psnr,
         "mask_preset": mcfg.preset_name, "mask_steps": mcfg.steps, "nerf_preset": args.nerf_preset,
         "nerf_steps": args.nerf_steps, "seconds": {k: round(v, 2) for k, v in t.items()},
+        "edge_band_px": edges[0], "backgrounds": views.backgrounds is not None,
+        "heldout_psnr_db_by_edge_band_px": {f"{e:g}": v for e, v in ((edges[0], psnr), *extra_edges.items())},
     }  # fmt: skip
     if args.reference:
         out["heldout_psnr_db_true_masks"], t["nerf_train_true_masks"], _ = object_nerf(true, "true")
@@ -220,6 +233,8 @@ def main() -> None:
     print(f"{'registered':<28}{res.sfm.n_registered}/{res.sfm.n_input} ({res.sfm.mean_reprojection_error:.2f} px)")
     print(f"{'camera errors (max)':<28}{rot.max():.2f} deg, {100 * centre.max() / orbit.radius_mm:.2f} % radius")
     print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}")
+    print(f"{'held-out PSNR by edge band':<28}" + ", ".join(f"{k} px: {v:.2f} dB"
+                                                         for k, v in out["heldout_psnr_db_by_edge_band_px"].items()))
     print(f"{'held-out PSNR':<28}{psnr:.2f} dB over {len(held)} views"
           + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else "")
           + (f" (true poses+masks+frames: {out['heldout_psnr_db_true_poses']:.2f} dB)" if args.true_poses else ""))

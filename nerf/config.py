@@ -78,6 +78,10 @@ class NerfConfig:
     fg_fraction: float = 0.6  # share of rays from mask pixels; the rest from a background band around the mask
     band_rel: float = 0.3  # band width = max(band_min_px, band_rel * sqrt(mask area in px))
     band_min_px: float = 4.0
+    # Views with known backgrounds (a capture's derived masks come with the layered scene's table and room): within
+    # this many px of a mask's boundary, either side, the target is the pixel's real colour over that background
+    # instead of "object" or "empty", so the silhouette comes from the images where a derived mask is least sure.
+    edge_band_px: float = 3.0
     pixel_jitter: bool = True
 
     # loss + optimiser

@@ -303,7 +303,8 @@ class LayeredScene(nn.Module):
     def render(self, K: np.ndarray, T_cam_from_obj: np.ndarray, width: int, height: int,
                chunk_rays: int | None = None, refine: bool = True) -> dict[str, np.ndarray]:
         """One OpenCV camera (K [3, 3], T_cam_from_obj [4, 4], mm): ``opacity`` float32 [H, W] of the object layer,
-        ``mask`` (opacity > 0.5) and ``rgb`` uint8 [H, W, 3] of the whole layered scene.
+        ``mask`` (opacity > 0.5), ``rgb`` uint8 [H, W, 3] of the whole layered scene and ``background`` uint8
+        [H, W, 3] of the table and room alone.
 
         ``refine``: render every other pixel first and then, exactly, only the 2 x 2 blocks whose opacity is not
         saturated (< 0.02 or > 0.98) throughout their 3 x 3 neighbourhood; the others take their block's value. The
@@ -342,9 +343,18 @@ class LayeredScene(nn.Module):
             rgb_r, op_r = self._render_pixels(cams, uu.float(), vv.float(), chunk)
             op[vv, uu] = op_r
             rgb[vv, uu] = rgb_r
+        # The table and room alone at every pixel (no marching: cheap): what the object NeRF composites over near
+        # the derived masks' edges (NerfConfig.edge_band_px).
+        uu, vv = grid(H, W, 1, 0.0)
+        bg = []
+        for s in range(0, uu.numel(), chunk):
+            o, d, _ = cams.rays(torch.zeros(min(chunk, uu.numel() - s), dtype=torch.int64, device=dev),
+                                uu[s : s + chunk], vv[s : s + chunk])  # fmt: skip
+            bg.append(self.background(o, d))
+        bg_np = (torch.cat(bg).clamp(0, 1).view(H, W, 3) * 255 + 0.5).to(torch.uint8).cpu().numpy()
         op_np = op.cpu().numpy()
         rgb_np = (rgb * 255 + 0.5).to(torch.uint8).cpu().numpy()
-        return {"opacity": op_np, "mask": op_np > 0.5, "rgb": rgb_np}
+        return {"opacity": op_np, "mask": op_np > 0.5, "rgb": rgb_np, "background": bg_np}
 
     # ----------------------------------------------------------------------------------------------------------------
     def payload(self) -> dict:

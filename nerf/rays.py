@@ -58,19 +58,30 @@ class PixelPool:
     rgb: Tensor  # [P, 3] uint8
     n_fg: int
     n_bg: int
+    # With known backgrounds: the scene's colour behind the object at each pixel, and whether the pixel lies within
+    # edge_px of its mask's boundary (either side), where a derived mask is least sure and the real colour over the
+    # known background supervises instead (see NerfConfig.edge_band_px).
+    bg_rgb: Tensor | None = None  # [P, 3] uint8
+    edge: Tensor | None = None  # [P] bool
 
     @classmethod
     def build(
         cls, images: list[np.ndarray], masks: list[np.ndarray], device: torch.device | str, band_rel: float = 0.3,
-        band_min_px: float = 4.0,
+        band_min_px: float = 4.0, backgrounds: list[np.ndarray] | None = None, edge_px: float = 0.0,
     ) -> "PixelPool":  # fmt: skip
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("fv", "fu", "fvv", "frgb", "bv", "bu", "bvv", "brgb")}
+        keys = ("fv", "fu", "fvv", "frgb", "fbg", "fedge", "bv", "bu", "bvv", "brgb", "bbg", "bedge")
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+        known = backgrounds is not None and edge_px > 0
         for i, (img, m) in enumerate(zip(images, masks)):
+            inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)  # distance to the background
             vs, us = np.nonzero(m)
             parts["fv"].append(np.full(len(us), i))
             parts["fu"].append(us)
             parts["fvv"].append(vs)
             parts["frgb"].append(img[vs, us])
+            if known:
+                parts["fbg"].append(backgrounds[i][vs, us])
+                parts["fedge"].append(inside[vs, us] <= edge_px)
             band = max(band_min_px, band_rel * float(np.sqrt(m.sum())))
             dist = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
             vs, us = np.nonzero((dist > 0) & (dist <= band))
@@ -78,15 +89,21 @@ class PixelPool:
             parts["bu"].append(us)
             parts["bvv"].append(vs)
             parts["brgb"].append(img[vs, us])
-        cat = {k: np.concatenate(v) for k, v in parts.items()}
+            if known:
+                parts["bbg"].append(backgrounds[i][vs, us])
+                parts["bedge"].append(dist[vs, us] <= edge_px)
+        cat = {k: np.concatenate(v) if v else None for k, v in parts.items()}
         n_fg, n_bg = len(cat["fu"]), len(cat["bu"])
+        both = lambda a, b, dt: torch.as_tensor(np.concatenate([cat[a], cat[b]]), dtype=dt, device=device)  # noqa: E731
         return cls(
-            view=torch.as_tensor(np.concatenate([cat["fv"], cat["bv"]]), dtype=torch.int64, device=device),
-            u=torch.as_tensor(np.concatenate([cat["fu"], cat["bu"]]), dtype=torch.float32, device=device),
-            v=torch.as_tensor(np.concatenate([cat["fvv"], cat["bvv"]]), dtype=torch.float32, device=device),
-            rgb=torch.as_tensor(np.concatenate([cat["frgb"], cat["brgb"]]), dtype=torch.uint8, device=device),
+            view=both("fv", "bv", torch.int64),
+            u=both("fu", "bu", torch.float32),
+            v=both("fvv", "bvv", torch.float32),
+            rgb=both("frgb", "brgb", torch.uint8),
             n_fg=n_fg,
             n_bg=n_bg,
+            bg_rgb=both("fbg", "bbg", torch.uint8) if known else None,
+            edge=both("fedge", "bedge", torch.bool) if known else None,
         )
 
     def sample(self, n: int, fg_fraction: float, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:

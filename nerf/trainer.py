@@ -10,7 +10,10 @@ One training step: occupancy update (every ``occ_update_every`` steps), a batch 
 ``fg_fraction`` from mask pixels, the rest from a background band around the masks), marching with empty-space skipping
 and early termination, the field on the packed samples, volume rendering, and the loss
     MSE(rgb + (1 - opacity) * bg, mask ? pixel : bg) + w * BCE(opacity, mask) [+ w_d * distortion]
-with a random background colour bg per ray (so empty space must be transparent), Adam (eps 1e-15), warm-up then
+with a random background colour bg per ray (so empty space must be transparent). Views with ``backgrounds`` (the scene
+behind the object, e.g. a capture's layered mask field) change that within ``edge_band_px`` of each mask boundary: there
+the target is the real pixel, bg that background, and no BCE, so a derived mask's uncertain edge is settled by the
+images. Adam (eps 1e-15), warm-up then
 exponential lr decay, fp16 autocast and grad scaling on CUDA. The batch adapts its ray count to hold about
 ``target_samples`` samples (Instant-NGP). The hot path has no ``.item()``: the loss/PSNR are read every
 ``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the
@@ -114,10 +117,12 @@ def _view_arrays(views) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray,
 
 
 def views_fingerprint(images: list[np.ndarray], masks: list[np.ndarray], K: np.ndarray, T: np.ndarray,
-                      box: np.ndarray | None = None) -> str:
+                      box: np.ndarray | None = None, backgrounds: list[np.ndarray] | None = None) -> str:
     h = hashlib.blake2b(digest_size=16)
     if box is not None:
         h.update(b"box" + np.ascontiguousarray(box, dtype=np.float64).tobytes())
+    for bg in backgrounds or ():
+        h.update(b"bg" + np.ascontiguousarray(bg).tobytes())
     h.update(np.ascontiguousarray(K).tobytes())
     h.update(np.ascontiguousarray(T).tobytes())
     for img, m in zip(images, masks):
@@ -283,11 +288,17 @@ def train_nerf(
         )
     validate_views(views, check_masks=not unmasked)
     images, masks, K, T, names = _view_arrays(views)
+    backgrounds = getattr(views, "backgrounds", None)
+    if backgrounds is not None:
+        backgrounds = _as_list(backgrounds, "backgrounds")
+        if len(backgrounds) != len(images) or any(b.shape != im.shape for b, im in zip(backgrounds, images)):
+            raise ViewsError(f"{getattr(views, 'source', '') or 'views'}: backgrounds must match the images "
+                             f"({len(images)} of {images[0].shape}), got {len(backgrounds)}")  # fmt: skip
     dev = resolve_device(config.device)
     t0 = time.perf_counter()
     if unmasked:  # masks carry no information: leave them out of the fingerprint
         masks = [np.ones(img.shape[:2], bool) for img in images]
-    fp = views_fingerprint(images, masks, K, T, box)
+    fp = views_fingerprint(images, masks, K, T, box, backgrounds)
     out = Path(out_dir) if out_dir is not None else None
 
     ckpt, ckpt_path = None, latest_checkpoint(out) if (out is not None and resume) else None
@@ -405,7 +416,8 @@ def train_nerf(
         box_lo, box_hi = model.field.bound_lo.clone(), model.field.bound_hi.clone()
         # "fg" = pixels whose ray crosses the box; the band around that silhouette trains the background only.
         masks = _box_silhouettes(images, cams, box_lo, box_hi)
-    pool = PixelPool.build(images, masks, dev, band_rel=config.band_rel, band_min_px=config.band_min_px)
+    pool = PixelPool.build(images, masks, dev, band_rel=config.band_rel, band_min_px=config.band_min_px,
+                           backgrounds=backgrounds if bgf is None else None, edge_px=config.edge_band_px)
     renderer = model.renderer()
     renderer.resolved_sampler()
     field.encoding.resolved_backend(dev)
@@ -439,7 +451,12 @@ def train_nerf(
         o, d, _ = cams.rays(pool.view[idx], u, v)
         if bgf is None:
             bg = torch.rand(n_rays, 3, device=dev, generator=gen)
-            target = torch.where(is_fg[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
+            supervised = is_fg  # pixels whose target is their real colour
+            if pool.edge is not None:  # near a mask edge: the real colour over the known background
+                edge = pool.edge[idx]
+                bg = torch.where(edge[:, None], pool.bg_rgb[idx].float() * (1.0 / 255.0), bg)
+                supervised = is_fg | edge
+            target = torch.where(supervised[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
         else:  # box mode: every pixel's real colour; behind the box, the background field
             target = pool.rgb[idx].float() * (1.0 / 255.0)
             with model.autocast():
@@ -451,8 +468,10 @@ def train_nerf(
         mse = F.mse_loss(pred, target)
         loss = mse
         if config.opacity_loss_weight > 0 and bgf is None:
-            bce = F.binary_cross_entropy(opacity.clamp(1e-5, 1.0 - 1e-5), is_fg.float())
-            loss = loss + config.opacity_loss_weight * bce
+            bce = F.binary_cross_entropy(opacity.clamp(1e-5, 1.0 - 1e-5), is_fg.float(), reduction="none")
+            if pool.edge is not None:  # the mask is not trusted near its edges
+                bce = bce * (~pool.edge[idx]).float()
+            loss = loss + config.opacity_loss_weight * bce.mean()
         if config.distortion_loss_weight > 0:
             loss = loss + config.distortion_loss_weight * distortion_loss(r["samples"], r["weights"])
         opt.zero_grad(set_to_none=True)

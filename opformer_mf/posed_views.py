@@ -29,6 +29,9 @@ class PosedViews:
     names: list[str] = field(default_factory=list)  # per view: where it came from (file path), for messages
     obj_id: int = 1
     source: str = ""  # e.g. "bop-onboarding:/data/hope/onboarding_static/obj_000001_up"
+    # [N, H, W, 3] uint8 or None: the scene behind the object in each view where known (a capture's derived masks
+    # come with the layered scene's table and room); NeRF training then trusts the image over the mask near its edges
+    backgrounds: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.images)
@@ -41,6 +44,7 @@ class PosedViews:
         return PosedViews(
             images=self.images[idx], masks=self.masks[idx], K=self.K[idx], T_cam_from_obj=self.T_cam_from_obj[idx],
             names=[self.name(int(i)) for i in idx], obj_id=self.obj_id, source=self.source,
+            backgrounds=None if self.backgrounds is None else self.backgrounds[idx],
         )  # fmt: skip
 
     @property

@@ -108,12 +108,14 @@ class CaptureResult:
     warnings: list[str] = field(default_factory=list)
     mask_source: str = "none"  # "user" | "nerf" | "none"
     nerf_box: np.ndarray | None = None  # [2, 3] the box the NeRF was trained in (object frame, `units`)
+    backgrounds: np.ndarray | None = None  # [N, H, W, 3] uint8: the mask field's table + room behind the object
 
     def posed_views(self, obj_id: int = 1) -> PosedViews:
         if self.masks is None:
             raise ValueError("this capture has no masks (poses_only); PosedViews need masks")
         return PosedViews(images=self.images, masks=self.masks, K=self.K, T_cam_from_obj=self.T_cam_from_obj,
-                          names=list(self.names), obj_id=obj_id, source=f"capture:{self.frames.source}")  # fmt: skip
+                          names=list(self.names), obj_id=obj_id, source=f"capture:{self.frames.source}",
+                          backgrounds=self.backgrounds)  # fmt: skip
 
     def summary(self) -> str:
         s = self.box_size
@@ -174,14 +176,27 @@ def masks_from_opacity(model, views: PosedViews, threshold: float = 0.5, clean: 
     ``model.render(K, T_cam_from_obj, width, height)`` must return a mapping with ``'opacity'`` [H, W] (numpy or
     torch); a field whose object density lives only in the object box gives the object's silhouette.
     """
+    return masks_and_backgrounds(model, views, threshold, clean, min_component, max_hole)[0]
+
+
+def masks_and_backgrounds(model, views: PosedViews, threshold: float = 0.5, clean: bool = False,
+                          min_component: float = 0.1, max_hole: float = 0.02
+                          ) -> tuple[np.ndarray, np.ndarray | None]:  # fmt: skip
+    """:func:`masks_from_opacity`, plus the scene behind the object ([N, H, W, 3] uint8) where the model renders one
+    (``'background'``, as the layered mask field does), else None."""
     if model is None:
         raise NotImplementedError("masks from NeRF opacity need a trained NeRF model; none is available")
     if not hasattr(model, "render"):
         raise TypeError(f"{type(model).__name__} has no render(K, T, w, h) method")
     n, H, W = len(views), views.images.shape[1], views.images.shape[2]
     out = np.zeros((n, H, W), bool)
+    bgs: list[np.ndarray] | None = []
     for i in range(n):
         r = model.render(views.K[i], views.T_cam_from_obj[i], W, H)
+        if bgs is not None and "background" in r and np.asarray(r["background"]).shape == (H, W, 3):
+            bgs.append(np.asarray(r["background"], dtype=np.uint8))
+        else:
+            bgs = None
         if "opacity" not in r:
             raise KeyError(f"{type(model).__name__}.render returned no 'opacity' (keys: {sorted(r)})")
         op = r["opacity"]
@@ -192,7 +207,7 @@ def masks_from_opacity(model, views: PosedViews, threshold: float = 0.5, clean: 
         out[i] = op > threshold
         if clean:
             out[i] = clean_mask(out[i], min_component, max_hole)
-    return out
+    return out, (np.stack(bgs) if bgs else None)
 
 
 def mask_box(box_size: np.ndarray, pad: float = 0.2, table_cut: float = 0.015, plane_noise: float = 0.0
@@ -327,8 +342,9 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
                               T_cam_from_obj=T, names=list(res.names), obj_id=obj_id,
                               source=f"capture:{res.frames.source} (unmasked)")  # fmt: skip
         model = train_nerf(unmasked, box * f, table_z * f, Path(nerf_dir) if nerf_dir is not None else None)
-        res.masks = masks_from_opacity(model, unmasked, cfg.opacity_threshold, clean=True,
-                                       min_component=cfg.mask_min_component, max_hole=cfg.mask_max_hole)  # fmt: skip
+        res.masks, res.backgrounds = masks_and_backgrounds(model, unmasked, cfg.opacity_threshold, clean=True,
+                                                           min_component=cfg.mask_min_component,
+                                                           max_hole=cfg.mask_max_hole)  # fmt: skip
         res.mask_source = "nerf"
         res.nerf_box = box
     else:
@@ -347,6 +363,8 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
         keep = np.nonzero(ok)[0]
         res.images, res.K, res.T_cam_from_obj = res.images[keep], res.K[keep], res.T_cam_from_obj[keep]
         res.masks, res.view_index = res.masks[keep], res.view_index[keep]
+        if res.backgrounds is not None:
+            res.backgrounds = res.backgrounds[keep]
         res.names = [res.names[i] for i in keep]
     return res
 
