@@ -259,6 +259,8 @@ def bench_latency(args) -> dict:
         "crop": args.crop,
         "templates": len(objects[0]),
         "template_patches": len(objects[0]) * (args.crop // 14) ** 2,
+        # the decoder runs on the foreground template patches only
+        "template_fg_patches": int(est.provider.encode_templates(objects[0]).fg.sum()),
         "objects": args.objects,
         "model_build_s": build_s,
         "weights_fingerprint_s": fp_s,
@@ -334,6 +336,7 @@ def print_latency(r: dict) -> None:
     print(f"device: {r['device']}  torch {r['torch']}  {'SMALL (tiny ViT)' if r['small'] else 'ViT-L/14 + d=576'}  "
           f"crop {r['crop']} px  {r['templates']} templates ({r['template_patches']} patches)  {r['objects']} object(s)"
           f"  package {r['package']}")
+    print(f"template patches: {r['template_patches']}, {r['template_fg_patches']} of them foreground (decoder tokens)")
     print(f"template embedding per object (one-off): encode {r['embed_encode_s'] * 1e3:.1f} ms, add_templates "
           f"{r['embed_add_templates_s'] * 1e3:.1f} ms (cached: {r['add_templates_cached_s'] * 1e3:.1f} ms); "
           f"weights fingerprint once {r['weights_fingerprint_s'] * 1e3:.0f} ms")
