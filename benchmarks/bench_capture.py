@@ -88,6 +88,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--mask-preset", default="default", help="MaskFieldConfig preset (default: GPU, tiny: CPU)")
     ap.add_argument("--mask-steps", type=int, default=None)
+    ap.add_argument("--mask-set", nargs="+", metavar="KEY=JSON", help="MaskFieldConfig overrides, e.g. "
+                    "extrude_to_table=false")
     ap.add_argument("--nerf-preset", default="fast", help="NerfConfig preset of the object NeRF")
     ap.add_argument("--sampler", default="auto", choices=["auto", "torch", "nerfacc"],
                     help="the object NeRF's ray sampler (auto: nerfacc on CUDA, whose first use JIT-builds ~1 min)")
@@ -136,6 +138,9 @@ def main() -> None:
     rot, centre = camera_errors(T_est, orbit.T_cam_from_world[frames])
 
     overrides = {} if args.mask_steps is None else {"steps": args.mask_steps}
+    for kv in args.mask_set or ():
+        k, _, v = kv.partition("=")
+        overrides[k] = json.loads(v)
     mcfg = MaskFieldConfig.preset(args.mask_preset, device=args.device, **overrides)
     trainer = capture_mask_trainer(mcfg, progress=False)
     timing = {}

@@ -16,6 +16,7 @@ correspondences ("pnp_trained_like": 10 instances x 7 templates x 300 matches, 6
 
     python benchmarks/bench_estimator.py --json out.json     # CUDA if present: ViT-L, 420 px, 42 templates
     python benchmarks/bench_estimator.py --small --device cpu  # tiny ViT, 112 px: a CPU smoke run
+    python benchmarks/bench_estimator.py --templates composite # CAD templates of a procedural object (renderer)
     python benchmarks/bench_estimator.py --oracle-accuracy   # CPU + renderer: pose error of the oracle chain
 
 Prints a table and, with --json PATH, writes all numbers.
@@ -219,7 +220,14 @@ def bench_latency(args) -> dict:
     est.provider.fingerprint()
     fp_s = time.perf_counter() - t0
 
-    objects = [sphere_templates(o, args.crop, args.level) for o in range(1, args.objects + 1)]
+    if args.templates == "spheres":
+        objects = [sphere_templates(o, args.crop, args.level) for o in range(1, args.objects + 1)]
+    else:  # CAD-rendered templates of procedural objects: a real object's share of foreground template patches
+        from opformer_mf.templates.cad import templates_from_mesh
+        from opformer_mf.templates.procedural import make_textured_object
+
+        objects = [templates_from_mesh(make_textured_object(o, args.templates), obj_id=o, level=args.level,
+                                       size=args.crop, progress=False) for o in range(1, args.objects + 1)]  # fmt: skip
 
     def sync():
         if dev.type == "cuda":
@@ -437,6 +445,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--small", action="store_true", help="tiny ViT and 112 px: a quick CPU run")
     p.add_argument("--crop", type=int, default=None, help="crop and template size (default 420, --small 112)")
     p.add_argument("--level", type=int, default=1, help="icosphere level of the templates (1 = 42)")
+    p.add_argument("--templates", default="spheres", choices=["spheres", "box", "cylinder", "blob", "torus", "composite"],
+                   help="templates: ray-cast spheres (no renderer; they fill ~80%% of the template patches) or a "
+                        "procedural object of that kind rendered by the CAD renderer (40-55%%, like real objects)")
     p.add_argument("--instances", type=int, default=10)
     p.add_argument("--objects", type=int, default=1, help="objects the instances are spread over")
     p.add_argument("--max-batch", type=int, default=16)
