@@ -249,7 +249,7 @@ def match_descriptors_batched(
         neighbours = neighbours[:, :0]
 
     a = _select_layers(image, cfg.layers)  # [B, L', P, d]
-    t = _select_layers(templates, cfg.layers)  # [Bt, L', M, d]
+    t = _select_layers(templates, cfg.layers)  # [Bt, L', M_fg, d]
     a = a / a.shape[1]  # fold the layer average into one side once
 
     # ---- voting over the foreground template patches, in chunks of instances so B * P * M_fg stays bounded

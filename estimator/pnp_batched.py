@@ -35,7 +35,9 @@ Host syncs (CUDA): one per adaptive-stop round after the first (which problems a
 device -> host copy of all results; none per problem or hypothesis. K is inverted by its adjugate and the 6x6 LM
 systems by ``solve_ex`` (neither checks errors on the host); inputs go up in one pinned, non-blocking copy. On a GPU
 the cost is the ~1300 small kernel launches of a call (one round), not the arithmetic, so "auto" runs all
-hypotheses in one round there (``_round_sizes``).
+hypotheses in one round there (``_round_sizes``), and that round replays as a CUDA graph captured once per padded
+shape (problems padded to a multiple of 8, points to a multiple of 64; ``cuda_graph``): H100, 10 instances x 7
+templates, 30.6 -> 18.2 ms per image.
 
 Validation (tests/estimator/test_pnp_batched.py, CPU): on non-planar and planar synthetic problems with 40-70 %
 outliers the P3P solver recovers the pose as well as OpenCV SQPnP (rotation within 0.5 deg of each other at 1 px
@@ -325,7 +327,8 @@ def _cayley(w: Tensor) -> Tensor:
 
 
 def _solve_spd(A: Tensor, b: Tensor, tensor_ops: bool | None = None) -> tuple[Tensor, Tensor]:
-    """x [B, n] with A x = b for symmetric positive definite A [B, n, n], b [B, n]; ok [B] False where A is not.
+    """x [B, n] with A x = b for symmetric positive definite A [B, n, n], b [B, n]; ok [B] False where the solve
+    failed (singular for LAPACK's LU, not positive definite for the Cholesky).
 
     LAPACK's batched solve (``solve_ex``, no error check on the host) eagerly; while a CUDA graph is being captured, a
     Cholesky factorisation written in tensor ops instead (n = 6 here: ~90 tiny kernels that the graph replays at no

@@ -73,13 +73,13 @@ class PixelPool:
         parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         known = backgrounds is not None and edge_px > 0
         for i, (img, m) in enumerate(zip(images, masks)):
-            inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)  # distance to the background
             vs, us = np.nonzero(m)
             parts["fv"].append(np.full(len(us), i))
             parts["fu"].append(us)
             parts["fvv"].append(vs)
             parts["frgb"].append(img[vs, us])
             if known:
+                inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)  # distance to the background
                 parts["fbg"].append(backgrounds[i][vs, us])
                 parts["fedge"].append(inside[vs, us] <= edge_px)
             band = max(band_min_px, band_rel * float(np.sqrt(m.sum())))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -78,10 +79,18 @@ def test_capture_without_masks(orbit_capture, derived_capture):
     H, W = res.images.shape[1:3]
     r = model.render(res.K[0], res.T_cam_from_obj[0], W, H)
     assert _iou(r["mask"], res.masks[0]) > 0.95  # the saved field is the one the masks came from (before cleaning)
+    # ... and the table + room behind the object come with the masks, for the object NeRF's edge band: the frame's
+    # own pixels away from the object (the layered scene's fit there), not the object's
+    assert res.backgrounds is not None and res.backgrounds.shape == res.images.shape
+    assert res.posed_views().backgrounds is res.backgrounds
+    far = ~cv2.dilate(res.masks[0].astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    err = np.abs(res.backgrounds[0].astype(float) - res.images[0].astype(float)).mean(-1)
+    assert err[far].mean() < 25 and err[res.masks[0]].mean() > err[far].mean()
 
 
 # Object NeRF on the derived masks, held out: measured 17.7 and 18.4 dB mean in two runs (17.2 .. 19.0 per view; 14.1
-# dB after 150 steps), rendered-vs-true mask IoU 0.89 .. 0.94; ~21 s on 2 idle cores (training 18 s, 4 renders 2.5 s).
+# dB after 150 steps), 18.4 with the 3 px edge band over the mask field's background (17.8 without, same run),
+# rendered-vs-true mask IoU 0.89 .. 0.94; ~21 s on 2 idle cores (training 18 s, 4 renders 2.5 s).
 HOLDOUT = 9  # every k-th registered view is held out of the object NeRF
 NERF_STEPS = 400
 MIN_HELDOUT_PSNR = 15.0  # dB, mean over the held-out views (the GPU benchmark's bar is 28 dB at 640 x 480)
