@@ -110,8 +110,10 @@ def test_object_nerf_on_derived_masks(orbit_capture, derived_capture, tmp_path):
     n = len(views)
     held = np.arange(0, n, HOLDOUT)
     train = views.subset(np.setdiff1d(np.arange(n), held))
-    model = train_nerf(train, NerfConfig.preset("tiny", device="cpu", steps=NERF_STEPS), out_dir=tmp_path / "nerf",
-                       resume=False, progress=False)  # fmt: skip
+    # The edge band in px at this orbit's 320x240 is the default's 6 px at the GPU benchmark's 640x480 (a wider band
+    # leaves the tiny 400-step NeRF's outline unsettled: rendered-vs-true mask IoU min 0.79 at 6 px here).
+    cfg = NerfConfig.preset("tiny", device="cpu", steps=NERF_STEPS, edge_band_px=3.0)
+    model = train_nerf(train, cfg, out_dir=tmp_path / "nerf", resume=False, progress=False)
     H, W = views.images.shape[1:3]
     psnr, iou = [], []
     for j in held:
