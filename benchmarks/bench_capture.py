@@ -89,7 +89,7 @@ def main() -> None:
     ap.add_argument("--mask-preset", default="default", help="MaskFieldConfig preset (default: GPU, tiny: CPU)")
     ap.add_argument("--mask-steps", type=int, default=None)
     ap.add_argument("--mask-set", nargs="+", metavar="KEY=JSON", help="MaskFieldConfig overrides, e.g. "
-                    "extrude_to_table=false")
+                    "opacity_penalty=0.002 density_init=-6")
     ap.add_argument("--nerf-preset", default="fast", help="NerfConfig preset of the object NeRF")
     ap.add_argument("--sampler", default="auto", choices=["auto", "torch", "nerfacc"],
                     help="the object NeRF's ray sampler (auto: nerfacc on CUDA, whose first use JIT-builds ~1 min)")
