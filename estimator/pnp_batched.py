@@ -593,14 +593,15 @@ class _Graph:
 
     def __init__(self, pts: Tensor, K: Tensor, uniforms: Tensor, hypotheses: int, o: _DeviceOptions) -> None:
         self.pts, self.K, self.uniforms = pts.clone(), K.clone(), uniforms.clone()
-        side = torch.cuda.Stream(device=pts.device)
-        side.wait_stream(torch.cuda.current_stream(pts.device))
-        with torch.cuda.stream(side):  # warm-up off the capture stream (workspaces, lazy kernel loading)
-            _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
-        torch.cuda.current_stream(pts.device).wait_stream(side)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self.out = _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
+        with torch.cuda.device(pts.device):  # capture on the inputs' GPU, whichever is current
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):  # warm-up off the capture stream (workspaces, lazy kernel loading)
+                _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
+            torch.cuda.current_stream().wait_stream(side)
+            self.graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(self.graph):
+                self.out = _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
 
     def __call__(self, pts: Tensor, K: Tensor, uniforms: Tensor) -> Tensor:
         self.pts.copy_(pts)
