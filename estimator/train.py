@@ -813,7 +813,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) a training; returns a summary dict. See the module doc."""
     info, device = setup_distributed(cfg.device)
     try:
-        return _train(cfg, info, device)
+        out = _train(cfg, info, device)
+        if info.enabled:
+            # Every rank's last collectives complete before any tears gloo down: a rank that exited while the other
+            # still had work in flight aborted it at exit (SIGABRT, "terminate called without an active exception";
+            # seen once in the two-process CPU test). Only on success: after an error the other rank may never come.
+            dist.barrier()
+        return out
     finally:
         if info.enabled and dist.is_initialized():
             dist.destroy_process_group()
