@@ -434,22 +434,42 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
     res["batch"] = {"samples_per_ray": spr, "n_rays": n_rays}
     o, d, is_fg, bg, target = batch(n_rays)
 
-    # marching: early-termination first round; Phase A over the occupied region vs the whole box
+    # marching: kernels x early-termination first round; Phase A over the occupied region vs the whole box
+    kernels = ["torch", "triton"] if dev.type == "cuda" and importlib.util.find_spec("triton") else ["torch"]
     rows = []
-    for fr in (4, 8, 16, 32, 64):
-        rnd.first_round = fr
-        with _CountingDensity(field) as cnt, model.autocast():
-            kept = rnd.sample(o, d, stratified=True, generator=gen).n_samples
-        evals, rounds = cnt.points, cnt.calls
+    for kern in kernels:
+        rnd.march_kernel = kern
+        for fr in (4, 8, 16, 32, 64):
+            rnd.first_round = fr
+            with _CountingDensity(field) as cnt, model.autocast():
+                kept = rnd.sample(o, d, stratified=True, generator=gen).n_samples
+            evals, rounds = cnt.points, cnt.calls
 
-        def go():
-            with model.autocast():
-                rnd.sample(o, d, stratified=True, generator=gen)
+            def go():
+                with model.autocast():
+                    rnd.sample(o, d, stratified=True, generator=gen)
 
-        ms = 1e3 * timed_mean(go, dev, s["repeats"])
-        rows.append({"first_round": fr, "ms": ms, "density_points": evals, "rounds": rounds, "kept_samples": kept})
-        say(f"  march, first round {fr:2d}: {ms:6.2f} ms, {rounds} rounds, {evals / 1e3:.1f} k density points for "
-            f"{kept / 1e3:.1f} k kept samples ({n_rays} rays)")  # fmt: skip
+            ms = 1e3 * timed_mean(go, dev, s["repeats"])
+            rows.append({"kernel": kern, "first_round": fr, "ms": ms, "density_points": evals, "rounds": rounds,
+                         "kept_samples": kept})  # fmt: skip
+            say(f"  march ({kern}), first round {fr:2d}: {ms:6.2f} ms, {rounds} rounds, {evals / 1e3:.1f} k density "
+                f"points for {kept / 1e3:.1f} k kept samples ({n_rays} rays)")  # fmt: skip
+    if len(kernels) > 1:  # the two kernels on this trained model's grid: the same samples?
+        same = []
+        for fr in (8, 32):
+            rnd.first_round = fr
+            got = []
+            for kern in kernels:
+                rnd.march_kernel = kern
+                g2 = torch.Generator(device=dev).manual_seed(5)
+                with model.autocast():
+                    got.append(rnd.sample(o, d, stratified=True, generator=g2))
+            a, b = got
+            same.append(bool(a.n_samples == b.n_samples and torch.equal(a.ray_indices, b.ray_indices)
+                             and torch.equal(a.t_starts, b.t_starts)))  # fmt: skip
+        res["kernels_same_samples"] = same
+        say(f"  torch and Triton kernels give the same samples (first round 8, 32): {same}")
+    rnd.march_kernel = cfg.march_kernel
     rnd.first_round = cfg.march_first_round
     res["march"] = rows
     grid = model.grid
@@ -528,14 +548,22 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
         scaler.update()
         mark("optimizer")
 
-    for _ in range(2):
-        step(None)
-    phases: dict = {}
-    for _ in range(s["repeats"]):
-        step(phases)
-    res["step_phases_ms"] = {k: 1e3 * v / s["repeats"] for k, v in phases.items()}
-    res["step_phases_ms"]["sum"] = sum(res["step_phases_ms"].values())
-    res["step_ms_unsynced"] = 1e3 * timed_mean(lambda: step(None), dev, s["repeats"])
+    for kern in kernels:  # the configured kernel last: the profile below runs with it
+        rnd.march_kernel = kern
+        for _ in range(2):
+            step(None)
+        phases: dict = {}
+        for _ in range(s["repeats"]):
+            step(phases)
+        ph = {k: 1e3 * v / s["repeats"] for k, v in phases.items()}
+        ph["sum"] = sum(ph.values())
+        res.setdefault("step_phases_ms_by_kernel", {})[kern] = ph
+        res.setdefault("step_ms_unsynced_by_kernel", {})[kern] = 1e3 * timed_mean(lambda: step(None), dev, s["repeats"])
+        say(f"  training step ({kern} kernels, synced phases): " + ", ".join(f"{k} {v:.2f}" for k, v in ph.items())
+            + f" ms; unsynced {res['step_ms_unsynced_by_kernel'][kern]:.2f} ms")  # fmt: skip
+    rnd.march_kernel = cfg.march_kernel
+    res["step_phases_ms"] = ph
+    res["step_ms_unsynced"] = res["step_ms_unsynced_by_kernel"][kernels[-1]]
 
     def occ():
         with model.autocast():
@@ -577,8 +605,10 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
     frame, _ = object_frame(model)
     Kt, poses, _ = template_cameras(frame, 1, s["tsize"])
     rows = []
-    for chunk in (2**16, 2**18):
-        for fr in (8, 32):
+    chunk = 2**18
+    for kern in kernels:
+        rnd.march_kernel = kern
+        for fr in (8, 16, 32):
             rnd.first_round = fr
 
             def render():
@@ -586,9 +616,10 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
                     model.render(Kt, poses[i * 7 % len(poses)], s["tsize"], s["tsize"], chunk_rays=chunk)
 
             ms = 1e3 * timed_mean(render, dev, 1, warmup=1) / s["template_renders"]
-            rows.append({"chunk_rays": chunk, "first_round": fr, "ms_per_template": ms})
-            say(f"  template render {s['tsize']} px, chunk 2^{int(math.log2(chunk))}, first round {fr:2d}: {ms:.1f} ms")
+            rows.append({"kernel": kern, "chunk_rays": chunk, "first_round": fr, "ms_per_template": ms})
+            say(f"  template render {s['tsize']} px ({kern} kernels), chunk 2^18, first round {fr:2d}: {ms:.1f} ms")
     rnd.first_round = cfg.march_first_round
+    rnd.march_kernel = cfg.march_kernel
     res["template_render"] = rows
     return res
 

@@ -50,6 +50,7 @@ class NerfConfig:
     alpha_thre: float = 0.0
     sampler: str = "auto"  # auto (nerfacc on CUDA when usable) | torch | nerfacc
     march_first_round: int = 32  # our sampler's early termination: occupied samples per ray in its first round
+    march_kernel: str = "auto"  # our sampler's kernels: auto (Triton for CUDA tensors when installed) | torch | triton
 
     # occupancy grid + visual hull
     occ_resolution: int = 128
@@ -123,6 +124,8 @@ class NerfConfig:
             raise ValueError(f"NerfConfig.fg_fraction must be in (0, 1], got {self.fg_fraction}")
         if self.sampler not in ("auto", "torch", "nerfacc"):
             raise ValueError(f"NerfConfig.sampler must be auto|torch|nerfacc, got {self.sampler!r}")
+        if self.march_kernel not in ("auto", "torch", "triton"):
+            raise ValueError(f"NerfConfig.march_kernel must be auto|torch|triton, got {self.march_kernel!r}")
         if self.hashgrid_backend not in ("auto", "torch", "triton", "tcnn"):
             raise ValueError(f"NerfConfig.hashgrid_backend must be auto|torch|triton|tcnn, got {self.hashgrid_backend!r}")
 

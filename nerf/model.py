@@ -72,6 +72,7 @@ class NerfModel(nn.Module):
             self._renderer = RayRenderer(
                 self.field, self.grid, c.step_size, sampler=c.sampler, cone_angle=c.cone_angle,
                 early_stop_eps=c.early_stop_eps, alpha_thre=c.alpha_thre, first_round=c.march_first_round,
+                march_kernel=c.march_kernel,
             )  # fmt: skip
         return self._renderer
 

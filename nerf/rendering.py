@@ -94,7 +94,8 @@ class RayRenderer:
     """Sampler + field + compositing for rays in the normalised frame.
 
     sampler: "auto" (nerfacc for CUDA tensors when usable, else ours; logged), "torch" (ours) or "nerfacc"
-    (raises if unusable). ``first_round``: our sampler's first early-termination round (occupied samples per ray)."""
+    (raises if unusable). ``first_round``: our sampler's first early-termination round (occupied samples per ray);
+    ``march_kernel``: its kernels ("auto": Triton for CUDA tensors when installed, "torch", "triton")."""
 
     def __init__(
         self,
@@ -108,6 +109,7 @@ class RayRenderer:
         alpha_thre: float = 0.0,
         near: float = 0.0,
         first_round: int = 32,
+        march_kernel: str = "auto",
     ) -> None:
         if sampler not in ("auto", "torch", "nerfacc"):
             raise ValueError(f"RayRenderer: sampler must be 'auto', 'torch' or 'nerfacc', got {sampler!r}")
@@ -120,6 +122,7 @@ class RayRenderer:
         self.alpha_thre = alpha_thre
         self.near = near
         self.first_round = first_round
+        self.march_kernel = march_kernel
         self._nerfacc: NerfaccSampler | None = None
         self._resolved: str | None = None
 
@@ -160,7 +163,7 @@ class RayRenderer:
             assert self._nerfacc is not None
             return self._nerfacc(origins, dirs, self.step_size, **kw)
         return march_rays(origins, dirs, self.grid, self.step_size, generator=generator, first_round=self.first_round,
-                          **kw)  # fmt: skip
+                          kernel=self.march_kernel, **kw)  # fmt: skip
 
     def render(
         self,

@@ -15,13 +15,17 @@ Two samplers produce the same packed format (``RaySamples``: samples sorted by r
   a ray's surface (large f) against rounds, each one sync (small f).
 * ``NerfaccSampler``: nerfacc's ``OccGridEstimator.sampling`` (CUDA only) over the same binary grid.
 
-No Python loop runs over rays; syncs are one ``nonzero`` per phase/round.
+No Python loop runs over rays; syncs are one ``nonzero`` per phase/round. On CUDA the same samples come from Triton
+kernels (``_triton_march.py``) that walk each ray's lattice in registers: no [rays, steps] tensors, and each round
+writes only the samples it evaluates.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
+import os
 from dataclasses import dataclass
 from typing import Callable
 
@@ -101,11 +105,14 @@ def march_rays(
     generator: torch.Generator | None = None,
     max_points_per_chunk: int = 2**24,
     first_round: int = 32,
+    kernel: str = "auto",
 ) -> RaySamples:
     """March ``origins``/``dirs`` [N, 3] (unit dirs, normalised frame) through [-1, 1]^3.
 
     grid=None means every cell is occupied (the dense-uniform reference). ``stratified`` shifts each ray's sample
-    lattice by U[0, 1) * dt (training). See the module docstring for the early termination."""
+    lattice by U[0, 1) * dt (training). See the module docstring for the early termination. ``kernel``: "torch"
+    (the reference), "triton" (CUDA; raises without triton) or "auto" (Triton for CUDA tensors when triton is
+    installed, torch otherwise); both give the same samples."""
     n = origins.shape[0]
     dev = origins.device
     t_near, t_far = ray_aabb(origins, dirs)
@@ -133,6 +140,16 @@ def march_rays(
             # first lattice step whose midpoint can lie in the region, one step early for rounding
             k0 = (torch.floor((t_in - t_near) / dt - 0.5) - 1.0).clamp(min=0.0, max=float(max_steps))
             n_cols = w
+
+    if _use_triton(kernel, dev):
+        try:
+            return _march_triton(origins, dirs, grid, t_near, t_far, dt, k0, n_cols, sigma_fn, early_stop_eps,
+                                 alpha_thre, first_round)  # fmt: skip
+        except Exception as e:  # noqa: BLE001  (compile or launch failure: the torch twin gives the same samples)
+            if kernel == "triton":
+                raise
+            _TRITON_MARCH["failed"] = f"{type(e).__name__}: {e}"
+            log.error("Triton marching kernels failed on first use (%s); using the torch sampler", _TRITON_MARCH["failed"])
 
     ray_chunks, step_chunks = [], []
     rays_per_chunk = max(1, max_points_per_chunk // n_cols)
@@ -172,18 +189,98 @@ def march_rays(
             break
         r = ray[sel]
         ts, te = t_starts[sel], t_ends[sel]
-        sigma = sigma_fn(ts, te, r).float()
-        tau = (sigma * (te - ts)).double()
-        T = trans[r] * torch.exp(-segment_exclusive_cumsum(tau, r, n))
-        vis = T > early_stop_eps
-        if alpha_thre > 0.0:
-            vis &= -torch.expm1(-tau) >= alpha_thre
+        vis, trans = _round(sigma_fn, ts, te, r, n, trans, early_stop_eps, alpha_thre)
         keep[sel] = vis
-        trans = trans * torch.exp(-_segment_sum(tau, r, n))
         lo += width
         width *= 2
     sel = torch.nonzero(keep)[:, 0]
     return RaySamples(ray[sel], t_starts[sel], t_ends[sel], n)
+
+
+def _round(sigma_fn: SigmaFn, ts: Tensor, te: Tensor, r: Tensor, n: int, trans: Tensor, early_stop_eps: float,
+           alpha_thre: float) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """One early-termination round over samples [s] of rays r (sorted by ray, then t): (kept [s] bool, the rays'
+    transmittance after them [n] float64)."""
+    sigma = sigma_fn(ts, te, r).float()
+    tau = (sigma * (te - ts)).double()
+    T = trans[r] * torch.exp(-segment_exclusive_cumsum(tau, r, n))
+    vis = T > early_stop_eps
+    if alpha_thre > 0.0:
+        vis &= -torch.expm1(-tau) >= alpha_thre
+    return vis, trans * torch.exp(-_segment_sum(tau, r, n))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Triton kernels (CUDA): the same samples without the [rays, steps] lattice (see _triton_march.py)
+# --------------------------------------------------------------------------------------------------------------------
+_TRITON_MARCH: dict[str, str] = {}
+
+
+def _use_triton(kernel: str, dev: torch.device) -> bool:
+    if kernel not in ("auto", "torch", "triton"):
+        raise ValueError(f"march_rays: kernel must be 'auto', 'torch' or 'triton', got {kernel!r}")
+    if kernel == "torch":
+        return False
+    interpret = os.environ.get("TRITON_INTERPRET") == "1"  # Triton's CPU interpreter (tests)
+    usable = (dev.type == "cuda" or interpret) and importlib.util.find_spec("triton") is not None
+    if kernel == "triton":
+        if not usable:
+            raise RuntimeError("march_rays: kernel 'triton' needs CUDA tensors and the triton package")
+        return True
+    return usable and dev.type == "cuda" and "failed" not in _TRITON_MARCH
+
+
+def _march_triton(origins: Tensor, dirs: Tensor, grid: OccupancyGrid | None, t_near: Tensor, t_far: Tensor,
+                  dt: Tensor, k0: Tensor | None, n_cols: int, sigma_fn: SigmaFn | None, early_stop_eps: float,
+                  alpha_thre: float, first_round: int) -> RaySamples:  # fmt: skip
+    """``march_rays`` through the Triton kernels. Rounds as in the torch path, but each one writes only the
+    samples it evaluates (ranks [lo, lo + width) of the rays still alive), so the packed list of every occupied
+    sample is never built. One sync per round (its sample count) and one at the end."""
+    from ._triton_march import count_occupied, write_occupied  # noqa: PLC0415  (lazy: triton is CUDA-only)
+
+    n, dev = origins.shape[0], origins.device
+    bits = None if grid is None else grid.binary  # None: the dense reference, every cell occupied
+    geo = (origins, dirs, t_near, t_far, dt, k0, n_cols, bits)
+    total = count_occupied(*geo)  # [n] int32
+    rays = torch.arange(n, device=dev)
+
+    def take(want: Tensor, lo: int) -> tuple[Tensor, Tensor, Tensor]:
+        want = want.int()
+        csum = torch.cumsum(want, 0, dtype=torch.int64)
+        size = int(csum[-1]) if n else 0  # the round's sync
+        step = write_occupied(*geo, want, (csum - want).int(), lo, size)
+        r = torch.repeat_interleave(rays, want.long(), output_size=size)
+        ts = t_near[r] + step.float() * dt[r]
+        return r, ts, ts + dt[r]
+
+    if sigma_fn is None or (early_stop_eps <= 0.0 and alpha_thre <= 0.0):
+        r, ts, te = take(total, 0)
+        return RaySamples(r, ts, te, n)
+
+    trans = torch.ones(n, dtype=torch.float64, device=dev)
+    parts: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
+    lo, width = 0, first_round
+    alive = total > 0
+    while True:
+        want = torch.where(alive, (total - lo).clamp(0, width), 0)
+        r, ts, te = take(want, lo)
+        if r.numel() == 0:
+            break
+        vis, trans = _round(sigma_fn, ts, te, r, n, trans, early_stop_eps, alpha_thre)
+        parts.append((r, ts, te, vis))
+        lo += width
+        width *= 2
+        alive = (trans > early_stop_eps) & (total > lo)
+    if not parts:
+        empty = torch.zeros(0, device=dev)
+        return RaySamples(rays[:0], empty, empty, n)
+    r, ts, te, vis = (torch.cat(c) for c in zip(*parts))
+    sel = torch.nonzero(vis)[:, 0]
+    r, ts, te = r[sel], ts[sel], te[sel]
+    if len(parts) > 1:  # a ray's later rounds come after every ray's first: back to ray order (t order within)
+        order = torch.sort(r, stable=True).indices
+        r, ts, te = r[order], ts[order], te[order]
+    return RaySamples(r, ts, te, n)
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -243,3 +248,64 @@ def test_nerfacc_sampler_matches_ours():
     theirs = composite(s, sig(x), blob_rgb(x), backend="nerfacc")
     torch.testing.assert_close(theirs["opacity"], ours["opacity"], atol=0.02, rtol=0)
     torch.testing.assert_close(theirs["rgb"], ours["rgb"], atol=0.02, rtol=0)
+
+
+def _march_both_kernels(dev: str, n: int = 600):
+    """Our sampler with the torch and the Triton kernels on the same rays, grid and jitter, in every mode: no grid,
+    grid without early termination, early termination with small and default first rounds, cone steps."""
+    o, d = (t.to(dev) for t in camera_rays(n, seed=11, dist=2.5))
+    step = 2 * math.sqrt(3) / 256
+    grid = OccupancyGrid(32).to(dev)
+    for i in range(3):
+        grid.update(1000 + i, compact_sigma, step, threshold=1e-2, warmup_steps=10_000)
+
+    def sfn(ts, te, ri):
+        return compact_sigma(o[ri] + (0.5 * (ts + te))[:, None] * d[ri])
+
+    cases = [dict(grid=None), dict(grid=grid), dict(grid=grid, sigma_fn=sfn, first_round=2),
+             dict(grid=grid, sigma_fn=sfn), dict(grid=grid, sigma_fn=sfn, cone_angle=0.01, alpha_thre=1e-3)]  # fmt: skip
+    out = []
+    for case in cases:
+        runs = []
+        kw = {k: v for k, v in case.items() if k != "grid"}
+        for kernel in ("torch", "triton"):
+            g = torch.Generator(device=dev).manual_seed(3)
+            runs.append(march_rays(o, d, case["grid"], step, stratified=True, generator=g, kernel=kernel, **kw))
+        out.append(runs)
+    return out
+
+
+def _assert_same_samples(runs) -> None:
+    for ref, tri in runs:
+        assert ref.n_samples > 100
+        assert torch.equal(tri.ray_indices, ref.ray_indices)
+        assert torch.equal(tri.t_starts, ref.t_starts) and torch.equal(tri.t_ends, ref.t_ends)
+
+
+@cuda
+def test_triton_marching_kernels_give_the_torch_samples():
+    pytest.importorskip("triton")
+    _assert_same_samples(_march_both_kernels("cuda", n=4000))
+
+
+_INTERPRET_MARCH = """
+import sys
+sys.path[:0] = {paths!r}
+import tests.nerf.test_rendering as t
+t._assert_same_samples(t._march_both_kernels("cpu", n=200))
+print("TRITON-MARCH-OK")
+"""
+
+
+@pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="needs the triton package (CPU interpreter)")
+def test_triton_marching_kernels_in_interpreter_give_the_torch_samples():
+    """The kernels' lattice arithmetic, masks and stores, run by Triton's CPU interpreter on CPU tensors."""
+    import numpy as np
+
+    if tuple(int(v) for v in np.__version__.split(".")[:2]) >= (2, 4):
+        pytest.skip("Triton's interpreter takes int() of 1-element arrays for loop bounds, an error from numpy 2.4")
+    root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "TRITON_INTERPRET": "1"}
+    r = subprocess.run([sys.executable, "-c", _INTERPRET_MARCH.format(paths=[root])], env=env, capture_output=True,
+                       text=True, timeout=900, cwd=root)  # fmt: skip
+    assert "TRITON-MARCH-OK" in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
