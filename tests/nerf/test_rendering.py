@@ -290,7 +290,7 @@ def test_triton_marching_kernels_give_the_torch_samples():
 
 _INTERPRET_MARCH = """
 import sys
-sys.path[:0] = {paths!r}
+sys.path += {paths!r}  # after the installed package: the checkout root may hold only part of it
 import tests.nerf.test_rendering as t
 t._assert_same_samples(t._march_both_kernels("cpu", n=200))
 print("TRITON-MARCH-OK")
