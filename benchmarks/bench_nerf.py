@@ -439,7 +439,7 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
     rows = []
     for kern in kernels:
         rnd.march_kernel = kern
-        for fr in (4, 8, 16, 32, 64):
+        for fr in (4, 8, 16, 32, 64, 128, 256):
             rnd.first_round = fr
             with _CountingDensity(field) as cnt, model.autocast():
                 kept = rnd.sample(o, d, stratified=True, generator=gen).n_samples
@@ -608,7 +608,7 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
     chunk = 2**18
     for kern in kernels:
         rnd.march_kernel = kern
-        for fr in (8, 16, 32):
+        for fr in (16, 32, 64, 128):
             rnd.first_round = fr
 
             def render():

@@ -15,7 +15,22 @@ from torch import Tensor, nn
 from .encodings import SHEncoding, trunc_exp
 from .hashgrid import HashGridEncoding
 
-__all__ = ["NerfField"]
+__all__ = ["NerfField", "padded_size"]
+
+
+def padded_size(n: int, device: torch.device) -> int:
+    """Rows the field evaluates for ``n`` points: on CUDA, ``n`` rounded up to one of 8 sizes per power of two
+    (at most 12.5% more, multiples of 1024); elsewhere ``n``. cuBLAS chooses a GEMM algorithm for every new shape
+    (~0.1-0.2 ms of host time per matmul), and marching hands the MLPs a new sample count on every call, so without
+    buckets the host, not the GPU, sets the pace of a training step."""
+    if device.type != "cuda" or n == 0:
+        return n
+    q = max(1024, 1 << max(0, n.bit_length() - 4))
+    return -(-n // q) * q
+
+
+def _pad_rows(x: Tensor, rows: int) -> Tensor:
+    return x if x.shape[0] == rows else torch.cat([x, x.new_zeros(rows - x.shape[0], *x.shape[1:])])
 
 
 class NerfField(nn.Module):
@@ -70,11 +85,16 @@ class NerfField(nn.Module):
 
     def density(self, x: Tensor) -> Tensor:
         """x: [N, 3] in the normalised frame -> sigma [N] (per unit length of that frame)."""
-        return self._geo(x)[0]
+        n = x.shape[0]
+        return self._geo(_pad_rows(x, padded_size(n, x.device)))[0][:n]
 
     def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
-        """x: [N, 3] positions, d: [N, 3] unit directions -> (sigma [N] float32, rgb [N, 3] float32 in [0, 1])."""
+        """x: [N, 3] positions, d: [N, 3] unit directions -> (sigma [N] float32, rgb [N, 3] float32 in [0, 1]).
+        Padding rows (see ``padded_size``) are sliced off, so they get no gradient."""
+        n = x.shape[0]
+        rows = padded_size(n, x.device)
+        x, d = _pad_rows(x, rows), _pad_rows(d, rows)
         sigma, h = self._geo(x)
         sh = self.dir_encoding(d).to(h.dtype)
         rgb = torch.sigmoid(self.color_net(torch.cat([sh, h], dim=-1)).float())
-        return sigma, rgb
+        return sigma[:n], rgb[:n]

@@ -7,6 +7,8 @@ z = radius * t / |K^-1 [u, v, 1]| (K's last row is [0, 0, 1]).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -70,28 +72,29 @@ class PixelPool:
         band_min_px: float = 4.0, backgrounds: list[np.ndarray] | None = None, edge_px: float = 0.0,
     ) -> "PixelPool":  # fmt: skip
         keys = ("fv", "fu", "fvv", "frgb", "fbg", "fedge", "bv", "bu", "bvv", "brgb", "bbg", "bedge")
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         known = backgrounds is not None and edge_px > 0
-        for i, (img, m) in enumerate(zip(images, masks)):
+
+        def one(i: int) -> dict[str, np.ndarray]:
+            img, m = images[i], masks[i]
+            p: dict[str, np.ndarray] = {}
             vs, us = np.nonzero(m)
-            parts["fv"].append(np.full(len(us), i))
-            parts["fu"].append(us)
-            parts["fvv"].append(vs)
-            parts["frgb"].append(img[vs, us])
+            p["fv"], p["fu"], p["fvv"], p["frgb"] = np.full(len(us), i), us, vs, img[vs, us]
             if known:
                 inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)  # distance to the background
-                parts["fbg"].append(backgrounds[i][vs, us])
-                parts["fedge"].append(inside[vs, us] <= edge_px)
+                p["fbg"], p["fedge"] = backgrounds[i][vs, us], inside[vs, us] <= edge_px
             band = max(band_min_px, band_rel * float(np.sqrt(m.sum())))
             dist = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
             vs, us = np.nonzero((dist > 0) & (dist <= band))
-            parts["bv"].append(np.full(len(us), i))
-            parts["bu"].append(us)
-            parts["bvv"].append(vs)
-            parts["brgb"].append(img[vs, us])
+            p["bv"], p["bu"], p["bvv"], p["brgb"] = np.full(len(us), i), us, vs, img[vs, us]
             if known:
-                parts["bbg"].append(backgrounds[i][vs, us])
-                parts["bedge"].append(dist[vs, us] <= edge_px)
+                p["bbg"], p["bedge"] = backgrounds[i][vs, us], dist[vs, us] <= edge_px
+            return p
+
+        # Per view on a thread pool (OpenCV and numpy's copies release the GIL): 100 views of 512 px are ~1 s of
+        # one core's time before training can start.
+        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+            per_view = list(ex.map(one, range(len(images))))
+        parts = {k: [p[k] for p in per_view if k in p] for k in keys}
         cat = {k: np.concatenate(v) if v else None for k, v in parts.items()}
         n_fg, n_bg = len(cat["fu"]), len(cat["bu"])
         both = lambda a, b, dt: torch.as_tensor(np.concatenate([cat[a], cat[b]]), dtype=dt, device=device)  # noqa: E731

@@ -524,11 +524,13 @@ def train_nerf(
     _sync(dev)
     model.train_stats = {"steps": done, "seconds": elapsed(), "samples": n_samples_total, "stopped_by": stopped_by}
     model.eval()
+    t_save = time.perf_counter()
     if out is not None:
         checkpoint(done)
         model.save(out / "nerf.pt")
-    log.info("NeRF onboarding done in %.1f s (%d steps, %.1f s training, stopped by %s)", time.perf_counter() - t0,
-             done, model.train_stats["seconds"], stopped_by)  # fmt: skip
+    log.info("NeRF onboarding done in %.1f s (%d steps, %.1f s training, stopped by %s; final checkpoint + nerf.pt "
+             "%.2f s)", time.perf_counter() - t0, done, model.train_stats["seconds"], stopped_by,
+             time.perf_counter() - t_save)  # fmt: skip
     return model
 
 

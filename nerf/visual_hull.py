@@ -14,6 +14,8 @@
 from __future__ import annotations
 
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -48,8 +50,13 @@ class HullViews:
         Hm = max(m.shape[0] for m in masks)
         Wm = max(m.shape[1] for m in masks)
         dist = np.full((len(masks), Hm, Wm), np.inf, dtype=np.float32)
-        for i, m in enumerate(masks):
+
+        def one(i: int) -> None:  # threads: OpenCV releases the GIL
+            m = masks[i]
             dist[i, : m.shape[0], : m.shape[1]] = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
+
+        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+            list(ex.map(one, range(len(masks))))
         sizes = np.array([m.shape[:2] for m in masks], dtype=np.int64)
         return cls(
             dist=torch.from_numpy(dist).to(device), sizes=torch.from_numpy(sizes).to(device),
