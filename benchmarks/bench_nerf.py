@@ -606,10 +606,11 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
     Kt, poses, _ = template_cameras(frame, 1, s["tsize"])
     rows = []
     chunk = 2**18
+    fr0 = cfg.render_first_round
     for kern in kernels:
         rnd.march_kernel = kern
         for fr in (16, 32, 64, 128):
-            rnd.first_round = fr
+            model.config.render_first_round = fr
 
             def render():
                 for i in range(s["template_renders"]):
@@ -618,7 +619,7 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
             ms = 1e3 * timed_mean(render, dev, 1, warmup=1) / s["template_renders"]
             rows.append({"kernel": kern, "chunk_rays": chunk, "first_round": fr, "ms_per_template": ms})
             say(f"  template render {s['tsize']} px ({kern} kernels), chunk 2^18, first round {fr:2d}: {ms:.1f} ms")
-    rnd.first_round = cfg.march_first_round
+    model.config.render_first_round = fr0
     rnd.march_kernel = cfg.march_kernel
     res["template_render"] = rows
     return res
@@ -748,7 +749,7 @@ def main() -> int:
     ap.add_argument("--smoke", action="store_true", help="CPU-sized run (64 px, 16 views, tiny preset, 3 s curve)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     ap.add_argument("--presets", nargs="+", default=None,
-                    help="presets for the PSNR-vs-time curves (default: fast turbo; smoke: tiny)")
+                    help="presets for the PSNR-vs-time curves (default: fast; smoke: tiny)")
     ap.add_argument("--curve-seconds", type=float, default=None, help="training budget of each curve (default 40)")
     ap.add_argument("--eval-at", type=float, nargs="+", default=None,
                     help="training seconds of the curve's held-out evaluations (default 2.5 5 7.5 10 15 20 30 40)")
@@ -775,7 +776,7 @@ def main() -> int:
 
     dev = resolve_device(args.device)
     s = settings(args)
-    presets = args.presets or (["tiny"] if args.smoke else ["fast", "turbo"])
+    presets = args.presets or (["tiny"] if args.smoke else ["fast"])
     curve_s = args.curve_seconds or (3.0 if args.smoke else 40.0)
     eval_at = args.eval_at or ([1.0, 2.0, 3.0] if args.smoke else [2.5, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0])
     eval_at = sorted(t for t in eval_at if t <= curve_s)

@@ -3,10 +3,6 @@
 Presets (``NerfConfig.preset(name, **overrides)``):
     fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal, the lr held for the
                first half of the run (steps or ``max_seconds``), 2^18-ray render chunks.
-    turbo    - ``fast`` with throughput knobs only (same samples, same losses): early termination evaluates density
-               in rounds of 8, 16, 32, ... occupied samples instead of 32, 64, ... (an opaque surface stops a ray
-               within a few samples, so a first round of 32 mostly evaluates points behind it), and 2^18-ray render
-               chunks (fewer rounds per template). Meant for a time budget (``max_seconds``); ``steps`` is a cap.
     default  - 5000 steps, 1024 marching steps (Instant-NGP's step for a unit box).
     quality  - 20000 steps, 1024 marching steps, 2^19 samples per batch.
     tiny     - CPU (tests, debugging, 64 px views): 400 steps, 6 levels, 2^14 table, N_max 128, 64^3 occupancy,
@@ -49,7 +45,12 @@ class NerfConfig:
     early_stop_eps: float = 1e-4
     alpha_thre: float = 0.0
     sampler: str = "auto"  # auto (nerfacc on CUDA when usable) | torch | nerfacc
-    march_first_round: int = 32  # our sampler's early termination: occupied samples per ray in its first round
+    # Our sampler's early termination: occupied samples per ray in its first round, when training and when rendering.
+    # A round costs host time (a sync and its launches) more than density evaluations on a GPU, so a training batch
+    # (~40k rays) is best done in one round (H200, march: 5.9 ms at 32, 4.6 ms at 128), while a 420 px render (176k
+    # rays, more points per round) is fastest at 32 (17.4 ms vs 19.5 at 128). The kept samples do not depend on either.
+    march_first_round: int = 128
+    render_first_round: int = 32
     march_kernel: str = "auto"  # our sampler's kernels: auto (Triton for CUDA tensors when installed) | torch | triton
 
     # occupancy grid + visual hull
@@ -98,6 +99,7 @@ class NerfConfig:
     eps: float = 1e-15
     mlp_weight_decay: float = 1e-6
     amp: bool = True  # fp16 autocast + grad scaling on CUDA (ignored on CPU)
+    cuda_graphs: bool = True  # CUDA: replay the field + loss + backward half of a step as CUDA graphs (step_graph.py)
 
     # logging / checkpoints
     log_every: int = 100
@@ -113,7 +115,7 @@ class NerfConfig:
     def __post_init__(self) -> None:
         self.betas = tuple(self.betas)  # type: ignore[assignment]
         for name in ("steps", "render_steps", "occ_resolution", "target_samples", "init_rays", "min_rays", "max_rays",
-                     "march_first_round"):
+                     "march_first_round", "render_first_round"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"NerfConfig.{name} must be positive, got {getattr(self, name)}")
         if self.max_seconds is not None and not (math.isfinite(self.max_seconds) and self.max_seconds > 0):
@@ -154,14 +156,13 @@ class NerfConfig:
 
 
 PRESETS: dict[str, dict] = {
-    # fast / turbo hold the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out) and
+    # fast holds the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out) and
     # render in 2^18-ray chunks (162 templates at 420 px: 10.1 -> 6.0 s)
     "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18),
-    "turbo": dict(steps=2000, render_steps=512, march_first_round=8, render_chunk_rays=2**18, lr_decay_start=0.5),
     "default": dict(),
     "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17),
     "tiny": dict(
-        steps=400, n_levels=6, log2_hashmap_size=14, max_resolution=128.0, occ_resolution=64, render_steps=128,
+        steps=400, march_first_round=16, render_first_round=16, n_levels=6, log2_hashmap_size=14, max_resolution=128.0, occ_resolution=64, render_steps=128,
         target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096, occ_warmup_steps=64, lr=2e-2,
         lr_warmup_steps=20, lr_final_factor=0.3, distortion_loss_weight=0.1, log_every=25, checkpoint_every=0,
         render_chunk_rays=2**13, frame_resolution=64, bg_n_levels=6, bg_log2_hashmap_size=15,

@@ -141,7 +141,7 @@ class NerfModel(nn.Module):
             e = min(n, s + chunk)
             o, d, norm = cams.rays(view0[: e - s], u[s:e], v[s:e])
             with self.autocast():
-                out = rnd.render(o, d)
+                out = rnd.render(o, d, first_round=self.config.render_first_round)
             for k in keys:
                 acc[k].append(out[k].float())
             acc["dir"].append(d)

@@ -146,8 +146,10 @@ class RayRenderer:
         return self._resolved
 
     def sample(
-        self, origins: Tensor, dirs: Tensor, *, stratified: bool = False, generator: torch.Generator | None = None
+        self, origins: Tensor, dirs: Tensor, *, stratified: bool = False, generator: torch.Generator | None = None,
+        first_round: int | None = None,
     ) -> RaySamples:
+        """Samples of rays ``origins``/``dirs`` [N, 3]; ``first_round`` overrides the renderer's for this call."""
         backend = self.resolved_sampler()
         field = self.field
 
@@ -162,8 +164,8 @@ class RayRenderer:
         if backend == "nerfacc":
             assert self._nerfacc is not None
             return self._nerfacc(origins, dirs, self.step_size, **kw)
-        return march_rays(origins, dirs, self.grid, self.step_size, generator=generator, first_round=self.first_round,
-                          kernel=self.march_kernel, **kw)  # fmt: skip
+        return march_rays(origins, dirs, self.grid, self.step_size, generator=generator,
+                          first_round=first_round or self.first_round, kernel=self.march_kernel, **kw)  # fmt: skip
 
     def render(
         self,
@@ -173,9 +175,21 @@ class RayRenderer:
         stratified: bool = False,
         generator: torch.Generator | None = None,
         field_fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
+        first_round: int | None = None,
     ) -> dict[str, Tensor]:
         """origins, dirs: [N, 3] (unit dirs). Differentiable w.r.t. the field. Adds "n_samples" (host int)."""
-        samples = self.sample(origins, dirs, stratified=stratified, generator=generator)
+        samples = self.sample(origins, dirs, stratified=stratified, generator=generator, first_round=first_round)
+        return self.render_samples(origins, dirs, samples, field_fn=field_fn)
+
+    def render_samples(
+        self,
+        origins: Tensor,
+        dirs: Tensor,
+        samples: RaySamples,
+        field_fn: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None,
+    ) -> dict[str, Tensor]:
+        """The field and compositing over given samples of rays ``origins``/``dirs`` [N, 3]: ``render`` after its
+        sampling (no host syncs, so a CUDA graph can hold it)."""
         ri = samples.ray_indices
         x = origins[ri] + samples.t_mid[:, None] * dirs[ri]
         sigmas, rgbs = (field_fn or self.field)(x, dirs[ri])

@@ -59,6 +59,7 @@ from .model import MODEL_FORMAT, NerfModel, resolve_device
 from .rays import Cameras, PixelPool
 from .rendering import distortion_loss
 from .sampling import ray_aabb
+from .step_graph import StepBatch, StepGraphs
 from .visual_hull import work_frame_and_hull
 
 __all__ = ["NerfConfig", "PRESETS", "train_nerf", "validate_views", "ViewsError", "latest_checkpoint", "as_posed_views"]
@@ -421,6 +422,13 @@ def train_nerf(
     renderer = model.renderer()
     renderer.resolved_sampler()
     field.encoding.resolved_backend(dev)
+    # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
+    # sampler's compositing, no background field (its rays are resampled inside), no distortion loss.
+    graphs = None
+    if (config.cuda_graphs and dev.type == "cuda" and bgf is None and config.distortion_loss_weight == 0
+            and renderer.resolved_sampler() == "torch"):  # fmt: skip
+        graphs = StepGraphs(lambda b: _batch_loss(renderer, config, b)[:2], [p for g in groups for p in g["params"]],
+                            scaler, autocast=model.autocast)  # fmt: skip
     log.info(
         "NeRF onboarding: %d views, %d fg + %d band pixels, %s, preset %s, %d steps, setup %.2f s",
         len(images), pool.n_fg, pool.n_bg, dev, config.preset_name, config.steps, time.perf_counter() - t0,
@@ -452,30 +460,31 @@ def train_nerf(
         if bgf is None:
             bg = torch.rand(n_rays, 3, device=dev, generator=gen)
             supervised = is_fg  # pixels whose target is their real colour
+            bce_w = torch.ones(n_rays, device=dev)
             if pool.edge is not None:  # near a mask edge: the real colour over the known background
                 edge = pool.edge[idx]
                 bg = torch.where(edge[:, None], pool.bg_rgb[idx].float() * (1.0 / 255.0), bg)
                 supervised = is_fg | edge
+                bce_w = (~edge).float()  # the mask is not trusted near its edges
             target = torch.where(supervised[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
         else:  # box mode: every pixel's real colour; behind the box, the background field
             target = pool.rgb[idx].float() * (1.0 / 255.0)
+            bce_w = torch.zeros(n_rays, device=dev)  # no mask: no opacity target
             with model.autocast():
                 bg = bgf.render(o, d, segment_start(o, d, box_lo, box_hi)[0], stratified=True, generator=gen).float()
         with model.autocast():
-            r = renderer.render(o, d, stratified=True, generator=gen)
-        opacity = r["opacity"]
-        pred = r["rgb"] + (1.0 - opacity)[:, None] * bg
-        mse = F.mse_loss(pred, target)
-        loss = mse
-        if config.opacity_loss_weight > 0 and bgf is None:
-            bce = F.binary_cross_entropy(opacity.clamp(1e-5, 1.0 - 1e-5), is_fg.float(), reduction="none")
-            if pool.edge is not None:  # the mask is not trusted near its edges
-                bce = bce * (~pool.edge[idx]).float()
-            loss = loss + config.opacity_loss_weight * bce.mean()
-        if config.distortion_loss_weight > 0:
-            loss = loss + config.distortion_loss_weight * distortion_loss(r["samples"], r["weights"])
+            samples = renderer.sample(o, d, stratified=True, generator=gen)
+        batch = StepBatch(o, d, samples, target, bg, is_fg.float(), bce_w,
+                          torch.full((), 1.0 / n_rays, device=dev))  # fmt: skip
         opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
+        if graphs is not None:
+            loss, mse = graphs(batch)
+        else:
+            with model.autocast():
+                loss, mse, r = _batch_loss(renderer, config, batch)
+            if config.distortion_loss_weight > 0:
+                loss = loss + config.distortion_loss_weight * distortion_loss(r["samples"], r["weights"])
+            scaler.scale(loss).backward()
         scaler.step(opt)
         scaler.update()
         if budget is not None:  # host clock, no sync: the step's nonzero calls keep the host within a step of the GPU
@@ -483,8 +492,8 @@ def train_nerf(
         sched.step()
 
         # Batch size for ~target_samples samples; n_samples is a host int (the packed tensor's length).
-        n_samples_total += r["n_samples"]
-        s = max(r["n_samples"], 1) / n_rays
+        n_samples_total += samples.n_samples
+        s = max(samples.n_samples, 1) / n_rays
         spr = s if spr is None else 0.8 * spr + 0.2 * s
         n_rays = int(min(config.max_rays, max(config.min_rays, config.target_samples / spr)) // 64 * 64)
         n_rays = max(n_rays, 64)
@@ -523,6 +532,9 @@ def train_nerf(
     bar.close()
     _sync(dev)
     model.train_stats = {"steps": done, "seconds": elapsed(), "samples": n_samples_total, "stopped_by": stopped_by}
+    if graphs is not None:
+        model.train_stats.update(graph_captures=graphs.captures, graph_replays=graphs.replays,
+                                 graph_failed=graphs.failed)  # fmt: skip
     model.eval()
     t_save = time.perf_counter()
     if out is not None:
@@ -532,6 +544,20 @@ def train_nerf(
              "%.2f s)", time.perf_counter() - t0, done, model.train_stats["seconds"], stopped_by,
              time.perf_counter() - t_save)  # fmt: skip
     return model
+
+
+def _batch_loss(renderer, config: NerfConfig, b: StepBatch) -> tuple[Tensor, Tensor, dict]:
+    """(loss, mse, render outputs) of one batch: colour MSE over the composited background plus the weighted opacity
+    BCE, both normalised by the real ray count (``b.inv_rays``), so padded rays and samples change nothing."""
+    r = renderer.render_samples(b.origins, b.dirs, b.samples)
+    opacity = r["opacity"]
+    pred = r["rgb"] + (1.0 - opacity)[:, None] * b.background
+    mse = (pred - b.target).square().sum() * (b.inv_rays / 3.0)
+    loss = mse
+    if config.opacity_loss_weight > 0:
+        bce = F.binary_cross_entropy(opacity.clamp(1e-5, 1.0 - 1e-5), b.fg, reduction="none")
+        loss = loss + config.opacity_loss_weight * (bce * b.bce_weight).sum() * b.inv_rays
+    return loss, mse, r
 
 
 def _sync(dev: torch.device) -> None:

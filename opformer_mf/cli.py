@@ -123,9 +123,8 @@ def _add_onboard(sub) -> None:
     p.add_argument("--scale-mm", type=float, default=None,
                    help="millimetres per unit of transforms.json / COLMAP poses (1000 for metres); required there")
     p.add_argument("--out", type=Path, required=True, help="output folder (NeRF checkpoints, templates, report)")
-    p.add_argument("--preset", choices=["tiny", "fast", "turbo", "default", "quality"], default="default",
-                   help="NeRF preset: tiny (CPU, minutes), fast, turbo (fast with quicker marching), default, "
-                        "quality (GPU)")  # fmt: skip
+    p.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="default",
+                   help="NeRF preset: tiny (CPU, minutes), fast, default, quality (GPU)")
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the preset)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
                    help="training time budget: stop after S seconds of training (whichever of --steps and this comes "

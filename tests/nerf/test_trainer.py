@@ -169,7 +169,7 @@ def test_cuda_training_smoke(views, backend, sampler):
 
 
 def test_config_presets_and_round_trip():
-    for name in ("fast", "turbo", "default", "quality", "tiny"):
+    for name in ("fast", "default", "quality", "tiny"):
         cfg = NerfConfig.preset(name)
         assert cfg.preset_name == name
         assert NerfConfig.from_dict(cfg.to_dict()) == cfg

@@ -1,0 +1,170 @@
+"""The differentiable half of a NeRF training step (field, compositing, loss, backward) replayed as CUDA graphs.
+
+A step launches some 300 small kernels after marching: the hash grid, two MLPs, the SH encoding, per-ray
+compositing, the losses and their backward. At a batch of ~2^18 samples the GPU finishes them in ~3 ms, but the
+host needs 8-10 ms to launch them through Python and autograd, so the host sets the pace. Marching is data
+dependent (its sample count decides every later size) and stays eager; everything after it has static shapes once
+the sample and ray counts are rounded up (``padded_size``: 8 sizes per power of two), so it is captured once per
+(samples, rays) size and replayed.
+
+Padding changes nothing: a padded sample has t_start = t_end (zero length: zero weight, no transmittance change, no
+gradient) and belongs to the last ray; a padded ray has zero target and background and zero BCE weight, and the
+losses divide by the real ray count. ``pad_batch`` is that rule on its own (tested on the CPU against the unpadded
+batch); ``StepGraphs`` adds the capture (CUDA only).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from .field import padded_size
+from .sampling import RaySamples
+
+__all__ = ["StepBatch", "pad_batch", "StepGraphs"]
+
+log = logging.getLogger("opformer_mf.nerf")
+
+
+@dataclass
+class StepBatch:
+    """One training batch after marching (rays R, samples S)."""
+
+    origins: Tensor  # [R, 3] normalised frame
+    dirs: Tensor  # [R, 3] unit
+    samples: RaySamples  # S samples sorted by ray
+    target: Tensor  # [R, 3] float32 in [0, 1]
+    background: Tensor  # [R, 3] float32, composited behind the prediction
+    fg: Tensor  # [R] float32 opacity target (1: mask pixel)
+    bce_weight: Tensor  # [R] float32 per-ray weight of the opacity BCE (0: not trusted, or padding)
+    inv_rays: Tensor  # [] float32, 1 / (real ray count): the losses' normaliser
+
+
+LossFn = Callable[[StepBatch], tuple[Tensor, Tensor]]  # batch -> (loss, mse), both 0-d tensors
+
+
+def pad_batch(b: StepBatch, rays: int, samples: int) -> StepBatch:
+    """``b`` padded to ``rays`` rays and ``samples`` samples (>= its own) without changing the losses or gradients."""
+    R, S = b.origins.shape[0], b.samples.n_samples
+    if rays < R or samples < S:
+        raise ValueError(f"pad_batch: cannot pad {R} rays / {S} samples to {rays} / {samples}")
+
+    def rows(x: Tensor, n: int, fill: float = 0.0) -> Tensor:
+        if x.shape[0] == n:
+            return x
+        return torch.cat([x, x.new_full((n - x.shape[0], *x.shape[1:]), fill)])
+
+    s = b.samples
+    last = rays - 1  # >= every real ray index: the ray order stays sorted
+    ri = rows(s.ray_indices, samples, last)
+    return StepBatch(
+        origins=rows(b.origins, rays), dirs=rows(b.dirs, rays),
+        samples=RaySamples(ri, rows(s.t_starts, samples), rows(s.t_ends, samples), rays),
+        target=rows(b.target, rays), background=rows(b.background, rays), fg=rows(b.fg, rays),
+        bce_weight=rows(b.bce_weight, rays), inv_rays=b.inv_rays,
+    )  # fmt: skip
+
+
+@dataclass
+class _Graph:
+    graph: torch.cuda.CUDAGraph
+    inputs: StepBatch  # static buffers the graph reads
+    loss: Tensor
+    mse: Tensor
+    grads: list[Tensor | None]  # the graph's gradient tensors, one per parameter
+
+
+class StepGraphs:
+    """``loss_fn`` + ``scaler.scale(loss).backward()`` as CUDA graphs, one per padded (rays, samples) size (LRU of
+    ``max_graphs``, one shared memory pool). ``__call__`` leaves the gradients in the parameters' ``.grad`` for an
+    eager optimizer step and returns (loss, mse). A size seen for the first time runs eagerly on the padded buffers
+    (the warm-up capture needs; its gradients serve that step), then is captured. If a capture fails, every later
+    call runs eagerly (logged once)."""
+
+    def __init__(self, loss_fn: LossFn, params: list[Tensor], scaler: torch.amp.GradScaler, max_graphs: int = 8,
+                 autocast: Callable | None = None) -> None:  # fmt: skip
+        self.loss_fn = loss_fn
+        self.params = params
+        self.scaler = scaler
+        self.max_graphs = max_graphs
+        self.autocast = autocast
+        self.graphs: OrderedDict[tuple[int, int], _Graph] = OrderedDict()
+        self.pool = None
+        self.failed: str | None = None
+        self.captures = 0
+        self.replays = 0
+
+    def _forward_backward(self, batch: StepBatch) -> tuple[Tensor, Tensor]:
+        ctx = self.autocast() if self.autocast is not None else torch.autocast("cuda", enabled=False)
+        with ctx:
+            loss, mse = self.loss_fn(batch)
+        self.scaler.scale(loss).backward()
+        return loss.detach(), mse.detach()
+
+    def __call__(self, batch: StepBatch) -> tuple[Tensor, Tensor]:
+        R, S = batch.origins.shape[0], batch.samples.n_samples
+        key = (padded_size(R, batch.origins.device), padded_size(S, batch.origins.device))
+        if self.failed is not None:
+            for p in self.params:
+                p.grad = None
+            return self._forward_backward(batch)
+        g = self.graphs.get(key)
+        if g is not None:
+            self.graphs.move_to_end(key)
+            _copy_batch(g.inputs, batch)
+            g.graph.replay()
+            self.replays += 1
+            for p, gr in zip(self.params, g.grads):
+                p.grad = gr
+            return g.loss, g.mse
+        static = pad_batch(batch, *key)
+        static = StepBatch(**{k: (v.clone() if isinstance(v, Tensor) else v) for k, v in vars(static).items()})
+        static.samples = RaySamples(static.samples.ray_indices.clone(), static.samples.t_starts.clone(),
+                                    static.samples.t_ends.clone(), key[0])  # fmt: skip
+        # Warm-up (cuBLAS workspaces, Triton specialisations for these sizes), on the current stream so that its
+        # gradients, this step's, need no cross-stream bookkeeping.
+        for p in self.params:
+            p.grad = None
+        loss, mse = self._forward_backward(static)
+        warm = [p.grad for p in self.params]
+        try:
+            for p in self.params:
+                p.grad = None
+            graph = torch.cuda.CUDAGraph()
+            if self.pool is None:
+                self.pool = torch.cuda.graph_pool_handle()
+            with torch.cuda.graph(graph, pool=self.pool):
+                g_loss, g_mse = self._forward_backward(static)
+            self.graphs[key] = _Graph(graph, static, g_loss, g_mse, [p.grad for p in self.params])
+            self.captures += 1
+            while len(self.graphs) > self.max_graphs:
+                self.graphs.popitem(last=False)
+        except Exception as e:  # noqa: BLE001  (an op that cannot be captured: the eager step is the same math)
+            self.failed = f"{type(e).__name__}: {e}"
+            log.warning("training step CUDA graph capture failed (%s); training eagerly", self.failed)
+            self.graphs.clear()
+        for p, gr in zip(self.params, warm):
+            p.grad = gr
+        return loss, mse
+
+
+def _copy_batch(dst: StepBatch, src: StepBatch) -> None:
+    """Write ``src`` into the static (padded) buffers ``dst``, padding as ``pad_batch`` does."""
+    R, S = src.origins.shape[0], src.samples.n_samples
+    for name in ("origins", "dirs", "target", "background", "fg", "bce_weight"):
+        d, s = getattr(dst, name), getattr(src, name)
+        d[:R].copy_(s)
+        d[R:].zero_()
+    dst.inv_rays.copy_(src.inv_rays)
+    ds, ss = dst.samples, src.samples
+    ds.ray_indices[:S].copy_(ss.ray_indices)
+    ds.ray_indices[S:].fill_(dst.origins.shape[0] - 1)
+    ds.t_starts[:S].copy_(ss.t_starts)
+    ds.t_ends[:S].copy_(ss.t_ends)
+    ds.t_starts[S:].zero_()
+    ds.t_ends[S:].zero_()
