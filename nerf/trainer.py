@@ -44,7 +44,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
@@ -555,7 +554,10 @@ def _batch_loss(renderer, config: NerfConfig, b: StepBatch) -> tuple[Tensor, Ten
     mse = (pred - b.target).square().sum() * (b.inv_rays / 3.0)
     loss = mse
     if config.opacity_loss_weight > 0:
-        bce = F.binary_cross_entropy(opacity.clamp(1e-5, 1.0 - 1e-5), b.fg, reduction="none")
+        # BCE written out: F.binary_cross_entropy refuses to run under autocast, and the loss sits inside it (one
+        # region for the CUDA graph); opacity is float32 from compositing, so this is the same float32 math.
+        op = opacity.float().clamp(1e-5, 1.0 - 1e-5)
+        bce = -(b.fg * torch.log(op) + (1.0 - b.fg) * torch.log1p(-op))
         loss = loss + config.opacity_loss_weight * (bce * b.bce_weight).sum() * b.inv_rays
     return loss, mse, r
 
