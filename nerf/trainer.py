@@ -422,10 +422,9 @@ def train_nerf(
     renderer.resolved_sampler()
     field.encoding.resolved_backend(dev)
     # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
-    # sampler's compositing, no background field (its rays are resampled inside), no distortion loss.
+    # sampler's compositing, no background field (its rays are resampled inside).
     graphs = None
-    if (config.cuda_graphs and dev.type == "cuda" and bgf is None and config.distortion_loss_weight == 0
-            and renderer.resolved_sampler() == "torch"):  # fmt: skip
+    if config.cuda_graphs and dev.type == "cuda" and bgf is None and renderer.resolved_sampler() == "torch":
         graphs = StepGraphs(lambda b: _batch_loss(renderer, config, b)[:2], [p for g in groups for p in g["params"]],
                             scaler, autocast=model.autocast)  # fmt: skip
     log.info(
@@ -480,9 +479,7 @@ def train_nerf(
             loss, mse = graphs(batch)
         else:
             with model.autocast():
-                loss, mse, r = _batch_loss(renderer, config, batch)
-            if config.distortion_loss_weight > 0:
-                loss = loss + config.distortion_loss_weight * distortion_loss(r["samples"], r["weights"])
+                loss, mse, _ = _batch_loss(renderer, config, batch)
             scaler.scale(loss).backward()
         scaler.step(opt)
         scaler.update()
@@ -559,6 +556,9 @@ def _batch_loss(renderer, config: NerfConfig, b: StepBatch) -> tuple[Tensor, Ten
         op = opacity.float().clamp(1e-5, 1.0 - 1e-5)
         bce = -(b.fg * torch.log(op) + (1.0 - b.fg) * torch.log1p(-op))
         loss = loss + config.opacity_loss_weight * (bce * b.bce_weight).sum() * b.inv_rays
+    if config.distortion_loss_weight > 0:  # its mean over the batch's rays, padded ones (zero weights) not counted
+        dist = distortion_loss(r["samples"], r["weights"]) * b.samples.n_rays
+        loss = loss + config.distortion_loss_weight * dist * b.inv_rays
     return loss, mse, r
 
 

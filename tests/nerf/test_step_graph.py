@@ -44,8 +44,10 @@ def _loss_and_grads(model: NerfModel, b: StepBatch):
     return loss.detach(), mse.detach(), [p.grad.clone() for p in model.field.parameters()]
 
 
-def test_padded_batch_gives_the_same_loss_and_gradients():
+@pytest.mark.parametrize("distortion", [0.0, 0.1])
+def test_padded_batch_gives_the_same_loss_and_gradients(distortion):
     model = _model("cpu")
+    model.config.distortion_loss_weight = distortion
     b = _batch(model, 300, seed=1)
     assert b.samples.n_samples > 500
     loss, mse, grads = _loss_and_grads(model, b)
