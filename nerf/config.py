@@ -2,7 +2,8 @@
 
 Presets (``NerfConfig.preset(name, **overrides)``):
     fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal, the lr held for the
-               first half of the run (steps or ``max_seconds``), 2^18-ray render chunks.
+               first half of the run (steps or ``max_seconds``), 2^18-ray render chunks, distortion loss 0.1 (H100:
+               depth MAE 0.72% of the diameter without it, 0.55% at 0.05 after 11 s; 0.53% at 0.1 after 13 s).
     default  - 5000 steps, 1024 marching steps (Instant-NGP's step for a unit box).
     quality  - 20000 steps, 1024 marching steps, 2^19 samples per batch.
     tiny     - CPU (tests, debugging, 64 px views): 400 steps, 6 levels, 2^14 table, N_max 128, 64^3 occupancy,
@@ -158,7 +159,7 @@ class NerfConfig:
 PRESETS: dict[str, dict] = {
     # fast holds the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out) and
     # render in 2^18-ray chunks (162 templates at 420 px: 10.1 -> 6.0 s)
-    "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18),
+    "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18, distortion_loss_weight=0.1),
     "default": dict(),
     "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17),
     "tiny": dict(

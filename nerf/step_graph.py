@@ -86,7 +86,7 @@ class StepGraphs:
     (the warm-up capture needs; its gradients serve that step), then is captured. If a capture fails, every later
     call runs eagerly (logged once)."""
 
-    def __init__(self, loss_fn: LossFn, params: list[Tensor], scaler: torch.amp.GradScaler, max_graphs: int = 8,
+    def __init__(self, loss_fn: LossFn, params: list[Tensor], scaler: torch.amp.GradScaler, max_graphs: int = 24,
                  autocast: Callable | None = None) -> None:  # fmt: skip
         self.loss_fn = loss_fn
         self.params = params
