@@ -3,7 +3,8 @@
 Presets (``NerfConfig.preset(name, **overrides)``):
     fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal, the lr held for the
                first half of the run (steps or ``max_seconds``), 2^18-ray render chunks, distortion loss 0.1 (H100:
-               depth MAE 0.72% of the diameter without it, 0.55% at 0.05 after 11 s; 0.53% at 0.1 after 13 s).
+               depth MAE 0.72% of the diameter without it, 0.55% at 0.05 after 11 s; 0.53% at 0.1 after 13 s), our
+               sampler (Triton kernels, CUDA-graph steps) rather than nerfacc's.
     default  - 5000 steps, 1024 marching steps (Instant-NGP's step for a unit box).
     quality  - 20000 steps, 1024 marching steps, 2^19 samples per batch.
     tiny     - CPU (tests, debugging, 64 px views): 400 steps, 6 levels, 2^14 table, N_max 128, 64^3 occupancy,
@@ -157,13 +158,17 @@ class NerfConfig:
 
 
 PRESETS: dict[str, dict] = {
-    # fast holds the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out) and
-    # render in 2^18-ray chunks (162 templates at 420 px: 10.1 -> 6.0 s)
-    "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18, distortion_loss_weight=0.1),
+    # fast holds the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out), renders in
+    # 2^18-ray chunks (162 templates at 420 px: 10.1 -> 6.0 s) and marches with our sampler: with its Triton kernels
+    # and the CUDA-graph steps (nerfacc's sampler runs eagerly) an H100 trains at 80 steps/s, 32 dB in 9.6 s
+    # (nerfacc's, session 3: 62.9 steps/s, 32 dB in 19.6 s)
+    "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18, distortion_loss_weight=0.1,
+                 sampler="torch"),
     "default": dict(),
     "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17),
     "tiny": dict(
-        steps=400, march_first_round=16, render_first_round=16, n_levels=6, log2_hashmap_size=14, max_resolution=128.0, occ_resolution=64, render_steps=128,
+        steps=400, march_first_round=16, render_first_round=16, n_levels=6, log2_hashmap_size=14,
+        max_resolution=128.0, occ_resolution=64, render_steps=128,
         target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096, occ_warmup_steps=64, lr=2e-2,
         lr_warmup_steps=20, lr_final_factor=0.3, distortion_loss_weight=0.1, log_every=25, checkpoint_every=0,
         render_chunk_rays=2**13, frame_resolution=64, bg_n_levels=6, bg_log2_hashmap_size=15,
