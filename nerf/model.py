@@ -91,16 +91,18 @@ class NerfModel(nn.Module):
         height: int,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
         chunk_rays: int | None = None,
+        surface: str = "expected",
     ) -> dict[str, np.ndarray]:
         """Render one OpenCV camera (K [3, 3], T_cam_from_obj [4, 4] in mm) at width x height.
 
         Returns numpy arrays: ``rgb`` uint8 [H, W, 3] composited over ``background`` (RGB in [0, 1]); ``rgb_float``
         float32 [H, W, 3] premultiplied (over black); ``opacity`` float32 [H, W]; ``mask`` bool (opacity > 0.5);
-        ``depth`` float32 [H, W] camera z in mm from the opacity-normalised expected termination depth, 0 where
-        opacity <= 0.5; ``depth_median`` likewise from the depth where transmittance crosses 0.5; ``xyz`` float32
-        [H, W, 3] object coordinates in mm of the ``depth`` surface point, 0 where there is none.
+        ``depth`` float32 [H, W] camera z in mm of the surface, 0 where opacity <= 0.5; ``depth_median`` the camera
+        z where transmittance crosses 0.5 (0 where it does not); ``xyz`` float32 [H, W, 3] object coordinates in mm
+        of the surface point, 0 where there is none. ``surface``: "expected" (the opacity-normalised expected
+        termination depth) or "median" (where transmittance crosses 0.5: sharper, what templates use).
         """
-        t = self.render_tensors(K, T_cam_from_obj, width, height, background, chunk_rays)
+        t = self.render_tensors(K, T_cam_from_obj, width, height, background, chunk_rays, surface)
         return {k: v.cpu().numpy() for k, v in t.items()}
 
     @torch.no_grad()
@@ -112,10 +114,14 @@ class NerfModel(nn.Module):
         height: int,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
         chunk_rays: int | None = None,
+        surface: str = "expected",
     ) -> dict[str, Tensor]:
         """``render`` without the copies to the host: the same keys and shapes as tensors on the model's device
         (callers that post-process many views, like the template writer, stay on the GPU)."""
         from opformer_mf.geometry import check_K, check_pose  # noqa: PLC0415
+
+        if surface not in ("expected", "median"):
+            raise ValueError(f"NerfModel.render: surface must be 'expected' or 'median', got {surface!r}")
 
         K = check_K(K, "NerfModel.render: K")
         T = check_pose(T_cam_from_obj, "NerfModel.render: T_cam_from_obj")
@@ -152,10 +158,11 @@ class NerfModel(nn.Module):
         op = cat["opacity"].clamp(0, 1)
         bg = torch.tensor(background, dtype=torch.float32, device=dev)
         rgb_c = rgb_f + (1.0 - op)[:, None] * bg
-        z = r * cat["depth"] / cat["norm"]
+        t_surf = cat["depth"] if surface == "expected" else cat["depth_median"]
+        z = r * t_surf / cat["norm"]
         z_med = r * cat["depth_median"] / cat["norm"]
-        hit = cat["depth"] > 0
-        p_n = cams.origin[0] + cat["depth"][:, None] * cat["dir"]
+        hit = t_surf > 0
+        p_n = cams.origin[0] + t_surf[:, None] * cat["dir"]
         xyz = torch.as_tensor(self.frame.center, dtype=torch.float32, device=dev) + r * p_n
         xyz = torch.where(hit[:, None], xyz, torch.zeros_like(xyz))
         H, W = height, width

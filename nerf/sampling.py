@@ -149,7 +149,8 @@ def march_rays(
             if kernel == "triton":
                 raise
             _TRITON_MARCH["failed"] = f"{type(e).__name__}: {e}"
-            log.error("Triton marching kernels failed on first use (%s); using the torch sampler", _TRITON_MARCH["failed"])
+            log.error("Triton marching kernels failed on first use (%s); using the torch sampler",
+                      _TRITON_MARCH["failed"])
 
     ray_chunks, step_chunks = [], []
     rays_per_chunk = max(1, max_points_per_chunk // n_cols)

@@ -110,7 +110,8 @@ def test_save_load_roundtrip(tmp_path):
 
 
 def test_templates_from_nerf_match_per_view_renders():
-    """The template writer's device-side NOCS / masking equals the definition on render()'s host arrays."""
+    """The template writer's device-side NOCS / masking equals the definition on render()'s host arrays (of the
+    templates' surface, the median termination depth)."""
     from opformer_mf.templates.from_nerf import templates_from_nerf
 
     model = make_model()
@@ -119,7 +120,8 @@ def test_templates_from_nerf_match_per_view_renders():
     ts = templates_from_nerf(model, level=0, size=28, frame=frame, progress=False)
     assert len(ts) == 12 and ts.mask.any(axis=(1, 2)).all()
     for i in (0, 5, 11):
-        r = model.render(ts.K[i], ts.poses[i], 28, 28)
+        r = model.render(ts.K[i], ts.poses[i], 28, 28, surface="median")
+        np.testing.assert_array_equal(r["depth"], r["depth_median"])
         m = r["depth"] > 0
         np.testing.assert_array_equal(ts.mask[i], m)
         np.testing.assert_array_equal(ts.depth[i], r["depth"])

@@ -263,7 +263,8 @@ def _march_both_kernels(dev: str, n: int = 600):
         return compact_sigma(o[ri] + (0.5 * (ts + te))[:, None] * d[ri])
 
     cases = [dict(grid=None), dict(grid=grid), dict(grid=grid, sigma_fn=sfn, first_round=2),
-             dict(grid=grid, sigma_fn=sfn), dict(grid=grid, sigma_fn=sfn, cone_angle=0.01, alpha_thre=1e-3)]  # fmt: skip
+             dict(grid=grid, sigma_fn=sfn),
+             dict(grid=grid, sigma_fn=sfn, cone_angle=0.01, alpha_thre=1e-3)]  # fmt: skip
     out = []
     for case in cases:
         runs = []

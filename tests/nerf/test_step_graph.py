@@ -1,4 +1,4 @@
-"""The training step's graph half: padding changes no loss or gradient (CPU), and graphs replay the eager step (CUDA)."""
+"""The training step's graph half: padding changes no loss or gradient (CPU); graphs replay the eager step (CUDA)."""
 
 from __future__ import annotations
 
