@@ -401,9 +401,9 @@ class _CountingDensity:
 def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfacc: bool) -> dict:
     """Where a training step's and a template render's time goes, on a copy of a trained model."""
     from opformer_mf.nerf.rays import Cameras, PixelPool
-    from opformer_mf.nerf.rendering import composite
     from opformer_mf.nerf.sampling import march_rays
-    from opformer_mf.nerf.trainer import _view_arrays
+    from opformer_mf.nerf.step_graph import StepBatch
+    from opformer_mf.nerf.trainer import _batch_loss, _view_arrays
     from opformer_mf.templates.views import template_cameras
 
     model = copy.deepcopy(model)
@@ -511,7 +511,7 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
         else:
             res["nerfacc_march"] = {"skipped": why}
 
-    # one training step, phase by phase (a re-implementation of the trainer's step; syncs between phases)
+    # one eager training step, phase by phase (the trainer's batch and loss; syncs between phases)
     groups = [{"params": [field.encoding.params], "weight_decay": 0.0},
               {"params": field.mlp_parameters(), "weight_decay": cfg.mlp_weight_decay}]  # fmt: skip
     opt = torch.optim.Adam(groups, lr=1e-4, betas=cfg.betas, eps=cfg.eps, fused=dev.type == "cuda")
@@ -531,15 +531,10 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
         with model.autocast():
             samples = rnd.sample(o, d, stratified=True, generator=gen)
         mark("march")
+        b = StepBatch(o, d, samples, target, bg, is_fg.float(), torch.ones(n_rays, device=dev),
+                      torch.full((), 1.0 / n_rays, device=dev))  # fmt: skip
         with model.autocast():
-            ri = samples.ray_indices
-            sig, rgb = field(o[ri] + samples.t_mid[:, None] * d[ri], d[ri])
-            r = composite(samples, sig, rgb, backend=rnd.resolved_sampler())
-        pred = r["rgb"] + (1.0 - r["opacity"])[:, None] * bg
-        loss = torch.nn.functional.mse_loss(pred, target)
-        if cfg.opacity_loss_weight > 0:
-            bce = torch.nn.functional.binary_cross_entropy(r["opacity"].clamp(1e-5, 1 - 1e-5), is_fg.float())
-            loss = loss + cfg.opacity_loss_weight * bce
+            loss = _batch_loss(rnd, cfg, b)[0]  # the trainer's loss, run eagerly
         mark("forward")
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
