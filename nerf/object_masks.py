@@ -34,11 +34,18 @@ What can go wrong, and the knobs (measured on 36-frame 320x240 orbits, tiny pres
   it, the voxels win: a lower initial density (``density_init``) or an opacity penalty favour the table (torus
   0.85 -> 0.92), at some cost on boxes (0.92 -> 0.89 with ``opacity_penalty=0.002`` from half-way); off by default;
 * the object box from sparse points can be ~10% short of the object: the capture grows it by 20% (composite
-  object 0.89 -> 0.94).
+  object 0.89 -> 0.94);
+* the table under the object, which no camera sees, is free to paint the object's lower sides once the voxels there
+  carve away (blobs along the base): an L2 on the table's finer levels (``table_detail_penalty``) keeps texels that
+  few rays see near the coarse table colour. Tiny preset, 0 -> 0.01: box 0.935 -> 0.960 (seed 1: 0.935 -> 0.952),
+  cylinder 0.940 -> 0.946 (0.945 -> 0.946), torus 0.951 -> 0.953, blob 0.974 -> 0.976; 0.1 fills the torus hole
+  (0.927). On in the tiny preset; the GPU preset's finer table is not measured with it yet, so it stays off there.
 
-Measured, tiny preset (CPU, 300 steps of 2048 rays at 160x120, masks rendered at 320x240, SfM poses and box):
-mean IoU box 0.92-0.94, cylinder 0.94, blob 0.975, composite 0.94 / 0.89, torus 0.92; ~12-20 s on two idle
-cores. The default (GPU) preset on the same 320x240 box orbit, shortened to 300 steps of 4096 rays: 0.93.
+Measured at commit 5a035f9, tiny preset (CPU, 300 steps of 2048 rays at 160x120, masks at 320x240, SfM poses and
+box): mean IoU box 0.92-0.94, cylinder 0.94, blob 0.975, composite 0.94 / 0.89, torus 0.92; ~12-20 s on two idle
+cores. The default (GPU) preset on the same 320x240 box orbit, shortened to 300 steps of 4096 rays: 0.93. On the
+bench's 36-frame orbit of session 5 (``bench_capture.py --frames 36 --width 320 --height 240 --radius 300``) the
+composite object is found as a box too small (from 18 sparse points): 0.55 at that radius, 0.82 at 400 mm.
 
 Units: the public API is in millimetres with OpenCV cameras (``render(K, T_cam_from_obj, width, height)``); inside,
 the work frame is the box's (centre, radius = half its longest side), as ``NerfModel``'s.
@@ -102,6 +109,9 @@ class MaskFieldConfig:
     # bottom face), the object loses
     opacity_penalty: float = 0.0
     opacity_penalty_from: float = 0.0  # ... from this fraction of the steps on (the object takes shape first)
+    # L2 on the table's finer texture levels (all but the coarsest): a texel few rays see cannot paint the object's
+    # sides from behind carved voxels (the blobs at an object's base) unless those rays insist
+    table_detail_penalty: float = 0.0
     lr: float = 0.1
     lr_final_factor: float = 0.1  # exponential decay from lr to lr * factor over the run
     betas: tuple[float, float] = (0.9, 0.99)
@@ -142,7 +152,8 @@ MASK_PRESETS: dict[str, dict] = {
     "default": dict(),
     # CPU (tests, laptops): half-size images, 64 cells, 300 steps of 2048 rays
     "tiny": dict(steps=300, rays=2048, train_scale=0.5, resolution=64, table_resolution=128, table_levels=3,
-                 env_resolution=32, lr_final_factor=0.3, render_chunk_rays=2**13, log_every=50),
+                 env_resolution=32, lr_final_factor=0.3, render_chunk_rays=2**13, log_every=50,
+                 table_detail_penalty=0.01),
 }  # fmt: skip
 
 
@@ -461,6 +472,8 @@ def train_mask_field(views: PosedViews, box: np.ndarray, table_z: float, config:
         loss = mse
         if cfg.opacity_penalty > 0 and step >= cfg.opacity_penalty_from * cfg.steps:
             loss = loss + cfg.opacity_penalty * op[:n_box].mean()
+        if cfg.table_detail_penalty > 0:
+            loss = loss + cfg.table_detail_penalty * sum(t.square().mean() for t in model.table[:-1])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
