@@ -297,18 +297,18 @@ def evaluate(model, held) -> dict:
     return q
 
 
-def median_depth_mae(model, held) -> dict:
-    """Depth MAE of the median-depth estimate (transmittance crossing 0.5), for comparison with the report's
-    opacity-gated expected depth."""
+def expected_depth_mae(model, held) -> dict:
+    """Depth MAE of the opacity-gated expected termination depth, for comparison with the report's, which scores
+    the median depth the templates hold."""
     from opformer_mf.image_metrics import depth_errors
 
     v = held.views
     H, W = v.images.shape[1:3]
     errs = []
     for i in range(len(v)):
-        r = model.render(v.K[i], v.T_cam_from_obj[i], W, H)
-        errs.append(depth_errors(r["depth_median"], held.depth[i], held.diameter))
-    return {"median_" + k: float(np.nanmean([e[k] for e in errs])) for k in errs[0]}
+        r = model.render(v.K[i], v.T_cam_from_obj[i], W, H, surface="expected")
+        errs.append(depth_errors(r["depth"], held.depth[i], held.diameter))
+    return {"expected_" + k: float(np.nanmean([e[k] for e in errs])) for k in errs[0]}
 
 
 def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_at: list[float], **overrides) -> tuple:
@@ -332,7 +332,7 @@ def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_
     mem = peak_gb(dev)
     st = dict(model.train_stats)
     final = evaluate(model, held)
-    final.update(median_depth_mae(model, held))
+    final.update(expected_depth_mae(model, held))
     res = {
         "preset": preset, "overrides": {k: v for k, v in overrides.items()}, "config": cfg.to_dict(),
         "train_stats": st, "call_wall_s": wall, "setup_and_eval_s": wall - st["seconds"],
@@ -343,7 +343,7 @@ def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_
     }  # fmt: skip
     say(f"curve {preset}: {st['steps']} steps in {st['seconds']:.1f} s = {res['steps_per_s']:.1f} steps/s, "
         f"{res['samples_per_s'] / 1e6:.2f} M samples/s; final PSNR {final['psnr']:.2f} dB, depth MAE "
-        f"{final['depth_mae_pct_diameter']:.2f}% (median depth {final['median_depth_mae_pct_diameter']:.2f}%); "
+        f"{final['depth_mae_pct_diameter']:.2f}% (expected depth {final['expected_depth_mae_pct_diameter']:.2f}%); "
         f"peak {fmt_mem(mem)}; time to {TARGETS['psnr_db']:.0f} dB: {fmt_s(res['time_to_target_s'])}")  # fmt: skip
     return res, model
 
@@ -918,7 +918,7 @@ def summarise(curves: dict, onboard: list[dict], results: dict) -> dict:
             "psnr_at_s": at, "time_to_32db_s": c["time_to_target_s"], "steps_per_s": c["steps_per_s"],
             "Msamples_per_s": c["samples_per_s"] / 1e6, "final_psnr": c["final"]["psnr"],
             "final_depth_mae_pct": c["final"]["depth_mae_pct_diameter"],
-            "final_median_depth_mae_pct": c["final"].get("median_depth_mae_pct_diameter"),
+            "final_expected_depth_mae_pct": c["final"].get("expected_depth_mae_pct_diameter"),
             "peak_gb": None if mem is None else mem["allocated_gb"],
         }  # fmt: skip
     if best is not None:
@@ -954,7 +954,7 @@ def print_summary(summ: dict, results: dict) -> None:
         pk = "n/a" if c["peak_gb"] is None else f"{c['peak_gb']:.2f} GB"
         print(f"  {name:14s} {c['psnr_at_s']}  -> 32 dB at {fmt_s(c['time_to_32db_s'])}; {c['steps_per_s']:.1f} "
               f"steps/s, {c['Msamples_per_s']:.2f} M samples/s; final {c['final_psnr']:.2f} dB, depth MAE "
-              f"{c['final_depth_mae_pct']:.2f}% (median depth {c['final_median_depth_mae_pct']:.2f}%); peak {pk}")
+              f"{c['final_depth_mae_pct']:.2f}% (expected depth {c['final_expected_depth_mae_pct']:.2f}%); peak {pk}")
     o = summ["onboarding"]
     if o is not None:
         pk = "n/a" if o["peak_gb"] is None else f"{o['peak_gb']:.2f} GB"

@@ -49,25 +49,24 @@ LossFn = Callable[[StepBatch], tuple[Tensor, Tensor]]  # batch -> (loss, mse), b
 
 
 def pad_batch(b: StepBatch, rays: int, samples: int) -> StepBatch:
-    """``b`` padded to ``rays`` rays and ``samples`` samples (>= its own) without changing the losses or gradients."""
+    """``b`` padded to ``rays`` rays and ``samples`` samples (>= its own) without changing the losses or gradients,
+    in new tensors (the static buffers of a graph)."""
     R, S = b.origins.shape[0], b.samples.n_samples
     if rays < R or samples < S:
         raise ValueError(f"pad_batch: cannot pad {R} rays / {S} samples to {rays} / {samples}")
-
-    def rows(x: Tensor, n: int, fill: float = 0.0) -> Tensor:
-        if x.shape[0] == n:
-            return x
-        return torch.cat([x, x.new_full((n - x.shape[0], *x.shape[1:]), fill)])
-
     s = b.samples
-    last = rays - 1  # >= every real ray index: the ray order stays sorted
-    ri = rows(s.ray_indices, samples, last)
-    return StepBatch(
-        origins=rows(b.origins, rays), dirs=rows(b.dirs, rays),
-        samples=RaySamples(ri, rows(s.t_starts, samples), rows(s.t_ends, samples), rays),
-        target=rows(b.target, rays), background=rows(b.background, rays), fg=rows(b.fg, rays),
-        bce_weight=rows(b.bce_weight, rays), inv_rays=b.inv_rays,
+
+    def empty(x: Tensor, n: int) -> Tensor:
+        return x.new_empty((n, *x.shape[1:]))
+
+    out = StepBatch(
+        origins=empty(b.origins, rays), dirs=empty(b.dirs, rays),
+        samples=RaySamples(empty(s.ray_indices, samples), empty(s.t_starts, samples), empty(s.t_ends, samples), rays),
+        target=empty(b.target, rays), background=empty(b.background, rays), fg=empty(b.fg, rays),
+        bce_weight=empty(b.bce_weight, rays), inv_rays=torch.empty_like(b.inv_rays),
     )  # fmt: skip
+    _copy_batch(out, b)
+    return out
 
 
 @dataclass
@@ -123,9 +122,6 @@ class StepGraphs:
                 p.grad = gr
             return g.loss, g.mse
         static = pad_batch(batch, *key)
-        static = StepBatch(**{k: (v.clone() if isinstance(v, Tensor) else v) for k, v in vars(static).items()})
-        static.samples = RaySamples(static.samples.ray_indices.clone(), static.samples.t_starts.clone(),
-                                    static.samples.t_ends.clone(), key[0])  # fmt: skip
         # Warm-up (cuBLAS workspaces, Triton specialisations for these sizes), on the current stream so that its
         # gradients, this step's, need no cross-stream bookkeeping.
         for p in self.params:
@@ -154,7 +150,8 @@ class StepGraphs:
 
 
 def _copy_batch(dst: StepBatch, src: StepBatch) -> None:
-    """Write ``src`` into the static (padded) buffers ``dst``, padding as ``pad_batch`` does."""
+    """Write ``src`` into the (larger) buffers ``dst`` with the padding rule of the module notes: zeros after the
+    real rays and samples, padded samples on the last ray."""
     R, S = src.origins.shape[0], src.samples.n_samples
     for name in ("origins", "dirs", "target", "background", "fg", "bce_weight"):
         d, s = getattr(dst, name), getattr(src, name)
