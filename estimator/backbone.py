@@ -290,17 +290,26 @@ class VisionTransformer(nn.Module):
         bad = [i for i in take if not 0 <= i < self.config.depth]
         if bad:
             raise ValueError(f"layers {bad} out of range for a ViT of depth {self.config.depth}")
-        wanted = set(take)
+        slots: dict[int, list[int]] = {}
+        for j, i in enumerate(take):
+            slots.setdefault(i, []).append(j)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
             x = self.prepare_tokens(images)
-            outs: dict[int, Tensor] = {}
-            last = max(take)
-            for i, blk in enumerate(self.blocks[: last + 1]):
+            b, n = x.shape[0], x.shape[1] - self.num_prefix_tokens
+            # Patch-major storage [B, P, n_layers, D], returned as a [B, n_layers, P, D] view: the adapter's per-patch
+            # concatenation of all layers is then a view, not a copy of ViT-L's 24 layers. Under autocast the final
+            # LayerNorm gives float32, which the adapter's Linear would cast to the autocast dtype anyway: store
+            # that dtype (the same numbers, half the bytes).
+            dev = x.device.type
+            dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
+            out = x.new_empty(b, n, len(take), x.shape[-1], dtype=dtype)
+            for i, blk in enumerate(self.blocks[: max(take) + 1]):
                 x = blk(x)
-                if i in wanted:
-                    y = self.norm(x) if norm else x
-                    outs[i] = y[:, self.num_prefix_tokens :]
-            return torch.stack([outs[i] for i in take], dim=1)
+                if i in slots:
+                    y = (self.norm(x) if norm else x)[:, self.num_prefix_tokens :]
+                    for j in slots[i]:
+                        out[:, :, j] = y
+            return out.transpose(1, 2)
 
     def forward(self, images: Tensor) -> Tensor:
         return self.forward_layers(images)

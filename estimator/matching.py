@@ -171,30 +171,30 @@ def neighbour_table(neighbours: Sequence[Sequence[int]], device: torch.device | 
 
 
 def _select_layers(desc: Tensor, layers: tuple[int, ...] | None) -> Tensor:
-    """[B, L, X, d] -> [B, L', X, d] float32 (selected layers)."""
+    """[B, L, X, d] -> [B, X, L' * d] float32: the selected layers of each patch side by side.
+
+    A view when the storage is patch-major (as the decoder returns it), a copy otherwise. The layer average of the
+    per-layer cosines is then ONE matmul over L' * d channels.
+    """
     if desc.dim() != 4:
         raise ValueError(f"descriptors must be [B, L, patches, d], got shape {tuple(desc.shape)}")
     if layers is not None:
         desc = desc[:, list(layers)]
-    return desc.float()
+    b, n_layers, x, d = desc.shape
+    return desc.float().transpose(1, 2).reshape(b, x, n_layers * d)
 
 
-def _layer_sum(a: Tensor, t: Tensor) -> Tensor:
-    """sum_l a[:, l] @ t[:, l]^T. a [B, L, P, d], t [B or 1, L, X, d] -> [B, P, X].
-
-    One matmul per layer on the layer-major storage, so the (large) template tensor is never copied.
-    """
-    out = torch.matmul(a[:, 0], t[:, 0].transpose(-1, -2))
-    for layer in range(1, a.shape[1]):
-        out += torch.matmul(a[:, layer], t[:, layer].transpose(-1, -2))
-    return out
+def _cross(a: Tensor, t: Tensor) -> Tensor:
+    """a [b, P, D] @ t [1 or b, X, D]^T -> [b, P, X]; a shared t is one GEMM over all of a's rows (never expanded)."""
+    if t.shape[0] == 1:
+        return torch.matmul(a, t[0].transpose(0, 1))
+    return torch.bmm(a, t.transpose(1, 2))
 
 
 def similarity(image: Tensor, templates: Tensor, layers: tuple[int, ...] | None = None) -> Tensor:
     """Layer-averaged cosine similarity. image [B, L, P, d], templates [B or 1, L, M, d] -> [B, P, M]."""
-    a = _select_layers(image, layers)
-    t = _select_layers(templates, layers)
-    return _layer_sum(a / a.shape[1], t)
+    n_layers = image.shape[1] if layers is None else len(layers)
+    return _cross(_select_layers(image, layers) / n_layers, _select_layers(templates, layers))
 
 
 def match_descriptors(
@@ -248,9 +248,10 @@ def match_descriptors_batched(
     if not cfg.use_neighbours:
         neighbours = neighbours[:, :0]
 
-    a = _select_layers(image, cfg.layers)  # [B, L', P, d]
-    t = _select_layers(templates, cfg.layers)  # [Bt, L', M_fg, d]
-    a = a / a.shape[1]  # fold the layer average into one side once
+    n_layers = L if cfg.layers is None else len(cfg.layers)
+    a = _select_layers(image, cfg.layers) / n_layers  # [B, P, D]; the layer average folded into one side once
+    t = _select_layers(templates, cfg.layers)  # [Bt, M_fg, D]
+    D = a.shape[-1]
 
     # ---- voting over the foreground template patches, in chunks of instances so B * P * M_fg stays bounded
     votes = torch.zeros(B, N, dtype=torch.long, device=dev)
@@ -261,7 +262,7 @@ def match_descriptors_batched(
         e = min(B, s + step)
         ts = t if t.shape[0] == 1 else t[s:e]
         with _tf32(cfg.vote_tf32 and dev.type == "cuda"):
-            sim = _layer_sum(a[s:e], ts)  # [b, P, M_fg]
+            sim = _cross(a[s:e], ts)  # [b, P, M_fg]
         best, idx = sim.max(dim=2)  # [b, P]
         del sim
         view = fg_index[idx] // Pt
@@ -289,7 +290,7 @@ def match_descriptors_batched(
     slot = slot.reshape(N, Pt)
     fg_all = template_fg.reshape(N, Pt)
     if m_fg == 0:
-        t = t.new_zeros(*t.shape[:2], 1, d)
+        t = t.new_zeros(t.shape[0], 1, D)
     ar_P = torch.arange(P, device=dev)
     parts: list[tuple[Tensor, ...]] = []
     step = max(1, cfg.max_sim_elements // max(1, Kk * P * Pt))
@@ -298,16 +299,12 @@ def match_descriptors_batched(
         kidx = kept_idx[s:e]
         kval = kept_valid[s:e]
         sk = slot[kidx]  # [b, K, Pt]
-        if t.shape[0] == 1:
-            tk = t[0][:, sk]  # [L', b, K, Pt, d]
-        else:
-            tk = t[torch.arange(s, e, device=dev)[:, None, None], :, sk]  # [b, K, Pt, L', d]
-            tk = tk.permute(3, 0, 1, 2, 4)
+        b = e - s
+        tk = t[0][sk] if t.shape[0] == 1 else t[torch.arange(s, e, device=dev)[:, None, None], sk]  # [b, K, Pt, D]
         fg_k = fg_all[kidx] & kval[..., None]  # [b, K, Pt]
         tf = test_fg[s:e]
-        S = torch.matmul(a[s:e, 0, None], tk[0].transpose(-1, -2))  # [b, K, P, Pt]
-        for layer in range(1, tk.shape[0]):
-            S += torch.matmul(a[s:e, layer, None], tk[layer].transpose(-1, -2))
+        # One batched GEMM per instance over its K kept templates: [b, P, K * Pt], viewed as [b, K, P, Pt].
+        S = torch.bmm(a[s:e], tk.reshape(b, Kk * Pt, D).transpose(1, 2)).unflatten(2, (Kk, Pt)).transpose(1, 2)
         valid = tf[:, None, :, None] & fg_k[:, :, None, :]
         logits = torch.where(valid, S / cfg.temperature, torch.full_like(S, -1e9))
         prob = torch.softmax(logits, dim=-1) * torch.softmax(logits, dim=-2)

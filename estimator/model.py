@@ -476,9 +476,11 @@ class OPFormer(nn.Module):
             if i in self.config.output_layers:
                 outs_img.append(F.normalize(img.float(), dim=-1))
                 outs_tmpl.append(F.normalize(tmpl.float(), dim=-1))
+        # [B, L, X, d] views of patch-major [B, X, L, d] storage: matching concatenates the layers of a patch
+        # (one matmul over L * d channels), which is then a view.
         return Descriptors(
-            image=torch.stack(outs_img, dim=1),
-            templates=torch.stack(outs_tmpl, dim=1),
+            image=torch.stack(outs_img, dim=2).transpose(1, 2),
+            templates=torch.stack(outs_tmpl, dim=2).transpose(1, 2),
             template_fg=templates.fg,
             image_grid=(hp, wp),
             template_grid=templates.grid,

@@ -117,6 +117,29 @@ def test_42_templates_at_420px(small_model):
     torch.testing.assert_close(out.templates.norm(dim=-1), torch.ones(1, 3, n_fg))
 
 
+def test_layer_concatenations_downstream_are_views_not_copies(small_model):
+    """The backbone's all-layer tokens and the decoder's descriptors are stored patch-major, so the adapter's and
+    the matching's per-patch concatenation of layers read them in place; the values equal a per-layer stack."""
+    from opformer_mf.estimator.matching import _select_layers
+
+    m = small_model
+    rgb, nocs, mask = _templates(4, 56, 20)
+    x = torch.rand(2, 3, 56, 56)
+    with torch.no_grad():
+        feats = m.backbone_features(x)
+        assert feats.shape == (2, 2, 16, 192)
+        assert feats.transpose(1, 2).reshape(2, 16, -1).data_ptr() == feats.data_ptr()
+        ref, h = [], m.backbone.prepare_tokens(x)
+        for blk in m.backbone.blocks:
+            h = blk(h)
+            ref.append(m.backbone.norm(h)[:, m.backbone.num_prefix_tokens :])
+        torch.testing.assert_close(feats, torch.stack(ref, dim=1))
+        out = m(x, m.encode_templates(rgb, nocs, mask))
+    for d in (out.image, out.templates):
+        assert _select_layers(d, None).data_ptr() == d.data_ptr()
+        torch.testing.assert_close(_select_layers(d, None), torch.cat(d.unbind(1), dim=-1))
+
+
 def test_masked_keys_get_zero_attention_weight():
     torch.manual_seed(1)
     att = MultiHeadAttention(24, 2)

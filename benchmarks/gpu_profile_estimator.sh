@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# One device call: where the estimator's time goes (profile_estimator.py) at this checkout and, when BASE names a
+# commit, at that commit too (same card, same call), then bench_estimator.py's table at this checkout.
+# Device run from the repo root, carry .gl and .whl:
+#   BASE=b41c620 bash benchmarks/gpu_profile_estimator.sh   -> $OUT/{env.txt, prof/, prof_base/, estimator.json}
+REPO=$PWD
+OUT=${OUT:-/tmp/out}
+mkdir -p "$OUT"
+{ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv; git -C "$REPO" log -1 --format=%H; } \
+  2>&1 | tee "$OUT/env.txt"
+T0=$(date +%s)
+if [ -n "$BASE" ]; then
+  rm -rf /tmp/base && mkdir -p /tmp/base && git -C "$REPO" archive "$BASE" | tar -x -C /tmp/base
+  cp "$REPO/benchmarks/profile_estimator.py" /tmp/base/benchmarks/
+  cp -r "$REPO/.gl" "$REPO/.whl" /tmp/base/ 2>/dev/null
+  (cd /tmp/base && source benchmarks/device_setup.sh && cd /tmp/pkg &&
+   timeout 240 python /tmp/base/benchmarks/profile_estimator.py --out "$OUT/prof_base" 2>&1 | grep -v Warn | head -30)
+  echo "base profile done at +$(( $(date +%s) - T0 )) s"
+fi
+source benchmarks/device_setup.sh
+cd /tmp/pkg || exit 1
+timeout 300 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} 2>&1 \
+  | grep -v Warn | head -80
+echo "profile done at +$(( $(date +%s) - T0 )) s"
+if [ -n "$BENCH" ]; then
+  timeout 200 python "$REPO/benchmarks/bench_estimator.py" --templates composite --json "$OUT/estimator.json" \
+    --repeats 5 2>&1 | tail -14
+  echo "bench done at +$(( $(date +%s) - T0 )) s"
+fi
