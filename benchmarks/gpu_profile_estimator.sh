@@ -19,7 +19,7 @@ if [ -n "$BASE" ]; then
 fi
 source benchmarks/device_setup.sh
 cd /tmp/pkg || exit 1
-timeout 300 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} 2>&1 \
+timeout 360 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} ${COMPILE:+--compile $COMPILE} 2>&1 \
   | grep -v Warn | head -80
 echo "profile done at +$(( $(date +%s) - T0 )) s"
 if [ -n "$BENCH" ]; then

@@ -120,7 +120,7 @@ def _time(fn, repeats: int = 10) -> float:
     return statistics.median(ts)
 
 
-def experiments(est, model, img, K, dets) -> dict:
+def experiments(est, model, img, K, dets, compile_parts: list[str]) -> dict:
     """Variants of the three large stages, timed alone on the crops of the scene (B = its instances)."""
     import copy
 
@@ -180,6 +180,25 @@ def experiments(est, model, img, K, dets) -> dict:
         res["matching"] = _time(f(MatchConfig()))
         res["matching_one_chunk"] = _time(f(MatchConfig(max_sim_elements=2**31)))
         res["decoder_output_bytes"] = int(desc.image.numel() * 4 + desc.templates.numel() * 4)
+    if compile_parts:  # what inductor's fusion would give each stage, and what its compile costs
+        import time
+
+        for name in compile_parts:
+            try:
+                t0 = time.perf_counter()
+                with torch.no_grad(), amp():
+                    if name == "backbone":
+                        fn = torch.compile(model.backbone.forward_layers)
+                        run = lambda: fn(x)  # noqa: E731
+                    elif name == "decoder":
+                        fn = torch.compile(model.decode)
+                        run = lambda: fn(tokens, grid, emb)  # noqa: E731
+                    run()
+                    torch.cuda.synchronize()
+                    res[f"compile_{name}_s"] = time.perf_counter() - t0
+                    res[f"{name}_compiled"] = _time(run)
+            except Exception as e:
+                res[f"compile_{name}_error"] = f"{type(e).__name__}: {str(e)[:300]}"
     print("experiments (ms):", json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in res.items()},
                                           indent=1))  # fmt: skip
     return res
@@ -192,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--instances", type=int, default=10)
     p.add_argument("--crop", type=int, default=420)
     p.add_argument("--calls", type=int, default=3, help="estimate() calls recorded")
+    p.add_argument("--compile", nargs="*", default=[], choices=["backbone", "decoder"],
+                   help="with --experiments: also time these stages through torch.compile")
     p.add_argument("--small", action="store_true", help="tiny ViT (use with --crop 112): a CPU smoke run")
     p.add_argument("--experiments", action="store_true", help="also time variants of backbone, decoder, matching")
     args = p.parse_args(argv)
@@ -207,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     med = {k: statistics.median(w[k] for w in walls) * 1e3 for k in walls[0]}
     print("stage medians (ms, sync_timing):", {k: round(v, 2) for k, v in med.items()})
 
-    exp = experiments(est, model, img, K, dets) if args.experiments else {}
+    exp = experiments(est, model, img, K, dets, args.compile) if args.experiments else {}
     from opformer_mf.estimator.matching import BatchedMatches
 
     owners = {"estimator": est, "model": model, "pipeline": pipeline, "batched": BatchedMatches}
