@@ -120,7 +120,7 @@ def _time(fn, repeats: int = 10) -> float:
     return statistics.median(ts)
 
 
-def experiments(est, model, img, K, dets, compile_parts: list[str]) -> dict:
+def experiments(est, model, img, K, dets) -> dict:
     """Variants of the three large stages, timed alone on the crops of the scene (B = its instances)."""
     import copy
 
@@ -180,9 +180,22 @@ def experiments(est, model, img, K, dets, compile_parts: list[str]) -> dict:
         res["matching"] = _time(f(MatchConfig()))
         res["matching_one_chunk"] = _time(f(MatchConfig(max_sim_elements=2**31)))
         res["decoder_output_bytes"] = int(desc.image.numel() * 4 + desc.templates.numel() * 4)
-    if compile_parts:  # what inductor's fusion would give each stage, and what its compile costs
-        import time
+    print("experiments (ms):", json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in res.items()},
+                                          indent=1))  # fmt: skip
+    return res
 
+
+def compiled(model, S: int, B: int, emb, compile_parts: list[str]) -> dict:
+    """torch.compile of whole stages on the scene's batch: what inductor's fusion gives, and its compile time."""
+    import time
+
+    dev = torch.device("cuda")
+    x = torch.rand(B, 3, S, S, device=dev)
+    grid = model.backbone.check_image_size(S, S)
+    amp = lambda: torch.autocast("cuda", dtype=torch.bfloat16)  # noqa: E731
+    res: dict = {}
+    with torch.no_grad(), amp():
+        tokens = model.adapt(model.backbone_features(x), grid)
         for name in compile_parts:
             try:
                 t0 = time.perf_counter()
@@ -199,8 +212,7 @@ def experiments(est, model, img, K, dets, compile_parts: list[str]) -> dict:
                     res[f"{name}_compiled"] = _time(run)
             except Exception as e:
                 res[f"compile_{name}_error"] = f"{type(e).__name__}: {str(e)[:300]}"
-    print("experiments (ms):", json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in res.items()},
-                                          indent=1))  # fmt: skip
+    print("compiled (ms, s):", json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in res.items()}))
     return res
 
 
@@ -228,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     med = {k: statistics.median(w[k] for w in walls) * 1e3 for k in walls[0]}
     print("stage medians (ms, sync_timing):", {k: round(v, 2) for k, v in med.items()})
 
-    exp = experiments(est, model, img, K, dets, args.compile) if args.experiments else {}
+    exp = experiments(est, model, img, K, dets) if args.experiments else {}
+    originals = {n: getattr(model, n) for n in ("backbone_features", "adapt", "decode")}
     from opformer_mf.estimator.matching import BatchedMatches
 
     owners = {"estimator": est, "model": model, "pipeline": pipeline, "batched": BatchedMatches}
@@ -257,9 +270,12 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "kernels.txt").write_text(ka.table(sort_by="self_cuda_time_total", row_limit=45, max_name_column_width=70))
     (args.out / "host_ops.txt").write_text(ka.table(sort_by="self_cpu_time_total", row_limit=45, max_name_column_width=70))
     print(ka.table(sort_by="self_cuda_time_total", row_limit=25, max_name_column_width=60))
+    for n, f in originals.items():
+        setattr(model, n, f)
+    comp = compiled(model, args.crop, len(dets), est.objects[1].embedding, args.compile) if args.compile else {}
     (args.out / "profile.json").write_text(json.dumps({"medians_ms": med, "split_per_call": {
         k: {kk: (vv / n if kk != "calls" else vv) for kk, vv in v.items()} for k, v in split.items()},
-        "experiments_ms": exp, "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "torch": torch.__version__}, indent=1))  # fmt: skip
+        "experiments_ms": exp, "compiled": comp, "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "torch": torch.__version__}, indent=1))  # fmt: skip
     return 0
 
 
