@@ -14,12 +14,12 @@ if [ -n "$BASE" ]; then
   cp "$REPO/benchmarks/profile_estimator.py" /tmp/base/benchmarks/
   cp -r "$REPO/.gl" "$REPO/.whl" /tmp/base/ 2>/dev/null
   (cd /tmp/base && source benchmarks/device_setup.sh && cd /tmp/pkg &&
-   timeout 240 python /tmp/base/benchmarks/profile_estimator.py --out "$OUT/prof_base" 2>&1 | grep -v Warn | head -30)
+   timeout 200 python /tmp/base/benchmarks/profile_estimator.py --out "$OUT/prof_base" 2>&1 | grep -v Warn | head -30)
   echo "base profile done at +$(( $(date +%s) - T0 )) s"
 fi
 source benchmarks/device_setup.sh
 cd /tmp/pkg || exit 1
-timeout 360 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} ${COMPILE:+--compile $COMPILE} 2>&1 \
+timeout 330 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} ${COMPILE:+--compile $COMPILE} 2>&1 \
   | grep -v Warn | head -80
 echo "profile done at +$(( $(date +%s) - T0 )) s"
 if [ -n "$BENCH" ]; then
