@@ -218,8 +218,13 @@ def match_descriptors_batched(
     neighbours: Tensor | Sequence[Sequence[int]],  # [N, deg] long padded with -1, or TemplateSet.neighbours
     test_fg: Tensor | None = None,  # [B, P] bool; None = every test patch is foreground
     config: MatchConfig | None = None,
+    template_fg_index: Tensor | None = None,  # [M_fg] long = template_fg.nonzero(), when the caller has it cached
 ) -> BatchedMatches:
-    """:func:`match_descriptors` for all instances at once, as one :class:`BatchedMatches`."""
+    """:func:`match_descriptors` for all instances at once, as one :class:`BatchedMatches`.
+
+    Host syncs: one (the kept pairs' ``nonzero``) per chunk of instances, plus one for ``template_fg.nonzero()``
+    unless ``template_fg_index`` is given.
+    """
     cfg = config or MatchConfig()
     dev = image.device
     B, L, P, d = image.shape
@@ -227,7 +232,7 @@ def match_descriptors_batched(
         raise ValueError(f"template descriptors {tuple(templates.shape)} do not fit image descriptors {tuple(image.shape)}")
     template_fg = template_fg.to(dev).bool().reshape(-1)
     M = template_fg.numel()
-    fg_index = template_fg.nonzero().squeeze(1)  # [M_fg]
+    fg_index = template_fg.nonzero().squeeze(1) if template_fg_index is None else template_fg_index.to(dev)  # [M_fg]
     if templates.shape[2] not in (M, fg_index.numel()):
         raise ValueError(f"{templates.shape[2]} template descriptors fit neither the {M} template patches of "
                          f"template_fg nor their {fg_index.numel()} foreground ones")

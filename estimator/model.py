@@ -126,9 +126,14 @@ class TemplateEmbedding:
     n_templates: int
     grid: tuple[int, int]  # (Hp, Wp) of each template
 
+    # fg_index, computed once: nonzero() waits for the device, and the decoder runs once per image chunk
+    _fg_index: Tensor | None = field(default=None, init=False, repr=False, compare=False)
+
     @property
-    def fg_index(self) -> Tensor:  # [M_fg] long
-        return self.fg.nonzero().squeeze(1)
+    def fg_index(self) -> Tensor:  # [M_fg] long, on fg's device
+        if self._fg_index is None or self._fg_index.device != self.fg.device:
+            self._fg_index = self.fg.nonzero().squeeze(1)
+        return self._fg_index
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TemplateEmbedding:
         return dataclasses.replace(
@@ -461,7 +466,7 @@ class OPFormer(nn.Module):
         hp, wp = image_grid
         if p != hp * wp:
             raise ValueError(f"decode: {p} image tokens for a {hp}x{wp} grid")
-        if not bool(templates.fg.any()):
+        if templates.fg_index.numel() == 0:
             raise ValueError("decode: the template embedding has no foreground patch")
         rope = rope_table(grid_positions(hp, wp, device=image_tokens.device), self.freqs2d)
         img = image_tokens

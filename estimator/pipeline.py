@@ -444,6 +444,7 @@ class _ObjectEntry:
     fingerprint: str
     center: np.ndarray  # [3] object frame centre (mm)
     error: str | None = None  # set when the templates cannot be used (no foreground): every instance fails with it
+    fg_index: Tensor | None = None  # [M_fg] long = template_fg.nonzero(), kept so matching does not sync for it
 
 
 @dataclass
@@ -530,14 +531,18 @@ class PoseEstimator:
         error = None
         if not bool(fg.any()) or not valid.any():
             error = f"templates of object {ts.obj_id} have no foreground patch"
-        entry = _ObjectEntry(int(ts.obj_id), emb, pts, valid, nb, fg, n, grid, ts_fp, ts.frame.center, error)
+        entry = _ObjectEntry(int(ts.obj_id), emb, pts, valid, nb, fg, n, grid, ts_fp, ts.frame.center, error,
+                             fg.nonzero().squeeze(1))  # fmt: skip
         self.objects[int(ts.obj_id)] = entry
         self.last_template_time = time.perf_counter() - t0
         return entry
 
     # ---------------------------------------------------------------------------------------------- inference
     def _prepare(self, i: int, det: Detection, image_hw: tuple[int, int], K: np.ndarray) -> _Instance | str:
-        """Crop camera + test foreground patches of one detection, or the reason it cannot be used."""
+        """Crop camera + the test patches inside the image of one detection, or the reason it cannot be used.
+
+        The detection mask is applied later (``_mask_patches``), while the device runs the network on the crops.
+        """
         Himg, Wimg = image_hw
         box = np.asarray(det.bbox, dtype=np.float64).reshape(-1)
         if box.shape != (4,) or not np.isfinite(box).all():
@@ -551,28 +556,35 @@ class PoseEstimator:
             crop = crop_camera(K, box, size=self.config.crop_size, pad=self.config.crop_pad)
         except ValueError as e:
             return f"no crop camera for box {box.tolist()}: {e}"
+        if det.mask is not None and np.shape(det.mask) != (Himg, Wimg):
+            return f"detection mask has shape {np.shape(det.mask)}, image is {Himg}x{Wimg}"
         S, p = self.config.crop_size, self.patch
         centres = patch_centres((S // p, S // p), p)
         orig = crop.crop_to_orig(centres)
         inside = (orig[:, 0] >= -0.5) & (orig[:, 0] <= Wimg - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= Himg - 0.5)
-        fg = inside
-        if det.mask is not None:
-            import cv2
-
-            m = np.asarray(det.mask)
-            if m.shape != (Himg, Wimg):
-                return f"detection mask has shape {m.shape}, image is {Himg}x{Wimg}"
-            m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else m.astype(np.uint8)  # no copy
-            mc = warp_to_crop(m8, crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
-            n = S // p  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
-            counts = mc.reshape(n, p, S).sum(axis=1, dtype=np.int32).reshape(n, n, p).sum(axis=2)
-            frac = (counts / float(p * p)).reshape(-1)
-            fg = fg & (frac >= self.config.mask_patch_fraction)
-            if not fg.any():
-                return "detection mask covers no patch of the crop"
-        if not fg.any():
+        if not inside.any():
             return "no test patch inside the image"
-        return _Instance(i, det, crop, fg)
+        return _Instance(i, det, crop, inside)
+
+    def _mask_patches(self, inst: _Instance) -> str | None:
+        """Restrict ``inst.test_fg`` to the patches the detection mask covers (>= ``mask_patch_fraction``); the reason
+        when none is left."""
+        det = inst.det
+        if det.mask is None:
+            return None
+        import cv2
+
+        S, p = self.config.crop_size, self.patch
+        m = np.asarray(det.mask)
+        m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else m.astype(np.uint8)  # no copy
+        mc = warp_to_crop(m8, inst.crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
+        n = S // p  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
+        counts = mc.reshape(n, p, S).sum(axis=1, dtype=np.int32).reshape(n, n, p).sum(axis=2)
+        frac = (counts / float(p * p)).reshape(-1)
+        inst.test_fg = inst.test_fg & (frac >= self.config.mask_patch_fraction)
+        if not inst.test_fg.any():
+            return "detection mask covers no patch of the crop"
+        return None
 
     def _crop_nocs(self, inst: _Instance) -> np.ndarray | None:
         if inst.det.nocs is None:
@@ -666,25 +678,41 @@ class PoseEstimator:
                 c = entry.center
                 vp = torch.from_numpy(np.stack([viewpoint_of(inst.det.pose, c) for inst in insts])).float().to(dev)
             oracle = OracleInputs(nocs, vp)
-        test_fg = torch.from_numpy(np.stack([inst.test_fg for inst in insts])).to(dev)
         if image_t is not None and getattr(self.provider, "sync_timing", False):
             _sync(dev)  # the grid_sample is asynchronous: without this its time would land in the backbone's
         timings["crop"] += time.perf_counter() - t0
 
         desc = self.provider.describe(x, oracle, entry.embedding, timings)
 
+        # Detection masks -> test foreground patches on the host, while the device still runs the network (describe
+        # only queues its work unless sync_timing). An instance whose mask covers no patch votes nothing and fails.
+        t0 = time.perf_counter()
+        out: list[PoseEstimate | None] = [None] * len(insts)
+        for k, inst in enumerate(insts):
+            reason = self._mask_patches(inst)
+            if reason is not None:
+                out[k] = PoseEstimate.failure(entry.obj_id, reason, det_index=inst.index,
+                                              det_score=float(inst.det.score))  # fmt: skip
+        test_fg = torch.from_numpy(np.stack([inst.test_fg for inst in insts]))
+        if dev.type == "cuda":  # a pageable copy may wait for the queued network; a pinned one does not
+            test_fg = test_fg.pin_memory()
+        test_fg = test_fg.to(dev, non_blocking=True)
+        timings["crop"] += time.perf_counter() - t0
+
         t0 = time.perf_counter()
         matches = match_descriptors_batched(desc.image, desc.templates, entry.template_fg, entry.n_templates,
-                                            entry.neighbours, test_fg, self.config.match)  # fmt: skip
+                                            entry.neighbours, test_fg, self.config.match,
+                                            template_fg_index=entry.fg_index)  # fmt: skip
         matches_np = matches.to_numpy()  # one device -> host copy for the chunk
         timings["matching"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
         centres = patch_centres(desc.image_grid, self.patch)
-        out: list[PoseEstimate | None] = [None] * len(insts)
         states: list[dict | None] = [None] * len(insts)
         tasks = []  # (instance position, view, X, x, K): every RANSAC of the chunk, run in one thread pool
         for k, (inst, m) in enumerate(zip(insts, matches_np)):
+            if out[k] is not None:  # failed on its mask
+                continue
             try:
                 r = self._pnp_tasks(inst, entry, m, centres)
             except Exception as e:  # one instance must never stop the image
