@@ -197,7 +197,7 @@ def compiled(model, S: int, B: int, emb, compile_parts: list[str]) -> dict:
     res: dict = {}
     with torch.no_grad(), amp():
         tokens = model.adapt(model.backbone_features(x), grid)
-        for name in compile_parts:
+        for name in [n for n in compile_parts if n in ("backbone", "decoder")]:
             try:
                 t0 = time.perf_counter()
                 with torch.no_grad(), amp():
