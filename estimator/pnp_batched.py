@@ -430,7 +430,7 @@ def _collinear_batch(X: np.ndarray, w: np.ndarray) -> np.ndarray:
     wf = w.astype(np.float64)[..., None]
     n = np.maximum(wf.sum(1), 1.0)  # [B, 1]
     c = (X - (X * wf).sum(1, keepdims=True) / n[:, None]) * wf
-    ev = np.linalg.eigvalsh(np.einsum("bni,bnj->bij", c, c))  # ascending = squared singular values of c
+    ev = np.linalg.eigvalsh(np.matmul(c.transpose(0, 2, 1), c))  # ascending = squared singular values of c
     s0, s1 = np.sqrt(np.maximum(ev[:, 2], 0.0)), np.sqrt(np.maximum(ev[:, 1], 0.0))
     return (s0 <= 1e-12) | (s1 <= _COLLINEAR_TOL * s0)
 
@@ -687,13 +687,24 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
             raise ValueError(f"solve_pnp_ransac_batched: problem {i} has {len(X)} 3D points but {len(x)} 2D points")
         if len(X) < need_n:
             out[i] = _fail(f"only {len(X)} correspondences (need {need_n})")
-        elif not (np.isfinite(X).all() and np.isfinite(x).all()):
-            out[i] = _fail("non-finite correspondences")
-        elif not np.isfinite(K).all() or abs(np.linalg.det(K)) < 1e-12:
-            out[i] = _fail("non-finite or singular K")
         else:
             batch.append(i)
             data.append((X, x, K))
+    if data:  # finite values and a regular K, checked for all problems at once (~70 per image)
+        Ks = np.stack([d[2] for d in data])
+        finite = np.array([np.isfinite(X).all() and np.isfinite(x).all() for X, x, _ in data])
+        k_ok = np.isfinite(Ks).all((1, 2))
+        k_ok[k_ok] = np.abs(np.linalg.det(Ks[k_ok])) >= 1e-12
+        keep = []
+        for b, i in enumerate(batch):
+            if not finite[b]:
+                out[i] = _fail("non-finite correspondences")
+            elif not k_ok[b]:
+                out[i] = _fail("non-finite or singular K")
+            else:
+                keep.append(b)
+        batch = [batch[b] for b in keep]
+        data = [data[b] for b in keep]
     if data:
         N = max(len(d[0]) for d in data)
         Xp = np.zeros((len(data), N, 3))
