@@ -3,6 +3,8 @@
 # commit, at that commit too (same card, same call), then bench_estimator.py's table at this checkout.
 # Device run from the repo root, carry .gl and .whl:
 #   BASE=b41c620 bash benchmarks/gpu_profile_estimator.sh   -> $OUT/{env.txt, prof/, prof_base/, estimator.json}
+# Options (environment): EXPERIMENTS=1 (variants of the stages), COMPILE="pnp decoder backbone" (torch.compile
+# timings), TESTS=1|all (CUDA tests), BENCH=1 (bench_estimator.py --templates composite).
 REPO=$PWD
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -22,6 +24,13 @@ cd /tmp/pkg || exit 1
 timeout 330 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} ${COMPILE:+--compile $COMPILE} 2>&1 \
   | grep -v Warn | head -80
 echo "profile done at +$(( $(date +%s) - T0 )) s"
+if [ -n "$TESTS" ]; then  # the estimator's CUDA tests (the compiled-PnP one only with TESTS=all)
+  K="cuda and not compiled"; [ "$TESTS" = all ] && K=cuda
+  timeout 200 python -m pytest "$REPO/tests/estimator/test_pnp_batched.py" "$REPO/tests/estimator/test_matching.py" \
+    "$REPO/tests/estimator/test_model.py" "$REPO/tests/estimator/test_pipeline.py" -p no:cacheprovider -q -k "$K" \
+    -rs 2>&1 | tail -8
+  echo "tests done at +$(( $(date +%s) - T0 )) s"
+fi
 if [ -n "$BENCH" ]; then
   timeout 200 python "$REPO/benchmarks/bench_estimator.py" --templates composite --json "$OUT/estimator.json" \
     --repeats 5 2>&1 | tail -14
