@@ -222,24 +222,27 @@ def compiled(model, S: int, B: int, emb, compile_parts: list[str]) -> dict:
         from opformer_mf.estimator.pnp import PnPConfig
 
         probs, _ = bench_pnp.make_problems(10, 7, 300, 0.6, 1.0, False, 0)
-        run = lambda cfg: lambda: pb.solve_pnp_ransac_batched(probs, cfg, dev)  # noqa: E731
-        ref = run(PnPConfig())()
-        res["pnp_graph"] = _time(run(PnPConfig()))
+        run = lambda: pb.solve_pnp_ransac_batched(probs, PnPConfig(), dev)  # noqa: E731
+        ref = run()
+        res["pnp_graph"] = _time(run)
+        eager = pb._solve_device
         try:
+            pb._solve_device = torch.compile(eager, dynamic=True)
+            pb._GRAPHS.clear()
             t0 = time.perf_counter()
-            got = run(PnPConfig(compile=True))()
+            got = run()
             res["compile_pnp_s"] = time.perf_counter() - t0
-            res["pnp_compiled_graph"] = _time(run(PnPConfig(compile=True)))
+            res["pnp_compiled_graph"] = _time(run)
             res["pnp_compiled_same_inliers"] = float(np.mean([len(a.inliers) == len(b.inliers) for a, b in zip(ref, got)]))
-            res["pnp_compiled_max_dR"] = float(max(np.abs(a.R - b.R).max() for a, b in zip(ref, got) if a.success))
             probs2, _ = bench_pnp.make_problems(7, 7, 250, 0.6, 1.0, False, 1)  # another padded shape: recompile?
             t0 = time.perf_counter()
-            pb.solve_pnp_ransac_batched(probs2, PnPConfig(compile=True), dev)
+            pb.solve_pnp_ransac_batched(probs2, PnPConfig(), dev)
             res["pnp_compiled_new_shape_s"] = time.perf_counter() - t0
-            res["pnp_graphs"] = [str(k[1]) + (" compiled" if k[3].compiled else "") + (" FAILED" if g is None else "")
-                                 for k, g in pb._GRAPHS.items()]  # fmt: skip
         except Exception as e:
             res["compile_pnp_error"] = f"{type(e).__name__}: {str(e)[:300]}"
+        finally:
+            pb._solve_device = eager
+            pb._GRAPHS.clear()
     print("compiled (ms, s):", json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in res.items()}))
     return res
 

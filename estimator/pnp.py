@@ -135,9 +135,6 @@ class PnPConfig:
     # RANSAC beats batched tensor ops (the torch LM refines 8 candidates per problem in float64). Both return the
     # same PnPResult contract and agree on synthetic planar and non-planar problems (test_pnp_batched.py).
     backend: str = "auto"
-    # torch backend on CUDA: run the RANSAC round through torch.compile (fuses its ~1,900 small ops; the first call
-    # of a process compiles for about a minute, so it pays off for dataset runs, not for one image). Off by default.
-    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.backend not in ("auto", "opencv", "torch"):

@@ -493,20 +493,6 @@ class _DeviceOptions:
     k_lo: int  # hypotheses per problem kept for local optimisation
     lo_iterations: tuple[int, ...]
     confidence: float
-    compiled: bool = False  # the graph-captured round runs _solve_device through torch.compile (PnPConfig.compile)
-
-
-_COMPILED: dict[str, object] = {}
-
-
-def _compiled_solve_device():
-    """``_solve_device`` through ``torch.compile`` (built once; dynamic shapes, so every padded problem size shares
-    one compiled graph). Why: a round is ~1,900 small tensor ops (P3P, scoring, LM); inductor fuses them into a few
-    dozen kernels, which a CUDA graph then replays."""
-    fn = _COMPILED.get("solve")
-    if fn is None:
-        fn = _COMPILED["solve"] = torch.compile(_solve_device, dynamic=True)
-    return fn
 
 
 def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOptions,
@@ -607,16 +593,15 @@ class _Graph:
 
     def __init__(self, pts: Tensor, K: Tensor, uniforms: Tensor, hypotheses: int, o: _DeviceOptions) -> None:
         self.pts, self.K, self.uniforms = pts.clone(), K.clone(), uniforms.clone()
-        solve = _compiled_solve_device() if o.compiled else _solve_device  # compiled in the warm-up below
         with torch.cuda.device(pts.device):  # capture on the inputs' GPU, whichever is current
             side = torch.cuda.Stream()
             side.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(side):  # warm-up off the capture stream (workspaces, lazy kernel loading)
-                solve(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
+                _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
             torch.cuda.current_stream().wait_stream(side)
             self.graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self.graph):
-                self.out = solve(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
+                self.out = _solve_device(self.pts, self.K, [hypotheses], o, uniforms=self.uniforms)
 
     def __call__(self, pts: Tensor, K: Tensor, uniforms: Tensor) -> Tensor:
         self.pts.copy_(pts)
@@ -756,7 +741,7 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
     pts_t, Kt = _upload([pts, Ks], dev)
     opts = _DeviceOptions(size=size, solver=minimal, gn=gn, thr=thr, min_inl=min_inl, refine=bool(cfg.refine),
                           k_lo=max(1, int(local_opt)) if cfg.refine else 1, lo_iterations=tuple(lo_iterations),
-                          confidence=float(cfg.confidence), compiled=bool(cfg.compile) and graph)  # fmt: skip
+                          confidence=float(cfg.confidence))  # fmt: skip
     res_t = None
     if graph:
         res_t = _graph_solve(pts_t, Kt, rounds[0], cfg.seed, opts)

@@ -342,27 +342,6 @@ def test_cuda_graph_equals_eager():
         assert np.array_equal(a.inliers, b.inliers) and np.array_equal(b.inliers, c.inliers)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA (compiles for about a minute)")
-def test_cuda_compiled_graph_equals_eager():
-    """PnPConfig.compile: the captured round through torch.compile gives the eager poses and inliers, and another
-    padded size reuses the compiled graph (dynamic shapes) instead of failing over to eager."""
-    from opformer_mf.estimator import pnp_batched
-
-    probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=50 + 20 * s, inlier_ratio=0.4) for s in range(11))]
-    eager = solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda", cuda_graph=False)
-    pnp_batched._GRAPHS.clear()
-    comp = solve_pnp_ransac_batched(probs, PnPConfig(compile=True), device="cuda")
-    fewer = solve_pnp_ransac_batched(probs[:5], PnPConfig(compile=True), device="cuda")
-    graphs = list(pnp_batched._GRAPHS.items())
-    assert len(graphs) == 2 and all(g is not None and k[3].compiled for k, g in graphs), graphs
-    for a, b in zip(eager, comp):
-        assert a.success and b.success
-        assert np.allclose(a.R, b.R, atol=1e-7) and np.allclose(a.t, b.t, atol=1e-4)
-        assert len(np.setxor1d(a.inliers, b.inliers)) <= 1  # fused float32 scoring: a point at the threshold may flip
-    for a, b in zip(eager[:5], fewer):
-        assert np.allclose(a.R, b.R, atol=1e-7)
-
-
 def test_tensor_op_cholesky_equals_lapack():
     """The 6x6 solve the CUDA graph captures (Cholesky in tensor ops) = LAPACK's; non-SPD systems are flagged."""
     from opformer_mf.estimator.pnp_batched import _solve_spd
