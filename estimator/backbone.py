@@ -174,8 +174,16 @@ class Block(nn.Module):
         self.ls2 = LayerScale(cfg.dim, ls) if ls else nn.Identity()
 
     def forward(self, x: Tensor) -> Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x)))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        x = _residual(x, self.ls1, self.attn(self.norm1(x)))
+        return _residual(x, self.ls2, self.mlp(self.norm2(x)))
+
+
+def _residual(x: Tensor, ls: nn.Module, y: Tensor) -> Tensor:
+    """x + ls(y); with LayerScale one addcmul kernel (x + y * gamma) instead of a multiply and an add over the
+    residual stream (which is float32 under autocast: 2 x 24 passes over 37 MB for ten 420 px crops)."""
+    if isinstance(ls, LayerScale):
+        return torch.addcmul(x, y, ls.gamma)
+    return x + ls(y)
 
 
 class VisionTransformer(nn.Module):

@@ -23,8 +23,11 @@ nearest neighbours). Decisions where the paper is silent:
 * Everything is computed in float32 (bf16 similarities would move tau = 0.01 logits by ~0.4). The one exception
   is the voting similarity on CUDA (``MatchConfig.vote_tf32``): TF32 tensor cores (10-bit mantissa inputs, float32
   accumulation, error ~1e-4 on a cosine) for the B x P x M_fg matmul, the largest of the estimator after the
-  network (1.2 TFLOP for 10 instances x 42 templates of 420 px); voting only takes an argmax over templates, and the
-  dual softmax (the tau-sensitive part) stays in strict float32.
+  network (0.5 TFLOP for 10 instances x 42 templates of 420 px); voting only takes an argmax over templates. The
+  dual softmax (the tau-sensitive part) keeps float32 accuracy; on CUDA (``MatchConfig.softmax_3xtf32``) its matmul
+  runs as three TF32 products of a high / low split of each operand (hi = the operand truncated to TF32's 10
+  mantissa bits, lo = the exact rest: a b ~ ah bh + ah bl + al bh, error ~1e-6 of |a||b|), ~2.5x faster than a
+  float32 GEMM without tensor cores (H100: 4.1 ms for 10 instances x 7 kept templates at 420 px).
 * Output: one :class:`BatchedMatches` for all instances (flat index tensors + per-instance votes / kept templates),
   read back to the host in one copy (``to_numpy``) or split into per-instance :class:`Matches` (``split``); no
   per-instance host syncs.
@@ -45,7 +48,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["BatchedMatches", "MatchConfig", "Matches", "match_descriptors", "match_descriptors_batched",
-           "neighbour_table", "similarity"]
+           "neighbour_table", "similarity", "split_tf32"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,7 @@ class MatchConfig:
     layers: tuple[int, ...] | None = None  # indices into the descriptors' layer axis; None = all (= decoder 2, 3, 4)
     max_sim_elements: int = 2**27  # cap on B * P * M similarities held at once during voting (512 MB in float32)
     vote_tf32: bool = True  # CUDA only: TF32 tensor cores for the voting matmul (see the module notes)
+    softmax_3xtf32: bool = True  # CUDA only: the dual-softmax matmul as 3 split TF32 products (float32 accuracy)
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -155,6 +159,25 @@ def _tf32(enabled: bool) -> Iterator[None]:
         yield
     finally:
         torch.set_float32_matmul_precision(old)
+
+
+def split_tf32(x: Tensor) -> tuple[Tensor, Tensor]:
+    """(hi, lo) float32 with hi + lo == x exactly: hi keeps TF32's 10 mantissa bits (the low 13 bits of float32's 23
+    cleared, so a tensor core reads it unchanged), lo = x - hi (exact in float32; a tensor core keeps its top 10 bits,
+    i.e. x to ~2^-21 relative)."""
+    hi = (x.contiguous().view(torch.int32) & -8192).view(torch.float32).view_as(x)
+    return hi, x - hi
+
+
+def _bmm_nt_3xtf32(a: Tensor, b: Tensor) -> Tensor:
+    """a [n, i, k] @ b[n, j, k]^T in float32 accuracy from three TF32 products (the lo x lo term, ~2^-22, dropped)."""
+    ah, al = split_tf32(a)
+    bh, bl = split_tf32(b)
+    bh, bl = bh.transpose(1, 2), bl.transpose(1, 2)
+    with _tf32(True):
+        out = torch.bmm(ah, bh)
+        out.baddbmm_(ah, bl).baddbmm_(al, bh)
+    return out
 
 
 def neighbour_table(neighbours: Sequence[Sequence[int]], device: torch.device | str | None = None) -> Tensor:
@@ -309,7 +332,12 @@ def match_descriptors_batched(
         fg_k = fg_all[kidx] & kval[..., None]  # [b, K, Pt]
         tf = test_fg[s:e]
         # One batched GEMM per instance over its K kept templates: [b, P, K * Pt], viewed as [b, K, P, Pt].
-        S = torch.bmm(a[s:e], tk.reshape(b, Kk * Pt, D).transpose(1, 2)).unflatten(2, (Kk, Pt)).transpose(1, 2)
+        tkf = tk.reshape(b, Kk * Pt, D)
+        if cfg.softmax_3xtf32 and dev.type == "cuda":
+            S = _bmm_nt_3xtf32(a[s:e], tkf)
+        else:
+            S = torch.bmm(a[s:e], tkf.transpose(1, 2))
+        S = S.unflatten(2, (Kk, Pt)).transpose(1, 2)
         valid = tf[:, None, :, None] & fg_k[:, :, None, :]
         logits = torch.where(valid, S / cfg.temperature, torch.full_like(S, -1e9))
         prob = torch.softmax(logits, dim=-1) * torch.softmax(logits, dim=-2)

@@ -215,6 +215,10 @@ class MultiHeadAttention(nn.Module):
         rope_k: RopeTable | None,
         key_index: Tensor | None,
     ) -> tuple[Tensor, Tensor, Tensor]:
+        # Under autocast every projection would cast its float32 input again: cast once (the same values).
+        shared = x_q is x_kv
+        x_kv = _amp_cast(x_kv)
+        x_q = x_kv if shared else _amp_cast(x_q)
         if key_index is not None:
             x_kv = x_kv.index_select(1, key_index)
             if rope_k is not None:
@@ -270,6 +274,15 @@ class MultiHeadAttention(nn.Module):
             return w
         full = w.new_zeros(*w.shape[:-1], x_kv.shape[1])
         return full.index_copy(-1, key_index, w)
+
+
+def _amp_cast(x: Tensor) -> Tensor:
+    """x in the autocast dtype when autocast is on for its device and x is float32 (what autocast's matmuls would
+    cast it to), else x."""
+    dev = x.device.type
+    if x.dtype == torch.float32 and torch.is_autocast_enabled(dev):
+        return x.to(torch.get_autocast_dtype(dev))
+    return x
 
 
 class SwiGLU(nn.Module):
@@ -349,12 +362,21 @@ class DecoderLayer(nn.Module):
         self, img: Tensor, tmpl: Tensor, rope_img: RopeTable, tmpl_keys: Tensor | None
     ) -> tuple[Tensor, Tensor]:
         img = self.norm_self(img + self.self_attn(img, img, rope_q=rope_img, rope_k=rope_img))
-        img = self.norm_img_to_tmpl(img + self.cross_img_to_tmpl(img, tmpl, key_index=tmpl_keys))
-        tmpl = self.norm_tmpl_to_img(tmpl + self.cross_tmpl_to_img(tmpl, img))
+        # The template tokens are keys / values of the first cross-attention and queries of the second: under
+        # autocast, one cast of them (10 x 16,856 x 576 at 420 px) instead of three.
+        tmpl_in = _amp_cast(tmpl)
+        img = self.norm_img_to_tmpl(img + self.cross_img_to_tmpl(img, tmpl_in, key_index=tmpl_keys))
+        tmpl = self.norm_tmpl_to_img(tmpl + self.cross_tmpl_to_img(tmpl_in, img))
         if self.has_ffn:
             img = self.norm_ffn_img(img + self.ffn_img(img))
             tmpl = self.norm_ffn_tmpl(tmpl + self.ffn_tmpl(tmpl))
         return img, tmpl
+
+
+def _normalize_into(x: Tensor, out: Tensor, eps: float = 1e-12) -> None:
+    """out = F.normalize(x.float(), dim=-1), written in place (out may be a strided view)."""
+    x = x.float()
+    torch.div(x, x.norm(dim=-1, keepdim=True).clamp_min(eps), out=out)
 
 
 def patchify_template_nocs(nocs: Tensor, mask: Tensor, patch: int) -> tuple[Tensor, Tensor]:
@@ -475,17 +497,33 @@ class OPFormer(nn.Module):
         # the template-side work. The set starts as [1, M_fg, d], shared by the batch: layer 1 projects it once.
         tmpl = templates.tokens.index_select(1, templates.fg_index.to(templates.tokens.device))
         tmpl = tmpl.to(device=image_tokens.device, dtype=image_tokens.dtype)
-        outs_img, outs_tmpl = [], []
+        # Outputs are written, L2-normalised in float32, into patch-major [B, X, L, d] buffers, returned as [B, L, X, d]
+        # views: matching concatenates the layers of a patch (one matmul over L * d channels), which is then a view,
+        # and no stack copies the (1.2 GB at 420 px x 10 crops) template descriptors.
+        # (Training keeps autograd's normalise + stack: out= writes are not differentiable.)
+        layers = self.config.output_layers
+        outs: list[tuple[Tensor, Tensor]] = []
+        out_img = out_tmpl = None
+        grad = torch.is_grad_enabled()
         for i, layer in enumerate(self.decoder, start=1):
             img, tmpl = layer(img, tmpl, rope, None)
-            if i in self.config.output_layers:
-                outs_img.append(F.normalize(img.float(), dim=-1))
-                outs_tmpl.append(F.normalize(tmpl.float(), dim=-1))
-        # [B, L, X, d] views of patch-major [B, X, L, d] storage: matching concatenates the layers of a patch
-        # (one matmul over L * d channels), which is then a view.
+            if i not in layers:
+                continue
+            if grad:
+                outs.append((F.normalize(img.float(), dim=-1), F.normalize(tmpl.float(), dim=-1)))
+                continue
+            j = layers.index(i)
+            if out_img is None:
+                out_img = img.new_empty(*img.shape[:2], len(layers), img.shape[-1], dtype=torch.float32)
+                out_tmpl = tmpl.new_empty(*tmpl.shape[:2], len(layers), tmpl.shape[-1], dtype=torch.float32)
+            _normalize_into(img, out_img[:, :, j])
+            _normalize_into(tmpl, out_tmpl[:, :, j])
+        if grad:
+            out_img = torch.stack([o[0] for o in outs], dim=2)
+            out_tmpl = torch.stack([o[1] for o in outs], dim=2)
         return Descriptors(
-            image=torch.stack(outs_img, dim=2).transpose(1, 2),
-            templates=torch.stack(outs_tmpl, dim=2).transpose(1, 2),
+            image=out_img.transpose(1, 2),
+            templates=out_tmpl.transpose(1, 2),
             template_fg=templates.fg,
             image_grid=(hp, wp),
             template_grid=templates.grid,

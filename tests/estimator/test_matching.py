@@ -360,3 +360,31 @@ def test_matching_on_cuda_equals_cpu():
             assert a.top_template == b.top_template and a.kept_templates == b.kept_templates
             torch.testing.assert_close(a.test_patch, b.test_patch.cpu())
             torch.testing.assert_close(a.template_patch, b.template_patch.cpu())
+
+
+def test_tf32_split_is_exact_and_its_three_products_keep_float32_accuracy():
+    """split_tf32: hi carries TF32's 10 mantissa bits (the rest zero), hi + lo == x bit for bit; the 3-product
+    similarity the CUDA dual softmax uses is float32-accurate (here in float32 on the CPU; TF32 rounds only lo)."""
+    from opformer_mf.estimator.matching import _bmm_nt_3xtf32, split_tf32
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.nn.functional.normalize(torch.randn(3, 50, 96, generator=g), dim=-1)
+    hi, lo = split_tf32(x)
+    assert torch.equal(hi + lo, x)
+    assert (hi.view(torch.int32) & 8191).eq(0).all()
+    assert lo.abs().max() <= 2.0**-10 * x.abs().max()
+    y = torch.nn.functional.normalize(torch.randn(3, 70, 96, generator=g), dim=-1)
+    ref = torch.bmm(x.double(), y.double().transpose(1, 2))
+    torch.testing.assert_close(_bmm_nt_3xtf32(x, y).double(), ref, rtol=0, atol=1e-6)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
+def test_cuda_3xtf32_dual_softmax_matches_strict_float32():
+    from opformer_mf.estimator.matching import _bmm_nt_3xtf32
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.nn.functional.normalize(torch.randn(4, 300, 1728, generator=g), dim=-1).cuda()
+    y = torch.nn.functional.normalize(torch.randn(4, 900, 1728, generator=g), dim=-1).cuda()
+    ref = torch.bmm(x.double(), y.double().transpose(1, 2))
+    err = (_bmm_nt_3xtf32(x, y).double() - ref).abs().max().item()
+    assert err < 2e-6, err  # plain TF32 would be ~1e-4

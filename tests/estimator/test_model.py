@@ -138,6 +138,15 @@ def test_layer_concatenations_downstream_are_views_not_copies(small_model):
     for d in (out.image, out.templates):
         assert _select_layers(d, None).data_ptr() == d.data_ptr()
         torch.testing.assert_close(_select_layers(d, None), torch.cat(d.unbind(1), dim=-1))
+    # inference writes the descriptors into buffers, training stacks them (autograd): the same numbers
+    tok, grid = m.embed_images(x)
+    te = m.encode_templates(rgb, nocs, mask)
+    with torch.no_grad():
+        a = m.decode(tok, grid, te)
+    b = m.decode(tok, grid, te)
+    assert b.templates.requires_grad and not a.templates.requires_grad
+    torch.testing.assert_close(a.image, b.image.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(a.templates, b.templates.detach(), rtol=0, atol=0)
 
 
 def test_masked_keys_get_zero_attention_weight():
