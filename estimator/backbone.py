@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,7 @@ __all__ = [
     "read_weights_file",
     "vit_base_reg4",
     "vit_large_reg4",
+    "vit_layer",
     "vit_small_reg4",
     "vit_tiny_reg4",
 ]
@@ -178,6 +179,17 @@ class Block(nn.Module):
         return _residual(x, self.ls2, self.mlp(self.norm2(x)))
 
 
+def vit_layer(blk: Block, norm: nn.Module | None, x: Tensor, prefix: int, dtype: torch.dtype
+              ) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """One block and what ``forward_layers`` keeps of it: (x [B, N, D], its patch tokens through ``norm`` in
+    ``dtype`` [B, N - prefix, D])."""
+    x = blk(x)
+    return x, (norm(x) if norm is not None else x)[:, prefix:].to(dtype)
+
+
+LayerFn = Callable[[Block, "nn.Module | None", Tensor, int, torch.dtype], tuple[Tensor, Tensor]]
+
+
 def _residual(x: Tensor, ls: nn.Module, y: Tensor) -> Tensor:
     """x + ls(y); with LayerScale one addcmul kernel (x + y * gamma) instead of a multiply and an add over the
     residual stream (which is float32 under autocast: 2 x 24 passes over 37 MB for ten 420 px crops)."""
@@ -287,13 +299,17 @@ class VisionTransformer(nn.Module):
             prefix.append(self.reg_token.expand(b, -1, -1).to(x.dtype))
         return torch.cat(prefix + [x], dim=1)
 
-    def forward_layers(self, images: Tensor, layers: Sequence[int] | None = None, norm: bool = True) -> Tensor:
+    def forward_layers(self, images: Tensor, layers: Sequence[int] | None = None, norm: bool = True,
+                       layer_fn: LayerFn | None = None) -> Tensor:  # fmt: skip
         """Patch tokens of every (or the given, 0-based) block.
 
         images: [B, 3, H, W] float in [0, 1] (ImageNet normalisation happens here), H and W multiples of 14.
         norm: apply the final LayerNorm to each layer's tokens (DINOv2 ``get_intermediate_layers(norm=True)``).
+        layer_fn: runs a kept layer (default :func:`vit_layer`; e.g. ``torch.compile(vit_layer)``, which fuses a
+        block's elementwise work: one compiled graph serves all blocks).
         Returns [B, n_layers, Hp * Wp, D] (cls and register tokens excluded).
         """
+        run = layer_fn or vit_layer
         take = list(range(self.config.depth)) if layers is None else [int(i) for i in layers]
         bad = [i for i in take if not 0 <= i < self.config.depth]
         if bad:
@@ -312,11 +328,12 @@ class VisionTransformer(nn.Module):
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
             out = x.new_empty(b, n, len(take), x.shape[-1], dtype=dtype)
             for i, blk in enumerate(self.blocks[: max(take) + 1]):
-                x = blk(x)
-                if i in slots:
-                    y = (self.norm(x) if norm else x)[:, self.num_prefix_tokens :]
-                    for j in slots[i]:
-                        out[:, :, j] = y
+                if i not in slots:
+                    x = blk(x)
+                    continue
+                x, y = run(blk, self.norm if norm else None, x, self.num_prefix_tokens, dtype)
+                for j in slots[i]:
+                    out[:, :, j] = y
             return out.transpose(1, 2)
 
     def forward(self, images: Tensor) -> Tensor:

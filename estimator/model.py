@@ -29,7 +29,7 @@ Decisions where the paper is silent (METHOD.md lists the rest):
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .backbone import ViTConfig, VisionTransformer, vit_large_reg4
+from .backbone import LayerFn, ViTConfig, VisionTransformer, vit_large_reg4
 from .rope import RopeTable, apply_rope, grid_positions, grid_rope_frequencies, nocs_rope_frequencies, rope_table
 
 __all__ = [
@@ -47,6 +47,7 @@ __all__ = [
     "OPFormerConfig",
     "TemplateEmbedding",
     "count_parameters",
+    "decoder_step",
     "patchify_template_nocs",
 ]
 
@@ -373,6 +374,19 @@ class DecoderLayer(nn.Module):
         return img, tmpl
 
 
+def decoder_step(layer: DecoderLayer, img: Tensor, tmpl: Tensor, rope: RopeTable, normalize: bool
+                 ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:  # fmt: skip
+    """One decoder layer (foreground template tokens, no key selection) and, with ``normalize``, its outputs
+    L2-normalised in float32: (img, tmpl, img descriptors or None, template descriptors or None)."""
+    img, tmpl = layer(img, tmpl, rope, None)
+    if not normalize:
+        return img, tmpl, None, None
+    return img, tmpl, F.normalize(img.float(), dim=-1), F.normalize(tmpl.float(), dim=-1)
+
+
+DecoderStepFn = Callable[[DecoderLayer, Tensor, Tensor, RopeTable, bool], tuple]
+
+
 def _normalize_into(x: Tensor, out: Tensor, eps: float = 1e-12) -> None:
     """out = F.normalize(x.float(), dim=-1), written in place (out may be a strided view)."""
     x = x.float()
@@ -422,9 +436,9 @@ class OPFormer(nn.Module):
         return self.config.backbone.patch_size
 
     # --------------------------------------------------------------------------------- timing-friendly parts
-    def backbone_features(self, images: Tensor) -> Tensor:
+    def backbone_features(self, images: Tensor, layer_fn: LayerFn | None = None) -> Tensor:
         """[B, 3, H, W] in [0, 1] -> all layers' patch tokens [B, L, Hp * Wp, D] (no grad while frozen)."""
-        return self.backbone.forward_layers(images, norm=self.config.backbone_norm)
+        return self.backbone.forward_layers(images, norm=self.config.backbone_norm, layer_fn=layer_fn)
 
     def adapt(self, features: Tensor, grid: tuple[int, int]) -> Tensor:
         """Weight adapter: [B, L, Hp * Wp, D] -> [B, Hp * Wp, d]."""
@@ -482,8 +496,12 @@ class OPFormer(nn.Module):
         tokens = tokens.reshape(1, -1, tokens.shape[-1])
         return TemplateEmbedding(self.encode(tokens, nocs, fg), nocs, fg, n, (grid[0], grid[1]))
 
-    def decode(self, image_tokens: Tensor, image_grid: tuple[int, int], templates: TemplateEmbedding) -> Descriptors:
-        """Two-way decoder. image_tokens: [B, P, d] adapter output of the test crops."""
+    def decode(self, image_tokens: Tensor, image_grid: tuple[int, int], templates: TemplateEmbedding,
+               layer_fn: DecoderStepFn | None = None) -> Descriptors:  # fmt: skip
+        """Two-way decoder. image_tokens: [B, P, d] adapter output of the test crops.
+
+        layer_fn (inference only): runs a layer and normalises its outputs (default :func:`decoder_step`; e.g.
+        ``torch.compile(decoder_step)``, one compiled graph for all layers)."""
         b, p, _ = image_tokens.shape
         hp, wp = image_grid
         if p != hp * wp:
@@ -506,7 +524,11 @@ class OPFormer(nn.Module):
         out_img = out_tmpl = None
         grad = torch.is_grad_enabled()
         for i, layer in enumerate(self.decoder, start=1):
-            img, tmpl = layer(img, tmpl, rope, None)
+            if layer_fn is not None and not grad:
+                img, tmpl, n_img, n_tmpl = layer_fn(layer, img, tmpl, rope, i in layers)
+            else:
+                img, tmpl = layer(img, tmpl, rope, None)
+                n_img = n_tmpl = None
             if i not in layers:
                 continue
             if grad:
@@ -516,8 +538,12 @@ class OPFormer(nn.Module):
             if out_img is None:
                 out_img = img.new_empty(*img.shape[:2], len(layers), img.shape[-1], dtype=torch.float32)
                 out_tmpl = tmpl.new_empty(*tmpl.shape[:2], len(layers), tmpl.shape[-1], dtype=torch.float32)
-            _normalize_into(img, out_img[:, :, j])
-            _normalize_into(tmpl, out_tmpl[:, :, j])
+            if n_img is None:
+                _normalize_into(img, out_img[:, :, j])
+                _normalize_into(tmpl, out_tmpl[:, :, j])
+            else:
+                out_img[:, :, j] = n_img
+                out_tmpl[:, :, j] = n_tmpl
         if grad:
             out_img = torch.stack([o[0] for o in outs], dim=2)
             out_tmpl = torch.stack([o[1] for o in outs], dim=2)

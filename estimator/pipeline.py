@@ -131,6 +131,10 @@ class EstimatorConfig:
     template_chunk: int = 8  # templates per backbone pass when embedding
     max_depth_jump: float = 0.1  # template lifting: max depth spread (object radii) of a patch centre's 4 pixels
     autocast: bool = True  # bf16 autocast on CUDA
+    # CUDA: run the backbone blocks and decoder layers through torch.compile (one graph each, shared by all layers),
+    # which fuses the elementwise work around the GEMMs and attention. The first images of a process pay the
+    # compile (tens of seconds, again for a new batch size until shapes go dynamic): for dataset runs, not one image.
+    compile: bool = False
     sync_timing: bool = True  # cuda.synchronize between network stages so the timing split is real
     pnp_workers: int = field(default_factory=lambda: min(8, os.cpu_count() or 1))  # threads for the RANSACs
     # Test crops: "opencv" (cv2.warpPerspective per detection, then upload), "torch" (the image uploaded once, all
@@ -172,7 +176,7 @@ class ModelProvider:
     """OPFormer as the descriptor provider: backbone -> adapter -> decoder, timed per stage."""
 
     def __init__(self, model: torch.nn.Module, device: torch.device | str | None = None, autocast: bool = True,
-                 sync_timing: bool = True, template_chunk: int = 8) -> None:  # fmt: skip
+                 sync_timing: bool = True, template_chunk: int = 8, compile: bool = False) -> None:  # fmt: skip
         self.model = model.eval()
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.model.to(self.device)
@@ -181,6 +185,13 @@ class ModelProvider:
         self.sync_timing = sync_timing
         self.template_chunk = int(template_chunk)
         self._fp: str | None = None
+        # test crops only (templates are embedded once per object); None = the eager layers
+        self.layer_fns: tuple[Any, Any] = (None, None)
+        if compile and self.device.type == "cuda":
+            from .backbone import vit_layer
+            from .model import decoder_step
+
+            self.layer_fns = (torch.compile(vit_layer), torch.compile(decoder_step))
 
     def fingerprint(self) -> str:
         # Hashing ViT-L's weights takes ~a second: done once; the estimator assumes frozen weights.
@@ -223,7 +234,7 @@ class ModelProvider:
         with self._amp():
             sync()
             t0 = time.perf_counter()
-            feats = m.backbone_features(crops)
+            feats = m.backbone_features(crops, layer_fn=self.layer_fns[0])
             sync()
             t1 = time.perf_counter()
             grid = m.backbone.check_image_size(crops.shape[-2], crops.shape[-1])
@@ -231,7 +242,7 @@ class ModelProvider:
             del feats
             sync()
             t2 = time.perf_counter()
-            desc = m.decode(tokens, grid, emb)
+            desc = m.decode(tokens, grid, emb, layer_fn=self.layer_fns[1])
             sync()
             t3 = time.perf_counter()
         timings["backbone"] = timings.get("backbone", 0.0) + t1 - t0
@@ -471,7 +482,7 @@ class PoseEstimator:
             raise ValueError("PoseEstimator: pass exactly one of model= or provider=")
         if provider is None:
             provider = ModelProvider(model, device=device, autocast=cfg.autocast, sync_timing=cfg.sync_timing,
-                                     template_chunk=cfg.template_chunk)  # fmt: skip
+                                     template_chunk=cfg.template_chunk, compile=cfg.compile)  # fmt: skip
         self.provider = provider
         self.config = cfg
         self.patch = int(provider.patch_size)

@@ -408,3 +408,50 @@ def test_cuda_matches_cpu(small_model):
         out = gpu(torch.rand(1, 3, 56, 42, generator=torch.Generator().manual_seed(6)).cuda(), te).image.cpu()
     torch.testing.assert_close(out, ref, atol=2e-3, rtol=2e-3)
     assert F.cosine_similarity(out.flatten(), ref.flatten(), dim=0) > 0.9999
+
+
+def test_layer_fns_trace_with_dynamo_and_give_the_eager_outputs(small_model):
+    """EstimatorConfig.compile hands torch.compile(vit_layer) / torch.compile(decoder_step) to the backbone and the
+    decoder. Traced here with dynamo's aot_eager backend (the same graphs, no kernel compile) over two batch sizes
+    and the 24 -> 2 blocks / 4 decoder layers that share one compiled function."""
+    from opformer_mf.estimator.backbone import vit_layer
+    from opformer_mf.estimator.model import decoder_step
+
+    m = small_model
+    rgb, nocs, mask = _templates(4, 56, 20)
+    vl = torch.compile(vit_layer, backend="aot_eager")
+    ds = torch.compile(decoder_step, backend="aot_eager")
+    with torch.no_grad():
+        te = m.encode_templates(rgb, nocs, mask)
+        for b in (2, 3):
+            x = torch.rand(b, 3, 56, 56)
+            f0, f1 = m.backbone_features(x), m.backbone_features(x, layer_fn=vl)
+            torch.testing.assert_close(f1, f0, rtol=1e-5, atol=1e-5)
+            tok, grid = m.adapt(f0, (4, 4)), (4, 4)
+            d0, d1 = m.decode(tok, grid, te), m.decode(tok, grid, te, layer_fn=ds)
+            torch.testing.assert_close(d1.image, d0.image, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(d1.templates, d0.templates, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (inductor compiles for ~a minute)")
+def test_cuda_compiled_layers_match_eager_under_autocast(small_model):
+    """The real inductor path of EstimatorConfig.compile: bf16 autocast, two batch sizes (a recompile with dynamic
+    shapes), outputs within bf16 noise of the eager layers."""
+    import copy
+
+    from opformer_mf.estimator.backbone import vit_layer
+    from opformer_mf.estimator.model import decoder_step
+
+    gpu = copy.deepcopy(small_model).cuda()
+    rgb, nocs, mask = _templates(4, 56, 20)
+    vl, ds = torch.compile(vit_layer), torch.compile(decoder_step)
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        te = gpu.encode_templates(rgb.cuda(), nocs.cuda(), mask.cuda())
+        for b in (2, 3):
+            x = torch.rand(b, 3, 56, 56, device="cuda")
+            f0, f1 = gpu.backbone_features(x), gpu.backbone_features(x, layer_fn=vl)
+            assert (f1.float() - f0.float()).abs().max() < 0.05
+            tok = gpu.adapt(f0, (4, 4))
+            d0, d1 = gpu.decode(tok, (4, 4), te), gpu.decode(tok, (4, 4), te, layer_fn=ds)
+            for a, c in ((d0.image, d1.image), (d0.templates, d1.templates)):
+                assert F.cosine_similarity(a.flatten(), c.flatten(), dim=0) > 0.999
