@@ -283,23 +283,35 @@ def bench_latency(args) -> dict:
     # The same estimator (model, cached embeddings) for every variant; only the PnP backend / voting precision / crop
     # backend change (crops: the estimator's default for the device, i.e. grid_sample on CUDA; "cv2 crops" = OpenCV).
     crops = est.crop_backend
-    variants = [("opencv", "opencv", MatchConfig(), crops), ("torch", "torch", MatchConfig(), crops)]
+    variants = [("opencv", "opencv", MatchConfig(), crops, False), ("torch", "torch", MatchConfig(), crops, False)]
     if dev.type == "cuda":
-        variants.append(("torch, fp32 voting", "torch", MatchConfig(vote_tf32=False), crops))
-        variants.append(("torch, cv2 crops", "torch", MatchConfig(), "opencv"))
+        variants.append(("torch, fp32 voting", "torch", MatchConfig(vote_tf32=False), crops, False))
+        variants.append(("torch, cv2 crops", "torch", MatchConfig(), "opencv", False))
+        if args.compile:  # EstimatorConfig.compile: the layers through torch.compile (first call = compile time)
+            variants.append(("torch, compiled", "torch", MatchConfig(), crops, True))
+    compiled_fns = None
     base_cfg = est.config
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
     scenes = {n: sphere_scene(n, args.objects) for n in sorted({1, args.instances})}
-    for name, backend, mcfg, crop_backend in variants:
+    for name, backend, mcfg, crop_backend, compiled in variants:
         est.pnp_backend = backend
         est.crop_backend = crop_backend
         est.config = dataclasses.replace(base_cfg, match=mcfg)
+        if compiled and compiled_fns is None:
+            from opformer_mf.estimator.backbone import vit_layer
+            from opformer_mf.estimator.model import decoder_step
+
+            compiled_fns = (torch.compile(vit_layer), torch.compile(decoder_step))
+        est.provider.layer_fns = compiled_fns if compiled else (None, None)
         res_v: dict = {}
-        for n, (img, K, dets) in scenes.items():
+        for n, (img, K, dets) in sorted(scenes.items(), reverse=compiled):
             if (name.endswith("fp32 voting") or name.endswith("cv2 crops")) and n == 1:
                 continue
             est.provider.sync_timing = True
+            first = time.perf_counter()
+            est.estimate(img, K, dets)
+            first = time.perf_counter() - first
             for _ in range(args.warmup):
                 est.estimate(img, K, dets)
             runs, ncorr, nsucc = [], [], []
@@ -327,12 +339,14 @@ def bench_latency(args) -> dict:
                 "end_to_end_s": statistics.median(e2e),
                 "end_to_end_per_instance_s": statistics.median(e2e) / n,
                 "host_syncs": _host_syncs(lambda: est.estimate(img, K, dets)),
+                "first_call_s": first,  # with compiled layers: the compile (a new batch size: a recompile)
                 "mean_correspondences": float(np.mean(ncorr)),
                 "successes": float(np.mean(nsucc)),
             }
         out["variants"][name] = res_v
     est.config = base_cfg
     est.crop_backend = crops
+    est.provider.layer_fns = (None, None)
     est.provider.sync_timing = True
     if dev.type == "cuda":
         out["peak_gpu_mem_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
@@ -359,6 +373,10 @@ def print_latency(r: dict) -> None:
                 print(f"| {name} | {n} | {per} | " + " | ".join(f"{x:.1f}" for x in vals)
                       + f" | {syncs} | {d['mean_correspondences']:.0f} | {d['successes']:.0f}/{n} |")  # fmt: skip
     print("(ms, medians; stage split with a synchronize at each stage boundary, e2e = end to end without them)")
+    for name, v in r["variants"].items():
+        if "compiled" in name:
+            print(f"{name}: first call " + ", ".join(f"{n} instance(s) {d['first_call_s']:.1f} s" for n, d in v.items())
+                  + " (compiling)")  # fmt: skip
     p = r["pnp_trained_like"]
     print("PnP on synthetic trained-like matches (10 instances x 7 x 300, 60% inliers), per instance: "
           + ", ".join(f"{b} {d['per_instance_s'] * 1e3:.2f} ms" for b, d in p.items()))
@@ -455,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--embed-repeats", type=int, default=3)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--compile", action="store_true", help="CUDA: also the variant with EstimatorConfig.compile")
     p.add_argument("--oracle-accuracy", action="store_true", help="pose error of the oracle chain instead (CPU)")
     p.add_argument("--oracle-sizes", type=int, nargs="+", default=[224, 420])
     p.add_argument("--oracle-objects", type=int, default=3)

@@ -4,7 +4,8 @@
 # Device run from the repo root, carry .gl and .whl:
 #   BASE=b41c620 bash benchmarks/gpu_profile_estimator.sh   -> $OUT/{env.txt, prof/, prof_base/, estimator.json}
 # Options (environment): EXPERIMENTS=1 (variants of the stages), COMPILE="pnp decoder backbone" (torch.compile
-# timings), TESTS=1|all (CUDA tests), BENCH=1 (bench_estimator.py --templates composite).
+# timings), TESTS=1|all (CUDA tests), BENCH=1 (bench_estimator.py --templates composite; BENCH_COMPILE=1 adds its
+# compiled variant), NO_PROFILE=1 (skip profile_estimator.py).
 REPO=$PWD
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -21,9 +22,11 @@ if [ -n "$BASE" ]; then
 fi
 source benchmarks/device_setup.sh
 cd /tmp/pkg || exit 1
-timeout 330 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} ${COMPILE:+--compile $COMPILE} 2>&1 \
-  | grep -v Warn | head -80
-echo "profile done at +$(( $(date +%s) - T0 )) s"
+if [ -z "$NO_PROFILE" ]; then
+  timeout 330 python "$REPO/benchmarks/profile_estimator.py" --out "$OUT/prof" ${EXPERIMENTS:+--experiments} \
+    ${COMPILE:+--compile $COMPILE} 2>&1 | grep -v Warn | head -80
+  echo "profile done at +$(( $(date +%s) - T0 )) s"
+fi
 if [ -n "$TESTS" ]; then  # the estimator's CUDA tests (the compiled-PnP one only with TESTS=all)
   K="cuda and not compiled"; [ "$TESTS" = all ] && K=cuda
   timeout 200 python -m pytest "$REPO/tests/estimator/test_pnp_batched.py" "$REPO/tests/estimator/test_matching.py" \
@@ -32,7 +35,7 @@ if [ -n "$TESTS" ]; then  # the estimator's CUDA tests (the compiled-PnP one onl
   echo "tests done at +$(( $(date +%s) - T0 )) s"
 fi
 if [ -n "$BENCH" ]; then
-  timeout 200 python "$REPO/benchmarks/bench_estimator.py" --templates composite --json "$OUT/estimator.json" \
-    --repeats 5 2>&1 | tail -14
+  timeout 300 python "$REPO/benchmarks/bench_estimator.py" --templates composite --json "$OUT/estimator.json" \
+    --repeats 5 ${BENCH_COMPILE:+--compile} 2>&1 | grep -v Warn | tail -22
   echo "bench done at +$(( $(date +%s) - T0 )) s"
 fi
