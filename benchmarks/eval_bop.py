@@ -34,6 +34,7 @@ from opformer_mf.estimator.evaluation import (
     nerf_templates_for_dataset,
     summary_row,
 )
+from opformer_mf.estimator.pipeline import EstimatorConfig
 
 # Procedural object seeds of generated test sets: procedural_meshes(n, seed) uses seed * 1000 + i, so 3000 gives
 # 3,000,000 + i, disjoint from training (0..), validation (1e6..) and occluder (2e6..) objects of train_data.py.
@@ -79,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--no-vsd", action="store_true", help="skip VSD (AR then = mean of MSSD and MSPD)")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--compile", action="store_true",
+                    help="CUDA: EstimatorConfig.compile (torch.compile of the network layers; ~a minute once per run)")
     ap.add_argument("--seed", type=int, default=0, help="random-init seed of the 'random' baseline")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--progress", action="store_true")
@@ -169,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
                 res = evaluate_methods(args.dataset, tdirs, args.weights, methods, detections=det,
                                        out_dir=pass_dir, split=args.split, use_vsd=not args.no_vsd,
                                        device=args.device, crop_size=args.crop_size, seed=args.seed,
-                                       max_images=args.max_images, progress=args.progress)  # fmt: skip
+                                       max_images=args.max_images, progress=args.progress,
+                                       estimator_config=EstimatorConfig(compile=True) if args.compile else None)  # fmt: skip
                 atomic_write_json(cached, {"key": {**key, "templates": kind}, "scores": res})
                 how = ""
             else:
