@@ -27,15 +27,15 @@ if [ -z "$NO_PROFILE" ]; then
     ${COMPILE:+--compile $COMPILE} 2>&1 | grep -v Warn | head -80
   echo "profile done at +$(( $(date +%s) - T0 )) s"
 fi
+if [ -n "$BENCH" ]; then
+  timeout 300 python "$REPO/benchmarks/bench_estimator.py" --templates composite --json "$OUT/estimator.json" \
+    --repeats 5 ${BENCH_COMPILE:+--compile} 2>&1 | grep -v Warn | tail -22
+  echo "bench done at +$(( $(date +%s) - T0 )) s"
+fi
 if [ -n "$TESTS" ]; then  # the estimator's CUDA tests (the compiled-PnP one only with TESTS=all)
   K="cuda and not compiled"; [ "$TESTS" = all ] && K=cuda
   timeout 200 python -m pytest "$REPO/tests/estimator/test_pnp_batched.py" "$REPO/tests/estimator/test_matching.py" \
     "$REPO/tests/estimator/test_model.py" "$REPO/tests/estimator/test_pipeline.py" -p no:cacheprovider -q -k "$K" \
     -rs 2>&1 | tail -8
   echo "tests done at +$(( $(date +%s) - T0 )) s"
-fi
-if [ -n "$BENCH" ]; then
-  timeout 300 python "$REPO/benchmarks/bench_estimator.py" --templates composite --json "$OUT/estimator.json" \
-    --repeats 5 ${BENCH_COMPILE:+--compile} 2>&1 | grep -v Warn | tail -22
-  echo "bench done at +$(( $(date +%s) - T0 )) s"
 fi
