@@ -21,7 +21,13 @@ Decisions:
   OpenCV either way (the foreground patches decide on the host which instances go on).
 * Test patches that vote/match: every patch whose centre maps inside the original image (patches of the black border
   carry nothing), intersected, when a detection mask is given, with the patches whose fraction of mask pixels is at
-  least ``mask_patch_fraction`` (0.5).
+  least ``mask_patch_fraction`` (0.5). The mask warps run on the host after the chunk's network work is queued, so
+  on CUDA they overlap it (nothing before matching waits for the device: the template foreground index is cached
+  per object, the test-patch flags go up from pinned memory).
+* ``EstimatorConfig.compile`` (off by default): the backbone's blocks and the decoder's layers each run through one
+  ``torch.compile``'d function (every block / layer shares its graph). The first images of a process pay the compile
+  (14 s for 10 crops on an H200, a recompile for a new batch size); then ViT-L + decoder on 10 crops take 34.7
+  instead of 41.0 ms (H200), while one crop is slower (dynamic-shape kernels). For dataset runs (eval_bop.py --compile).
 * Per-instance problems never stop an image: unknown object, box that is not finite / has a side under
   ``min_box_px`` / lies entirely outside the image, templates without foreground, an empty mask, too few matches or a
   PnP failure each give ``PoseEstimate(success=False, reason=...)``. Whole-image input errors (image not uint8
