@@ -23,7 +23,8 @@ nearest neighbours). Decisions where the paper is silent:
 * Everything is computed in float32 (bf16 similarities would move tau = 0.01 logits by ~0.4). The one exception
   is the voting similarity on CUDA (``MatchConfig.vote_tf32``): TF32 tensor cores (10-bit mantissa inputs, float32
   accumulation, error ~1e-4 on a cosine) for the B x P x M_fg matmul, the largest of the estimator after the
-  network (0.5 TFLOP for 10 instances x 42 templates of 420 px); voting only takes an argmax over templates. The
+  network (0.5-1 TFLOP for 10 instances x 42 templates of 420 px, by their share of foreground patches); voting
+  only takes an argmax over templates. The
   dual softmax (the tau-sensitive part) keeps float32 accuracy; on CUDA (``MatchConfig.softmax_3xtf32``) its matmul
   runs as three TF32 products of a high / low split of each operand (hi = the operand truncated to TF32's 10
   mantissa bits, lo = the exact rest: a b ~ ah bh + ah bl + al bh, error ~1e-6 of |a||b|), ~2.5x faster than a
