@@ -32,7 +32,7 @@ if [ -n "$BENCH" ]; then
     --repeats 5 ${BENCH_COMPILE:+--compile} 2>&1 | grep -v Warn | tail -22
   echo "bench done at +$(( $(date +%s) - T0 )) s"
 fi
-if [ -n "$TESTS" ]; then  # the estimator's CUDA tests (the compiled-PnP one only with TESTS=all)
+if [ -n "$TESTS" ]; then  # the estimator's CUDA tests (the torch.compile one only with TESTS=all)
   K="cuda and not compiled"; [ "$TESTS" = all ] && K=cuda
   timeout 200 python -m pytest "$REPO/tests/estimator/test_pnp_batched.py" "$REPO/tests/estimator/test_matching.py" \
     "$REPO/tests/estimator/test_model.py" "$REPO/tests/estimator/test_pipeline.py" -p no:cacheprovider -q -k "$K" \
