@@ -89,7 +89,9 @@ def stage_split(trace: dict) -> dict:
     ev = trace["traceEvents"]
     ranges = [e for e in ev if e.get("cat") == "user_annotation" and str(e.get("name", "")).startswith("stage:")]
     kernels = [e for e in ev if e.get("cat") in ("kernel", "gpu_memcpy", "gpu_memset")]
-    launches = [e for e in ev if e.get("cat") == "cuda_runtime" and "Launch" in str(e.get("name", ""))]
+    # cudaLaunchKernel, cudaGraphLaunch and the driver's cuLaunchKernelEx (cuDNN's fused attention launches through
+    # it: counting runtime launches alone missed the attention kernels)
+    launches = [e for e in ev if e.get("cat") in ("cuda_runtime", "cuda_driver") and "Launch" in str(e.get("name", ""))]
     out: dict = defaultdict(lambda: {"wall_us": 0.0, "gpu_us": 0.0, "kernels": 0, "launches": 0, "calls": 0})
     for r in ranges:
         a, b = r["ts"], r["ts"] + r["dur"]
