@@ -34,7 +34,10 @@ What can go wrong, and the knobs (measured on 36-frame 320x240 orbits, tiny pres
   it, the voxels win: a lower initial density (``density_init``) or an opacity penalty favour the table (torus
   0.85 -> 0.92), at some cost on boxes (0.92 -> 0.89 with ``opacity_penalty=0.002`` from half-way); off by default;
 * the object box from sparse points can be ~10% short of the object: the capture grows it by 20% (composite
-  object 0.89 -> 0.94);
+  object 0.89 -> 0.94); when it is shorter still (few points on a part, e.g. a torus ring), the voxels fill the box
+  up to a face and stop there: ``LayeredScene.cut_faces`` names such faces and the capture moves them out and fits
+  again (``CaptureConfig.mask_box_grow`` / ``mask_box_rounds``; 36-frame CPU orbit: composite 0.55 -> 0.94, a torus
+  seed 0.61 -> 0.95);
 * the table under the object, which no camera sees, is free to paint the object's lower sides once the voxels there
   carve away (blobs along the base): an L2 on the table's finer levels (``table_detail_penalty``) keeps texels that
   few rays see near the coarse table colour. Tiny preset, 0 -> 0.01: box 0.935 -> 0.960 (seed 1: 0.935 -> 0.952),
@@ -221,6 +224,35 @@ class LayeredScene(nn.Module):
                 lo = hi = torch.zeros(3, device=g.device)
             self._occ = (occ, lo, hi)
         return self._occ
+
+    @torch.no_grad()
+    def cut_faces(self, min_fraction: float = 0.02, alpha: float = 0.5) -> list[tuple[int, int]]:
+        """Box faces the object runs into: (axis 0 / 1 / 2 = x / y / z, side 0 = low / 1 = high) whose outermost layer
+        of finest-grid cells is solid (alpha over one cell > ``alpha``) on at least ``min_fraction`` of its cells.
+
+        An object box from sparse points can miss a part of the object; the voxels then fill the box up to its face
+        there and stop. The bottom face (cut just above the table on purpose) is never reported.
+        """
+        g = self.grids[0]
+        res = [g.shape[4], g.shape[3], g.shape[2]]  # cells along x, y, z
+        cell_step = 2.0 / self.config.resolution  # one cell of the finest grid, work-frame units
+        out = []
+        for axis in range(3):
+            a, b = [i for i in range(3) if i != axis]
+            ua = torch.linspace(float(self.lo[a]), float(self.hi[a]), res[a], device=g.device)
+            ub = torch.linspace(float(self.lo[b]), float(self.hi[b]), res[b], device=g.device)
+            ga, gb = torch.meshgrid(ua, ub, indexing="ij")
+            for side in (0, 1):
+                if axis == 2 and side == 0:
+                    continue
+                x = torch.empty(ga.numel(), 3, device=g.device)
+                x[:, a], x[:, b] = ga.reshape(-1), gb.reshape(-1)
+                inset = 0.5 * (float(self.hi[axis]) - float(self.lo[axis])) / max(res[axis] - 1, 1)
+                x[:, axis] = float(self.hi[axis]) - inset if side else float(self.lo[axis]) + inset
+                sig = self.object_field(x)[0]
+                if float((-torch.expm1(-sig * cell_step) > alpha).float().mean()) >= min_fraction:
+                    out.append((axis, side))
+        return out
 
     @property
     def device(self) -> torch.device:

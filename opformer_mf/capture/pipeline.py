@@ -9,7 +9,10 @@ downstream. Where the masks come from:
   with the object's density confined to ``box`` (the object frame's box, grown by ``nerf_box_pad`` on the sides and
   top, its bottom cut just above the table plane z = ``table_z``) and the table and surroundings explained outside
   it; the masks are then the model's rendered object opacity (``masks_from_opacity``: > 0.5, specks and pinholes
-  cleaned). ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one. The core package never imports
+  cleaned). When the model can say which box faces its object runs into (``cut_faces()``, as the layered mask
+  field can), those faces move out and the field is fitted again (``mask_box_grow``, ``mask_box_rounds``): the box
+  from sparse points can miss a part of the object that carries few points.
+  ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one such trainer. The core package never imports
   ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
 * neither: NotImplementedError before any work, unless ``poses_only`` (SfM poses + object box, no masks).
 
@@ -83,6 +86,11 @@ class CaptureConfig:
     # The NeRF's box = the object box grown by this fraction of its size on the sides and top: the box from sparse
     # points can be ~10% short of the object (percentiles; few points on a curved side)
     nerf_box_pad: float = 0.2
+    # Derived masks: when the fitted field's object runs into a side or the top of its box (the trainer's model has
+    # ``cut_faces()``), that face moves out by this fraction of the box's extent and the field is fitted again, up to
+    # mask_box_rounds times (a box from few sparse points can miss part of the object).
+    mask_box_grow: float = 0.3
+    mask_box_rounds: int = 2
     table_cut: float = 0.015  # ... and its bottom this fraction of the box height above the table (>= plane rms)
     opacity_threshold: float = 0.5
     mask_min_component: float = 0.1  # derived masks: drop blobs smaller than this fraction of the largest
@@ -341,7 +349,18 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
         unmasked = PosedViews(images=res.images, masks=np.ones(res.images.shape[:3], bool), K=res.K,
                               T_cam_from_obj=T, names=list(res.names), obj_id=obj_id,
                               source=f"capture:{res.frames.source} (unmasked)")  # fmt: skip
-        model = train_nerf(unmasked, box * f, table_z * f, Path(nerf_dir) if nerf_dir is not None else None)
+        for attempt in range(cfg.mask_box_rounds + 1):
+            model = train_nerf(unmasked, box * f, table_z * f, Path(nerf_dir) if nerf_dir is not None else None)
+            cut = model.cut_faces() if hasattr(model, "cut_faces") and attempt < cfg.mask_box_rounds else []
+            if not cut:
+                break
+            ext = box[1] - box[0]
+            for axis, side in cut:
+                box[side, axis] += (1.0 if side else -1.0) * cfg.mask_box_grow * ext[axis]
+            msg = (f"the object runs into the mask box's {', '.join('xyz'[a] + '-+'[s] for a, s in cut)} side(s): "
+                   f"grown by {cfg.mask_box_grow:.0%} there and fitted again")  # fmt: skip
+            log.warning("%s", msg)
+            res.warnings.append(msg)
         res.masks, res.backgrounds = masks_and_backgrounds(model, unmasked, cfg.opacity_threshold, clean=True,
                                                            min_component=cfg.mask_min_component,
                                                            max_hole=cfg.mask_max_hole)  # fmt: skip

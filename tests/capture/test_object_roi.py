@@ -258,6 +258,47 @@ def test_nerf_masks_on_the_orbit(orbit_capture):
     res2.posed_views().validate()
 
 
+def test_mask_box_grows_where_the_object_runs_into_it(orbit_capture):
+    """A trainer whose model reports cut faces (the layered field's ``cut_faces``): add_masks moves those faces out by
+    mask_box_grow of the box's extent and fits again, at most mask_box_rounds times, and says so in the warnings."""
+    import copy
+
+    from opformer_mf.capture.pipeline import CaptureConfig
+
+    res = copy.copy(orbit_capture.result)
+    res.warnings = []
+    boxes = []
+
+    class CutOnce(_SphereNerf):
+        def cut_faces(self):
+            return [(1, 0), (2, 1)] if len(boxes) == 1 else []
+
+    def trainer(views, box, table_z, out_dir):
+        boxes.append(np.array(box, copy=True))
+        return CutOnce(float(np.linalg.norm(res.box_size)) / 4)
+
+    add_masks(res, train_nerf=trainer)
+    assert len(boxes) == 2
+    ext = boxes[0][1] - boxes[0][0]
+    grown = boxes[0].copy()
+    grown[0, 1] -= 0.3 * ext[1]  # y-
+    grown[1, 2] += 0.3 * ext[2]  # top
+    np.testing.assert_allclose(boxes[1], grown)
+    np.testing.assert_allclose(res.nerf_box, grown)
+    assert any("y-, z+" in w and "fitted again" in w for w in res.warnings)
+
+    class AlwaysCut(_SphereNerf):  # a field that always touches: the rounds are bounded
+        def cut_faces(self):
+            return [(0, 1)]
+
+    calls = []
+    res3 = copy.copy(orbit_capture.result)
+    res3.warnings = []
+    add_masks(res3, train_nerf=lambda v, b, z, d: calls.append(1) or AlwaysCut(float(np.linalg.norm(res3.box_size)) / 4),
+              config=CaptureConfig(mask_box_rounds=1))  # fmt: skip
+    assert len(calls) == 2
+
+
 def test_object_box_on_the_orbit(orbit_capture):
     """CPU SIFT + SfM + find_object on the rendered orbit, compared with the truth after the Sim(3) alignment."""
     res, orbit, sim = orbit_capture.result, orbit_capture.orbit, orbit_capture.sim
