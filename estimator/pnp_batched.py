@@ -690,31 +690,25 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
         else:
             batch.append(i)
             data.append((X, x, K))
-    if data:  # finite values and a regular K, checked for all problems at once (~70 per image)
+    if data:  # finite values, a regular K and non-collinear points, checked for all problems at once (~70 an image)
         Ks = np.stack([d[2] for d in data])
         finite = np.array([np.isfinite(X).all() and np.isfinite(x).all() for X, x, _ in data])
         k_ok = np.isfinite(Ks).all((1, 2))
         k_ok[k_ok] = np.abs(np.linalg.det(Ks[k_ok])) >= 1e-12
+        N = max(len(d[0]) for d in data)
+        Xp = np.zeros((len(data), N, 3))
+        valid = np.zeros((len(data), N), bool)
+        for b, (X, _, _) in enumerate(data):
+            if finite[b]:  # a non-finite problem fails anyway; its zeros keep the eigen-solve finite
+                Xp[b, : len(X)], valid[b, : len(X)] = X, True
+        line = _collinear_batch(Xp, valid)
         keep = []
         for b, i in enumerate(batch):
             if not finite[b]:
                 out[i] = _fail("non-finite correspondences")
             elif not k_ok[b]:
                 out[i] = _fail("non-finite or singular K")
-            else:
-                keep.append(b)
-        batch = [batch[b] for b in keep]
-        data = [data[b] for b in keep]
-    if data:
-        N = max(len(d[0]) for d in data)
-        Xp = np.zeros((len(data), N, 3))
-        valid = np.zeros((len(data), N), bool)
-        for b, (X, _, _) in enumerate(data):
-            Xp[b, : len(X)], valid[b, : len(X)] = X, True
-        line = _collinear_batch(Xp, valid)
-        keep = []
-        for b, i in enumerate(batch):
-            if line[b]:
+            elif line[b]:
                 out[i] = _fail("degenerate correspondences: the 3D points are collinear")
             elif len(data[b][0]) < size:
                 out[i] = solve_pnp_ransac(*data[b], cfg)  # too few for the minimal sample; tiny, so OpenCV is cheap
