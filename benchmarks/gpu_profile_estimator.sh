@@ -3,7 +3,7 @@
 # commit, at that commit too (same card, same call), then bench_estimator.py's table at this checkout.
 # Device run from the repo root, carry .gl and .whl:
 #   BASE=b41c620 bash benchmarks/gpu_profile_estimator.sh   -> $OUT/{env.txt, prof/, prof_base/, estimator.json}
-# Options (environment): EXPERIMENTS=1 (variants of the stages), COMPILE="pnp decoder backbone" (torch.compile
+# Options (environment): EXPERIMENTS=1 (variants of the stages), COMPILE="decoder backbone" (torch.compile
 # timings), TESTS=1|all (CUDA tests), BENCH=1 (bench_estimator.py --templates composite; BENCH_COMPILE=1 adds its
 # compiled variant), NO_PROFILE=1 (skip profile_estimator.py).
 REPO=$PWD

@@ -25,7 +25,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_estimator as be  # noqa: E402  (also puts the package on the path)
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from opformer_mf.estimator import pipeline  # noqa: E402
@@ -199,7 +198,7 @@ def compiled(model, S: int, B: int, emb, compile_parts: list[str]) -> dict:
     res: dict = {}
     with torch.no_grad(), amp():
         tokens = model.adapt(model.backbone_features(x), grid)
-        for name in [n for n in compile_parts if n in ("backbone", "decoder")]:
+        for name in compile_parts:
             try:
                 t0 = time.perf_counter()
                 with torch.no_grad(), amp():
@@ -215,36 +214,6 @@ def compiled(model, S: int, B: int, emb, compile_parts: list[str]) -> dict:
                     res[f"{name}_compiled"] = _time(run)
             except Exception as e:
                 res[f"compile_{name}_error"] = f"{type(e).__name__}: {str(e)[:300]}"
-    if "pnp" in compile_parts:  # the batched RANSAC's device part (one round, graph-replayed either way)
-        import time
-
-        import bench_pnp
-
-        from opformer_mf.estimator import pnp_batched as pb
-        from opformer_mf.estimator.pnp import PnPConfig
-
-        probs, _ = bench_pnp.make_problems(10, 7, 300, 0.6, 1.0, False, 0)
-        run = lambda: pb.solve_pnp_ransac_batched(probs, PnPConfig(), dev)  # noqa: E731
-        ref = run()
-        res["pnp_graph"] = _time(run)
-        eager = pb._solve_device
-        try:
-            pb._solve_device = torch.compile(eager, dynamic=True)
-            pb._GRAPHS.clear()
-            t0 = time.perf_counter()
-            got = run()
-            res["compile_pnp_s"] = time.perf_counter() - t0
-            res["pnp_compiled_graph"] = _time(run)
-            res["pnp_compiled_same_inliers"] = float(np.mean([len(a.inliers) == len(b.inliers) for a, b in zip(ref, got)]))
-            probs2, _ = bench_pnp.make_problems(7, 7, 250, 0.6, 1.0, False, 1)  # another padded shape: recompile?
-            t0 = time.perf_counter()
-            pb.solve_pnp_ransac_batched(probs2, PnPConfig(), dev)
-            res["pnp_compiled_new_shape_s"] = time.perf_counter() - t0
-        except Exception as e:
-            res["compile_pnp_error"] = f"{type(e).__name__}: {str(e)[:300]}"
-        finally:
-            pb._solve_device = eager
-            pb._GRAPHS.clear()
     print("compiled (ms, s):", json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in res.items()}))
     return res
 
@@ -256,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--instances", type=int, default=10)
     p.add_argument("--crop", type=int, default=420)
     p.add_argument("--calls", type=int, default=3, help="estimate() calls recorded")
-    p.add_argument("--compile", nargs="*", default=[], choices=["backbone", "decoder", "pnp"],
+    p.add_argument("--compile", nargs="*", default=[], choices=["backbone", "decoder"],
                    help="with --experiments: also time these stages through torch.compile")
     p.add_argument("--small", action="store_true", help="tiny ViT (use with --crop 112): a CPU smoke run")
     p.add_argument("--experiments", action="store_true", help="also time variants of backbone, decoder, matching")
