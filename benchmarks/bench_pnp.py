@@ -20,6 +20,7 @@ host syncs of one call (``torch.cuda.set_sync_debug_mode``) and its ATen op coun
     python benchmarks/bench_pnp.py                             # CUDA if present (else CPU), all workloads
     python benchmarks/bench_pnp.py --device cpu --repeats 3 --workloads trained
     python benchmarks/bench_pnp.py --json out.json
+    python benchmarks/bench_pnp.py --kernels torch triton --round-size auto   # the Triton kernels vs their twin
 """
 
 from __future__ import annotations
@@ -186,11 +187,12 @@ def run(args) -> dict:
                 where = (torch.cuda.get_device_name(dev) if dev.type == "cuda"
                          else f"cpu, {torch.get_num_threads()} threads")  # fmt: skip
                 # on CUDA, one round runs as a CUDA graph by default: time it eagerly too
-                variants = [(rs, g) for rs in args.round_size
+                variants = [(rs, g, k) for k in args.kernels for rs in args.round_size
                             for g in ((False, None) if dev.type == "cuda" and rs in ("auto", "all") else (None,))]
-                for rs, graph in variants:
+                for rs, graph, kern in variants:
                     rsv = None if rs == "all" else (rs if rs == "auto" else [int(v) for v in rs.split(",")])
-                    fn = lambda: solve_pnp_ransac_batched(probs, cfg, dev, round_size=rsv, cuda_graph=graph)  # noqa: E731
+                    fn = lambda: solve_pnp_ransac_batched(probs, cfg, dev, round_size=rsv, cuda_graph=graph,  # noqa: E731
+                                                          kernels=kern)  # fmt: skip
                     t0 = time.perf_counter()
                     fn()
                     sync()
@@ -198,7 +200,7 @@ def run(args) -> dict:
                     timing, res = _time(fn, args.repeats, sync)
                     one_round_cuda = dev.type == "cuda" and rs in ("auto", "all")
                     label = f"{rs}, eager" if graph is False else (f"{rs}, graph" if one_round_cuda else rs)
-                    row = {"backend": "torch", "where": where, "round_size": label, "first_call_s": first_s, **timing,
+                    row = {"backend": f"torch ({kern} kernels)", "where": where, "round_size": label, "first_call_s": first_s, **timing,
                            **_accuracy(res, gts), **_agreement(res, ref, probs), "aten_ops": count_ops(fn)}  # fmt: skip
                     if dev.type == "cuda":
                         row["host_syncs"] = count_host_syncs(fn)
@@ -241,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--round-size", nargs="+", default=["auto", "100,700", "100"],
                     help="adaptive-stop rounds of the torch solver, one row each: auto (the estimator's: one round "
                          "on CUDA, 100s on the CPU) | all | N (rounds of N) | N,M,... (these, the last repeated)")
+    ap.add_argument("--kernels", nargs="+", default=["auto"], choices=["auto", "torch", "triton"],
+                    help="the batched solver's kernels, one set of rows each: auto (Triton on CUDA where installed) | "
+                         "torch (tensor ops) | triton (estimator/_triton_pnp.py; CUDA, or the CPU interpreter)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     if args.threads:

@@ -46,6 +46,8 @@ noise, inlier sets within 2 %), and at low inlier ratios more often.
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
 import logging
 import math
 from collections import OrderedDict
@@ -476,6 +478,22 @@ def _upload(arrays: Sequence[np.ndarray], device: torch.device) -> list[Tensor]:
     return out
 
 
+_TRITON_FAILED: set[str] = set()  # devices where the Triton kernels failed once ("auto" then picks torch there)
+
+
+def _resolve_kernels(kernels: str, dev: torch.device, minimal: str, gn: int) -> str:
+    """"torch" | "triton" from solve_pnp_ransac_batched's ``kernels``."""
+    if kernels not in ("auto", "torch", "triton"):
+        raise ValueError(f"kernels must be 'auto', 'torch' or 'triton', got {kernels!r}")
+    fits = minimal == "p3p" and gn == 0  # what the Triton kernels implement
+    if kernels == "triton" and not fits:
+        raise ValueError("the Triton PnP kernels implement minimal='p3p' with sample_gn=0 only")
+    if kernels != "auto":
+        return kernels
+    ok = dev.type == "cuda" and fits and str(dev) not in _TRITON_FAILED and importlib.util.find_spec("triton")
+    return "triton" if ok else "torch"
+
+
 def _bucket(n: int, step: int) -> int:
     return max(step, -(-n // step) * step)
 
@@ -493,6 +511,34 @@ class _DeviceOptions:
     k_lo: int  # hypotheses per problem kept for local optimisation
     lo_iterations: tuple[int, ...]
     confidence: float
+    kernels: str = "torch"  # "torch" | "triton" (:mod:`._triton_pnp`: P3P + scoring and the LO refits, one kernel each)
+
+
+def _local_optimisation(Xt: Tensor, xt: Tensor, vt: Tensor, Kt: Tensor, R: Tensor, t: Tensor, cand: Tensor,
+                        o: _DeviceOptions) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """LO-RANSAC of C = B * k_lo candidates (problem-major): each refined by LM on its inliers (``lo_iterations``
+    rounds, inliers recomputed between) and scored by MSAC. Xt [B, N, 3], xt [B, N, 2], vt [B, N], Kt [B, 3, 3];
+    R [C, 3, 3], t [C, 3], cand [C] (the slot holds a hypothesis). Returns (R, t, inliers [C, N], msac [C], inf where
+    the candidate is empty or has fewer than ``min_inl`` inliers). The twin of :func:`._triton_pnp.local_optimisation`.
+    """
+    thr, min_inl = o.thr, o.min_inl
+    rep = lambda a: _repeat_rows(a, o.k_lo)  # noqa: E731
+    Xc, xc, vc, Kc = rep(Xt), rep(xt), rep(vt), rep(Kt)
+    err = reprojection_errors(R, t, Xc, xc, Kc)
+    inl = (err < thr) & vc & cand[:, None]
+    if o.refine:
+        for iters in o.lo_iterations:
+            enough = inl.sum(1) >= min_inl
+            R2, t2 = refine_lm(R, t, Xc, xc, inl & enough[:, None], Kc, iterations=int(iters))
+            keep = enough & torch.isfinite(R2).flatten(1).all(1) & torch.isfinite(t2).all(1) & (t2[:, 2] > 0)
+            R = torch.where(keep[:, None, None], R2, R)
+            t = torch.where(keep[:, None], t2, t)
+            err = reprojection_errors(R, t, Xc, xc, Kc)
+            new = (err < thr) & vc
+            inl = torch.where((new.sum(1) >= min_inl)[:, None], new, inl)
+    # the best candidate has the lowest MSAC cost among those with enough inliers (score_hypotheses says why)
+    msac = torch.where(vc, err.clamp(max=thr).square(), 0.0).sum(1)
+    return R, t, inl, torch.where(cand & (inl.sum(1) >= min_inl), msac, math.inf)
 
 
 def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOptions,
@@ -505,6 +551,8 @@ def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOp
     dev = pts_t.device
     f64 = torch.float64
     solver = _MINIMAL[o.solver][1]
+    if o.kernels == "triton":
+        from . import _triton_pnp as _tp
     size, thr, k_lo, min_inl = o.size, o.thr, o.k_lo, o.min_inl
     B = pts_t.shape[0]
     Xt, xt, vt = pts_t[..., :3], pts_t[..., 3:5], pts_t[..., 5] > 0
@@ -535,17 +583,21 @@ def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOp
             active = active[drawn < need]  # the round's one host sync
             if not active.numel():
                 break
-        idx = draw_distinct_samples(n[active], h, size, generator, uniforms if len(rounds) == 1 else None)
-        ai = active[:, None, None]
-        Xs = Xt[ai, idx]  # [A, h, s, 3]
-        Rh, th, ok = solver(Xs, mt[ai, idx])  # [A, h, ...]
-        if o.gn:
-            A_, h_ = Rh.shape[:2]
-            R6, t6 = refine_lm(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), Xs.reshape(-1, size, 3),
-                               xt[ai, idx].reshape(-1, size, 2), torch.ones(A_ * h_, size, dtype=torch.bool,
-                               device=dev), _repeat_rows(Kt[active], h_), iterations=o.gn)  # fmt: skip
-            Rh, th = R6.reshape(A_, h_, 3, 3), t6.reshape(A_, h_, 3)
-        counts, cost = score_hypotheses(Rh, th, Xt[active], xt[active], vt[active], Kt[active], thr)
+        u = uniforms if len(rounds) == 1 and uniforms is not None else sample_uniforms(h, size, dev, generator)
+        if o.kernels == "triton":
+            Rh, th, ok, counts, cost = _tp.hypotheses(pts_t, mt, Kt, n, active, u, thr)
+        else:
+            idx = draw_distinct_samples(n[active], h, size, uniforms=u)
+            ai = active[:, None, None]
+            Xs = Xt[ai, idx]  # [A, h, s, 3]
+            Rh, th, ok = solver(Xs, mt[ai, idx])  # [A, h, ...]
+            if o.gn:
+                A_, h_ = Rh.shape[:2]
+                R6, t6 = refine_lm(Rh.reshape(-1, 3, 3), th.reshape(-1, 3), Xs.reshape(-1, size, 3),
+                                   xt[ai, idx].reshape(-1, size, 2), torch.ones(A_ * h_, size, dtype=torch.bool,
+                                   device=dev), _repeat_rows(Kt[active], h_), iterations=o.gn)  # fmt: skip
+                Rh, th = R6.reshape(A_, h_, 3, 3), t6.reshape(A_, h_, 3)
+            counts, cost = score_hypotheses(Rh, th, Xt[active], xt[active], vt[active], Kt[active], thr)
         best_c[active] = torch.maximum(best_c[active], torch.where(ok, counts, 0).amax(1))
         # merge with the running top-k (earlier entries first, so ties keep the earlier hypothesis)
         s_all = torch.cat([top_s[active], torch.where(ok, cost, math.inf)], 1)
@@ -557,28 +609,16 @@ def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOp
         top_t[active] = torch.gather(t_all, 1, sel[..., None].expand(-1, -1, 3))
         drawn += h
     # Candidates = problems x top-k, flattened; local optimisation: each is refined and re-scored, best wins.
-    C = B * k_lo
-    R, t = top_R.reshape(C, 3, 3), top_t.reshape(C, 3)
-    rep = lambda a: _repeat_rows(a, k_lo)  # noqa: E731
-    Xc, xc, vc, Kc = rep(Xt), rep(xt), rep(vt), rep(Kt)
-    err = reprojection_errors(R, t, Xc, xc, Kc)
-    cand = torch.isfinite(top_s.reshape(C))  # slots that hold a hypothesis
-    inl = (err < thr) & vc & cand[:, None]
-    if o.refine:
-        for iters in o.lo_iterations:
-            enough = inl.sum(1) >= min_inl
-            R2, t2 = refine_lm(R, t, Xc, xc, inl & enough[:, None], Kc, iterations=int(iters))
-            keep = enough & torch.isfinite(R2).flatten(1).all(1) & torch.isfinite(t2).all(1) & (t2[:, 2] > 0)
-            R = torch.where(keep[:, None, None], R2, R)
-            t = torch.where(keep[:, None], t2, t)
-            err = reprojection_errors(R, t, Xc, xc, Kc)
-            new = (err < thr) & vc
-            inl = torch.where((new.sum(1) >= min_inl)[:, None], new, inl)
-    # best candidate: lowest MSAC cost among those with enough inliers (see score_hypotheses for why not the count)
-    msac = torch.where(vc, err.clamp(max=thr).square(), 0.0).sum(1)
-    msac = torch.where(cand & (inl.sum(1) >= min_inl), msac, math.inf).reshape(B, k_lo)
-    win = msac.argmin(1) + torch.arange(B, device=dev) * k_lo
-    R, t, inl, err = R[win], t[win], inl[win], err[win]
+    R, t = top_R.reshape(B * k_lo, 3, 3), top_t.reshape(B * k_lo, 3)
+    cand = torch.isfinite(top_s.reshape(B * k_lo))  # slots that hold a hypothesis
+    if o.kernels == "triton":
+        R, t, inl, msac = _tp.local_optimisation(pts_t, Kt, R, t, cand, k_lo, thr, min_inl,
+                                                 o.lo_iterations if o.refine else None)  # fmt: skip
+    else:
+        R, t, inl, msac = _local_optimisation(Xt, xt, vt, Kt, R, t, cand, o)
+    win = msac.reshape(B, k_lo).argmin(1) + torch.arange(B, device=dev) * k_lo
+    R, t, inl = R[win], t[win], inl[win]
+    err = reprojection_errors(R, t, Xt, xt, Kt)
     # The reported inliers are those of the returned pose (as the OpenCV path); keep the refit's set if too few.
     now = (err < thr) & vt
     inl = torch.where((now.sum(1) >= min_inl)[:, None], now, inl)
@@ -650,7 +690,7 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
                              round_size: int | str | Sequence[int] | None = "auto", local_opt: int = 8,
                              sample_gn: int | None = None,
                              minimal: str = "p3p", lo_iterations: tuple[int, int] = (4, 2),
-                             cuda_graph: bool | None = None) -> list[PnPResult]:
+                             cuda_graph: bool | None = None, kernels: str = "auto") -> list[PnPResult]:
     """RANSAC PnP of many problems at once; one PnPResult per (points3d [n, 3] mm, points2d [n, 2] px, K [3, 3]).
 
     minimal: "p3p" (default; P3P on 3 points + a 4th to pick the solution, planar sets fine) or "dlt6" (6-point DLT
@@ -664,6 +704,9 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
     3 for DLT-6, whose 11-dof fit is very noise-sensitive, 0 for P3P, which is exact on its three points).
     cuda_graph: replay the device part as a CUDA graph captured once per (padded) shape (None = on CUDA whenever it
     runs in one round). Why: that part is ~1,300 small kernels whose launches, not their work, cost the time.
+    kernels: "torch" (tensor ops), "triton" (:mod:`._triton_pnp`: sampling + P3P + scoring in one kernel, the LO
+    refits in another; P3P without ``sample_gn`` only; on CPU tensors only under ``TRITON_INTERPRET=1``) or "auto"
+    (Triton on CUDA where it is installed; if its kernels fail once, a warning and torch from then on).
 
     Same contract as :func:`.pnp.solve_pnp_ransac` (never raises on bad geometry; success=False with a reason).
     """
@@ -673,6 +716,7 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
     size, _, gn_default = _MINIMAL[minimal]
     gn = gn_default if sample_gn is None else int(sample_gn)
     dev = torch.device(device) if device is not None else torch.device("cpu")
+    kern = _resolve_kernels(kernels, dev, minimal, gn)
     thr = float(cfg.reprojection_error)
     min_inl = max(4, cfg.min_inliers)
     need_n = max(4, cfg.min_correspondences)
@@ -735,16 +779,27 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
     pts_t, Kt = _upload([pts, Ks], dev)
     opts = _DeviceOptions(size=size, solver=minimal, gn=gn, thr=thr, min_inl=min_inl, refine=bool(cfg.refine),
                           k_lo=max(1, int(local_opt)) if cfg.refine else 1, lo_iterations=tuple(lo_iterations),
-                          confidence=float(cfg.confidence))  # fmt: skip
-    res_t = None
-    if graph:
-        res_t = _graph_solve(pts_t, Kt, rounds[0], cfg.seed, opts)
-    if res_t is None:
-        gen = None
-        if cfg.seed is not None:
-            gen = torch.Generator(device=dev)
-            gen.manual_seed(int(cfg.seed))
-        res_t = _solve_device(pts_t, Kt, rounds, opts, generator=gen)
+                          confidence=float(cfg.confidence), kernels=kern)
+
+    def run(o: _DeviceOptions) -> Tensor:
+        res = _graph_solve(pts_t, Kt, rounds[0], cfg.seed, o) if graph else None
+        if res is None:
+            gen = None
+            if cfg.seed is not None:
+                gen = torch.Generator(device=dev)
+                gen.manual_seed(int(cfg.seed))
+            res = _solve_device(pts_t, Kt, rounds, o, generator=gen)
+        return res
+
+    try:
+        res_t = run(opts)
+    except Exception as e:  # noqa: BLE001 - Triton kernels that fail to build or run: the torch twin instead
+        if kernels != "auto" or kern != "triton":
+            raise
+        _log.warning("PnP: the Triton kernels failed on %s (%s: %s); using the torch kernels from now on",
+                     dev, type(e).__name__, e)  # fmt: skip
+        _TRITON_FAILED.add(str(dev))
+        res_t = run(dataclasses.replace(opts, kernels="torch"))
     res = res_t[:B].cpu().numpy()  # the one device -> host copy
     pts = pts[:B, :N]
     res = np.concatenate([res[:, :15], res[:, 15 : 15 + N]], 1)

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -359,3 +364,126 @@ def test_tensor_op_cholesky_equals_lapack():
     bad = A.clone()
     bad[3] = -torch.eye(6, dtype=torch.float64)
     assert not _solve_spd(bad, b, tensor_ops=True)[1][3] and _solve_spd(bad, b, tensor_ops=True)[1][4]
+
+
+# ---- Triton kernels (estimator/_triton_pnp.py) against their torch twins ---------------------------------------
+_TRITON_SCRIPT = r"""
+import sys
+import numpy as np
+import torch
+sys.path.insert(0, {tests!r})
+from test_pnp_batched import K, _planar_problem, _problem
+from opformer_mf.estimator import _triton_pnp as tp
+from opformer_mf.estimator import pnp_batched as pb
+from opformer_mf.estimator.pnp import PnPConfig
+from opformer_mf.estimator.pnp_minimal import p3p4_poses
+
+probs = [_problem(0, n=70), _problem(1, n=50, inlier_ratio=0.3), _planar_problem(2, n=40), _problem(3, n=9)]
+B, N, H = len(probs), 72, 96
+pts = torch.zeros(B, N, 6, dtype=torch.float64)
+for b, (X, uv, *_) in enumerate(probs):
+    pts[b, : len(X), :3], pts[b, : len(X), 3:5], pts[b, : len(X), 5] = torch.from_numpy(X), torch.from_numpy(uv), 1
+Kt = torch.from_numpy(np.stack([K] * B)).contiguous()
+n, vt = (pts[..., 5] > 0).sum(1), pts[..., 5] > 0
+xh = torch.cat([pts[..., 3:5], torch.ones_like(pts[..., :1])], -1) @ torch.linalg.inv(Kt).transpose(-1, -2)
+m = (xh[..., :2] / xh[..., 2:3]).contiguous()
+u = pb.sample_uniforms(H, 4, "cpu", torch.Generator().manual_seed(0))
+active = torch.tensor([0, 1, 3])  # a round's subset of the problems
+
+# one round of hypotheses: same samples, poses, inlier counts and MSAC costs
+R, t, ok, cnt, cost = tp.hypotheses(pts, m, Kt, n, active, u, 14.0)
+idx = pb.draw_distinct_samples(n[active], H, 4, uniforms=u)
+ai = active[:, None, None]
+R0, t0, ok0 = p3p4_poses(pts[..., :3][ai, idx], m[ai, idx])
+cnt0, cost0 = pb.score_hypotheses(R0, t0, pts[active, :, :3], pts[active, :, 3:5], vt[active], Kt[active], 14.0)
+assert torch.equal(ok, ok0) and ok.float().mean() > 0.5, (ok.float().mean(), (ok != ok0).sum())
+assert (R - R0)[ok].abs().max() < 1e-8 and (t - t0)[ok].abs().max() < 1e-5
+assert (cnt - cnt0)[ok].abs().max() <= 1 and (cnt != cnt0)[ok].float().mean() < 0.01
+assert ((cost - cost0)[ok].abs() / cost0[ok].clamp_min(1.0)).max() < 1e-4
+
+# the LO stage: refits of perturbed poses, with empty slots, as the torch driver's
+o = pb._DeviceOptions(size=4, solver="p3p", gn=0, thr=14.0, min_inl=4, refine=True, k_lo=3, lo_iterations=(4, 2),
+                      confidence=0.99)
+from scipy.spatial.transform import Rotation
+rng = np.random.default_rng(1)  # 3 candidates per problem: its true pose, 1-3 deg and 2-6 mm off
+Rc = torch.from_numpy(np.stack([Rotation.from_rotvec(rng.normal(0, 0.03, 3)).as_matrix() @ probs[c // 3][2]
+                                for c in range(B * 3)]))
+tc = torch.from_numpy(np.stack([probs[c // 3][3] + rng.normal(0, 3.0, 3) for c in range(B * 3)]))
+cand = torch.ones(B * 3, dtype=torch.bool)
+cand[[2, 7]] = False
+Rc[~cand], tc[~cand] = torch.eye(3, dtype=torch.float64), 0.0
+for rounds in ((4, 2), (0,), None):
+    o2 = pb.dataclasses.replace(o, refine=rounds is not None, lo_iterations=rounds or (4, 2))
+    Ra, ta, ia, ma = tp.local_optimisation(pts, Kt, Rc, tc, cand, 3, 14.0, 4, rounds)
+    Rb, tb, ib, mb = pb._local_optimisation(pts[..., :3], pts[..., 3:5], vt, Kt, Rc, tc, cand, o2)
+    assert torch.equal(torch.isinf(ma), torch.isinf(mb)) and torch.isinf(ma[[2, 7]]).all()
+    fin = torch.isfinite(mb)
+    assert fin.sum() >= 6, fin
+    assert (Ra - Rb).abs().max() < 1e-7 and (ta - tb).abs().max() < 1e-4, ((Ra - Rb).abs().max(), (ta - tb).abs().max())
+    assert (ia != ib).sum() <= 2 and ((ma - mb)[fin].abs() / mb[fin]).max() < 1e-6
+
+# the whole RANSAC, several rounds (adaptive stop) and one
+P = [(X, uv, K) for X, uv, *_ in probs]
+cfg = PnPConfig(seed=3, iterations=96)
+for rs in (32, None):
+    a = pb.solve_pnp_ransac_batched(P, cfg, round_size=rs, kernels="torch")
+    b = pb.solve_pnp_ransac_batched(P, cfg, round_size=rs, kernels="triton")
+    for x, y in zip(a, b):
+        assert x.success == y.success and x.reason == y.reason, (x.reason, y.reason)
+        if x.success:
+            assert np.abs(x.R - y.R).max() < 1e-7 and np.abs(x.t - y.t).max() < 1e-4
+            assert np.array_equal(x.inliers, y.inliers)
+print("TRITON-PNP-OK")
+"""
+
+
+@pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="needs the triton package (CPU interpreter)")
+def test_triton_kernels_in_interpreter_match_torch():
+    """Sampling, P3P, scoring and the LO refits of the Triton kernels, run by Triton's CPU interpreter."""
+    env = {**os.environ, "TRITON_INTERPRET": "1"}
+    script = _TRITON_SCRIPT.format(tests=str(Path(__file__).parent))
+    r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=900)
+    assert "TRITON-PNP-OK" in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
+
+
+def test_kernel_choice_and_fallback(monkeypatch, caplog):
+    from opformer_mf.estimator import pnp_batched
+
+    cpu = torch.device("cpu")
+    assert pnp_batched._resolve_kernels("auto", cpu, "p3p", 0) == "torch"
+    assert pnp_batched._resolve_kernels("triton", cpu, "p3p", 0) == "triton"
+    with pytest.raises(ValueError, match="kernels"):
+        pnp_batched._resolve_kernels("cuda", cpu, "p3p", 0)
+    with pytest.raises(ValueError, match="p3p"):
+        solve_pnp_ransac_batched([(np.zeros((8, 3)), np.zeros((8, 2)), K)], minimal="dlt6", kernels="triton")
+    # "auto" that picked Triton whose kernels then fail: a warning, and the torch twin's answer
+    probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=60) for s in range(2))]
+    ref = solve_pnp_ransac_batched(probs, PnPConfig(seed=0), kernels="torch")
+    monkeypatch.setattr(pnp_batched, "_resolve_kernels", lambda *a: "triton")
+    monkeypatch.setitem(sys.modules, "opformer_mf.estimator._triton_pnp", None)  # import fails, as without triton
+    with caplog.at_level("WARNING"):
+        got = solve_pnp_ransac_batched(probs, PnPConfig(seed=0), kernels="auto")
+    assert "Triton kernels failed" in caplog.text
+    for a, b in zip(ref, got):
+        assert a.success and b.success and np.allclose(a.R, b.R) and np.array_equal(a.inliers, b.inliers)
+    with pytest.raises(ImportError):  # asked for explicitly: the error, not a silent fallback
+        solve_pnp_ransac_batched(probs, PnPConfig(seed=0), kernels="triton")
+    pnp_batched._TRITON_FAILED.clear()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or importlib.util.find_spec("triton") is None,
+                    reason="CUDA and triton")  # fmt: skip
+def test_cuda_triton_kernels_match_torch_kernels():
+    from opformer_mf.estimator import pnp_batched
+
+    probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=50 + 20 * s, inlier_ratio=0.4) for s in range(11))]
+    probs += [(X, uv, K) for X, uv, *_ in (_planar_problem(s) for s in range(3))]
+    ref = solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda", kernels="torch")
+    pnp_batched._GRAPHS.clear()
+    for graph in (False, True, True):  # eager, capture, replay
+        got = solve_pnp_ransac_batched(probs, PnPConfig(), device="cuda", kernels="triton", cuda_graph=graph)
+        for a, b in zip(ref, got):
+            assert a.success and b.success
+            assert np.allclose(a.R, b.R, atol=1e-7) and np.allclose(a.t, b.t, atol=1e-4)
+            assert len(np.setxor1d(a.inliers, b.inliers)) <= 1
+    assert any(g is not None for g in pnp_batched._GRAPHS.values()), "not captured"
