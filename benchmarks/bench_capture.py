@@ -99,6 +99,9 @@ def main() -> None:
     ap.add_argument("--edge-band-px", type=float, nargs="+", default=None,
                     help="NerfConfig.edge_band_px of the derived-mask NeRF (default: the preset's); more values train "
                          "one more NeRF each (0 = trust the derived masks up to their edges)")
+    ap.add_argument("--nerf-variant", action="append", default=[], metavar="KEY=JSON[;KEY=JSON...]",
+                    help="one more derived-mask object NeRF with these NerfConfig overrides (repeatable), e.g. "
+                         "'distortion_loss_weight=0' or 'cuda_graphs=false;steps=3000'")
     ap.add_argument("--true-poses", action="store_true",
                     help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
@@ -205,6 +208,11 @@ def main() -> None:
     for e in edges[1:]:
         extra_edges[e], t[f"nerf_train_edge_{e:g}"], _ = object_nerf(
             views.masks, f"derived_edge_{e:g}", cfg=dataclasses.replace(ncfg, edge_band_px=e))
+    variants = {}
+    for spec in args.nerf_variant:
+        kv = dict(item.partition("=")[::2] for item in spec.split(";") if item)
+        vcfg = dataclasses.replace(ncfg, **{k: json.loads(v) for k, v in kv.items()})
+        variants[spec], t[f"nerf_train_{spec}"], _ = object_nerf(views.masks, f"variant_{spec}", cfg=vcfg)
     out = {
         "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
         "frames": args.frames, "size": [args.width, args.height], "radius_mm": args.radius, "object": args.object,
@@ -219,6 +227,7 @@ def main() -> None:
         "nerf_steps": args.nerf_steps, "seconds": {k: round(v, 2) for k, v in t.items()},
         "edge_band_px": edges[0], "backgrounds": views.backgrounds is not None,
         "heldout_psnr_db_by_edge_band_px": {f"{e:g}": v for e, v in ((edges[0], psnr), *extra_edges.items())},
+        "heldout_psnr_db_by_variant": variants,
     }  # fmt: skip
     if args.reference:
         out["heldout_psnr_db_true_masks"], t["nerf_train_true_masks"], _ = object_nerf(true, "true")
@@ -240,6 +249,8 @@ def main() -> None:
     print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}")
     print(f"{'held-out PSNR by edge band':<28}" + ", ".join(f"{k} px: {v:.2f} dB"
                                                          for k, v in out["heldout_psnr_db_by_edge_band_px"].items()))
+    for spec, v in variants.items():
+        print(f"  variant {spec}: {v:.2f} dB ({t[f'nerf_train_{spec}']:.1f} s)")
     print(f"{'held-out PSNR':<28}{psnr:.2f} dB over {len(held)} views"
           + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else "")
           + (f" (true poses+masks+frames: {out['heldout_psnr_db_true_poses']:.2f} dB)" if args.true_poses else ""))
