@@ -502,6 +502,15 @@ def _residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, x0, x1, x
 
 
 @triton.jit
+def _pixel_residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, x0, x1, x2, a00, a01, a10, a11, cx, cy,
+                    u, v):
+    # (in front, residual u, residual v) of _residual
+    px, py, pz, front, iz, xn, yn, ru, rv = _residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
+                                                      x0, x1, x2, a00, a01, a10, a11, cx, cy, u, v)  # fmt: skip
+    return front, ru, rv
+
+
+@triton.jit
 def _lm_cost(base_ptr, inl_ptr, Np, enough, r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
              a00, a01, a10, a11, cx, cy, BLOCK_N: tl.constexpr):  # fmt: skip
     # refine_lm's cost: squared residuals of the weighted points; a weighted point behind the camera costs 1e12
@@ -511,8 +520,8 @@ def _lm_cost(base_ptr, inl_ptr, Np, enough, r00, r01, r02, r10, r11, r12, r20, r
         jm = j < Np
         x0, x1, x2, u, v, valid = _points(base_ptr, j, jm)
         w = (tl.load(inl_ptr + j, mask=jm, other=0) != 0) & enough & jm
-        _, _, _, front, _, _, _, ru, rv = _residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-                                                    x0, x1, x2, a00, a01, a10, a11, cx, cy, u, v)  # fmt: skip
+        front, ru, rv = _pixel_residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, x0, x1, x2,
+                                         a00, a01, a10, a11, cx, cy, u, v)
         c = tl.where(w, ru * ru + rv * rv, 0.0)
         total += tl.sum(tl.where(front | (~w), c, tl.full([], 1e12, tl.float64)), 0)
     return total
@@ -527,8 +536,8 @@ def _count_inliers(base_ptr, inl_ptr, Np, r00, r01, r02, r10, r11, r12, r20, r21
         j = j0 + tl.arange(0, BLOCK_N)
         jm = j < Np
         x0, x1, x2, u, v, valid = _points(base_ptr, j, jm)
-        _, _, _, front, _, _, _, ru, rv = _residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-                                                    x0, x1, x2, a00, a01, a10, a11, cx, cy, u, v)  # fmt: skip
+        front, ru, rv = _pixel_residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, x0, x1, x2,
+                                         a00, a01, a10, a11, cx, cy, u, v)
         new = front & (tl.sqrt(ru * ru + rv * rv) < thr) & valid
         cnt += tl.sum(new.to(tl.int32), 0)
         if STORE:
@@ -572,8 +581,8 @@ def _lo_kernel(pts_ptr, K_ptr, R_ptr, t_ptr, inl_ptr, cand_ptr, msac_ptr, mok_pt
             j = j0 + tl.arange(0, BLOCK_N)
             jm = j < Np
             x0, x1, x2, u, v, valid = _points(base, j, jm)
-            _, _, _, front, _, _, _, ru, rv = _residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-                                                        x0, x1, x2, a00, a01, a10, a11, cx, cy, u, v)  # fmt: skip
+            front, ru, rv = _pixel_residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, x0, x1, x2,
+                                             a00, a01, a10, a11, cx, cy, u, v)
             new = front & (tl.sqrt(ru * ru + rv * rv) < thr64) & valid & cand
             tl.store(inl + j, new.to(tl.int8), mask=jm)
     if ROUND:  # one refit round of the driver: LM on the inliers (if enough), kept if sane, then new inliers
@@ -587,7 +596,7 @@ def _lo_kernel(pts_ptr, K_ptr, R_ptr, t_ptr, inl_ptr, cand_ptr, msac_ptr, mok_pt
         lam = tl.full([], 1e-3, tl.float64)
         cost = _lm_cost(base, inl, Np, enough, r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
                         a00, a01, a10, a11, cx, cy, BLOCK_N)  # fmt: skip
-        for _ in range(iters):
+        for _it in range(iters):
             zero = tl.zeros([], tl.float64)
             h00 = zero
             h10 = zero
@@ -712,8 +721,8 @@ def _lo_kernel(pts_ptr, K_ptr, R_ptr, t_ptr, inl_ptr, cand_ptr, msac_ptr, mok_pt
             j = j0 + tl.arange(0, BLOCK_N)
             jm = j < Np
             x0, x1, x2, u, v, valid = _points(base, j, jm)
-            _, _, _, front, _, _, _, ru, rv = _residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-                                                        x0, x1, x2, a00, a01, a10, a11, cx, cy, u, v)  # fmt: skip
+            front, ru, rv = _pixel_residual(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, x0, x1, x2,
+                                             a00, a01, a10, a11, cx, cy, u, v)
             e = tl.where(front, tl.minimum(tl.sqrt(ru * ru + rv * rv), thr64), thr64)
             msac += tl.sum(tl.where(valid, e * e, 0.0), 0)
             cnt += tl.sum((tl.load(inl + j, mask=jm, other=0) != 0).to(tl.int32), 0)
