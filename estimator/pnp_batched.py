@@ -47,6 +47,7 @@ noise, inlier sets within 2 %), and at low inlier ratios more often.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
 import logging
 import math
@@ -490,8 +491,13 @@ def _resolve_kernels(kernels: str, dev: torch.device, minimal: str, gn: int) -> 
         raise ValueError("the Triton PnP kernels implement minimal='p3p' with sample_gn=0 only")
     if kernels != "auto":
         return kernels
-    ok = dev.type == "cuda" and fits and str(dev) not in _TRITON_FAILED and importlib.util.find_spec("triton")
+    ok = dev.type == "cuda" and fits and str(dev) not in _TRITON_FAILED and _triton_installed()
     return "triton" if ok else "torch"
+
+
+@functools.lru_cache(maxsize=1)
+def _triton_installed() -> bool:
+    return importlib.util.find_spec("triton") is not None
 
 
 def _bucket(n: int, step: int) -> int:
