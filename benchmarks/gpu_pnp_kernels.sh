@@ -1,14 +1,32 @@
 #!/usr/bin/env bash
 # One device call: the batched PnP Triton kernels against their torch twin (CUDA tests, bench_pnp.py), then the
-# estimator end to end (bench_estimator.py, composite templates). Device run from the repo root, carry .gl and .whl:
-#   bash benchmarks/gpu_pnp_kernels.sh   -> $OUT/{pnp.json, estimator.json}
+# estimator end to end (bench_estimator.py, composite templates; COMPILE=1 adds its torch.compile'd run), and with
+# CAPTURE="VARIANT ..." the capture orbit (bench_capture.py) with one more object NeRF per NerfConfig variant.
+# Device run from the repo root, carry .gl and .whl:
+#   COMPILE=1 CAPTURE="distortion_loss_weight=0" bash benchmarks/gpu_pnp_kernels.sh
+#   -> $OUT/{pnp.json, estimator.json, estimator_compiled.json, bench_capture.json}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 source benchmarks/device_setup.sh; R=$PWD; cd /tmp/pkg || exit 1
 nvidia-smi --query-gpu=name --format=csv,noheader; python -c "import torch, triton; print(torch.__version__, triton.__version__)"
 T0=$(date +%s)
-timeout 240 python -m pytest $R/tests/estimator/test_pnp_batched.py -p no:cacheprovider -q -k "cuda or triton or kernel" -rs 2>&1 | tail -6
+timeout 150 python -m pytest $R/tests/estimator/test_pnp_batched.py -p no:cacheprovider -q -k "cuda or triton or kernel" \
+  -rs -W ignore::UserWarning 2>&1 | grep -v "^  " | tail -25
 echo "tests +$(( $(date +%s) - T0 ))s"
-timeout 200 python $R/benchmarks/bench_pnp.py --kernels torch triton --round-size auto --repeats 10 --json $OUT/pnp.json 2>&1 | grep -v Warn | tail -14
+timeout 150 python $R/benchmarks/bench_pnp.py --kernels torch triton --round-size auto --repeats 10 --json $OUT/pnp.json \
+  2>&1 | grep -v Warn | tail -14
 echo "pnp +$(( $(date +%s) - T0 ))s"
-timeout 240 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator.json --repeats 5 2>&1 | grep -v Warn | tail -22
+timeout 120 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator.json --repeats 5 2>&1 \
+  | grep -v Warn | tail -18
 echo "est +$(( $(date +%s) - T0 ))s"
+if [ -n "$COMPILE" ]; then
+  timeout 150 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator_compiled.json \
+    --repeats 5 --compile 2>&1 | grep -v Warn | grep -E "^\| torch \| 10|compil|first" | tail -8
+  echo "est compiled +$(( $(date +%s) - T0 ))s"
+fi
+if [ -n "$CAPTURE" ]; then
+  V=(); for v in $CAPTURE; do V+=(--nerf-variant "$v"); done
+  timeout 330 python $R/benchmarks/bench_capture.py --out /tmp/bc --sampler torch "${V[@]}" 2>&1 \
+    | grep -v -E "Warn|INFO|^\{" | tail -22
+  cp /tmp/bc/bench_capture.json "$OUT/" 2>/dev/null
+  echo "capture +$(( $(date +%s) - T0 ))s"
+fi
