@@ -20,7 +20,7 @@ timeout 120 python $R/benchmarks/bench_estimator.py --templates composite --json
 echo "est +$(( $(date +%s) - T0 ))s"
 if [ -n "$COMPILE" ]; then
   timeout 150 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator_compiled.json \
-    --repeats 5 --compile 2>&1 | grep -v Warn | grep -E "^\| torch \| 10|compil|first" | tail -8
+    --repeats 5 --compile 2>&1 | grep -v Warn | tail -8
   echo "est compiled +$(( $(date +%s) - T0 ))s"
 fi
 if [ -n "$CAPTURE" ]; then
