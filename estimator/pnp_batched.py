@@ -37,7 +37,9 @@ systems by ``solve_ex`` (neither checks errors on the host); inputs go up in one
 the cost is the ~1300 small kernel launches of a call (one round), not the arithmetic, so "auto" runs all
 hypotheses in one round there (``_round_sizes``), and that round replays as a CUDA graph captured once per padded
 shape (problems padded to a multiple of 8, points to a multiple of 64; ``cuda_graph``): H100, 10 instances x 7
-templates, 30.6 -> 18.2 ms per image.
+templates, 30.6 -> 18.2 ms per image. The graph still replays ~2,100 small kernels (12.8 ms of wall time for 7.2 ms
+of kernel time, H100), so on CUDA the two big parts (steps 2-4 and step 5) run by default as one Triton kernel each
+(:mod:`._triton_pnp`, ``kernels``), the torch ops here being their twin (tests compare them).
 
 Validation (tests/estimator/test_pnp_batched.py, CPU): on non-planar and planar synthetic problems with 40-70 %
 outliers the P3P solver recovers the pose as well as OpenCV SQPnP (rotation within 0.5 deg of each other at 1 px
