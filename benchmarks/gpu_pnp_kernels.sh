@@ -6,6 +6,7 @@
 #   COMPILE=1 CAPTURE="distortion_loss_weight=0" bash benchmarks/gpu_pnp_kernels.sh
 #   -> $OUT/{pnp.json, estimator.json, estimator_compiled.json, bench_capture.json}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+exec > >(tee "$OUT/log.txt") 2>&1  # what ran comes back even if the call is cut short
 source benchmarks/device_setup.sh; R=$PWD; cd /tmp/pkg || exit 1
 nvidia-smi --query-gpu=name --format=csv,noheader; python -c "import torch, triton; print(torch.__version__, triton.__version__)"
 T0=$(date +%s)
