@@ -437,10 +437,27 @@ print("TRITON-PNP-OK")
 """
 
 
+_LOOP_PROBE = r"""
+import torch, triton, triton.language as tl
+@triton.jit
+def k(x_ptr, n):
+    acc = tl.zeros([], tl.float32)
+    for i in range(0, n):
+        acc += tl.load(x_ptr + i)
+    tl.store(x_ptr, acc)
+k[(1,)](torch.ones(3), 3)
+print("LOOP-OK")
+"""
+
+
 @pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="needs the triton package (CPU interpreter)")
 def test_triton_kernels_in_interpreter_match_torch():
     """Sampling, P3P, scoring and the LO refits of the Triton kernels, run by Triton's CPU interpreter."""
     env = {**os.environ, "TRITON_INTERPRET": "1"}
+    probe = subprocess.run([sys.executable, "-c", _LOOP_PROBE], env=env, capture_output=True, text=True, timeout=120)
+    if "LOOP-OK" not in probe.stdout:  # seen with triton 3.6 + numpy 2 (the compiled kernels are fine there)
+        pytest.skip("this triton's CPU interpreter cannot run a loop with a runtime bound: "
+                    + probe.stderr.strip().splitlines()[-1][:200])  # fmt: skip
     script = _TRITON_SCRIPT.format(tests=str(Path(__file__).parent))
     r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=900)
     assert "TRITON-PNP-OK" in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
@@ -460,7 +477,11 @@ def test_kernel_choice_and_fallback(monkeypatch, caplog):
     probs = [(X, uv, K) for X, uv, *_ in (_problem(s, n=60) for s in range(2))]
     ref = solve_pnp_ransac_batched(probs, PnPConfig(seed=0), kernels="torch")
     monkeypatch.setattr(pnp_batched, "_resolve_kernels", lambda *a: "triton")
-    monkeypatch.setitem(sys.modules, "opformer_mf.estimator._triton_pnp", None)  # import fails, as without triton
+    import opformer_mf.estimator as estimator_pkg
+
+    # the import fails, as without triton (also where an earlier test imported the module)
+    monkeypatch.setitem(sys.modules, "opformer_mf.estimator._triton_pnp", None)
+    monkeypatch.delattr(estimator_pkg, "_triton_pnp", raising=False)
     with caplog.at_level("WARNING"):
         got = solve_pnp_ransac_batched(probs, PnPConfig(seed=0), kernels="auto")
     assert "Triton kernels failed" in caplog.text
