@@ -33,6 +33,7 @@ synchronised with the GPU, around each call). The returned model carries ``train
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import logging
@@ -422,11 +423,19 @@ def train_nerf(
     renderer = model.renderer()
     renderer.resolved_sampler()
     field.encoding.resolved_backend(dev)
+    loss_cfg = config
+    if pool.edge is not None and config.distortion_loss_weight > 0:
+        # Derived masks with known backgrounds (a capture): the distortion loss works against the edge band's
+        # colour-over-background targets. CPU orbit (bench_capture.py, tiny, 400 steps), held-out PSNR with the 6 px
+        # band, distortion 0.1 -> 0: box 18.1 -> 19.4, box seed 1 19.1 -> 21.1, cylinder 18.1 -> 19.2 dB (without
+        # the band, distortion was neutral: 19.0 vs 18.7 dB).
+        log.info("NeRF: distortion loss off (edge band of %.3g px on derived masks)", config.edge_band_px)
+        loss_cfg = dataclasses.replace(config, distortion_loss_weight=0.0)
     # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
     # sampler's compositing, no background field (its rays are resampled inside).
     graphs = None
     if config.cuda_graphs and dev.type == "cuda" and bgf is None and renderer.resolved_sampler() == "torch":
-        graphs = StepGraphs(lambda b: _batch_loss(renderer, config, b)[:2], [p for g in groups for p in g["params"]],
+        graphs = StepGraphs(lambda b: _batch_loss(renderer, loss_cfg, b)[:2], [p for g in groups for p in g["params"]],
                             scaler, autocast=model.autocast)  # fmt: skip
     log.info(
         "NeRF onboarding: %d views, %d fg + %d band pixels, %s, preset %s, %d steps, setup %.2f s",
@@ -480,7 +489,7 @@ def train_nerf(
             loss, mse = graphs(batch)
         else:
             with model.autocast():
-                loss, mse, _ = _batch_loss(renderer, config, batch)
+                loss, mse, _ = _batch_loss(renderer, loss_cfg, batch)
             scaler.scale(loss).backward()
         scaler.step(opt)
         scaler.update()

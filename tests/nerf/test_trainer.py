@@ -272,3 +272,29 @@ def test_eval_callback_at_training_times(views, monkeypatch):
     steps = [c["step"] for c in calls]
     assert steps == sorted(steps) and steps[0] > 0 and calls[-1]["samples"] > calls[0]["samples"] > 0
     assert model.train_stats["stopped_by"] == "time" and model.train_stats["seconds"] < 2.5
+
+
+def test_distortion_loss_is_off_on_derived_masks_with_an_edge_band(views, caplog, monkeypatch):
+    """With known backgrounds (a capture's derived masks) the edge band's colour-over-background targets and the
+    distortion loss conflict (BENCHMARKS: 1.1-2.0 dB held-out on the CPU orbit), so the loss drops it there only."""
+    from opformer_mf.nerf import trainer
+
+    seen: list[float] = []
+    real = trainer._batch_loss
+
+    def spy(renderer, cfg, b):
+        seen.append(cfg.distortion_loss_weight)
+        return real(renderer, cfg, b)
+
+    monkeypatch.setattr(trainer, "_batch_loss", spy)
+    fields = ("images", "masks", "K", "T_cam_from_obj", "names")
+    with_bg = SimpleNamespace(**{k: getattr(views, k) for k in fields},
+                              backgrounds=[np.zeros_like(im) for im in views.images])  # fmt: skip
+    cfg = micro_config(steps=2, distortion_loss_weight=0.1, edge_band_px=3.0, checkpoint_every=0)
+    with caplog.at_level("INFO", logger="opformer_mf.nerf"):
+        model = train_nerf(with_bg, cfg, progress=False)
+    assert "distortion loss off" in caplog.text and seen and set(seen) == {0.0}
+    assert model.config.distortion_loss_weight == 0.1  # the model keeps the config it was asked for
+    seen.clear()
+    train_nerf(views, cfg, progress=False)  # no backgrounds: the loss as configured
+    assert seen and set(seen) == {0.1}
