@@ -191,16 +191,23 @@ def main() -> None:
         model = train_nerf(v, cfg or ncfg, out_dir=args.out / f"nerf_{tag}", resume=False, progress=False)
         _sync()
         s1 = time.perf_counter()
-        psnr = []
+        psnr, iou, extra, missing = [], [], [], []
         H, W = vs.images.shape[1:3]
         for j in held:
             r = model.render(vs.K[j], vs.T_cam_from_obj[j], W, H)
             psnr.append(masked_psnr(r["rgb"], vs.images[j], r["mask"], true[j]))
+            iou.append(mask_iou(r["mask"], true[j]))
+            extra.append((r["mask"] & ~true[j]).sum() / max(1, true[j].sum()))  # silhouette beyond the object
+            missing.append((~r["mask"] & true[j]).sum() / max(1, true[j].sum()))  # object not covered
         _sync()
         psnrs[tag] = [round(float(x), 3) for x in psnr]
+        nerf_mask_iou[tag] = round(float(np.mean(iou)), 4)  # the object NeRF's own silhouette on the held-out views
+        nerf_mask_iou[tag + "_extra"] = round(float(np.mean(extra)), 4)  # fractions of the true mask's area
+        nerf_mask_iou[tag + "_missing"] = round(float(np.mean(missing)), 4)
         return float(np.mean(psnr)), s1 - s, time.perf_counter() - s1
 
     psnrs: dict[str, list[float]] = {}
+    nerf_mask_iou: dict[str, float] = {}
     edges = args.edge_band_px or [ncfg.edge_band_px]
     ncfg = dataclasses.replace(ncfg, edge_band_px=edges[0])
     psnr, t["nerf_train"], t["nerf_eval"] = object_nerf(views.masks, "derived")
@@ -242,6 +249,7 @@ def main() -> None:
         out["heldout_psnr_db_true_poses"], t["nerf_train_true_poses"], _ = object_nerf(true, "true_poses", tv)
     out.update(geo)
     out["heldout_psnr_db_per_view"] = psnrs
+    out["heldout_nerf_mask_iou"] = {**nerf_mask_iou, "derived_masks": round(float(ious[held].mean()), 4)}
     out["seconds"] = {k: round(v, 2) for k, v in t.items()}
     out["seconds"]["total"] = round(sum(t.values()), 2)
     print(f"{'registered':<28}{res.sfm.n_registered}/{res.sfm.n_input} ({res.sfm.mean_reprojection_error:.2f} px)")
@@ -254,6 +262,8 @@ def main() -> None:
     print(f"{'held-out PSNR':<28}{psnr:.2f} dB over {len(held)} views"
           + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else "")
           + (f" (true poses+masks+frames: {out['heldout_psnr_db_true_poses']:.2f} dB)" if args.true_poses else ""))
+    print(f"{'NeRF mask IoU (held-out)':<28}" + ", ".join(f"{k}: {v:.3f}" for k, v in nerf_mask_iou.items())
+          + f" (the derived masks there: {ious[held].mean():.3f})")
     print(f"{'object offset SfM vs true':<28}{geo['object_offset_px_mean']:.2f} px mean, "
           f"{geo['object_offset_px_max']:.2f} px max; true mask IoU vs mesh at SfM / true camera "
           f"{geo['iou_true_mask_vs_mesh_at_sfm_camera_mean']:.3f} / {geo['iou_true_mask_vs_mesh_at_true_camera_mean']:.3f}")
