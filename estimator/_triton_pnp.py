@@ -16,6 +16,8 @@ the two big parts are one kernel each:
 Both follow the torch code step by step, in float64 (the scoring in float32, as there); tests run them in Triton's
 CPU interpreter (``TRITON_INTERPRET=1``) against the torch twins. Float constants that must be exact in float64 are
 built with ``tl.full``: a bare Python float literal is a float32 constant in Triton.
+
+Measured (H200, 10 instances x 7 templates, trained-like matches, CUDA graph): 15.2 ms -> 5.2 ms per image.
 """
 
 from __future__ import annotations
@@ -347,6 +349,8 @@ def _p3p4(X10, X11, X12, X20, X21, X22, X30, X31, X32, X40, X41, X42, m10, m11, 
     i00, i01, i02, i10, i11, i12 = i00 / det, i01 / det, i02 / det, i10 / det, i11 / det, i12 / det
     i20, i21, i22 = cx0 / det, cx1 / det, cx2 / det
 
+    # The four candidates (plane +, root 0), (+, 1), (-, 0), (-, 1), in p3p_lambda_twist's order, written out: this
+    # unrolled form is the one checked on the GPU (Triton 3.6) and in the interpreter.
     r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok = _p3p_candidate(
         e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
         y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, 1.0, 0)
