@@ -296,6 +296,20 @@ def _cholesky6(a00, a10, a11, a20, a21, a22, a30, a31, a32, a33, a40, a41, a42, 
 
 
 @triton.jit
+def _p3p_try(e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
+             y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, X40, X41, X42, m40, m41,
+             be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2,
+             SIGN: tl.constexpr, ROOT: tl.constexpr):
+    # one Lambda Twist candidate, scored on the 4th point, against the best so far
+    r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok = _p3p_candidate(
+        e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
+        y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, SIGN, ROOT)
+    e, use = _fourth_point_error(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok, X40, X41, X42, m40, m41)
+    return _keep_better(e, use, r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
+                        be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2)
+
+
+@triton.jit
 def _p3p4(X10, X11, X12, X20, X21, X22, X30, X31, X32, X40, X41, X42, m10, m11, m20, m21, m30, m31, m40, m41):
     # pnp_minimal.p3p4_poses for one lane per sample: (R 9, t 3, ok)
     n1 = tl.sqrt(m10 * m10 + m11 * m11 + 1.0)
@@ -349,34 +363,17 @@ def _p3p4(X10, X11, X12, X20, X21, X22, X30, X31, X32, X40, X41, X42, m10, m11, 
     i00, i01, i02, i10, i11, i12 = i00 / det, i01 / det, i02 / det, i10 / det, i11 / det, i12 / det
     i20, i21, i22 = cx0 / det, cx1 / det, cx2 / det
 
-    # The four candidates (plane +, root 0), (+, 1), (-, 0), (-, 1), in p3p_lambda_twist's order, written out: this
-    # unrolled form is the one checked on the GPU (Triton 3.6) and in the interpreter.
-    r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok = _p3p_candidate(
-        e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
-        y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, 1.0, 0)
-    be, bu = _fourth_point_error(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok, X40, X41, X42, m40, m41)
-    z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2 = r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2
-    r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok = _p3p_candidate(
-        e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
-        y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, 1.0, 1)
-    e, use = _fourth_point_error(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok, X40, X41, X42, m40, m41)
-    be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2 = _keep_better(
-        e, use, r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-        be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2)
-    r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok = _p3p_candidate(
-        e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
-        y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, -1.0, 0)
-    e, use = _fourth_point_error(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok, X40, X41, X42, m40, m41)
-    be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2 = _keep_better(
-        e, use, r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-        be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2)
-    r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok = _p3p_candidate(
-        e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
-        y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, -1.0, 1)
-    e, use = _fourth_point_error(r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2, ok, X40, X41, X42, m40, m41)
-    be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2 = _keep_better(
-        e, use, r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2,
-        be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2)
+    # The four candidates in p3p_lambda_twist's order (plane +, root 0), (+, 1), (-, 0), (-, 1); the first usable one
+    # with the smallest 4th-point error wins (ties: the earlier, as torch's argmin). None usable: identity, not ok.
+    one = zero + 1.0
+    be, bu = zero, zero != zero
+    z00, z01, z02, z10, z11, z12, z20, z21, z22 = one, zero, zero, zero, one, zero, zero, zero, one
+    zt0, zt1, zt2 = zero, zero, zero
+    for c in tl.static_range(4):
+        be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2 = _p3p_try(
+            e10, e11, e12, e20, e21, e22, s, a12, a13, a23, b12, b13, b23, base_ok, y10, y11, y12, y20, y21, y22,
+            y30, y31, y32, X10, X11, X12, i00, i01, i02, i10, i11, i12, i20, i21, i22, X40, X41, X42, m40, m41,
+            be, bu, z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2, 1.0 - 2.0 * (c // 2), c % 2)
     return z00, z01, z02, z10, z11, z12, z20, z21, z22, zt0, zt1, zt2, bu
 
 
