@@ -200,6 +200,24 @@ def _pnp_trained_like(backend: str, device: torch.device, repeats: int) -> dict:
     return {"per_image_s": statistics.median(ts), "per_instance_s": statistics.median(ts) / n_inst}
 
 
+@torch.no_grad()
+def _backbone_agreement(model, image: np.ndarray, size: int, dev: torch.device) -> dict:
+    """Cosine similarity, token by token, of the bf16-weight backbone's patch tokens (every layer) with the float32
+    weights' under bf16 autocast, on the scene resized to one crop: what backbone_dtype="bfloat16" changes."""
+    x = torch.from_numpy(image).to(dev).permute(2, 0, 1)[None].float() / 255.0
+    x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True)
+    dtype = next(model.backbone.parameters()).dtype
+    feats = {}
+    for name, d in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        model.backbone.to(d)
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            feats[name] = model.backbone_features(x).float()  # [1, L, P, D]
+    model.backbone.to(dtype)
+    cos = torch.nn.functional.cosine_similarity(feats["float32"], feats["bfloat16"], dim=-1)[0]  # [L, P]
+    return {"mean_cos_per_layer": [round(float(c), 6) for c in cos.mean(1)], "min_cos": float(cos.min()),
+            "mean_cos_last_layer": float(cos[-1].mean())}
+
+
 def bench_latency(args) -> dict:
     from opformer_mf.estimator.backbone import vit_large_reg4, vit_tiny_reg4
     from opformer_mf.estimator.matching import MatchConfig
@@ -287,8 +305,12 @@ def bench_latency(args) -> dict:
     if dev.type == "cuda":
         variants.append(("torch, fp32 voting", "torch", MatchConfig(vote_tf32=False), crops, False))
         variants.append(("torch, cv2 crops", "torch", MatchConfig(), "opencv", False))
+        # EstimatorConfig.backbone_dtype="float32": the backbone's float32 weights under bf16 autocast (the
+        # embeddings stay those of the default bf16 backbone: the same shapes, so the same work)
+        variants.append(("torch, float32 backbone", "torch", MatchConfig(), crops, False))
         if args.compile:  # EstimatorConfig.compile: the layers through torch.compile (first call = compile time)
             variants.append(("torch, compiled", "torch", MatchConfig(), crops, True))
+    bb_dtype = next(model.backbone.parameters()).dtype
     compiled_fns = None
     base_cfg = est.config
     if dev.type == "cuda":
@@ -304,9 +326,10 @@ def bench_latency(args) -> dict:
 
             compiled_fns = (torch.compile(vit_layer), torch.compile(decoder_step))
         est.provider.layer_fns = compiled_fns if compiled else (None, None)
+        model.backbone.to(torch.float32 if name.endswith("float32 backbone") else bb_dtype)
         res_v: dict = {}
         for n, (img, K, dets) in sorted(scenes.items(), reverse=compiled):
-            if (name.endswith("fp32 voting") or name.endswith("cv2 crops")) and n == 1:
+            if name.endswith(("fp32 voting", "cv2 crops", "float32 backbone")) and n == 1:
                 continue
             est.provider.sync_timing = True
             first = time.perf_counter()
@@ -350,6 +373,7 @@ def bench_latency(args) -> dict:
     est.provider.sync_timing = True
     if dev.type == "cuda":
         out["peak_gpu_mem_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
+        out["backbone_bf16_vs_float32"] = _backbone_agreement(model, scenes[1][0], args.crop, dev)
     out["pnp_trained_like"] = {b: _pnp_trained_like(b, dev, 10) for b in ("opencv", "torch")}
     return out
 
@@ -382,6 +406,10 @@ def print_latency(r: dict) -> None:
           + ", ".join(f"{b} {d['per_instance_s'] * 1e3:.2f} ms" for b, d in p.items()))
     if "peak_gpu_mem_gib" in r:
         print(f"peak GPU memory: {r['peak_gpu_mem_gib']:.2f} GiB")
+    if "backbone_bf16_vs_float32" in r:
+        a = r["backbone_bf16_vs_float32"]
+        print(f"bf16 vs float32 backbone weights, patch-token cosine: last layer mean {a['mean_cos_last_layer']:.5f}, "
+              f"min over layers and tokens {a['min_cos']:.5f}")
 
 
 # ------------------------------------------------------------------------------------------------ oracle accuracy

@@ -12,11 +12,13 @@ nvidia-smi --query-gpu=name --format=csv,noheader; python -c "import torch, trit
 T0=$(date +%s)
 timeout 150 python -m pytest $R/tests/estimator/test_pnp_batched.py -p no:cacheprovider -q -k "cuda or triton or kernel" \
   -rs -W ignore::UserWarning 2>&1 | grep -v "^  " | tail -25
+timeout 120 python -m pytest $R/tests/estimator/test_pipeline.py $R/tests/estimator/test_backbone.py -p no:cacheprovider \
+  -q -k "bf16" -rs 2>&1 | grep -v "^  " | tail -25
 echo "tests +$(( $(date +%s) - T0 ))s"
 timeout 150 python $R/benchmarks/bench_pnp.py --kernels torch triton --round-size auto --repeats 10 --json $OUT/pnp.json \
   2>&1 | grep -v Warn | tail -14
 echo "pnp +$(( $(date +%s) - T0 ))s"
-timeout 120 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator.json --repeats 5 2>&1 \
+timeout 170 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator.json --repeats 5 2>&1 \
   | grep -v Warn | tail -18
 echo "est +$(( $(date +%s) - T0 ))s"
 if [ -n "$COMPILE" ]; then

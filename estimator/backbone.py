@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -291,6 +292,9 @@ class VisionTransformer(nn.Module):
             raise ValueError(f"images must be [B, 3, H, W], got shape {tuple(images.shape)}")
         hp, wp = self.check_image_size(images.shape[-2], images.shape[-1])
         x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        w = self.patch_embed.proj.weight.dtype
+        if w != x.dtype and w in (torch.bfloat16, torch.float16):  # 16-bit weights: normalised first, then cast
+            x = x.to(w)
         x = self.patch_embed(x)
         x = x + self.interpolated_pos_embed(hp, wp).to(x.dtype)
         b = x.shape[0]
@@ -317,14 +321,20 @@ class VisionTransformer(nn.Module):
         slots: dict[int, list[int]] = {}
         for j, i in enumerate(take):
             slots.setdefault(i, []).append(j)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+        dev = images.device.type
+        low = self.pos_embed.dtype if self.pos_embed.dtype in (torch.bfloat16, torch.float16) else None
+        # Weights cast to a 16-bit dtype (``to(torch.bfloat16)``, what the estimator does on CUDA) run in it without
+        # autocast: the residual stream, LayerNorm outputs and LayerScale products stay 16-bit (LayerNorm still
+        # accumulates its statistics in float32), where autocast would keep a float32 stream and recast every
+        # projection's input (ViT-L, ten 420 px crops on an H100: 22.7 -> 17.7 ms).
+        amp = torch.autocast(dev, enabled=False) if low is not None else nullcontext()
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen), amp:
             x = self.prepare_tokens(images)
             b, n = x.shape[0], x.shape[1] - self.num_prefix_tokens
             # Patch-major storage [B, P, n_layers, D], returned as a [B, n_layers, P, D] view: the adapter's per-patch
             # concatenation of all layers is then a view, not a copy of ViT-L's 24 layers. Under autocast the final
             # LayerNorm gives float32, which the adapter's Linear would cast to the autocast dtype anyway: store
             # that dtype (the same numbers, half the bytes).
-            dev = x.device.type
             dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
             out = x.new_empty(b, n, len(take), x.shape[-1], dtype=dtype)
             for i, blk in enumerate(self.blocks[: max(take) + 1]):

@@ -137,6 +137,10 @@ class EstimatorConfig:
     template_chunk: int = 8  # templates per backbone pass when embedding
     max_depth_jump: float = 0.1  # template lifting: max depth spread (object radii) of a patch centre's 4 pixels
     autocast: bool = True  # bf16 autocast on CUDA
+    # CUDA: the frozen backbone's weights are cast to this dtype ("bfloat16" or "float32") and it runs in it without
+    # autocast (VisionTransformer.forward_layers): 5 ms less per image of 10 on an H100. The cast is in place, on the
+    # model given to the estimator. Ignored on the CPU.
+    backbone_dtype: str = "bfloat16"
     # CUDA: run the backbone blocks and decoder layers through torch.compile (one graph each, shared by all layers),
     # which fuses the elementwise work around the GEMMs and attention. The first images of a process pay the
     # compile (tens of seconds, again for a new batch size until shapes go dynamic): for dataset runs, not one image.
@@ -182,10 +186,16 @@ class ModelProvider:
     """OPFormer as the descriptor provider: backbone -> adapter -> decoder, timed per stage."""
 
     def __init__(self, model: torch.nn.Module, device: torch.device | str | None = None, autocast: bool = True,
-                 sync_timing: bool = True, template_chunk: int = 8, compile: bool = False) -> None:  # fmt: skip
+                 sync_timing: bool = True, template_chunk: int = 8, compile: bool = False,
+                 backbone_dtype: str = "bfloat16") -> None:  # fmt: skip
+        dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+        if backbone_dtype not in dtypes:
+            raise ValueError(f"backbone_dtype must be one of {sorted(dtypes)}, got {backbone_dtype!r}")
         self.model = model.eval()
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.model.to(self.device)
+        if self.device.type == "cuda":
+            self.model.backbone.to(dtypes[backbone_dtype])
         self.patch_size = int(model.patch_size)
         self.autocast = bool(autocast) and self.device.type == "cuda"
         self.sync_timing = sync_timing
@@ -488,7 +498,8 @@ class PoseEstimator:
             raise ValueError("PoseEstimator: pass exactly one of model= or provider=")
         if provider is None:
             provider = ModelProvider(model, device=device, autocast=cfg.autocast, sync_timing=cfg.sync_timing,
-                                     template_chunk=cfg.template_chunk, compile=cfg.compile)  # fmt: skip
+                                     template_chunk=cfg.template_chunk, compile=cfg.compile,
+                                     backbone_dtype=cfg.backbone_dtype)  # fmt: skip
         self.provider = provider
         self.config = cfg
         self.patch = int(provider.patch_size)

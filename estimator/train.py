@@ -705,7 +705,9 @@ class Validator:
         from .pipeline import Detection, EstimatorConfig, PoseEstimator
         from .train_data import _mask_box
 
-        est = PoseEstimator(model, config=EstimatorConfig(crop_size=self.size, autocast=self.amp), device=self.device)
+        # float32 backbone: the estimator would otherwise cast the model being trained to bf16 in place
+        cfg = EstimatorConfig(crop_size=self.size, autocast=self.amp, backbone_dtype="float32")
+        est = PoseEstimator(model, config=cfg, device=self.device)
         for ts in self.templates.values():
             est.add_templates(ts)
         out: dict[int, np.ndarray | None] = {}

@@ -1,3 +1,4 @@
+import copy
 import dataclasses
 import math
 
@@ -199,6 +200,25 @@ def test_output_shapes(hw):
     assert not out.requires_grad
     sel = m.forward_layers(torch.rand(1, 3, h, w), layers=[1], norm=False)
     assert sel.shape == (1, 1, (h // 14) * (w // 14), 192)
+
+
+def test_bf16_weights_run_in_bf16_without_autocast():
+    """Weights cast to bf16 (what the estimator does on CUDA) run in bf16 whether or not autocast is on around the
+    call, normalise the image in float32 first, and stay close to the float32 weights' tokens."""
+    torch.manual_seed(0)
+    m = _randomise(VisionTransformer(SMALL))
+    x = torch.rand(2, 3, 70, 56)
+    ref = m.forward_layers(x)
+    m16 = copy.deepcopy(m).to(torch.bfloat16)
+    out = m16.forward_layers(x)
+    with torch.autocast("cpu", dtype=torch.float16):  # an outer autocast of another dtype must not leak in
+        out_amp = m16.forward_layers(x)
+    assert out.dtype == out_amp.dtype == torch.bfloat16 and out.shape == ref.shape
+    torch.testing.assert_close(out_amp, out)
+    cos = F.cosine_similarity(out.float(), ref, dim=-1)
+    assert float(cos.min()) > 0.99, float(cos.min())
+    # float32 weights keep the float32 path
+    torch.testing.assert_close(m.forward_layers(x), ref)
 
 
 def test_pos_embed_resampling():

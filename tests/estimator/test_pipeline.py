@@ -344,7 +344,10 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
     small = 112  # 12 templates of 8 x 8 patches keep the template encoder's attention small on CPU
     ts = templates_from_mesh(mesh, obj_id=1, level=0, size=small, progress=False)
     cache = EmbeddingCache()
+    with pytest.raises(ValueError, match="backbone_dtype"):
+        PoseEstimator(model, crop_size=small, config=EstimatorConfig(backbone_dtype="float16"))
     est = PoseEstimator(model, crop_size=small, cache=cache)
+    assert next(model.backbone.parameters()).dtype == torch.float32  # backbone_dtype is a CUDA setting
     entry = est.add_templates(ts, template_dir=tmp_path)
     assert entry.embedding.tokens.shape == (1, 12 * 64, 48)
     rng = np.random.default_rng(3)
@@ -373,6 +376,35 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
     est3 = PoseEstimator(model, crop_size=small, cache=EmbeddingCache())
     est3.add_templates(ts, template_dir=tmp_path)
     assert est3.cache.stats["computed"] == 1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_bf16_backbone_descriptors_follow_float32(objects):
+    """EstimatorConfig.backbone_dtype on CUDA: the bf16-weight backbone's descriptors against the float32 weights'
+    under autocast (the same model otherwise), on a rendered template set and one of its own views as the crop."""
+    import copy
+
+    from opformer_mf.estimator.backbone import vit_tiny_reg4
+    from opformer_mf.estimator.model import OPFormer, OPFormerConfig
+
+    torch.manual_seed(0)
+    cfg = OPFormerConfig(backbone=dataclasses.replace(vit_tiny_reg4(), depth=4), dim=48, heads=2, ffn_hidden=96,
+                         encoder_layers=1, image_size=112)  # fmt: skip
+    model = OPFormer(cfg).eval()
+    ts = templates_from_mesh(objects[1][0], obj_id=1, level=0, size=112, progress=False)
+    crop = torch.from_numpy(ts.rgb[3:5]).cuda().permute(0, 3, 1, 2).float() / 255.0
+    desc = {}
+    for dt in ("float32", "bfloat16"):
+        est = PoseEstimator(copy.deepcopy(model), crop_size=112, config=EstimatorConfig(backbone_dtype=dt),
+                            device="cuda")  # fmt: skip
+        assert next(est.provider.model.backbone.parameters()).dtype == getattr(torch, dt)
+        emb = est.provider.encode_templates(ts)
+        desc[dt] = est.provider.describe(crop, None, emb, {})
+    for part in ("image", "templates"):
+        a, b = getattr(desc["float32"], part), getattr(desc["bfloat16"], part)
+        assert a.shape == b.shape
+        cos = (a * b).sum(-1)  # unit descriptors
+        assert float(cos.mean()) > 0.995 and float(cos.min()) > 0.95, (part, float(cos.mean()), float(cos.min()))
 
 
 # ------------------------------------------------------------------------------------------------ overlay
