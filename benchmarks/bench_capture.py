@@ -164,6 +164,8 @@ def main() -> None:
     frames = res.frames.source_index[res.sfm.image_index[res.view_index]]  # views may have been dropped
     true = orbit.masks[frames]
     ious = np.array([mask_iou(m, g) for m, g in zip(res.masks, true)])
+    field = res.field_masks if res.field_masks is not None else res.masks  # before the plane refinement
+    ious_field = np.array([mask_iou(m, g) for m, g in zip(field, true)])
     t0 = time.perf_counter()
     write_capture(res, args.out / "capture", overwrite=True)
     t["write"] = time.perf_counter() - t0
@@ -229,6 +231,8 @@ def main() -> None:
         "centre_error_max_pct_radius": float(100 * centre.max() / orbit.radius_mm),
         "mask_iou_mean": float(ious.mean()), "mask_iou_median": float(np.median(ious)),
         "mask_iou_min": float(ious.min()),
+        "mask_iou_mean_before_plane_refinement": float(ious_field.mean()),
+        "mask_iou_min_before_plane_refinement": float(ious_field.min()),
         "heldout_views": len(held), "heldout_psnr_db": psnr,
         "mask_preset": mcfg.preset_name, "mask_steps": mcfg.steps, "nerf_preset": args.nerf_preset,
         "nerf_steps": args.nerf_steps, "seconds": {k: round(v, 2) for k, v in t.items()},
@@ -254,7 +258,9 @@ def main() -> None:
     out["seconds"]["total"] = round(sum(t.values()), 2)
     print(f"{'registered':<28}{res.sfm.n_registered}/{res.sfm.n_input} ({res.sfm.mean_reprojection_error:.2f} px)")
     print(f"{'camera errors (max)':<28}{rot.max():.2f} deg, {100 * centre.max() / orbit.radius_mm:.2f} % radius")
-    print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}")
+    print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}"
+          f" (before the plane refinement: {ious_field.mean():.3f} / {np.median(ious_field):.3f} / "
+          f"{ious_field.min():.3f})")
     print(f"{'held-out PSNR by edge band':<28}" + ", ".join(f"{k} px: {v:.2f} dB"
                                                          for k, v in out["heldout_psnr_db_by_edge_band_px"].items()))
     for spec, v in variants.items():

@@ -11,7 +11,8 @@ downstream. Where the masks come from:
   it; the masks are then the model's rendered object opacity (``masks_from_opacity``: > 0.5, specks and pinholes
   cleaned). When the model can say which box faces its object runs into (``cut_faces()``, as the layered mask
   field can), those faces move out and the field is fitted again (``mask_box_grow``, ``mask_box_rounds``): the box
-  from sparse points can miss a part of the object that carries few points.
+  from sparse points can miss a part of the object that carries few points. Last, the masks are refined near their
+  outlines against the table plane (``plane_masks.refine_masks_on_plane``, ``CaptureConfig.plane_masks``).
   ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one such trainer. The core package never imports
   ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
 * neither: NotImplementedError before any work, unless ``poses_only`` (SfM poses + object box, no masks).
@@ -61,6 +62,7 @@ from opformer_mf.capture.frames import (
     select_frames,
 )
 from opformer_mf.capture.object_roi import ObjectROI, RoiConfig, box_corners, find_object
+from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
 from opformer_mf.capture.sfm import SfmConfig, SfmResult, run_sfm
 from opformer_mf.files import DataError, atomic_dir, read_mask, write_png
 from opformer_mf.posed_views import PosedViews
@@ -95,6 +97,9 @@ class CaptureConfig:
     opacity_threshold: float = 0.5
     mask_min_component: float = 0.1  # derived masks: drop blobs smaller than this fraction of the largest
     mask_max_hole: float = 0.02  # ... and fill holes smaller than this fraction of the mask
+    # ... then refined near their outlines against the table plane (plane_masks.py: photo-consistency of the table
+    # across views, the object's footprint); None keeps the field's masks as they are
+    plane_masks: PlaneMaskConfig | None = field(default_factory=PlaneMaskConfig)
     min_views: int = 8  # fewer usable views at the end is an error
 
 
@@ -117,6 +122,7 @@ class CaptureResult:
     mask_source: str = "none"  # "user" | "nerf" | "none"
     nerf_box: np.ndarray | None = None  # [2, 3] the box the NeRF was trained in (object frame, `units`)
     backgrounds: np.ndarray | None = None  # [N, H, W, 3] uint8: the mask field's table + room behind the object
+    field_masks: np.ndarray | None = None  # [N, H, W] bool: derived masks before the plane refinement (not written)
 
     def posed_views(self, obj_id: int = 1) -> PosedViews:
         if self.masks is None:
@@ -364,6 +370,11 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
         res.masks, res.backgrounds = masks_and_backgrounds(model, unmasked, cfg.opacity_threshold, clean=True,
                                                            min_component=cfg.mask_min_component,
                                                            max_hole=cfg.mask_max_hole)  # fmt: skip
+        if cfg.plane_masks is not None:
+            res.field_masks = res.masks
+            res.masks = refine_masks_on_plane(res.images, res.masks, res.K, T, table_z * f, cfg.plane_masks)
+            changed = float((res.masks != res.field_masks).mean())
+            log.info("derived masks refined on the table plane: %.2f%% of the pixels changed", 100 * changed)
         res.mask_source = "nerf"
         res.nerf_box = box
     else:
@@ -382,6 +393,8 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
         keep = np.nonzero(ok)[0]
         res.images, res.K, res.T_cam_from_obj = res.images[keep], res.K[keep], res.T_cam_from_obj[keep]
         res.masks, res.view_index = res.masks[keep], res.view_index[keep]
+        if res.field_masks is not None:
+            res.field_masks = res.field_masks[keep]
         if res.backgrounds is not None:
             res.backgrounds = res.backgrounds[keep]
         res.names = [res.names[i] for i in keep]

@@ -1,0 +1,156 @@
+"""Derived masks refined against the table plane: plane-induced photo-consistency and the object's footprint.
+
+A mask derived from a radiance field (``add_masks``) errs along its outline (a pixel or two of wobble: the mask
+field's voxels) and along the object's base (the table under the object, which no camera sees, is free to paint the
+object's lower sides). Two facts about an object standing on a table settle most of that, near the outline, with no
+learned model and no extra training:
+
+* A pixel that shows the table shows a point P of the plane z = ``table_z`` (object frame). Every view that sees P
+  sees it with the same colour (a matte, static table). A pixel that shows the object hides its P: the views around
+  see there the table, elsewhere than the object point (parallax), so another colour. Near the outline, the median
+  colour difference between the pixel and P's projections into nearby views that see P (outside their own dilated
+  masks) tells the two apart: on the 36-frame CPU orbit below, 0.005 for table pixels and 0.23 for object pixels.
+* A pixel whose P no nearby view sees, and which lands inside most other views' masks, has P under the object (in
+  the visual hull's footprint on the table): its ray meets the object first. This recovers the base.
+
+Pixels with neither kind of evidence (rays that miss the plane, P seen by fewer than two nearby views and outside
+the footprint) keep the derived mask. Both tests use the other views' masks, so a few rounds improve on each other.
+Exposure differences between views (phones adjust it) are taken out per pair and channel: the median colour
+offset over the pixels of the outer band, which are mostly table.
+
+Measured on the bench's 36-frame 320x240 orbits (``benchmarks/bench_capture.py --frames 36 --width 320 --height 240
+--radius 300 --mask-preset tiny ...``, SfM poses, the tiny mask field), mask IoU against the true masks before ->
+after: see BENCHMARKS.md ("Phone capture without masks").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["PlaneMaskConfig", "refine_masks_on_plane"]
+
+
+@dataclass
+class PlaneMaskConfig:
+    band_px: int = 4  # pixels within this distance of a mask's outline are decided again
+    threshold: float = 0.08  # median colour difference (RGB in [0, 1], mean over channels) above which: object
+    footprint_fraction: float = 0.8  # P inside at least this fraction of the other views' masks: under the object
+    rounds: int = 3
+    neighbours: int = 8  # nearest views by viewing direction, between min_angle_deg and max_angle_deg away
+    min_angle_deg: float = 4.0  # closer views have too little parallax to tell the object from the table
+    max_angle_deg: float = 45.0  # farther ones see the table too obliquely differently (texture blur, occlusion)
+    visibility_dilate_px: int = 2  # P counts as seen by a view when it projects outside its mask dilated this much
+    blur_sigma: float = 0.8  # images are blurred this much (px) first: different views sample the texture differently
+
+    def __post_init__(self) -> None:
+        if self.band_px < 1 or self.rounds < 0 or self.neighbours < 2:
+            raise ValueError(f"PlaneMaskConfig: band_px >= 1, rounds >= 0 and neighbours >= 2 needed, got {self}")
+        if not 0.0 < self.footprint_fraction <= 1.0:
+            raise ValueError(f"PlaneMaskConfig.footprint_fraction must be in (0, 1], got {self.footprint_fraction}")
+
+
+def _disk(r: int) -> np.ndarray:
+    import cv2
+
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarray,
+                          table_z: float, config: PlaneMaskConfig | None = None) -> np.ndarray:  # fmt: skip
+    """Masks refined near their outlines (see the module doc).
+
+    images: [N, H, W, 3] uint8; masks: [N, H, W] bool; K: [N, 3, 3]; T_cam_from_obj: [N, 4, 4] (any length unit, the
+    same as ``table_z``); table_z: the table plane's height in the object frame (z up). Returns [N, H, W] bool.
+    """
+    import cv2
+
+    cfg = config or PlaneMaskConfig()
+    images, masks = np.asarray(images), np.asarray(masks, bool)
+    K, T = np.asarray(K, np.float64), np.asarray(T_cam_from_obj, np.float64)
+    n, H, W = masks.shape
+    if images.shape != (n, H, W, 3) or K.shape != (n, 3, 3) or T.shape != (n, 4, 4):
+        raise ValueError(f"refine_masks_on_plane: images {images.shape}, masks {masks.shape}, K {K.shape} and "
+                         f"T_cam_from_obj {T.shape} do not describe the same {n} views")  # fmt: skip
+    if n < 3 or cfg.rounds == 0:
+        return masks.copy()
+    blurred = np.stack([cv2.GaussianBlur(im, (0, 0), cfg.blur_sigma) if cfg.blur_sigma > 0 else im for im in images])
+    blurred = blurred.astype(np.float32) / 255.0
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    centres = -np.einsum("nji,nj->ni", R, t)  # camera centres, object frame
+    dirs = centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    angle = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0)))  # [N, N]
+    nearby = [[j for j in np.argsort(angle[i]) if j != i and cfg.min_angle_deg < angle[i, j] < cfg.max_angle_deg]
+              [: cfg.neighbours] for i in range(n)]  # fmt: skip
+    K_inv = np.linalg.inv(K)
+
+    def project(j: int, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """P [M, 3] -> (u [M], v [M], in frame [M] bool) in view j."""
+        p = (P @ R[j].T + t[j]) @ K[j].T
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = p[:, 0] / z, p[:, 1] / z
+        return u, v, (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+
+    def pixel(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (np.clip(np.nan_to_num(np.round(u)), 0, W - 1).astype(np.int64),
+                np.clip(np.nan_to_num(np.round(v)), 0, H - 1).astype(np.int64))  # fmt: skip
+
+    band_k, vis_k = _disk(cfg.band_px), _disk(cfg.visibility_dilate_px)
+    cur = masks.copy()
+    for _ in range(cfg.rounds):
+        seen_mask = np.stack([cv2.dilate(m.astype(np.uint8), vis_k) > 0 for m in cur])
+        nxt = cur.copy()
+        for i in range(n):
+            m8 = cur[i].astype(np.uint8)
+            outer = cv2.dilate(m8, band_k) > 0
+            band = outer & ~(cv2.erode(m8, band_k) > 0)
+            ys, xs = np.nonzero(band)
+            if len(xs) == 0:
+                continue
+            rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(np.float64) @ K_inv[i].T @ R[i]  # R^T K^-1 [u v 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (table_z - centres[i, 2]) / rays[:, 2]
+            on_plane = np.isfinite(s) & (s > 0)
+            P = centres[i] + np.where(on_plane, s, 0.0)[:, None] * rays
+            own = blurred[i][ys, xs]  # [M, 3]
+            ring = ~cur[i][ys, xs]  # band pixels outside the mask: mostly table, for the exposure offset
+            diffs = np.full((len(nearby[i]), len(xs)), np.nan, np.float32)
+            for k, j in enumerate(nearby[i]):
+                u, v, ok = project(j, P)
+                ui, vi = pixel(u, v)
+                ok &= on_plane & ~seen_mask[j][vi, ui]
+                if not ok.any():
+                    continue
+                col = cv2.remap(blurred[j], np.nan_to_num(u).astype(np.float32).reshape(1, -1),
+                                np.nan_to_num(v).astype(np.float32).reshape(1, -1), cv2.INTER_LINEAR)[0]  # fmt: skip
+                d = col - own
+                ref = ok & ring
+                if ref.sum() >= 20:
+                    d = d - np.median(d[ref], axis=0)
+                diffs[k, ok] = np.abs(d[ok]).mean(1)
+            evidence = np.isfinite(diffs).sum(0) >= 2
+            decided = np.zeros(len(xs), bool)
+            if evidence.any():
+                med = np.nanmedian(diffs[:, evidence], axis=0)
+                decided[evidence] = med > cfg.threshold
+            # Under the object: P inside most other views' masks (where it is in their frame)
+            cnt, inside = np.zeros(len(xs), np.int32), np.zeros(len(xs), np.int32)
+            for j in range(n):
+                if j == i:
+                    continue
+                u, v, ok = project(j, P)
+                ok &= on_plane
+                ui, vi = pixel(u, v)
+                cnt += ok
+                inside += ok & cur[j][vi, ui]
+            under = ~evidence & on_plane & (cnt >= 4) & (inside >= cfg.footprint_fraction * cnt)
+            new = cur[i][ys, xs].copy()
+            new[evidence] = decided[evidence]
+            new[under] = True
+            out = cur[i].copy()
+            out[ys, xs] = new
+            nxt[i] = cv2.medianBlur(out.astype(np.uint8) * 255, 3) > 127  # single-pixel decisions are noise
+        cur = nxt
+    return cur
