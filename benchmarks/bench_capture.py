@@ -102,6 +102,9 @@ def main() -> None:
     ap.add_argument("--nerf-variant", action="append", default=[], metavar="KEY=JSON[;KEY=JSON...]",
                     help="one more derived-mask object NeRF with these NerfConfig overrides (repeatable), e.g. "
                          "'distortion_loss_weight=0' or 'cuda_graphs=false;steps=3000'")
+    ap.add_argument("--plane-variant", action="append", default=[], metavar="KEY=JSON[;KEY=JSON...]",
+                    help="also refine the mask field's masks with these PlaneMaskConfig overrides (repeatable) and "
+                         "report their IoU, e.g. 'band_px=6' or 'threshold=0.06;rounds=5'; the NeRFs use the default")
     ap.add_argument("--true-poses", action="store_true",
                     help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
@@ -166,6 +169,27 @@ def main() -> None:
     ious = np.array([mask_iou(m, g) for m, g in zip(res.masks, true)])
     field = res.field_masks if res.field_masks is not None else res.masks  # before the plane refinement
     ious_field = np.array([mask_iou(m, g) for m, g in zip(field, true)])
+
+    def mask_stats(masks: np.ndarray) -> dict:
+        area = true.reshape(len(true), -1).sum(1).clip(min=1)
+        return {"iou_mean": round(float(np.mean([mask_iou(m, g) for m, g in zip(masks, true)])), 4),
+                "iou_min": round(float(np.min([mask_iou(m, g) for m, g in zip(masks, true)])), 4),
+                "extra": round(float(((masks & ~true).reshape(len(true), -1).sum(1) / area).mean()), 4),
+                "missing": round(float(((~masks & true).reshape(len(true), -1).sum(1) / area).mean()), 4)}
+
+    plane_variants = {"field masks": mask_stats(field), "refined (default)": mask_stats(res.masks)}
+    if args.plane_variant and res.field_masks is not None:
+        from opformer_mf.capture.pipeline import mask_box
+        from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
+
+        noise = res.roi.plane_rms * res.roi.camera_distance * res.scale
+        _, table_z = mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut, noise)
+        for spec in args.plane_variant:
+            kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";"))}
+            s_ = time.perf_counter()
+            refined = refine_masks_on_plane(res.images, res.field_masks, res.K, res.T_cam_from_obj, table_z,
+                                            PlaneMaskConfig(**kw))  # fmt: skip
+            plane_variants[spec] = {**mask_stats(refined), "s": round(time.perf_counter() - s_, 2)}
     t0 = time.perf_counter()
     write_capture(res, args.out / "capture", overwrite=True)
     t["write"] = time.perf_counter() - t0
@@ -231,6 +255,7 @@ def main() -> None:
         "centre_error_max_pct_radius": float(100 * centre.max() / orbit.radius_mm),
         "mask_iou_mean": float(ious.mean()), "mask_iou_median": float(np.median(ious)),
         "mask_iou_min": float(ious.min()),
+        "plane_mask_variants": plane_variants,
         "mask_iou_mean_before_plane_refinement": float(ious_field.mean()),
         "mask_iou_min_before_plane_refinement": float(ious_field.min()),
         "heldout_views": len(held), "heldout_psnr_db": psnr,
@@ -261,6 +286,8 @@ def main() -> None:
     print(f"{'mask IoU mean/median/min':<28}{ious.mean():.3f} / {np.median(ious):.3f} / {ious.min():.3f}"
           f" (before the plane refinement: {ious_field.mean():.3f} / {np.median(ious_field):.3f} / "
           f"{ious_field.min():.3f})")
+    for k, v in plane_variants.items():
+        print(f"  masks, {k:<24}" + ", ".join(f"{a} {b}" for a, b in v.items()))
     print(f"{'held-out PSNR by edge band':<28}" + ", ".join(f"{k} px: {v:.2f} dB"
                                                          for k, v in out["heldout_psnr_db_by_edge_band_px"].items()))
     for spec, v in variants.items():

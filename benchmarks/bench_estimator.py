@@ -308,6 +308,8 @@ def bench_latency(args) -> dict:
         # EstimatorConfig.backbone_dtype="float32": the backbone's float32 weights under bf16 autocast (the
         # embeddings stay those of the default bf16 backbone: the same shapes, so the same work)
         variants.append(("torch, float32 backbone", "torch", MatchConfig(), crops, False))
+        # EstimatorConfig.decoder_dtype="bfloat16" (last: casting back leaves bf16-rounded weights, same timing)
+        variants.append(("torch, bf16 decoder", "torch", MatchConfig(), crops, False))
         if args.compile:  # EstimatorConfig.compile: the layers through torch.compile (first call = compile time)
             variants.append(("torch, compiled", "torch", MatchConfig(), crops, True))
     bb_dtype = next(model.backbone.parameters()).dtype
@@ -327,9 +329,10 @@ def bench_latency(args) -> dict:
             compiled_fns = (torch.compile(vit_layer), torch.compile(decoder_step))
         est.provider.layer_fns = compiled_fns if compiled else (None, None)
         model.backbone.to(torch.float32 if name.endswith("float32 backbone") else bb_dtype)
+        model.decoder.to(torch.bfloat16 if name.endswith("bf16 decoder") else torch.float32)
         res_v: dict = {}
         for n, (img, K, dets) in sorted(scenes.items(), reverse=compiled):
-            if name.endswith(("fp32 voting", "cv2 crops", "float32 backbone")) and n == 1:
+            if name.endswith(("fp32 voting", "cv2 crops", "float32 backbone", "bf16 decoder")) and n == 1:
                 continue
             est.provider.sync_timing = True
             first = time.perf_counter()

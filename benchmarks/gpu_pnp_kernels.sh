@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One device call: the batched PnP Triton kernels against their torch twin (CUDA tests, bench_pnp.py), then the
 # estimator end to end (bench_estimator.py, composite templates; COMPILE=1 adds its torch.compile'd run), and with
-# CAPTURE="VARIANT ..." the capture orbit (bench_capture.py) with one more object NeRF per NerfConfig variant.
+# CAPTURE="VARIANT ..." the capture orbit (bench_capture.py) with one more object NeRF per NerfConfig variant (and
+# PLANE="VARIANT ..." the IoU of more PlaneMaskConfig variants of the refined masks).
 # Device run from the repo root, carry .gl and .whl:
 #   COMPILE=1 CAPTURE="distortion_loss_weight=0" bash benchmarks/gpu_pnp_kernels.sh
 #   -> $OUT/{pnp.json, estimator.json, estimator_compiled.json, bench_capture.json}
@@ -12,7 +13,7 @@ nvidia-smi --query-gpu=name --format=csv,noheader; python -c "import torch, trit
 T0=$(date +%s)
 timeout 150 python -m pytest $R/tests/estimator/test_pnp_batched.py -p no:cacheprovider -q -k "cuda or triton or kernel" \
   -rs -W ignore::UserWarning 2>&1 | grep -v "^  " | tail -25
-timeout 120 python -m pytest $R/tests/estimator/test_pipeline.py $R/tests/estimator/test_backbone.py -p no:cacheprovider \
+timeout 120 python -m pytest $R/tests/estimator/test_pipeline.py $R/tests/estimator/test_backbone.py $R/tests/estimator/test_model.py -p no:cacheprovider \
   -q -k "bf16" -rs 2>&1 | grep -v "^  " | tail -25
 echo "tests +$(( $(date +%s) - T0 ))s"
 timeout 150 python $R/benchmarks/bench_pnp.py --kernels torch triton --round-size auto --repeats 10 --json $OUT/pnp.json \
@@ -28,6 +29,7 @@ if [ -n "$COMPILE" ]; then
 fi
 if [ -n "$CAPTURE" ]; then
   V=(); for v in $CAPTURE; do V+=(--nerf-variant "$v"); done
+  for v in $PLANE; do V+=(--plane-variant "$v"); done  # PLANE="band_px=6 threshold=0.05;rounds=5": mask IoU only
   timeout 330 python $R/benchmarks/bench_capture.py --out /tmp/bc --sampler torch "${V[@]}" 2>&1 \
     | grep -v -E "Warn|INFO|^\{" | tail -22
   cp /tmp/bc/bench_capture.json "$OUT/" 2>/dev/null

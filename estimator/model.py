@@ -509,6 +509,18 @@ class OPFormer(nn.Module):
         if templates.fg_index.numel() == 0:
             raise ValueError("decode: the template embedding has no foreground patch")
         rope = rope_table(grid_positions(hp, wp, device=image_tokens.device), self.freqs2d)
+        dev = image_tokens.device.type
+        low = self.decoder[0].norm_self.weight.dtype
+        if low in (torch.bfloat16, torch.float16):
+            # Decoder weights cast to 16 bits (EstimatorConfig.decoder_dtype) run in that dtype without autocast:
+            # its float32 residual streams over 10 x 16,856 template tokens are what autocast costs here.
+            with torch.autocast(dev, enabled=False):
+                return self._decode(image_tokens.to(low), image_grid, templates, rope, layer_fn)
+        return self._decode(image_tokens, image_grid, templates, rope, layer_fn)
+
+    def _decode(self, image_tokens: Tensor, image_grid: tuple[int, int], templates: TemplateEmbedding,
+                rope: RopeTable, layer_fn: DecoderStepFn | None) -> Descriptors:  # fmt: skip
+        hp, wp = image_grid
         img = image_tokens
         # Only foreground template tokens enter the decoder: background ones are never keys, and as queries their
         # outputs reach nothing (no template self-attention here), so dropping them is exact and saves their share of

@@ -73,7 +73,7 @@ from .pnp import (
     solve_pnp_ransac,
     template_patch_points,
 )
-from .pnp_batched import resolve_backend, solve_pnp_ransac_batched
+from .pnp_batched import refine_on_inliers_batched, resolve_backend, solve_pnp_ransac_batched
 
 __all__ = [
     "Detection",
@@ -141,6 +141,8 @@ class EstimatorConfig:
     # autocast (VisionTransformer.forward_layers): 5 ms less per image of 10 on an H100. The cast is in place, on the
     # model given to the estimator. Ignored on the CPU.
     backbone_dtype: str = "bfloat16"
+    # CUDA: the decoder likewise ("float32": float32 weights under autocast, as trained). Ignored on the CPU.
+    decoder_dtype: str = "float32"
     # CUDA: run the backbone blocks and decoder layers through torch.compile (one graph each, shared by all layers),
     # which fuses the elementwise work around the GEMMs and attention. The first images of a process pay the
     # compile (tens of seconds, again for a new batch size until shapes go dynamic): for dataset runs, not one image.
@@ -187,15 +189,17 @@ class ModelProvider:
 
     def __init__(self, model: torch.nn.Module, device: torch.device | str | None = None, autocast: bool = True,
                  sync_timing: bool = True, template_chunk: int = 8, compile: bool = False,
-                 backbone_dtype: str = "bfloat16") -> None:  # fmt: skip
+                 backbone_dtype: str = "bfloat16", decoder_dtype: str = "float32") -> None:  # fmt: skip
         dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-        if backbone_dtype not in dtypes:
-            raise ValueError(f"backbone_dtype must be one of {sorted(dtypes)}, got {backbone_dtype!r}")
+        for name, v in (("backbone_dtype", backbone_dtype), ("decoder_dtype", decoder_dtype)):
+            if v not in dtypes:
+                raise ValueError(f"{name} must be one of {sorted(dtypes)}, got {v!r}")
         self.model = model.eval()
         self.device = torch.device(device) if device is not None else next(model.parameters()).device
         self.model.to(self.device)
         if self.device.type == "cuda":
             self.model.backbone.to(dtypes[backbone_dtype])
+            self.model.decoder.to(dtypes[decoder_dtype])
         self.patch_size = int(model.patch_size)
         self.autocast = bool(autocast) and self.device.type == "cuda"
         self.sync_timing = sync_timing
@@ -499,7 +503,7 @@ class PoseEstimator:
         if provider is None:
             provider = ModelProvider(model, device=device, autocast=cfg.autocast, sync_timing=cfg.sync_timing,
                                      template_chunk=cfg.template_chunk, compile=cfg.compile,
-                                     backbone_dtype=cfg.backbone_dtype)  # fmt: skip
+                                     backbone_dtype=cfg.backbone_dtype, decoder_dtype=cfg.decoder_dtype)  # fmt: skip
         self.provider = provider
         self.config = cfg
         self.patch = int(provider.patch_size)
@@ -762,7 +766,13 @@ class PoseEstimator:
         for k, view, r in results:
             per_inst.setdefault(k, []).append((view, r))
         todo = [k for k in range(len(insts)) if states[k] is not None]
-        finished = self._map(lambda k: self._pnp_finish(insts[k], entry, states[k], per_inst.get(k, [])), todo)
+        refits: dict[int, tuple] = {}
+        if self.pnp_backend == "torch" and cfg.per_template and cfg.refit_all:
+            # the final fit on all kept templates' matches, for every instance in one device call (not one OpenCV LM
+            # per instance on the host after the batched RANSAC)
+            refits = self._refit_batched(insts, states, per_inst, todo, cfg, dev)
+        finished = self._map(lambda k: self._pnp_finish(insts[k], entry, states[k], per_inst.get(k, []),
+                                                        refits.get(k)), todo)  # fmt: skip
         for k, est in zip(todo, finished):
             out[k] = est
         timings["pnp"] += time.perf_counter() - t0
@@ -807,18 +817,46 @@ class PoseEstimator:
         return {"info": info, "X": X, "x": x, "tmpl": tmpl, "test_patch": m["test_patch"][ok3d], "groups": groups,
                 "reasons": reasons, "num_fg": m["num_fg"], "kept": m["kept"]}  # fmt: skip
 
-    def _pnp_finish(self, inst: _Instance, entry: _ObjectEntry, st: dict, results: list[tuple[int, PnPResult]]
-                    ) -> PoseEstimate:
-        """Best hypothesis by inliers (ties: lower error), optional refit on all templates' inliers, original camera."""
-        cfg = self.config.pnp
-        info, X, x = st["info"], st["X"], st["x"]
-        reasons = list(st["reasons"])
+    @staticmethod
+    def _best_view(results: list[tuple[int, PnPResult]]) -> tuple[PnPResult, int] | None:
+        """The template's RANSAC result with the most inliers (ties: the lower mean error), or None."""
         best: tuple[PnPResult, int] | None = None
         for view, r in results:
-            if not r.success:
-                reasons.append(f"view {view}: {r.reason}")
-            elif best is None or (r.num_inliers, -r.mean_error_px) > (best[0].num_inliers, -best[0].mean_error_px):
+            if r.success and (best is None or (r.num_inliers, -r.mean_error_px)
+                              > (best[0].num_inliers, -best[0].mean_error_px)):  # fmt: skip
                 best = (r, view)
+        return best
+
+    def _refit_batched(self, insts: list[_Instance], states: list, per_inst: dict, todo: list[int], cfg: PnPConfig,
+                       dev: torch.device) -> dict[int, tuple]:  # fmt: skip
+        """Instance position -> refine_on_inliers' (R, t, inliers, mean error) of its best pose on all its matches."""
+        ks, probs, Rs, ts = [], [], [], []
+        for k in todo:
+            best = self._best_view(per_inst.get(k, []))
+            if best is not None and len(states[k]["kept"]) > 1:
+                ks.append(k)
+                probs.append((states[k]["X"], states[k]["x"], insts[k].crop.K))
+                Rs.append(best[0].R)
+                ts.append(best[0].t)
+        if not ks:
+            return {}
+        try:
+            out = refine_on_inliers_batched(probs, np.stack(Rs), np.stack(ts), cfg.reprojection_error,
+                                            min_inliers=cfg.min_inliers, device=dev)  # fmt: skip
+        except Exception:  # the per-instance host refit then runs instead
+            log.exception("refine_on_inliers_batched raised")
+            return {}
+        return dict(zip(ks, out))
+
+    def _pnp_finish(self, inst: _Instance, entry: _ObjectEntry, st: dict, results: list[tuple[int, PnPResult]],
+                    refit: tuple | None = None) -> PoseEstimate:
+        """Best hypothesis by inliers (ties: lower error), optional refit on all templates' inliers, original camera.
+
+        refit: that refit already done (``_refit_batched``); None = done here when the config asks for it."""
+        cfg = self.config.pnp
+        info, X, x = st["info"], st["X"], st["x"]
+        reasons = list(st["reasons"]) + [f"view {v}: {r.reason}" for v, r in results if not r.success]
+        best = self._best_view(results)
         if best is None:
             return PoseEstimate.failure(entry.obj_id, "no template gave a pose: " + "; ".join(reasons), **info)
         r, view = best
@@ -826,7 +864,9 @@ class PoseEstimator:
         sel = st["tmpl"] == view if cfg.per_template else np.ones(len(X), bool)
         inl = np.nonzero(sel)[0][r.inliers]
         err_px = r.mean_error_px
-        if cfg.per_template and cfg.refit_all and len(st["kept"]) > 1:
+        if refit is not None:
+            R, t, inl, err_px = refit
+        elif cfg.per_template and cfg.refit_all and len(st["kept"]) > 1:
             R, t, inl, err_px = refine_on_inliers(X, x, inst.crop.K, R, t, cfg.reprojection_error,
                                                   min_inliers=cfg.min_inliers)  # fmt: skip
         T_crop = np.eye(4)

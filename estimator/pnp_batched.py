@@ -67,7 +67,8 @@ from .pnp_minimal import _adj3, _det3, p3p4_poses
 _log = logging.getLogger(__name__)
 
 __all__ = ["SAMPLE_SIZE", "P3P_SAMPLE_SIZE", "resolve_backend", "solve_pnp_ransac_batched", "draw_distinct_samples",
-           "dlt6_poses", "dlt6_poses_fast", "score_hypotheses", "refine_lm", "reprojection_errors"]  # fmt: skip
+           "dlt6_poses", "dlt6_poses_fast", "score_hypotheses", "refine_lm", "reprojection_errors",
+           "refine_on_inliers_batched"]  # fmt: skip
 
 SAMPLE_SIZE = 6  # DLT minimal set
 P3P_SAMPLE_SIZE = 4  # P3P on three points + one to choose among its solutions
@@ -634,6 +635,67 @@ def _solve_device(pts_t: Tensor, Kt: Tensor, rounds: Sequence[int], o: _DeviceOp
     e_mean = torch.where(inl, err, torch.zeros_like(err)).sum(1) / k.clamp_min(1)
     front = (torch.isfinite(err) & inl).sum(1).to(f64) / k.clamp_min(1)  # inliers in front of the camera
     return torch.cat([R.reshape(B, 9), t, best_c[:, None].to(f64), e_mean[:, None], front[:, None], inl.to(f64)], 1)
+
+
+def refine_on_inliers_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], R: np.ndarray,
+                              t: np.ndarray, threshold: float, min_inliers: int = 4,
+                              iterations: Sequence[int] = (10, 10), device: torch.device | str | None = None,
+                              kernels: str = "auto") -> list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
+    """The batched twin of :func:`.pnp.refine_on_inliers`: each pose polished by LM on the correspondences it explains
+    (reprojection < threshold), the inliers recomputed after each round of ``iterations``.
+
+    problems: (points3d [n, 3] mm, points2d [n, 2] px, K [3, 3]) each; R [B, 3, 3], t [B, 3] the poses. Returns per
+    problem (R, t, inlier indices, mean inlier error px); a pose with fewer than ``max(4, min_inliers)`` inliers, or
+    whose LM fails, comes back unchanged. One upload and one download for all problems: the LO stage of the RANSAC
+    (Triton's kernel where :func:`solve_pnp_ransac_batched` would use it) with one candidate per problem.
+    """
+    B = len(problems)
+    if B == 0:
+        return []
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    kern = _resolve_kernels(kernels, dev, "p3p", 0)
+    thr, min_inl = float(threshold), max(4, int(min_inliers))
+    N = max(1, max(len(X) for X, _, _ in problems))
+    pts = np.zeros((B, N, 6))
+    for b, (X, x, _) in enumerate(problems):
+        n = len(X)
+        pts[b, :n, :3], pts[b, :n, 3:5], pts[b, :n, 5] = np.asarray(X).reshape(n, 3), np.asarray(x).reshape(n, 2), 1.0
+    Ks = np.stack([np.asarray(K, np.float64).reshape(3, 3) for _, _, K in problems])
+    pts_t, Kt, Rt, tt = _upload([pts, Ks, np.asarray(R, np.float64).reshape(B, 3, 3),
+                                 np.asarray(t, np.float64).reshape(B, 3)], dev)  # fmt: skip
+    Xt, xt, vt = pts_t[..., :3], pts_t[..., 3:5], pts_t[..., 5] > 0
+    cand = torch.ones(B, dtype=torch.bool, device=dev)
+    o = _DeviceOptions(size=P3P_SAMPLE_SIZE, solver="p3p", gn=0, thr=thr, min_inl=min_inl, refine=True, k_lo=1,
+                       lo_iterations=tuple(int(i) for i in iterations), confidence=1.0, kernels=kern)  # fmt: skip
+
+    def run(o: _DeviceOptions) -> tuple[Tensor, Tensor]:
+        if o.kernels == "triton":
+            from . import _triton_pnp as _tp
+
+            R2, t2, _, _ = _tp.local_optimisation(pts_t, Kt, Rt, tt, cand, 1, thr, min_inl, o.lo_iterations)
+        else:
+            R2, t2, _, _ = _local_optimisation(Xt, xt, vt, Kt, Rt, tt, cand, o)
+        return R2, t2
+
+    try:
+        R2, t2 = run(o)
+    except Exception as e:  # noqa: BLE001 - as in solve_pnp_ransac_batched
+        if kernels != "auto" or kern != "triton":
+            raise
+        _log.warning("PnP refit: the Triton kernels failed on %s (%s: %s); using the torch kernels from now on",
+                     dev, type(e).__name__, e)  # fmt: skip
+        _TRITON_FAILED.add(str(dev))
+        R2, t2 = run(dataclasses.replace(o, kernels="torch"))
+    err = reprojection_errors(R2, t2, Xt, xt, Kt)
+    inl = (err < thr) & vt
+    res = torch.cat([R2.reshape(B, 9), t2, torch.where(inl, err, 0.0), inl.to(torch.float64)], 1).cpu().numpy()
+    out = []
+    for b, (X, _, _) in enumerate(problems):
+        n = len(X)
+        e, k = res[b, 12 : 12 + n], res[b, 12 + N : 12 + N + n] > 0.5
+        mean = float(e[k].mean()) if k.any() else float("nan")
+        out.append((res[b, :9].reshape(3, 3).copy(), res[b, 9:12].copy(), np.nonzero(k)[0].astype(np.int64), mean))
+    return out
 
 
 class _Graph:

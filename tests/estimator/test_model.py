@@ -410,6 +410,31 @@ def test_cuda_matches_cpu(small_model):
     assert F.cosine_similarity(out.flatten(), ref.flatten(), dim=0) > 0.9999
 
 
+def test_bf16_decoder_weights_run_without_autocast(small_model):
+    """Decoder weights cast to bf16 (EstimatorConfig.decoder_dtype): decode runs the layers in bf16 whatever autocast
+    says around it, and its float32 unit descriptors stay close to those of the float32 decoder."""
+    import copy
+
+    m = small_model
+    rgb, nocs, mask = _templates(3, 56, 20, seed=2)
+    with torch.no_grad():
+        te = m.encode_templates(rgb, nocs, mask)
+        tok = m.adapt(m.backbone_features(torch.rand(2, 3, 56, 56, generator=torch.Generator().manual_seed(3))),
+                      (4, 4))  # fmt: skip
+        ref = m.decode(tok, (4, 4), te)
+        m16 = copy.deepcopy(m)
+        m16.decoder.to(torch.bfloat16)
+        out = m16.decode(tok, (4, 4), te)
+        with torch.autocast("cpu", dtype=torch.float16):  # must not leak into the bf16 layers
+            out_amp = m16.decode(tok, (4, 4), te)
+    for part in ("image", "templates"):
+        a, b, c = getattr(ref, part), getattr(out, part), getattr(out_amp, part)
+        assert b.dtype == torch.float32 and b.shape == a.shape
+        torch.testing.assert_close(c, b)
+        cos = (a * b).sum(-1)
+        assert float(cos.min()) > 0.99, (part, float(cos.min()))
+
+
 def test_layer_fns_trace_with_dynamo_and_give_the_eager_outputs(small_model):
     """EstimatorConfig.compile hands torch.compile(vit_layer) / torch.compile(decoder_step) to the backbone and the
     decoder. Traced here with dynamo's aot_eager backend (the same graphs, no kernel compile) over two batch sizes

@@ -379,9 +379,11 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_bf16_backbone_descriptors_follow_float32(objects):
-    """EstimatorConfig.backbone_dtype on CUDA: the bf16-weight backbone's descriptors against the float32 weights'
-    under autocast (the same model otherwise), on a rendered template set and one of its own views as the crop."""
+@pytest.mark.parametrize("part", ["backbone", "decoder"])
+def test_cuda_bf16_descriptors_follow_float32(objects, part):
+    """EstimatorConfig.backbone_dtype / decoder_dtype on CUDA: descriptors with that part's weights in bf16 against
+    float32 weights under autocast (the same model otherwise), on a rendered template set and two of its own views
+    as the crops."""
     import copy
 
     from opformer_mf.estimator.backbone import vit_tiny_reg4
@@ -395,9 +397,9 @@ def test_cuda_bf16_backbone_descriptors_follow_float32(objects):
     crop = torch.from_numpy(ts.rgb[3:5]).cuda().permute(0, 3, 1, 2).float() / 255.0
     desc = {}
     for dt in ("float32", "bfloat16"):
-        est = PoseEstimator(copy.deepcopy(model), crop_size=112, config=EstimatorConfig(backbone_dtype=dt),
-                            device="cuda")  # fmt: skip
-        assert next(est.provider.model.backbone.parameters()).dtype == getattr(torch, dt)
+        cfg = EstimatorConfig(backbone_dtype="float32", decoder_dtype="float32", **{f"{part}_dtype": dt})
+        est = PoseEstimator(copy.deepcopy(model), crop_size=112, config=cfg, device="cuda")
+        assert next(getattr(est.provider.model, part).parameters()).dtype == getattr(torch, dt)
         emb = est.provider.encode_templates(ts)
         desc[dt] = est.provider.describe(crop, None, emb, {})
     for part in ("image", "templates"):

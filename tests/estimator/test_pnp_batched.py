@@ -15,7 +15,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from opformer_mf.estimator.pipeline import EstimatorConfig, OracleProvider, PoseEstimator
-from opformer_mf.estimator.pnp import PnPConfig, solve_pnp_ransac
+from opformer_mf.estimator.pnp import PnPConfig, refine_on_inliers, solve_pnp_ransac
 from opformer_mf.estimator.pnp_batched import (
     P3P_SAMPLE_SIZE,
     SAMPLE_SIZE,
@@ -23,6 +23,7 @@ from opformer_mf.estimator.pnp_batched import (
     dlt6_poses_fast,
     draw_distinct_samples,
     refine_lm,
+    refine_on_inliers_batched,
     resolve_backend,
     solve_pnp_ransac_batched,
 )
@@ -508,3 +509,32 @@ def test_cuda_triton_kernels_match_torch_kernels():
             assert np.allclose(a.R, b.R, atol=1e-7) and np.allclose(a.t, b.t, atol=1e-4)
             assert len(np.setxor1d(a.inliers, b.inliers)) <= 1
     assert any(g is not None for g in pnp_batched._GRAPHS.values()), "not captured"
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])  # fmt: skip
+def test_batched_refit_matches_opencv_refit(device):
+    """refine_on_inliers_batched (the pipeline's refit on all kept templates, torch backend) against the OpenCV LM of
+    refine_on_inliers: perturbed starting poses of noisy problems with outliers, of several sizes, one planar, one
+    with too few inliers to refit (it must come back unchanged)."""
+    probs, R0, t0 = [], [], []
+    rng = np.random.default_rng(5)
+    for seed in range(6):
+        X, uv, R, t, _ = _problem(seed, n=40 + 50 * seed, inlier_ratio=0.5) if seed != 3 else _planar_problem(seed)[:5]
+        probs.append((X, uv, K))
+        R0.append(Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ R)
+        t0.append(t + rng.normal(0, 2.0, 3))
+    X, uv, R, t, _ = _problem(9, n=30)
+    probs.append((X, rng.uniform(0, 420, uv.shape), K))  # no inliers: unchanged
+    R0.append(R)
+    t0.append(t)
+    out = refine_on_inliers_batched(probs, np.stack(R0), np.stack(t0), 14.0, min_inliers=6, device=device)
+    for (X, uv, _), Ri, ti, (R, t, inl, err) in zip(probs, R0, t0, out):
+        R_ref, t_ref, inl_ref, err_ref = refine_on_inliers(X, uv, K, Ri, ti, 14.0, min_inliers=6)
+        np.testing.assert_allclose(R, R_ref, atol=1e-6)
+        np.testing.assert_allclose(t, t_ref, atol=1e-3)
+        assert len(set(inl.tolist()) ^ set(inl_ref.tolist())) <= 1
+        if len(inl_ref):
+            assert abs(err - err_ref) < 1e-3
+    np.testing.assert_array_equal(out[-1][0], R0[-1])
+    assert len(out[-1][2]) < 6
