@@ -11,14 +11,19 @@ exec > >(tee "$OUT/log.txt") 2>&1  # what ran comes back even if the call is cut
 source benchmarks/device_setup.sh; R=$PWD; cd /tmp/pkg || exit 1
 nvidia-smi --query-gpu=name --format=csv,noheader; python -c "import torch, triton; print(torch.__version__, triton.__version__)"
 T0=$(date +%s)
+if [ "${PNP:-1}" = 1 ]; then  # PNP=0 skips the PnP kernel tests and bench_pnp.py (already measured at that commit)
 timeout 150 python -m pytest $R/tests/estimator/test_pnp_batched.py -p no:cacheprovider -q -k "cuda or triton or kernel" \
   -rs -W ignore::UserWarning 2>&1 | grep -v "^  " | tail -25
+fi
+timeout 120 python -m pytest $R/tests/estimator/test_pnp_batched.py -k "refit" -p no:cacheprovider -q -rs 2>&1 | tail -3
 timeout 120 python -m pytest $R/tests/estimator/test_pipeline.py $R/tests/estimator/test_backbone.py $R/tests/estimator/test_model.py -p no:cacheprovider \
   -q -k "bf16" -rs 2>&1 | grep -v "^  " | tail -25
 echo "tests +$(( $(date +%s) - T0 ))s"
+if [ "${PNP:-1}" = 1 ]; then
 timeout 150 python $R/benchmarks/bench_pnp.py --kernels torch triton --round-size auto --repeats 10 --json $OUT/pnp.json \
   2>&1 | grep -v Warn | tail -14
 echo "pnp +$(( $(date +%s) - T0 ))s"
+fi
 timeout 170 python $R/benchmarks/bench_estimator.py --templates composite --json $OUT/estimator.json --repeats 5 2>&1 \
   | grep -v Warn | tail -18
 echo "est +$(( $(date +%s) - T0 ))s"
@@ -30,8 +35,9 @@ fi
 if [ -n "$CAPTURE" ]; then
   V=(); for v in $CAPTURE; do V+=(--nerf-variant "$v"); done
   for v in $PLANE; do V+=(--plane-variant "$v"); done  # PLANE="band_px=6 threshold=0.05;rounds=5": mask IoU only
-  timeout 330 python $R/benchmarks/bench_capture.py --out /tmp/bc --sampler torch "${V[@]}" 2>&1 \
-    | grep -v -E "Warn|INFO|^\{" | tail -22
+  # to a file under $OUT, not through tail, so what was printed comes back if the call is cut short
+  timeout ${CAPTURE_S:-330} python $R/benchmarks/bench_capture.py --out /tmp/bc --sampler torch "${V[@]}" 2>&1 \
+    | grep -v -E "Warn|INFO|^\{" > "$OUT/capture_log.txt"; tail -22 "$OUT/capture_log.txt"
   cp /tmp/bc/bench_capture.json "$OUT/" 2>/dev/null
   echo "capture +$(( $(date +%s) - T0 ))s"
 fi
