@@ -397,16 +397,16 @@ def test_cuda_bf16_descriptors_follow_float32(objects, part):
     crop = torch.from_numpy(ts.rgb[3:5]).cuda().permute(0, 3, 1, 2).float() / 255.0
     desc = {}
     for dt in ("float32", "bfloat16"):
-        cfg = EstimatorConfig(backbone_dtype="float32", decoder_dtype="float32", **{f"{part}_dtype": dt})
+        cfg = EstimatorConfig(**{"backbone_dtype": "float32", "decoder_dtype": "float32", f"{part}_dtype": dt})
         est = PoseEstimator(copy.deepcopy(model), crop_size=112, config=cfg, device="cuda")
         assert next(getattr(est.provider.model, part).parameters()).dtype == getattr(torch, dt)
         emb = est.provider.encode_templates(ts)
         desc[dt] = est.provider.describe(crop, None, emb, {})
-    for part in ("image", "templates"):
-        a, b = getattr(desc["float32"], part), getattr(desc["bfloat16"], part)
+    for side in ("image", "templates"):
+        a, b = getattr(desc["float32"], side), getattr(desc["bfloat16"], side)
         assert a.shape == b.shape
         cos = (a * b).sum(-1)  # unit descriptors
-        assert float(cos.mean()) > 0.995 and float(cos.min()) > 0.95, (part, float(cos.mean()), float(cos.min()))
+        assert float(cos.mean()) > 0.995 and float(cos.min()) > 0.95, (side, float(cos.mean()), float(cos.min()))
 
 
 # ------------------------------------------------------------------------------------------------ overlay
