@@ -165,9 +165,14 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Geodesic angle between two rotations, degrees."""
-    c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Geodesic angle between two rotations, degrees.
+
+    atan2 of the angle's sine (from the skew part) and cosine (from the trace), not arccos of the cosine alone, whose
+    error near 0 degrees is ~1e-6 degrees in float64 (arccos is flat there)."""
+    D = np.asarray(R_a, np.float64).T @ np.asarray(R_b, np.float64)
+    s = 0.5 * np.linalg.norm([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+    c = (np.trace(D) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(s, c)))
 
 
 # --------------------------------------------------------------------------------------------------------------------
