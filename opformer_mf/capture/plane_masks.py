@@ -20,7 +20,10 @@ offset over the pixels of the outer band, which are mostly table.
 
 Measured on the bench's 36-frame 320x240 orbits (``benchmarks/bench_capture.py --frames 36 --width 320 --height 240
 --radius 300 --mask-preset tiny ...``, SfM poses, the tiny mask field), mask IoU against the true masks before ->
-after: see BENCHMARKS.md ("Phone capture without masks").
+after: see BENCHMARKS.md ("Phone capture without masks"). The defaults come from a sweep on the H100 orbit (80 frames,
+640x480, the default mask field: footprint fraction 0.65, 0.958 -> 0.988 mean, 0.907 -> 0.983 worst frame; the field's
+masks there mostly miss the base, which a fraction below 0.8 recovers) and the tests' 36-frame 320x240 orbit (which
+prefers 0.75-0.8: lower fractions claim table in front of the base there); 0.7 is between.
 """
 
 from __future__ import annotations
@@ -34,14 +37,16 @@ __all__ = ["PlaneMaskConfig", "refine_masks_on_plane"]
 
 @dataclass
 class PlaneMaskConfig:
-    band_px: int = 4  # pixels within this distance of a mask's outline are decided again
+    # The two distances in px are for 640x480 and scale with the image (square root of its pixel count): the masks'
+    # outline errors are the mask field's voxels seen from the camera, a fixed share of the image.
+    band_px: int = 6  # pixels within this distance of a mask's outline are decided again
     threshold: float = 0.08  # median colour difference (RGB in [0, 1], mean over channels) above which: object
-    footprint_fraction: float = 0.8  # P inside at least this fraction of the other views' masks: under the object
-    rounds: int = 3
+    footprint_fraction: float = 0.7  # P inside at least this fraction of the other views' masks: under the object
+    rounds: int = 3  # each round moves the outline by up to band_px (H100 orbit: 3 rounds as good as 5)
     neighbours: int = 8  # nearest views by viewing direction, between min_angle_deg and max_angle_deg away
     min_angle_deg: float = 4.0  # closer views have too little parallax to tell the object from the table
     max_angle_deg: float = 45.0  # farther ones see the table too obliquely differently (texture blur, occlusion)
-    visibility_dilate_px: int = 2  # P counts as seen by a view when it projects outside its mask dilated this much
+    visibility_dilate_px: int = 4  # P counts as seen by a view when it projects outside its mask dilated this much
     blur_sigma: float = 0.8  # images are blurred this much (px) first: different views sample the texture differently
 
     def __post_init__(self) -> None:
@@ -97,7 +102,9 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
         return (np.clip(np.nan_to_num(np.round(u)), 0, W - 1).astype(np.int64),
                 np.clip(np.nan_to_num(np.round(v)), 0, H - 1).astype(np.int64))  # fmt: skip
 
-    band_k, vis_k = _disk(cfg.band_px), _disk(cfg.visibility_dilate_px)
+    scale = float(np.sqrt(H * W / (640.0 * 480.0)))
+    band_k = _disk(max(1, round(cfg.band_px * scale)))
+    vis_k = _disk(max(0, round(cfg.visibility_dilate_px * scale)))
     cur = masks.copy()
     for _ in range(cfg.rounds):
         seen_mask = np.stack([cv2.dilate(m.astype(np.uint8), vis_k) > 0 for m in cur])

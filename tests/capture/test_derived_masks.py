@@ -78,7 +78,8 @@ def test_capture_without_masks(orbit_capture, derived_capture):
     model = LayeredScene.load(out / "nerf" / "mask_field.pt", device="cpu")
     H, W = res.images.shape[1:3]
     r = model.render(res.K[0], res.T_cam_from_obj[0], W, H)
-    assert _iou(r["mask"], res.masks[0]) > 0.95  # the saved field is the one the masks came from (before cleaning)
+    # the saved field is the one the masks came from (before cleaning and the plane refinement)
+    assert res.field_masks is not None and _iou(r["mask"], res.field_masks[0]) > 0.95
     # ... and the table + room behind the object come with the masks, for the object NeRF's edge band: the frame's
     # own pixels away from the object (the layered scene's fit there), not the object's
     assert res.backgrounds is not None and res.backgrounds.shape == res.images.shape
@@ -110,8 +111,8 @@ def test_object_nerf_on_derived_masks(orbit_capture, derived_capture, tmp_path):
     n = len(views)
     held = np.arange(0, n, HOLDOUT)
     train = views.subset(np.setdiff1d(np.arange(n), held))
-    # The edge band in px at this orbit's 320x240 is the default's 6 px at the GPU benchmark's 640x480 (a wider band
-    # leaves the tiny 400-step NeRF's outline unsettled: rendered-vs-true mask IoU min 0.79 at 6 px here).
+    # The edge band pinned at 3 px, as measured here when the default was 6 px (a wider band leaves the tiny 400-step
+    # NeRF's outline unsettled: rendered-vs-true mask IoU min 0.79 at 6 px); the default is 3 px now as well.
     cfg = NerfConfig.preset("tiny", device="cpu", steps=NERF_STEPS, edge_band_px=3.0)
     model = train_nerf(train, cfg, out_dir=tmp_path / "nerf", resume=False, progress=False)
     H, W = views.images.shape[1:3]
