@@ -172,8 +172,8 @@ def main() -> None:
 
     def mask_stats(masks: np.ndarray) -> dict:
         area = true.reshape(len(true), -1).sum(1).clip(min=1)
-        return {"iou_mean": round(float(np.mean([mask_iou(m, g) for m, g in zip(masks, true)])), 4),
-                "iou_min": round(float(np.min([mask_iou(m, g) for m, g in zip(masks, true)])), 4),
+        iou = np.array([mask_iou(m, g) for m, g in zip(masks, true)])
+        return {"iou_mean": round(float(iou.mean()), 4), "iou_min": round(float(iou.min()), 4),
                 "extra": round(float(((masks & ~true).reshape(len(true), -1).sum(1) / area).mean()), 4),
                 "missing": round(float(((~masks & true).reshape(len(true), -1).sum(1) / area).mean()), 4)}
 
