@@ -55,6 +55,12 @@ class PlaneMaskConfig:
         if not 0.0 < self.footprint_fraction <= 1.0:
             raise ValueError(f"PlaneMaskConfig.footprint_fraction must be in (0, 1], got {self.footprint_fraction}")
 
+    def distances_px(self, height: int, width: int) -> tuple[int, int]:
+        """(band, visibility dilation) in px for an image of that size: ``band_px`` and ``visibility_dilate_px``
+        scaled from 640x480."""
+        scale = float(np.sqrt(height * width / (640.0 * 480.0)))
+        return max(1, round(self.band_px * scale)), max(0, round(self.visibility_dilate_px * scale))
+
 
 def _disk(r: int) -> np.ndarray:
     import cv2
@@ -102,9 +108,8 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
         return (np.clip(np.nan_to_num(np.round(u)), 0, W - 1).astype(np.int64),
                 np.clip(np.nan_to_num(np.round(v)), 0, H - 1).astype(np.int64))  # fmt: skip
 
-    scale = float(np.sqrt(H * W / (640.0 * 480.0)))
-    band_k = _disk(max(1, round(cfg.band_px * scale)))
-    vis_k = _disk(max(0, round(cfg.visibility_dilate_px * scale)))
+    band_px, vis_px = cfg.distances_px(H, W)
+    band_k, vis_k = _disk(band_px), _disk(vis_px)
     cur = masks.copy()
     for _ in range(cfg.rounds):
         seen_mask = np.stack([cv2.dilate(m.astype(np.uint8), vis_k) > 0 for m in cur])

@@ -41,7 +41,9 @@ def test_degraded_masks_come_back_near_the_truth(orbit_capture):
     assert after.mean() > 0.95 and after.min() > 0.9, (after.mean(), after.min())
     # far from the outline nothing changes: each round moves it by at most band_px + 1 (the median filter)
     cfg = PlaneMaskConfig()
-    r_max = cfg.rounds * (cfg.band_px + 1)
+    band_px, _ = cfg.distances_px(*bad.shape[1:3])
+    assert band_px == 3  # the 640x480 default of 6 px at this orbit's 320x240
+    r_max = cfg.rounds * (band_px + 1)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_max + 1, 2 * r_max + 1))
     for b, r in zip(bad, out):
         far = ~(cv2.dilate(b.astype(np.uint8), k) > 0) | (cv2.erode(b.astype(np.uint8), k) > 0)
