@@ -109,6 +109,10 @@ def main() -> None:
                     help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--dump", type=Path, default=None,
+                    help="also write DUMP/masks.npz (field, refined and true masks, K, poses, table z, image digests) "
+                         "and DUMP/renders_TAG.npz (held-out renders of the derived- and true-mask NeRFs), to study "
+                         "the masks and the NeRF's errors offline (the orbit re-renders the same frames)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
@@ -190,6 +194,19 @@ def main() -> None:
             refined = refine_masks_on_plane(res.images, res.field_masks, res.K, res.T_cam_from_obj, table_z,
                                             PlaneMaskConfig(**kw))  # fmt: skip
             plane_variants[spec] = {**mask_stats(refined), "s": round(time.perf_counter() - s_, 2)}
+    if args.dump is not None:
+        import hashlib
+
+        from opformer_mf.capture.pipeline import mask_box
+
+        args.dump.mkdir(parents=True, exist_ok=True)
+        noise = res.roi.plane_rms * res.roi.camera_distance * res.scale
+        np.savez_compressed(
+            args.dump / "masks.npz", field=np.packbits(field, axis=-1), refined=np.packbits(res.masks, axis=-1),
+            true=np.packbits(true, axis=-1), K=res.K, T_cam_from_obj=res.T_cam_from_obj, frames=frames,
+            table_z=mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut, noise)[1], box_size=res.box_size,
+            image_md5=np.array([hashlib.md5(im.tobytes()).hexdigest() for im in res.images]),
+            width=args.width)  # fmt: skip
     t0 = time.perf_counter()
     write_capture(res, args.out / "capture", overwrite=True)
     t["write"] = time.perf_counter() - t0
@@ -219,13 +236,19 @@ def main() -> None:
         s1 = time.perf_counter()
         psnr, iou, extra, missing = [], [], [], []
         H, W = vs.images.shape[1:3]
+        dump = {"rgb": [], "opacity": []}
         for j in held:
             r = model.render(vs.K[j], vs.T_cam_from_obj[j], W, H)
+            dump["rgb"].append(r["rgb"])
+            dump["opacity"].append(r["opacity"].astype(np.float16))
             psnr.append(masked_psnr(r["rgb"], vs.images[j], r["mask"], true[j]))
             iou.append(mask_iou(r["mask"], true[j]))
             extra.append((r["mask"] & ~true[j]).sum() / max(1, true[j].sum()))  # silhouette beyond the object
             missing.append((~r["mask"] & true[j]).sum() / max(1, true[j].sum()))  # object not covered
         _sync()
+        if args.dump is not None and tag in ("derived", "true", *(f"variant_{v}" for v in args.nerf_variant[:1])):
+            np.savez_compressed(args.dump / f"renders_{tag.split('=')[0]}.npz", held=held,
+                                **{k: np.stack(v) for k, v in dump.items()})  # fmt: skip
         psnrs[tag] = [round(float(x), 3) for x in psnr]
         nerf_mask_iou[tag] = round(float(np.mean(iou)), 4)  # the object NeRF's own silhouette on the held-out views
         nerf_mask_iou[tag + "_extra"] = round(float(np.mean(extra)), 4)  # fractions of the true mask's area

@@ -3,7 +3,7 @@
 # estimator end to end (bench_estimator.py, composite templates; COMPILE=1 adds its torch.compile'd run), and with
 # CAPTURE="VARIANT ..." the capture orbit (bench_capture.py) with one more object NeRF per NerfConfig variant (and
 # PLANE="VARIANT ..." the IoU of more PlaneMaskConfig variants of the refined masks; CAPTURE_ARGS: more bench_capture.py
-# flags, e.g. --reference). PNP=0 / EST=0 skip the PnP kernel part / bench_estimator.py.
+# flags, e.g. --reference). PNP=0 / EST=0 / TESTS=0 skip the PnP kernel part / bench_estimator.py / the CUDA tests.
 # Device run from the repo root, carry .gl and .whl:
 #   COMPILE=1 CAPTURE="distortion_loss_weight=0" bash benchmarks/gpu_pnp_kernels.sh
 #   -> $OUT/{pnp.json, estimator.json, estimator_compiled.json, bench_capture.json}
@@ -16,9 +16,11 @@ if [ "${PNP:-1}" = 1 ]; then  # PNP=0 skips the PnP kernel tests and bench_pnp.p
 timeout 150 python -m pytest $R/tests/estimator/test_pnp_batched.py -p no:cacheprovider -q -k "cuda or triton or kernel" \
   -rs -W ignore::UserWarning 2>&1 | grep -v "^  " | tail -25
 fi
+if [ "${TESTS:-1}" = 1 ]; then  # TESTS=0 skips the refit and bf16 CUDA tests too
 timeout 120 python -m pytest $R/tests/estimator/test_pnp_batched.py -k "refit" -p no:cacheprovider -q -rs 2>&1 | tail -3
 timeout 120 python -m pytest $R/tests/estimator/test_pipeline.py $R/tests/estimator/test_backbone.py $R/tests/estimator/test_model.py -p no:cacheprovider \
   -q -k "bf16" -rs 2>&1 | grep -v "^  " | tail -25
+fi
 echo "tests +$(( $(date +%s) - T0 ))s"
 if [ "${PNP:-1}" = 1 ]; then
 timeout 150 python $R/benchmarks/bench_pnp.py --kernels torch triton --round-size auto --repeats 10 --json $OUT/pnp.json \
