@@ -104,7 +104,10 @@ def main() -> None:
                          "'distortion_loss_weight=0' or 'cuda_graphs=false;steps=3000'")
     ap.add_argument("--plane-variant", action="append", default=[], metavar="KEY=JSON[;KEY=JSON...]",
                     help="also refine the mask field's masks with these PlaneMaskConfig overrides (repeatable) and "
-                         "report their IoU, e.g. 'band_px=6' or 'threshold=0.06;rounds=5'; the NeRFs use the default")
+                         "report their IoU, e.g. 'band_px=6' or 'threshold=0.06;rounds=5'; 'snap=null' skips the "
+                         "edge snap after it, 'snap_band_px=N' sets its band, 'snap_union=true' keeps the union; the NeRFs use the default")
+    ap.add_argument("--plane-nerf", action="store_true",
+                    help="also train a derived-mask object NeRF on each --plane-variant's masks")
     ap.add_argument("--true-poses", action="store_true",
                     help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
@@ -182,17 +185,26 @@ def main() -> None:
                 "missing": round(float(((~masks & true).reshape(len(true), -1).sum(1) / area).mean()), 4)}
 
     plane_variants = {"field masks": mask_stats(field), "refined (default)": mask_stats(res.masks)}
+    variant_masks: dict[str, np.ndarray] = {}
     if args.plane_variant and res.field_masks is not None:
+        from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
         from opformer_mf.capture.pipeline import mask_box
         from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
 
         noise = res.roi.plane_rms * res.roi.camera_distance * res.scale
         _, table_z = mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut, noise)
         for spec in args.plane_variant:
-            kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";"))}
+            kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";") if kv)}
+            snap = kw.pop("snap", True) is not None
+            union = kw.pop("snap_union", False)  # keep what the plane refinement had, add what the snap adds
+            snap_cfg = EdgeSnapConfig(**({"band_px": kw.pop("snap_band_px")} if "snap_band_px" in kw else {}))
             s_ = time.perf_counter()
             refined = refine_masks_on_plane(res.images, res.field_masks, res.K, res.T_cam_from_obj, table_z,
                                             PlaneMaskConfig(**kw))  # fmt: skip
+            if snap:
+                snapped = snap_masks_to_edges(res.images, refined, snap_cfg)
+                refined = refined | snapped if union else snapped
+            variant_masks[spec] = refined
             plane_variants[spec] = {**mask_stats(refined), "s": round(time.perf_counter() - s_, 2)}
     if args.dump is not None:
         import hashlib
@@ -224,11 +236,12 @@ def main() -> None:
     train_idx = np.setdiff1d(np.arange(n), held)
     ncfg = NerfConfig.preset(args.nerf_preset, steps=args.nerf_steps, device=args.device, sampler=args.sampler)
 
-    def object_nerf(masks: np.ndarray, tag: str, vs=None, cfg=None) -> tuple[float, float, float]:
+    def object_nerf(masks: np.ndarray, tag: str, vs=None, cfg=None, derived=False) -> tuple[float, float, float]:
         vs = views if vs is None else vs
         v = vs.subset(train_idx)
-        if masks is not vs.masks:  # other masks (the true ones): the derived masks' backgrounds do not apply
-            v.masks, v.backgrounds = masks[train_idx], None
+        if masks is not vs.masks:  # other masks: the mask field's backgrounds apply only to other derived ones
+            v.masks = masks[train_idx]
+            v.backgrounds = v.backgrounds if derived else None
         _sync()
         s = time.perf_counter()
         model = train_nerf(v, cfg or ncfg, out_dir=args.out / f"nerf_{tag}", resume=False, progress=False)
@@ -269,6 +282,10 @@ def main() -> None:
         kv = dict(item.partition("=")[::2] for item in spec.split(";") if item)
         vcfg = dataclasses.replace(ncfg, **{k: json.loads(v) for k, v in kv.items()})
         variants[spec], t[f"nerf_train_{spec}"], _ = object_nerf(views.masks, f"variant_{spec}", cfg=vcfg)
+    by_plane = {}
+    if args.plane_nerf:
+        for spec, m in variant_masks.items():
+            by_plane[spec], t[f"nerf_train_plane_{spec}"], _ = object_nerf(m, f"plane_{spec}", derived=True)
     out = {
         "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
         "frames": args.frames, "size": [args.width, args.height], "radius_mm": args.radius, "object": args.object,
@@ -286,7 +303,7 @@ def main() -> None:
         "nerf_steps": args.nerf_steps, "seconds": {k: round(v, 2) for k, v in t.items()},
         "edge_band_px": edges[0], "backgrounds": views.backgrounds is not None,
         "heldout_psnr_db_by_edge_band_px": {f"{e:g}": v for e, v in ((edges[0], psnr), *extra_edges.items())},
-        "heldout_psnr_db_by_variant": variants,
+        "heldout_psnr_db_by_variant": variants, "heldout_psnr_db_by_plane_variant": by_plane,
     }  # fmt: skip
     if args.reference:
         out["heldout_psnr_db_true_masks"], t["nerf_train_true_masks"], _ = object_nerf(true, "true")
@@ -315,6 +332,8 @@ def main() -> None:
                                                          for k, v in out["heldout_psnr_db_by_edge_band_px"].items()))
     for spec, v in variants.items():
         print(f"  variant {spec}: {v:.2f} dB ({t[f'nerf_train_{spec}']:.1f} s)")
+    for spec, v in by_plane.items():
+        print(f"  masks {spec}: {v:.2f} dB")
     print(f"{'held-out PSNR':<28}{psnr:.2f} dB over {len(held)} views"
           + (f" (true masks: {out['heldout_psnr_db_true_masks']:.2f} dB)" if args.reference else "")
           + (f" (true poses+masks+frames: {out['heldout_psnr_db_true_poses']:.2f} dB)" if args.true_poses else ""))

@@ -61,6 +61,7 @@ from opformer_mf.capture.frames import (
     FrameSelectionConfig,
     select_frames,
 )
+from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
 from opformer_mf.capture.object_roi import ObjectROI, RoiConfig, box_corners, find_object
 from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
 from opformer_mf.capture.sfm import SfmConfig, SfmResult, run_sfm
@@ -100,6 +101,9 @@ class CaptureConfig:
     # ... then refined near their outlines against the table plane (plane_masks.py: photo-consistency of the table
     # across views, the object's footprint); None keeps the field's masks as they are
     plane_masks: PlaneMaskConfig | None = field(default_factory=PlaneMaskConfig)
+    # ... and last snapped to the images' colour edges within a thin band (edge_masks.py: the base and the rim of
+    # table the plane tests leave); None skips it
+    edge_snap: EdgeSnapConfig | None = field(default_factory=EdgeSnapConfig)
     min_views: int = 8  # fewer usable views at the end is an error
 
 
@@ -122,7 +126,7 @@ class CaptureResult:
     mask_source: str = "none"  # "user" | "nerf" | "none"
     nerf_box: np.ndarray | None = None  # [2, 3] the box the NeRF was trained in (object frame, `units`)
     backgrounds: np.ndarray | None = None  # [N, H, W, 3] uint8: the mask field's table + room behind the object
-    field_masks: np.ndarray | None = None  # [N, H, W] bool: derived masks before the plane refinement (not written)
+    field_masks: np.ndarray | None = None  # [N, H, W] bool: derived masks before plane refinement and edge snap (not written)
 
     def posed_views(self, obj_id: int = 1) -> PosedViews:
         if self.masks is None:
@@ -370,11 +374,16 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
         res.masks, res.backgrounds = masks_and_backgrounds(model, unmasked, cfg.opacity_threshold, clean=True,
                                                            min_component=cfg.mask_min_component,
                                                            max_hole=cfg.mask_max_hole)  # fmt: skip
+        res.field_masks = res.masks
         if cfg.plane_masks is not None:
-            res.field_masks = res.masks
             res.masks = refine_masks_on_plane(res.images, res.masks, res.K, T, table_z * f, cfg.plane_masks)
             changed = float((res.masks != res.field_masks).mean())
             log.info("derived masks refined on the table plane: %.2f%% of the pixels changed", 100 * changed)
+        if cfg.edge_snap is not None:
+            before = res.masks
+            res.masks = snap_masks_to_edges(res.images, res.masks, cfg.edge_snap)
+            log.info("derived masks snapped to the images' edges: %.2f%% of the pixels changed",
+                     100 * float((res.masks != before).mean()))  # fmt: skip
         res.mask_source = "nerf"
         res.nerf_box = box
     else:
