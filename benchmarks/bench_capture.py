@@ -105,7 +105,7 @@ def main() -> None:
     ap.add_argument("--plane-variant", action="append", default=[], metavar="KEY=JSON[;KEY=JSON...]",
                     help="also refine the mask field's masks with these PlaneMaskConfig overrides (repeatable) and "
                          "report their IoU, e.g. 'band_px=6' or 'threshold=0.06;rounds=5'; 'snap=null' skips the "
-                         "edge snap after it, 'snap_band_px=N' sets its band, 'snap_union=true' keeps the union; the NeRFs use the default")
+                         "edge snap after it, 'snap_KEY=JSON' sets its EdgeSnapConfig.KEY; the NeRFs use the default")
     ap.add_argument("--plane-nerf", action="store_true",
                     help="also train a derived-mask object NeRF on each --plane-variant's masks")
     ap.add_argument("--true-poses", action="store_true",
@@ -196,14 +196,12 @@ def main() -> None:
         for spec in args.plane_variant:
             kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";") if kv)}
             snap = kw.pop("snap", True) is not None
-            union = kw.pop("snap_union", False)  # keep what the plane refinement had, add what the snap adds
-            snap_cfg = EdgeSnapConfig(**({"band_px": kw.pop("snap_band_px")} if "snap_band_px" in kw else {}))
+            snap_cfg = EdgeSnapConfig(**{k[5:]: kw.pop(k) for k in list(kw) if k.startswith("snap_")})
             s_ = time.perf_counter()
             refined = refine_masks_on_plane(res.images, res.field_masks, res.K, res.T_cam_from_obj, table_z,
                                             PlaneMaskConfig(**kw))  # fmt: skip
             if snap:
-                snapped = snap_masks_to_edges(res.images, refined, snap_cfg)
-                refined = refined | snapped if union else snapped
+                refined = snap_masks_to_edges(res.images, refined, snap_cfg)
             variant_masks[spec] = refined
             plane_variants[spec] = {**mask_stats(refined), "s": round(time.perf_counter() - s_, 2)}
     if args.dump is not None:

@@ -85,7 +85,7 @@ class NerfConfig:
     # Views with known backgrounds (a capture's derived masks come with the layered scene's table and room): within
     # this many px of a mask's boundary, either side, the target is the pixel's real colour over that background
     # instead of "object" or "empty", so the silhouette comes from the images where a derived mask is least sure.
-    edge_band_px: float = 3.0  # H100 orbit with plane-refined masks, held-out PSNR at 3 / 6 px: 27.6 / 26.6 dB
+    edge_band_px: float = 1.0  # H200 orbit, snapped masks (IoU 0.99), 0 / 1 / 2 / 3 px: 27.6 / 28.5 / 27.9 / 27.5 dB
     pixel_jitter: bool = True
 
     # loss + optimiser

@@ -25,8 +25,8 @@ from opformer_mf.capture.pipeline import (
 from opformer_mf.capture.sfm import SfmConfig, SfmError, SfmResult, run_sfm
 
 __all__ = [
-    "CaptureConfig", "CaptureInputError", "CaptureResult", "EdgeSnapConfig", "FrameSelection", "FrameSelectionConfig", "ObjectROI",
-    "ObjectRoiError", "RoiConfig", "SfmConfig", "SfmError", "SfmResult", "Sim3", "align_cameras",
+    "CaptureConfig", "CaptureInputError", "CaptureResult", "EdgeSnapConfig", "FrameSelection", "FrameSelectionConfig",
+    "ObjectROI", "ObjectRoiError", "RoiConfig", "SfmConfig", "SfmError", "SfmResult", "Sim3", "align_cameras",
     "axes_convergence_point", "camera_errors", "find_object", "masks_from_opacity", "metric_scale", "run_capture",
     "run_sfm", "select_frames", "umeyama", "reconstruct", "add_masks", "write_capture", "clean_mask", "mask_box",
     "snap_masks_to_edges",

@@ -7,10 +7,14 @@ still shows where the object ends: a colour edge. A graph cut over colour models
 OpenCV implements it) restricted to a band of ``band_px`` around the outline puts the outline on that edge; outside
 the band the mask is kept as it is, so the cut can move the outline by at most ``band_px``.
 
-Measured on the generated phone orbits with masks degraded like the derived ones (shifted by up to 2-3 px, the base
-rows cut) and then plane-refined, IoU against the true masks: 640x480, 80 frames 0.980 -> 0.994 (3 s on 2 CPU cores);
-320x240, 36 frames 0.977 -> 0.991. On the true masks the cut gives 0.994 and 0.991: it trims the outline's mixed
-pixels a little (a third of a pixel on average), so it is for masks that are off by more than that.
+By default the cut only adds to the mask: it also trims the outline's mixed pixels (which the true masks, coverage
+>= 0.5, hold), and an object NeRF scores lower on trimmed masks. Measured on the GPU benchmark's orbit (80 frames,
+640x480, the default mask field, plane-refined masks, one H100 call; BENCHMARKS.md, "Phone capture without masks"),
+IoU against the true masks / missing area / held-out PSNR of the object NeRF (3 px edge band then): no snap 0.982 /
+1.3% / 26.5 dB, adding 0.989 / 0.5% / 27.2 dB, trimming 0.990 / 1.0% / 27.1 dB; with the plane footprint fraction at
+0.65 (now the default) 0.986 / 0.7% / 27.2, 0.991 / 0.2% / 27.6 and 0.993 / 0.7% / 27.4. On the tests' orbit with
+masks degraded like the derived ones (shifted by up to 2 px, the base rows cut) adding takes the missing area from
+2.9% to 1.0% with no extra, and the true masks come back unchanged. About 3 s for 80 views of 640x480 on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -30,6 +34,9 @@ class EdgeSnapConfig:
     band_px: int = 3  # for 640x480, scaled with the image (square root of its pixel count), like PlaneMaskConfig's
     margin_bands: int = 4  # the colour models learn from a crop this many bands beyond the outline
     iterations: int = 3  # GrabCut's alternations of colour-model fit and cut (1 and 10 gave the same on the orbits)
+    # Also take away what the cut puts outside. Off: the cut trims the outline's mixed pixels (which the true masks,
+    # coverage >= 0.5, hold), and an object NeRF on trimmed masks scored lower (module doc).
+    trim: bool = False
 
     def __post_init__(self) -> None:
         if self.band_px < 1 or self.margin_bands < 1 or self.iterations < 1:
@@ -75,5 +82,6 @@ def snap_masks_to_edges(images: np.ndarray, masks: np.ndarray, config: EdgeSnapC
         except cv2.error as e:  # e.g. too few pixels of one kind for its colour model: keep the mask
             log.warning("snap_masks_to_edges: view %d kept as it was (%s)", i, str(e).strip().splitlines()[-1])
             continue
-        out[i, y0:y1, x0:x1] = (crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)
+        cut = (crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)
+        out[i, y0:y1, x0:x1] = cut if cfg.trim else cut | mask[y0:y1, x0:x1]
     return out

@@ -12,7 +12,8 @@ downstream. Where the masks come from:
   cleaned). When the model can say which box faces its object runs into (``cut_faces()``, as the layered mask
   field can), those faces move out and the field is fitted again (``mask_box_grow``, ``mask_box_rounds``): the box
   from sparse points can miss a part of the object that carries few points. Last, the masks are refined near their
-  outlines against the table plane (``plane_masks.refine_masks_on_plane``, ``CaptureConfig.plane_masks``).
+  outlines against the table plane (``plane_masks.refine_masks_on_plane``, ``CaptureConfig.plane_masks``) and
+  snapped to the images' colour edges (``edge_masks.snap_masks_to_edges``, ``CaptureConfig.edge_snap``).
   ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one such trainer. The core package never imports
   ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
 * neither: NotImplementedError before any work, unless ``poses_only`` (SfM poses + object box, no masks).
@@ -126,7 +127,7 @@ class CaptureResult:
     mask_source: str = "none"  # "user" | "nerf" | "none"
     nerf_box: np.ndarray | None = None  # [2, 3] the box the NeRF was trained in (object frame, `units`)
     backgrounds: np.ndarray | None = None  # [N, H, W, 3] uint8: the mask field's table + room behind the object
-    field_masks: np.ndarray | None = None  # [N, H, W] bool: derived masks before plane refinement and edge snap (not written)
+    field_masks: np.ndarray | None = None  # [N, H, W] bool: derived masks as the field gave them (not written)
 
     def posed_views(self, obj_id: int = 1) -> PosedViews:
         if self.masks is None:

@@ -22,8 +22,10 @@ Measured on the bench's 36-frame 320x240 orbits (``benchmarks/bench_capture.py -
 --radius 300 --mask-preset tiny ...``, SfM poses, the tiny mask field), mask IoU against the true masks before ->
 after: see BENCHMARKS.md ("Phone capture without masks"). The defaults come from a sweep on the H100 orbit (80 frames,
 640x480, the default mask field: footprint fraction 0.65, 0.958 -> 0.988 mean, 0.907 -> 0.983 worst frame; the field's
-masks there mostly miss the base, which a fraction below 0.8 recovers) and the tests' 36-frame 320x240 orbit (which
-prefers 0.75-0.8: lower fractions claim table in front of the base there); 0.7 is between.
+masks there mostly miss the base, which a fraction below 0.8 recovers). The tests' degraded masks (every base cut by
+4 rows) prefer 0.8: lower fractions claim table in front of the base there. With the edge snap after it
+(edge_masks.py) the GPU orbit's masks score 0.991 at 0.65 against 0.989 at 0.7, and its object NeRF 27.6 against
+27.2 dB (one H100 run, 3 px edge band).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ class PlaneMaskConfig:
     # outline errors are the mask field's voxels seen from the camera, a fixed share of the image.
     band_px: int = 6  # pixels within this distance of a mask's outline are decided again
     threshold: float = 0.08  # median colour difference (RGB in [0, 1], mean over channels) above which: object
-    footprint_fraction: float = 0.7  # P inside at least this fraction of the other views' masks: under the object
+    footprint_fraction: float = 0.65  # P inside at least this fraction of the other views' masks: under the object
     rounds: int = 3  # each round moves the outline by up to band_px (H100 orbit: 3 rounds as good as 5)
     neighbours: int = 8  # nearest views by viewing direction, between min_angle_deg and max_angle_deg away
     min_angle_deg: float = 4.0  # closer views have too little parallax to tell the object from the table

@@ -1,4 +1,4 @@
-"""One synthetic phone orbit, reconstructed once per session and shared by test_sfm.py and test_object_roi.py.
+"""One synthetic phone orbit, reconstructed once per session and shared by the capture tests.
 
 36 frames of 320 x 240 (two loops at rising height around a textured box on a textured table in a textured room),
 CPU SIFT, exhaustive matching: about 20 s on two cores.
@@ -47,6 +47,23 @@ def orbit_capture(tmp_path_factory) -> OrbitCapture:
     T_gt = orbit.T_cam_from_world[frame_of_view]
     sim, _ = align_cameras(res.sfm.T_cam_from_world, T_gt)
     return OrbitCapture(orbit=orbit, root=orbit.out_dir, out=out, result=res, sim=sim, T_gt=T_gt)
+
+
+@pytest.fixture(scope="session")
+def degraded_masks(orbit_capture) -> np.ndarray:
+    """The orbit's true masks with the derived masks' kinds of error: each shifted by up to 2 px and its lowest 4
+    rows (the object's base, near the table) dropped. [N, H, W] bool."""
+    rng = np.random.default_rng(0)
+    masks = orbit_capture.orbit.masks
+    out = np.empty_like(masks)
+    for i, m in enumerate(masks):
+        dy, dx = rng.integers(-2, 3, 2)
+        d = np.roll(m, (int(dy), int(dx)), (0, 1))
+        rows = np.nonzero(d.any(1))[0]
+        if len(rows):
+            d[rows.max() - 3 :] = False
+        out[i] = d
+    return out
 
 
 def pytest_configure(config):

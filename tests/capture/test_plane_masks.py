@@ -12,35 +12,24 @@ from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_pla
 from opformer_mf.image_metrics import mask_iou
 
 
-def _degrade(masks: np.ndarray, seed: int = 0) -> np.ndarray:
-    """Each mask shifted by up to 2 px and its lowest 4 rows (the object's base, near the table) dropped."""
-    rng = np.random.default_rng(seed)
-    out = np.empty_like(masks)
-    for i, m in enumerate(masks):
-        dy, dx = rng.integers(-2, 3, 2)
-        d = np.roll(m, (int(dy), int(dx)), (0, 1))
-        rows = np.nonzero(d.any(1))[0]
-        if len(rows):
-            d[rows.max() - 3 :] = False
-        out[i] = d
-    return out
-
-
-def test_degraded_masks_come_back_near_the_truth(orbit_capture):
+def test_degraded_masks_come_back_near_the_truth(orbit_capture, degraded_masks):
     o = orbit_capture.orbit
     n = len(o.images)
     K = np.repeat(o.K[None], n, 0)
-    bad = _degrade(o.masks)
+    bad = degraded_masks
     before = np.array([mask_iou(a, b) for a, b in zip(bad, o.masks)])
-    out = refine_masks_on_plane(o.images, bad, K, o.T_cam_from_world, 0.0)
+    # This degrade cuts every base by 4 rows and shifts the masks: a footprint fraction of 0.8 suits it (measured
+    # 0.949 -> 0.980). The default, 0.65, is for the derived masks of the GPU benchmark's orbit, which miss the base
+    # in most views at once (there 0.65 beats 0.7 and 0.8); here it also claims table in front of the base (0.971).
+    cfg = PlaneMaskConfig(footprint_fraction=0.8)
+    out = refine_masks_on_plane(o.images, bad, K, o.T_cam_from_world, 0.0, cfg)
     after = np.array([mask_iou(a, b) for a, b in zip(out, o.masks)])
     assert out.shape == bad.shape and out.dtype == bool
-    # measured 0.949 -> 0.977 (footprint fraction 0.7; 0.980 at 0.8, which claims less of the table in front of the
-    # base on this orbit but leaves more of the base out on the GPU benchmark's)
     assert after.mean() > before.mean() + 0.025, (before.mean(), after.mean())
     assert after.mean() > 0.95 and after.min() > 0.9, (after.mean(), after.min())
+    default = refine_masks_on_plane(o.images, bad, K, o.T_cam_from_world, 0.0)
+    assert np.mean([mask_iou(a, b) for a, b in zip(default, o.masks)]) > before.mean() + 0.015
     # far from the outline nothing changes: each round moves it by at most band_px + 1 (the median filter)
-    cfg = PlaneMaskConfig()
     band_px, _ = cfg.distances_px(*bad.shape[1:3])
     assert band_px == 3  # the 640x480 default of 6 px at this orbit's 320x240
     r_max = cfg.rounds * (band_px + 1)
