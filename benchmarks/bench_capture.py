@@ -9,7 +9,9 @@ the layered mask field (``opformer_mf.nerf.object_masks``) -> object NeRF on tho
 Imports the installed package (``opformer_mf``), so it runs from any directory. What is measured:
 
 * SfM: registered frames, reprojection error, camera rotation / centre errors after a Sim(3) fit to the truth.
-* Masks: IoU of every derived mask against the true (visible-object) mask of its frame; mean, median, min.
+* Masks: IoU of every derived mask against the true (visible-object) mask of its frame; mean, median, min; and of
+  the mask field's masks before the plane refinement and edge snap, and of each ``--plane-variant`` of those two
+  (``--plane-nerf``: with an object NeRF on each, to judge a mask change by what it does to the PSNR).
 * Object NeRF: ``train_nerf`` (preset ``--nerf-preset``) on the derived-mask views minus every ``--holdout``-th
   one; held-out PSNR (``masked_psnr``: rendered vs captured frame over the union of the rendered and the *true*
   mask, each composited over black). ``--reference`` also trains one on the true masks, for comparison;
