@@ -13,6 +13,12 @@ learned model and no extra training:
 * A pixel whose P no nearby view sees, and which lands inside most other views' masks, has P under the object (in
   the visual hull's footprint on the table): its ray meets the object first. This recovers the base.
 
+A flat patch (a plain object side, a plain table) matches under any warp, so there photo-consistency is no evidence
+of table (``texture_min``): such a pixel goes to the footprint test instead. This is what lets the base of a plain
+object whose colour is close to the table's come back: on the GPU benchmark's seed-1 orbit (a green box on a
+green-blue table) the mask field misses 5.3% of the object's area, the refined and snapped masks 1.2% without this
+test and 0.4% with it (IoU 0.984 -> 0.992; seed 0: 0.991 -> 0.992; offline on one H100 run's masks).
+
 Pixels with neither kind of evidence (rays that miss the plane, P seen by fewer than two nearby views and outside
 the footprint) keep the derived mask. Both tests use the other views' masks, so a few rounds improve on each other.
 Exposure differences between views (phones adjust it) are taken out per pair and channel: the median colour
@@ -50,6 +56,9 @@ class PlaneMaskConfig:
     max_angle_deg: float = 45.0  # farther ones see the table too obliquely differently (texture blur, occlusion)
     visibility_dilate_px: int = 4  # P counts as seen by a view when it projects outside its mask dilated this much
     blur_sigma: float = 0.8  # images are blurred this much (px) first: different views sample the texture differently
+    # A patch flatter than this (std of the blurred colour over 7x7 px, mean over channels, RGB in [0, 1]) matches
+    # under any warp, so its photo-consistency is no evidence of table: a plain object side stays undecided there
+    texture_min: float = 0.04
 
     def __post_init__(self) -> None:
         if self.band_px < 1 or self.rounds < 0 or self.neighbours < 2:
@@ -90,6 +99,9 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
         return masks.copy()
     blurred = np.stack([cv2.GaussianBlur(im, (0, 0), cfg.blur_sigma) if cfg.blur_sigma > 0 else im for im in images])
     blurred = blurred.astype(np.float32) / 255.0
+    # [N, H, W] the local colour std that texture_min bounds
+    texture = np.stack([np.sqrt(np.clip(cv2.blur(b * b, (7, 7)) - cv2.blur(b, (7, 7)) ** 2, 0, None)).mean(-1)
+                        for b in blurred])  # fmt: skip
     R, t = T[:, :3, :3], T[:, :3, 3]
     centres = -np.einsum("nji,nj->ni", R, t)  # camera centres, object frame
     dirs = centres / np.linalg.norm(centres, axis=1, keepdims=True)
@@ -149,6 +161,7 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
             if evidence.any():
                 med = np.nanmedian(diffs[:, evidence], axis=0)
                 decided[evidence] = med > cfg.threshold
+            evidence &= decided | (texture[i][ys, xs] >= cfg.texture_min)
             # Under the object: P inside most other views' masks (where it is in their frame)
             cnt, inside = np.zeros(len(xs), np.int32), np.zeros(len(xs), np.int32)
             for j in range(n):

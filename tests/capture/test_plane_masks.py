@@ -39,6 +39,21 @@ def test_degraded_masks_come_back_near_the_truth(orbit_capture, degraded_masks):
         assert np.array_equal(b[far], r[far])
 
 
+def test_flat_patches_are_no_evidence_of_table(orbit_capture):
+    """Plain grey frames match under any warp: without the texture test every band pixel whose P the nearby views
+    see would be called table and the masks would shrink; with it they stay."""
+    o = orbit_capture.orbit
+    n = len(o.images)
+    K = np.repeat(o.K[None], n, 0)
+    grey = np.full_like(o.images, 128)
+    kept = refine_masks_on_plane(grey, o.masks, K, o.T_cam_from_world, 0.0)
+    shrunk = refine_masks_on_plane(grey, o.masks, K, o.T_cam_from_world, 0.0, PlaneMaskConfig(texture_min=0.0))
+    iou_kept = np.mean([mask_iou(a, b) for a, b in zip(kept, o.masks)])
+    iou_shrunk = np.mean([mask_iou(a, b) for a, b in zip(shrunk, o.masks)])
+    # measured 0.987 against 0.801
+    assert iou_kept > 0.97 and iou_kept > iou_shrunk + 0.1, (iou_kept, iou_shrunk)
+
+
 def test_no_evidence_no_change_and_bad_input(orbit_capture):
     o = orbit_capture.orbit
     n = len(o.images)
