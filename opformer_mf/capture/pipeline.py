@@ -55,6 +55,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
 from opformer_mf.capture.frames import (
     IMAGE_SUFFIXES,
     CaptureInputError,
@@ -62,7 +63,6 @@ from opformer_mf.capture.frames import (
     FrameSelectionConfig,
     select_frames,
 )
-from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
 from opformer_mf.capture.object_roi import ObjectROI, RoiConfig, box_corners, find_object
 from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
 from opformer_mf.capture.sfm import SfmConfig, SfmResult, run_sfm
