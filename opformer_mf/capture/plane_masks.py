@@ -19,6 +19,13 @@ object whose colour is close to the table's come back: on the GPU benchmark's se
 green-blue table) the mask field misses 5.3% of the object's area, the refined and snapped masks 1.2% without this
 test and 0.4% with it (IoU 0.984 -> 0.992; seed 0: 0.991 -> 0.992; offline on one H100 run's masks).
 
+The footprint test never claims a hole of the mask (background the object encloses, as a torus's or a handle's):
+the visual hull fills such holes on the table, since most views see the object in front of them, but the table seen
+through a hole is not under the object. On the CPU orbits (36 frames 320x240, tiny mask field) this takes a torus's
+refined and snapped masks from 0.895 to 0.943 IoU and a torus with a sphere from 0.877 to 0.919; objects with
+overhangs still lose against the field's masks (0.953 and 0.950): the table under and in front of a curved base is in
+the hull's footprint too, and no view's colour tells it apart there.
+
 Pixels with neither kind of evidence (rays that miss the plane, P seen by fewer than two nearby views and outside
 the footprint) keep the derived mask. Both tests use the other views' masks, so a few rounds improve on each other.
 Exposure differences between views (phones adjust it) are taken out per pair and channel: the median colour
@@ -77,6 +84,15 @@ def _disk(r: int) -> np.ndarray:
     import cv2
 
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _holes(mask: np.ndarray) -> np.ndarray:
+    """[H, W] bool: the background that the mask encloses (not 4-connected to the image border)."""
+    import cv2
+
+    _, labels = cv2.connectedComponents((~mask).astype(np.uint8), connectivity=4)
+    exterior = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return ~mask & ~np.isin(labels, exterior)
 
 
 def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarray,
@@ -173,6 +189,7 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
                 cnt += ok
                 inside += ok & cur[j][vi, ui]
             under = ~evidence & on_plane & (cnt >= 4) & (inside >= cfg.footprint_fraction * cnt)
+            under &= ~_holes(cur[i])[ys, xs]  # table seen through a hole of the object is not under it
             new = cur[i][ys, xs].copy()
             new[evidence] = decided[evidence]
             new[under] = True

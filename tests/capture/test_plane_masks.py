@@ -54,6 +54,22 @@ def test_flat_patches_are_no_evidence_of_table(orbit_capture):
     assert iou_kept > 0.97 and iou_kept > iou_shrunk + 0.1, (iou_kept, iou_shrunk)
 
 
+def test_table_seen_through_a_hole_is_not_claimed():
+    """A torus seen from above shows the table through its hole. Most views see the ring in front of that table, so
+    it lies in the visual hull's footprint; the footprint test must still leave the hole alone (true cameras and
+    masks; before the hole rule 40% of the hole pixels were kept, now 99%)."""
+    pytest.importorskip("moderngl")
+    from opformer_mf.capture.plane_masks import _holes
+    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+
+    o = make_phone_orbit(None, n_frames=24, loops=2, width=320, height=240, seed=0, radius_mm=300.0,
+                         object_kind="torus", write_video=False)  # fmt: skip
+    holes = np.stack([_holes(m) for m in o.masks])
+    assert (holes.sum((1, 2)) > 50).sum() >= 10  # the orbit does look through the hole
+    out = refine_masks_on_plane(o.images, o.masks, np.repeat(o.K[None], len(o.images), 0), o.T_cam_from_world, 0.0)
+    assert (~out & holes).sum() > 0.95 * holes.sum(), (~out & holes).sum() / holes.sum()
+
+
 def test_no_evidence_no_change_and_bad_input(orbit_capture):
     o = orbit_capture.orbit
     n = len(o.images)
