@@ -11,7 +11,8 @@ Imports the installed package (``opformer_mf``), so it runs from any directory. 
 * SfM: registered frames, reprojection error, camera rotation / centre errors after a Sim(3) fit to the truth.
 * Masks: IoU of every derived mask against the true (visible-object) mask of its frame; mean, median, min; and of
   the mask field's masks before the plane refinement and edge snap, and of each ``--plane-variant`` of those two
-  (``--plane-nerf``: with an object NeRF on each, to judge a mask change by what it does to the PSNR).
+  (``--plane-nerf``: with an object NeRF on each, to judge a mask change by what it does to the PSNR). ``--dump``
+  saves the masks, so that ``replay_capture_masks.py`` can try more variants on them later, on the CPU.
 * Object NeRF: ``train_nerf`` (preset ``--nerf-preset``) on the derived-mask views minus every ``--holdout``-th
   one; held-out PSNR (``masked_psnr``: rendered vs captured frame over the union of the rendered and the *true*
   mask, each composited over black). ``--reference`` also trains one on the true masks, for comparison;
@@ -44,6 +45,32 @@ import torch
 def _sync() -> None:
     if torch.cuda.is_available():
         torch.cuda.synchronize()
+
+
+def mask_stats(masks: np.ndarray, true: np.ndarray) -> dict:
+    """IoU mean / min of masks [N, H, W] against the true ones, and the extra / missing area (fractions of the true
+    area, mean over views)."""
+    from opformer_mf.image_metrics import mask_iou
+
+    area = true.reshape(len(true), -1).sum(1).clip(min=1)
+    iou = np.array([mask_iou(m, g) for m, g in zip(masks, true)])
+    return {"iou_mean": round(float(iou.mean()), 4), "iou_min": round(float(iou.min()), 4),
+            "extra": round(float(((masks & ~true).reshape(len(true), -1).sum(1) / area).mean()), 4),
+            "missing": round(float(((~masks & true).reshape(len(true), -1).sum(1) / area).mean()), 4)}  # fmt: skip
+
+
+def refine_variant(spec: str, images: np.ndarray, field: np.ndarray, K: np.ndarray, T: np.ndarray,
+                   table_z: float) -> np.ndarray:  # fmt: skip
+    """The mask field's masks refined on the plane and snapped, as add_masks does, with a --plane-variant's
+    overrides: PlaneMaskConfig keys, 'snap=null' (no snap), 'snap_KEY=JSON' (EdgeSnapConfig.KEY)."""
+    from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
+    from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
+
+    kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";") if kv)}
+    snap = kw.pop("snap", True) is not None
+    snap_cfg = EdgeSnapConfig(**{k[5:]: kw.pop(k) for k in list(kw) if k.startswith("snap_")})
+    refined = refine_masks_on_plane(images, field, K, T, table_z, PlaneMaskConfig(**kw))
+    return snap_masks_to_edges(images, refined, snap_cfg) if snap else refined
 
 
 def object_alignment(orbit, K_est: np.ndarray, T_est: np.ndarray, T_true: np.ndarray, true_masks: np.ndarray,
@@ -115,16 +142,16 @@ def main() -> None:
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--dump", type=Path, default=None,
-                    help="also write DUMP/masks.npz (field, refined and true masks, K, poses, table z, image digests) "
+                    help="also write DUMP/masks.npz (field, refined and true masks, K, poses, table z, the orbit) "
                          "and DUMP/renders_TAG.npz (held-out renders of the derived- and true-mask NeRFs), to study "
-                         "the masks and the NeRF's errors offline (the orbit re-renders the same frames)")
+                         "the masks and the NeRF's errors offline (replay_capture_masks.py)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
     from opformer_mf.capture.align import Sim3
     from opformer_mf.posed_views import PosedViews
     from opformer_mf.capture import CaptureConfig, SfmConfig, add_masks, align_cameras, camera_errors, reconstruct
-    from opformer_mf.capture.pipeline import write_capture
+    from opformer_mf.capture.pipeline import mask_box, write_capture
     from opformer_mf.image_metrics import mask_iou, masked_psnr
     from opformer_mf.nerf import NerfConfig, train_nerf
     from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
@@ -179,46 +206,25 @@ def main() -> None:
     field = res.field_masks if res.field_masks is not None else res.masks  # before the plane refinement
     ious_field = np.array([mask_iou(m, g) for m, g in zip(field, true)])
 
-    def mask_stats(masks: np.ndarray) -> dict:
-        area = true.reshape(len(true), -1).sum(1).clip(min=1)
-        iou = np.array([mask_iou(m, g) for m, g in zip(masks, true)])
-        return {"iou_mean": round(float(iou.mean()), 4), "iou_min": round(float(iou.min()), 4),
-                "extra": round(float(((masks & ~true).reshape(len(true), -1).sum(1) / area).mean()), 4),
-                "missing": round(float(((~masks & true).reshape(len(true), -1).sum(1) / area).mean()), 4)}
-
-    plane_variants = {"field masks": mask_stats(field), "refined (default)": mask_stats(res.masks)}
+    plane_variants = {"field masks": mask_stats(field, true), "refined (default)": mask_stats(res.masks, true)}
     variant_masks: dict[str, np.ndarray] = {}
+    # the table plane's height that add_masks refined on (object frame, res.units)
+    _, table_z = mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut,
+                          res.roi.plane_rms * res.roi.camera_distance * res.scale)  # fmt: skip
     if args.plane_variant and res.field_masks is not None:
-        from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
-        from opformer_mf.capture.pipeline import mask_box
-        from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
-
-        noise = res.roi.plane_rms * res.roi.camera_distance * res.scale
-        _, table_z = mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut, noise)
         for spec in args.plane_variant:
-            kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";") if kv)}
-            snap = kw.pop("snap", True) is not None
-            snap_cfg = EdgeSnapConfig(**{k[5:]: kw.pop(k) for k in list(kw) if k.startswith("snap_")})
             s_ = time.perf_counter()
-            refined = refine_masks_on_plane(res.images, res.field_masks, res.K, res.T_cam_from_obj, table_z,
-                                            PlaneMaskConfig(**kw))  # fmt: skip
-            if snap:
-                refined = snap_masks_to_edges(res.images, refined, snap_cfg)
-            variant_masks[spec] = refined
-            plane_variants[spec] = {**mask_stats(refined), "s": round(time.perf_counter() - s_, 2)}
+            variant_masks[spec] = refine_variant(spec, res.images, res.field_masks, res.K, res.T_cam_from_obj, table_z)
+            plane_variants[spec] = {**mask_stats(variant_masks[spec], true), "s": round(time.perf_counter() - s_, 2)}
     if args.dump is not None:
-        import hashlib
-
-        from opformer_mf.capture.pipeline import mask_box
-
         args.dump.mkdir(parents=True, exist_ok=True)
-        noise = res.roi.plane_rms * res.roi.camera_distance * res.scale
         np.savez_compressed(
             args.dump / "masks.npz", field=np.packbits(field, axis=-1), refined=np.packbits(res.masks, axis=-1),
             true=np.packbits(true, axis=-1), K=res.K, T_cam_from_obj=res.T_cam_from_obj, frames=frames,
-            table_z=mask_box(res.box_size, cfg.nerf_box_pad, cfg.table_cut, noise)[1], box_size=res.box_size,
-            image_md5=np.array([hashlib.md5(im.tobytes()).hexdigest() for im in res.images]),
-            width=args.width)  # fmt: skip
+            table_z=table_z, box_size=res.box_size,
+            width=args.width, orbit=json.dumps({"n_frames": args.frames, "loops": args.loops, "width": args.width,
+                                                "height": args.height, "seed": args.seed, "radius_mm": args.radius,
+                                                "object_kind": args.object}))  # fmt: skip
     t0 = time.perf_counter()
     write_capture(res, args.out / "capture", overwrite=True)
     t["write"] = time.perf_counter() - t0
