@@ -203,7 +203,7 @@ def main() -> None:
     frames = res.frames.source_index[res.sfm.image_index[res.view_index]]  # views may have been dropped
     true = orbit.masks[frames]
     ious = np.array([mask_iou(m, g) for m, g in zip(res.masks, true)])
-    field = res.field_masks if res.field_masks is not None else res.masks  # before the plane refinement
+    field = res.field_masks if res.field_masks is not None else res.masks  # before plane refinement + snap
     ious_field = np.array([mask_iou(m, g) for m, g in zip(field, true)])
 
     plane_variants = {"field masks": mask_stats(field, true), "refined (default)": mask_stats(res.masks, true)}

@@ -112,7 +112,8 @@ def test_object_nerf_on_derived_masks(orbit_capture, derived_capture, tmp_path):
     held = np.arange(0, n, HOLDOUT)
     train = views.subset(np.setdiff1d(np.arange(n), held))
     # The edge band pinned at 3 px, as measured here when the default was 6 px (a wider band leaves the tiny 400-step
-    # NeRF's outline unsettled: rendered-vs-true mask IoU min 0.79 at 6 px); the default is 3 px now as well.
+    # NeRF's outline unsettled: rendered-vs-true mask IoU min 0.79 at 6 px); the default is 1 px now, for the GPU
+    # benchmark's edge-snapped 640x480 masks.
     cfg = NerfConfig.preset("tiny", device="cpu", steps=NERF_STEPS, edge_band_px=3.0)
     model = train_nerf(train, cfg, out_dir=tmp_path / "nerf", resume=False, progress=False)
     H, W = views.images.shape[1:3]
