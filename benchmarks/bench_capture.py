@@ -137,6 +137,10 @@ def main() -> None:
                          "edge snap after it, 'snap_KEY=JSON' sets its EdgeSnapConfig.KEY; the NeRFs use the default")
     ap.add_argument("--plane-nerf", action="store_true",
                     help="also train a derived-mask object NeRF on each --plane-variant's masks")
+    ap.add_argument("--alpha-variant", action="append", default=[], metavar="none|KEY=JSON[;KEY=JSON...]",
+                    help="one more derived-mask object NeRF with the backgrounds' alpha (the table no view sees, "
+                         "capture/backgrounds.py) made again with these mark_unseen_table arguments, e.g. "
+                         "'dilate_px=0', or 'none': no alpha (repeatable)")
     ap.add_argument("--true-poses", action="store_true",
                     help="also train the object NeRF on the generator's frames, K, cameras (in the capture's object "
                          "frame via the Sim(3) fit) and true masks: NeRF quality without any SfM or mask error")
@@ -152,6 +156,7 @@ def main() -> None:
     from opformer_mf.posed_views import PosedViews
     from opformer_mf.capture import CaptureConfig, SfmConfig, add_masks, align_cameras, camera_errors, reconstruct
     from opformer_mf.capture.pipeline import mask_box, write_capture
+    from opformer_mf.capture.backgrounds import mark_unseen_table
     from opformer_mf.image_metrics import mask_iou, masked_psnr
     from opformer_mf.nerf import NerfConfig, train_nerf
     from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
@@ -265,7 +270,7 @@ def main() -> None:
             extra.append((r["mask"] & ~true[j]).sum() / max(1, true[j].sum()))  # silhouette beyond the object
             missing.append((~r["mask"] & true[j]).sum() / max(1, true[j].sum()))  # object not covered
         _sync()
-        if args.dump is not None and tag in ("derived", "true", *(f"variant_{v}" for v in args.nerf_variant[:1])):
+        if args.dump is not None and tag in ("derived", "true", "alpha_none", *(f"variant_{v}" for v in args.nerf_variant[:1])):
             np.savez_compressed(args.dump / f"renders_{tag.split('=')[0]}.npz", held=held,
                                 **{k: np.stack(v) for k, v in dump.items()})  # fmt: skip
         psnrs[tag] = [round(float(x), 3) for x in psnr]
@@ -288,6 +293,15 @@ def main() -> None:
         kv = dict(item.partition("=")[::2] for item in spec.split(";") if item)
         vcfg = dataclasses.replace(ncfg, **{k: json.loads(v) for k, v in kv.items()})
         variants[spec], t[f"nerf_train_{spec}"], _ = object_nerf(views.masks, f"variant_{spec}", cfg=vcfg)
+    for spec in args.alpha_variant if views.backgrounds is not None else ():
+        rgb = views.backgrounds[..., :3]
+        if spec == "none":
+            bgs = rgb
+        else:
+            kv = {k: json.loads(v) for k, v in (item.partition("=")[::2] for item in spec.split(";") if item)}
+            bgs = mark_unseen_table(rgb, views.masks, views.K, views.T_cam_from_obj, table_z, res.nerf_box[:, :2], **kv)
+        av = dataclasses.replace(views, backgrounds=bgs)
+        variants[f"alpha_{spec}"], t[f"nerf_train_alpha_{spec}"], _ = object_nerf(av.masks, f"alpha_{spec}", vs=av)
     by_plane = {}
     if args.plane_nerf:
         for spec, m in variant_masks.items():

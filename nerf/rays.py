@@ -62,7 +62,7 @@ class PixelPool:
     n_bg: int
     # With known backgrounds: the scene's colour behind the object at each pixel, and whether the pixel lies within
     # edge_px of its mask's boundary (either side), where a derived mask is least sure and the real colour over the
-    # known background supervises instead (see NerfConfig.edge_band_px).
+    # known background supervises instead (see NerfConfig.edge_band_px); not where an RGBA background's alpha is 0.
     bg_rgb: Tensor | None = None  # [P, 3] uint8
     edge: Tensor | None = None  # [P] bool
 
@@ -80,14 +80,17 @@ class PixelPool:
             vs, us = np.nonzero(m)
             p["fv"], p["fu"], p["fvv"], p["frgb"] = np.full(len(us), i), us, vs, img[vs, us]
             if known:
+                bg = backgrounds[i]
+                # alpha 0: no view sees what lies behind (capture/backgrounds.py), so the mask is trusted there
+                seen = bg[..., 3] >= 128 if bg.shape[-1] == 4 else np.ones(m.shape, bool)
                 inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)  # distance to the background
-                p["fbg"], p["fedge"] = backgrounds[i][vs, us], inside[vs, us] <= edge_px
+                p["fbg"], p["fedge"] = bg[vs, us, :3], (inside[vs, us] <= edge_px) & seen[vs, us]
             band = max(band_min_px, band_rel * float(np.sqrt(m.sum())))
             dist = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
             vs, us = np.nonzero((dist > 0) & (dist <= band))
             p["bv"], p["bu"], p["bvv"], p["brgb"] = np.full(len(us), i), us, vs, img[vs, us]
             if known:
-                p["bbg"], p["bedge"] = backgrounds[i][vs, us], dist[vs, us] <= edge_px
+                p["bbg"], p["bedge"] = bg[vs, us, :3], (dist[vs, us] <= edge_px) & seen[vs, us]
             return p
 
         # Per view on a thread pool (OpenCV and numpy's copies release the GIL): 100 views of 512 px are ~1 s of

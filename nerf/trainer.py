@@ -13,7 +13,8 @@ and early termination, the field on the packed samples, volume rendering, and th
 with a random background colour bg per ray (so empty space must be transparent). Views with ``backgrounds`` (the scene
 behind the object, e.g. a capture's layered mask field) change that within ``edge_band_px`` of each mask boundary: there
 the target is the real pixel, bg that background, and no BCE, so a derived mask's uncertain edge is settled by the
-images. Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and grad scaling on CUDA. The batch
+images (except where an RGBA background's alpha is 0: nothing behind is known there, e.g. the table under the object,
+and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and grad scaling on CUDA. The batch
 adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). On CUDA, everything after marching
 (field, rendering, losses, backward) replays as a CUDA graph per padded batch size (``step_graph.py``,
 ``config.cuda_graphs``): the same math as the eager step, which the CPU and box mode run. The hot path has no ``.item()``: the loss/PSNR are read every
@@ -293,9 +294,11 @@ def train_nerf(
     backgrounds = getattr(views, "backgrounds", None)
     if backgrounds is not None:
         backgrounds = _as_list(backgrounds, "backgrounds")
-        if len(backgrounds) != len(images) or any(b.shape != im.shape for b, im in zip(backgrounds, images)):
+        if len(backgrounds) != len(images) or any(b.shape[:2] != im.shape[:2] or b.shape[2:] not in ((3,), (4,))
+                                                  for b, im in zip(backgrounds, images)):  # fmt: skip
             raise ViewsError(f"{getattr(views, 'source', '') or 'views'}: backgrounds must match the images "
-                             f"({len(images)} of {images[0].shape}), got {len(backgrounds)}")  # fmt: skip
+                             f"({len(images)} of {images[0].shape}, RGB or RGBA), got {len(backgrounds)} of "
+                             f"{backgrounds[0].shape if backgrounds else None}")  # fmt: skip
     dev = resolve_device(config.device)
     t0 = time.perf_counter()
     if unmasked:  # masks carry no information: leave them out of the fingerprint

@@ -29,8 +29,9 @@ class PosedViews:
     names: list[str] = field(default_factory=list)  # per view: where it came from (file path), for messages
     obj_id: int = 1
     source: str = ""  # e.g. "bop-onboarding:/data/hope/onboarding_static/obj_000001_up"
-    # [N, H, W, 3] uint8 or None: the scene behind the object in each view where known (a capture's derived masks
-    # come with the layered scene's table and room); NeRF training then trusts the image over the mask near its edges
+    # [N, H, W, 3 or 4] uint8 or None: the scene behind the object in each view where known (a capture's derived
+    # masks come with the layered scene's table and room; alpha 0 where no view sees it); NeRF training then trusts
+    # the image over the mask near its edges
     backgrounds: np.ndarray | None = None
 
     def __len__(self) -> int:

@@ -55,6 +55,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from opformer_mf.capture.backgrounds import mark_unseen_table
 from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
 from opformer_mf.capture.frames import (
     IMAGE_SUFFIXES,
@@ -126,7 +127,8 @@ class CaptureResult:
     warnings: list[str] = field(default_factory=list)
     mask_source: str = "none"  # "user" | "nerf" | "none"
     nerf_box: np.ndarray | None = None  # [2, 3] the box the NeRF was trained in (object frame, `units`)
-    backgrounds: np.ndarray | None = None  # [N, H, W, 3] uint8: the mask field's table + room behind the object
+    # [N, H, W, 4] uint8: the mask field's table + room behind the object, alpha 0 on the table no view sees
+    backgrounds: np.ndarray | None = None
     field_masks: np.ndarray | None = None  # [N, H, W] bool: derived masks as the field gave them (not written)
 
     def posed_views(self, obj_id: int = 1) -> PosedViews:
@@ -385,6 +387,8 @@ def add_masks(res: CaptureResult, masks_dir: str | os.PathLike | None = None, tr
             res.masks = snap_masks_to_edges(res.images, res.masks, cfg.edge_snap)
             log.info("derived masks snapped to the images' edges: %.2f%% of the pixels changed",
                      100 * float((res.masks != before).mean()))  # fmt: skip
+        if res.backgrounds is not None:
+            res.backgrounds = mark_unseen_table(res.backgrounds, res.masks, res.K, T, table_z * f, box[:, :2] * f)
         res.mask_source = "nerf"
         res.nerf_box = box
     else:

@@ -82,11 +82,16 @@ def test_capture_without_masks(orbit_capture, derived_capture):
     assert res.field_masks is not None and _iou(r["mask"], res.field_masks[0]) > 0.95
     # ... and the table + room behind the object come with the masks, for the object NeRF's edge band: the frame's
     # own pixels away from the object (the layered scene's fit there), not the object's
-    assert res.backgrounds is not None and res.backgrounds.shape == res.images.shape
+    assert res.backgrounds is not None and res.backgrounds.shape == (*res.images.shape[:3], 4)
     assert res.posed_views().backgrounds is res.backgrounds
     far = ~cv2.dilate(res.masks[0].astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
-    err = np.abs(res.backgrounds[0].astype(float) - res.images[0].astype(float)).mean(-1)
+    err = np.abs(res.backgrounds[0, ..., :3].astype(float) - res.images[0].astype(float)).mean(-1)
     assert err[far].mean() < 25 and err[res.masks[0]].mean() > err[far].mean()
+    # alpha 0 marks the table under the object, which no view sees: behind the object only, and not all of it
+    # (its top is seen against the open table behind)
+    hidden = res.backgrounds[..., 3] == 0
+    assert set(np.unique(res.backgrounds[..., 3])) <= {0, 255}
+    assert hidden[~res.masks].mean() < 0.01 and 0.05 < hidden[res.masks].mean() < 0.95
 
 
 # Object NeRF on the derived masks, held out: measured 17.7 and 18.4 dB mean in two runs (17.2 .. 19.0 per view; 14.1

@@ -41,3 +41,22 @@ def test_edge_band_is_both_sides_of_the_boundary_with_the_background_colour():
     inside = np.arange(len(edge)) < pool.n_fg
     assert (edge & inside).any() and (edge & ~inside).any()
     assert torch.is_tensor(pool.edge) and pool.edge.dtype == torch.bool
+
+
+def test_alpha_zero_background_keeps_the_mask_trusted():
+    """RGBA backgrounds (a capture's, capture/backgrounds.py): where alpha is 0 nothing is known behind the object,
+    so those pixels get no edge band; the colour channels are what the band composites over elsewhere."""
+    m = _disc()
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)
+    bg = rng.integers(0, 255, (40, 50, 3), dtype=np.uint8)
+    alpha = np.full((40, 50, 1), 255, np.uint8)
+    alpha[20:] = 0  # the lower half: hidden
+    rgb = PixelPool.build([img], [m], "cpu", band_min_px=6.0, backgrounds=[bg], edge_px=2.0)
+    rgba = PixelPool.build([img], [m], "cpu", band_min_px=6.0, backgrounds=[np.concatenate([bg, alpha], -1)],
+                           edge_px=2.0)  # fmt: skip
+    v = rgba.v.long().numpy()
+    assert np.array_equal(rgba.bg_rgb.numpy(), rgb.bg_rgb.numpy())
+    e_rgb, e_rgba = rgb.edge.numpy(), rgba.edge.numpy()
+    assert e_rgb[v >= 20].any() and not e_rgba[v >= 20].any()
+    assert np.array_equal(e_rgba[v < 20], e_rgb[v < 20])

@@ -298,3 +298,19 @@ def test_distortion_loss_is_off_on_derived_masks_with_an_edge_band(views, caplog
     seen.clear()
     train_nerf(views, cfg, progress=False)  # no backgrounds: the loss as configured
     assert seen and set(seen) == {0.1}
+
+
+def test_backgrounds_may_carry_alpha_and_must_match_the_images(views):
+    from opformer_mf.files import DataError
+
+    fields = ("images", "masks", "K", "T_cam_from_obj", "names")
+    rgba = [np.zeros((*im.shape[:2], 4), np.uint8) for im in views.images]
+    cfg = micro_config(steps=2, edge_band_px=1.0, checkpoint_every=0)
+    model = train_nerf(SimpleNamespace(**{k: getattr(views, k) for k in fields}, backgrounds=rgba), cfg,
+                       progress=False)  # fmt: skip
+    assert model.train_stats["steps"] == 2
+    for bad in ([np.zeros((*im.shape[:2], 2), np.uint8) for im in views.images],
+                [np.zeros((8, 8, 3), np.uint8) for _ in views.images], rgba[:-1]):
+        with pytest.raises(DataError, match="backgrounds must match the images"):
+            train_nerf(SimpleNamespace(**{k: getattr(views, k) for k in fields}, backgrounds=bad), cfg,
+                       progress=False)  # fmt: skip

@@ -1,0 +1,101 @@
+"""What the object NeRF composites over near a derived mask's edge: the mask field's table and room, less the table that
+no view sees.
+
+Within ``NerfConfig.edge_band_px`` of a derived mask's outline the object NeRF's target is the pixel's real colour
+over the scene behind the object, so the image rather than the mask settles the outline. That only works where the
+scene behind is known. The table under the object is not: no view sees it, and the mask field's table layer there
+takes whatever colour explains the object's lowest sliver, which its object layer leaves out (``mask_box``'s table
+cut). On the box orbit, |image - background| on the mask's inner ring is about 22/255 along the base against 34
+elsewhere, and 35 against 78 at 2-4 px in (bench_capture.py's CPU orbit). The NeRF can then leave the base
+half-transparent at no cost: that half-transparent ring held 60-80% of the object pixels its held-out renders missed,
+and the missed pixels cost 1.1-1.2 dB of their PSNR (H100, seeds 1 and 2).
+
+``mark_unseen_table`` gives the backgrounds an alpha channel: 0 where the pixel's ray meets the table at a point that
+fewer than ``min_views`` views see (outside their masks), 255 elsewhere. The trainer trusts the mask at alpha-0
+pixels (``nerf.rays.PixelPool``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["table_seen_counts", "mark_unseen_table"]
+
+
+def _check(masks: np.ndarray, K: np.ndarray, T: np.ndarray, where: str) -> tuple[int, int, int]:
+    if masks.ndim != 3 or K.shape != (len(masks), 3, 3) or T.shape != (len(masks), 4, 4):
+        raise ValueError(f"{where}: masks {masks.shape}, K {K.shape} and T_cam_from_obj {T.shape} do not describe "
+                         "the same views")  # fmt: skip
+    return masks.shape
+
+
+def table_seen_counts(masks: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarray, table_z: float,
+                      region: np.ndarray, cells: int = 256, dilate_px: int = 1) -> np.ndarray:  # fmt: skip
+    """How many views see each cell of the table plane z = ``table_z`` over ``region``.
+
+    masks: [N, H, W] bool (the object); K: [N, 3, 3]; T_cam_from_obj: [N, 4, 4] (object frame, z up, the unit of
+    ``table_z``); region: [2, 2] the (x, y) min and max corners of the gridded patch. A view sees a cell when its
+    centre projects into the image, in front of the camera, and outside the view's mask grown by ``dilate_px`` (a
+    mask's outline is uncertain by about a pixel). Returns int32 [cells, cells], indexed [iy, ix].
+    """
+    import cv2
+
+    masks = np.asarray(masks, bool)
+    K, T = np.asarray(K, np.float64), np.asarray(T_cam_from_obj, np.float64)
+    n, H, W = _check(masks, K, T, "table_seen_counts")
+    region = np.asarray(region, np.float64)
+    if region.shape != (2, 2) or not np.all(region[1] > region[0]):
+        raise ValueError(f"table_seen_counts: region must be [[xmin, ymin], [xmax, ymax]], got {region.tolist()}")
+    step = (region[1] - region[0]) / cells
+    xs = region[0, 0] + (np.arange(cells) + 0.5) * step[0]
+    ys = region[0, 1] + (np.arange(cells) + 0.5) * step[1]
+    gx, gy = np.meshgrid(xs, ys)  # [cells, cells], [iy, ix]
+    P = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, float(table_z))], 1)  # [M, 3]
+    kernel = np.ones((2 * dilate_px + 1,) * 2, np.uint8)
+    seen = np.zeros(len(P), np.int32)
+    for i in range(n):
+        p = (P @ T[i, :3, :3].T + T[i, :3, 3]) @ K[i].T
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = np.rint(p[:, 0] / z), np.rint(p[:, 1] / z)
+        ok = (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        m = cv2.dilate(masks[i].astype(np.uint8), kernel) > 0 if dilate_px > 0 else masks[i]
+        vis = np.zeros(len(P), bool)
+        vis[ok] = ~m[v[ok].astype(np.int64), u[ok].astype(np.int64)]
+        seen += vis
+    return seen.reshape(cells, cells)
+
+
+def mark_unseen_table(backgrounds: np.ndarray, masks: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarray,
+                      table_z: float, region: np.ndarray, min_views: int = 2, cells: int = 256,
+                      dilate_px: int = 1) -> np.ndarray:  # fmt: skip
+    """[N, H, W, 4] uint8: ``backgrounds`` ([N, H, W, 3] uint8) with alpha 0 where the pixel's ray meets the table
+    inside ``region`` ([2, 2] x, y corners, where the object stands) at a cell fewer than ``min_views`` views see, 255
+    elsewhere (the room, the open table, rays that miss the table). Arguments as :func:`table_seen_counts`."""
+    backgrounds = np.asarray(backgrounds)
+    masks = np.asarray(masks, bool)
+    K, T = np.asarray(K, np.float64), np.asarray(T_cam_from_obj, np.float64)
+    n, H, W = _check(masks, K, T, "mark_unseen_table")
+    if backgrounds.shape != (n, H, W, 3) or backgrounds.dtype != np.uint8:
+        raise ValueError(f"mark_unseen_table: backgrounds must be uint8 [{n}, {H}, {W}, 3], got "
+                         f"{backgrounds.dtype} {backgrounds.shape}")  # fmt: skip
+    region = np.asarray(region, np.float64)
+    unseen = table_seen_counts(masks, K, T, table_z, region, cells, dilate_px) < min_views
+    step = (region[1] - region[0]) / cells
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    pix = np.stack([uu.ravel(), vv.ravel(), np.ones(H * W)], 1)  # [H*W, 3]
+    alpha = np.full((n, H, W), 255, np.uint8)
+    for i in range(n):
+        R, t = T[i, :3, :3], T[i, :3, 3]
+        C = -R.T @ t
+        d = pix @ (R.T @ np.linalg.inv(K[i])).T  # ray directions, object frame
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (float(table_z) - C[2]) / d[:, 2]
+        hit = C[:2] + s[:, None] * d[:, :2]
+        ix = np.floor((hit[:, 0] - region[0, 0]) / step[0])
+        iy = np.floor((hit[:, 1] - region[0, 1]) / step[1])
+        ok = (s > 0) & (ix >= 0) & (ix < cells) & (iy >= 0) & (iy < cells)
+        hidden = np.zeros(H * W, bool)
+        hidden[ok] = unseen[iy[ok].astype(np.int64), ix[ok].astype(np.int64)]
+        alpha[i] = np.where(hidden.reshape(H, W), 0, 255)
+    return np.concatenate([backgrounds, alpha[..., None]], axis=-1)
