@@ -270,7 +270,8 @@ def main() -> None:
             extra.append((r["mask"] & ~true[j]).sum() / max(1, true[j].sum()))  # silhouette beyond the object
             missing.append((~r["mask"] & true[j]).sum() / max(1, true[j].sum()))  # object not covered
         _sync()
-        if args.dump is not None and tag in ("derived", "true", "alpha_none", *(f"variant_{v}" for v in args.nerf_variant[:1])):
+        dumped = ("derived", "true", "alpha_none", *(f"variant_{v}" for v in args.nerf_variant[:1]))
+        if args.dump is not None and tag in dumped:
             np.savez_compressed(args.dump / f"renders_{tag.split('=')[0]}.npz", held=held,
                                 **{k: np.stack(v) for k, v in dump.items()})  # fmt: skip
         psnrs[tag] = [round(float(x), 3) for x in psnr]
@@ -299,7 +300,8 @@ def main() -> None:
             bgs = rgb
         else:
             kv = {k: json.loads(v) for k, v in (item.partition("=")[::2] for item in spec.split(";") if item)}
-            bgs = mark_unseen_table(rgb, views.masks, views.K, views.T_cam_from_obj, table_z, res.nerf_box[:, :2], **kv)
+            bgs = mark_unseen_table(rgb, views.masks, views.K, views.T_cam_from_obj, table_z, res.nerf_box[:, :2],
+                                    **kv)  # fmt: skip
         av = dataclasses.replace(views, backgrounds=bgs)
         variants[f"alpha_{spec}"], t[f"nerf_train_alpha_{spec}"], _ = object_nerf(av.masks, f"alpha_{spec}", vs=av)
     by_plane = {}

@@ -14,8 +14,8 @@ with a random background colour bg per ray (so empty space must be transparent).
 behind the object, e.g. a capture's layered mask field) change that within ``edge_band_px`` of each mask boundary: there
 the target is the real pixel, bg that background, and no BCE, so a derived mask's uncertain edge is settled by the
 images (except where an RGBA background's alpha is 0: nothing behind is known there, e.g. the table under the object,
-and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and grad scaling on CUDA. The batch
-adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). On CUDA, everything after marching
+and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and grad scaling on
+CUDA. The batch adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). On CUDA, everything after marching
 (field, rendering, losses, backward) replays as a CUDA graph per padded batch size (``step_graph.py``,
 ``config.cuda_graphs``): the same math as the eager step, which the CPU and box mode run. The hot path has no ``.item()``: the loss/PSNR are read every
 ``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the

@@ -13,7 +13,9 @@ downstream. Where the masks come from:
   field can), those faces move out and the field is fitted again (``mask_box_grow``, ``mask_box_rounds``): the box
   from sparse points can miss a part of the object that carries few points. Last, the masks are refined near their
   outlines against the table plane (``plane_masks.refine_masks_on_plane``, ``CaptureConfig.plane_masks``) and
-  snapped to the images' colour edges (``edge_masks.snap_masks_to_edges``, ``CaptureConfig.edge_snap``).
+  snapped to the images' colour edges (``edge_masks.snap_masks_to_edges``, ``CaptureConfig.edge_snap``). The
+  model's table and surroundings behind the object come along as ``backgrounds`` for the object NeRF's edge band,
+  with alpha 0 on the table no view sees (``backgrounds.mark_unseen_table``).
   ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one such trainer. The core package never imports
   ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
 * neither: NotImplementedError before any work, unless ``poses_only`` (SfM poses + object box, no masks).
