@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from opformer_mf.capture.plane_masks import project_in_view, table_points
+
 __all__ = ["table_seen_counts", "mark_unseen_table"]
 
 
@@ -55,14 +57,10 @@ def table_seen_counts(masks: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarr
     kernel = np.ones((2 * dilate_px + 1,) * 2, np.uint8)
     seen = np.zeros(len(P), np.int32)
     for i in range(n):
-        p = (P @ T[i, :3, :3].T + T[i, :3, 3]) @ K[i].T
-        z = p[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = np.rint(p[:, 0] / z), np.rint(p[:, 1] / z)
-        ok = (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        u, v, ok = project_in_view(K[i], T[i], P, W, H)
         m = cv2.dilate(masks[i].astype(np.uint8), kernel) > 0 if dilate_px > 0 else masks[i]
         vis = np.zeros(len(P), bool)
-        vis[ok] = ~m[v[ok].astype(np.int64), u[ok].astype(np.int64)]
+        vis[ok] = ~m[np.rint(v[ok]).astype(np.int64), np.rint(u[ok]).astype(np.int64)]
         seen += vis
     return seen.reshape(cells, cells)
 
@@ -83,19 +81,14 @@ def mark_unseen_table(backgrounds: np.ndarray, masks: np.ndarray, K: np.ndarray,
     region = np.asarray(region, np.float64)
     unseen = table_seen_counts(masks, K, T, table_z, region, cells, dilate_px) < min_views
     step = (region[1] - region[0]) / cells
-    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    pix = np.stack([uu.ravel(), vv.ravel(), np.ones(H * W)], 1)  # [H*W, 3]
+    vv, uu = np.mgrid[0:H, 0:W]
+    uu, vv = uu.ravel(), vv.ravel()
     alpha = np.full((n, H, W), 255, np.uint8)
     for i in range(n):
-        R, t = T[i, :3, :3], T[i, :3, 3]
-        C = -R.T @ t
-        d = pix @ (R.T @ np.linalg.inv(K[i])).T  # ray directions, object frame
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (float(table_z) - C[2]) / d[:, 2]
-        hit = C[:2] + s[:, None] * d[:, :2]
+        hit, on_plane = table_points(K[i], T[i], uu, vv, float(table_z))
         ix = np.floor((hit[:, 0] - region[0, 0]) / step[0])
         iy = np.floor((hit[:, 1] - region[0, 1]) / step[1])
-        ok = (s > 0) & (ix >= 0) & (ix < cells) & (iy >= 0) & (iy < cells)
+        ok = on_plane & (ix >= 0) & (ix < cells) & (iy >= 0) & (iy < cells)
         hidden = np.zeros(H * W, bool)
         hidden[ok] = unseen[iy[ok].astype(np.int64), ix[ok].astype(np.int64)]
         alpha[i] = np.where(hidden.reshape(H, W), 0, 255)

@@ -95,6 +95,30 @@ def _holes(mask: np.ndarray) -> np.ndarray:
     return ~mask & ~np.isin(labels, exterior)
 
 
+def table_points(K: np.ndarray, T_cam_from_obj: np.ndarray, us: np.ndarray, vs: np.ndarray, table_z: float
+                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Where the rays of pixels (us, vs: [M]) of one view (K [3, 3], T_cam_from_obj [4, 4]) meet the table plane
+    z = ``table_z``: (P [M, 3] object frame, on_plane [M] bool: in front of the camera; P is the centre elsewhere)."""
+    R, t = T_cam_from_obj[:3, :3], T_cam_from_obj[:3, 3]
+    centre = -R.T @ t
+    rays = np.stack([us, vs, np.ones(len(us))], 1).astype(np.float64) @ np.linalg.inv(K).T @ R  # R^T K^-1 [u v 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (table_z - centre[2]) / rays[:, 2]
+    on_plane = np.isfinite(s) & (s > 0)
+    return centre + np.where(on_plane, s, 0.0)[:, None] * rays, on_plane
+
+
+def project_in_view(K: np.ndarray, T_cam_from_obj: np.ndarray, P: np.ndarray, W: int, H: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Object-frame points P [M, 3] -> (u [M], v [M], in frame [M] bool: in front of the camera and inside the
+    W x H image) in one view (K [3, 3], T_cam_from_obj [4, 4])."""
+    p = (P @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]) @ K.T
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = p[:, 0] / z, p[:, 1] / z
+    return u, v, (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+
+
 def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarray,
                           table_z: float, config: PlaneMaskConfig | None = None) -> np.ndarray:  # fmt: skip
     """Masks refined near their outlines (see the module doc).
@@ -124,15 +148,8 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
     angle = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0)))  # [N, N]
     nearby = [[j for j in np.argsort(angle[i]) if j != i and cfg.min_angle_deg < angle[i, j] < cfg.max_angle_deg]
               [: cfg.neighbours] for i in range(n)]  # fmt: skip
-    K_inv = np.linalg.inv(K)
-
     def project(j: int, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """P [M, 3] -> (u [M], v [M], in frame [M] bool) in view j."""
-        p = (P @ R[j].T + t[j]) @ K[j].T
-        z = p[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = p[:, 0] / z, p[:, 1] / z
-        return u, v, (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        return project_in_view(K[j], T[j], P, W, H)
 
     def pixel(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (np.clip(np.nan_to_num(np.round(u)), 0, W - 1).astype(np.int64),
@@ -151,11 +168,7 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
             ys, xs = np.nonzero(band)
             if len(xs) == 0:
                 continue
-            rays = np.stack([xs, ys, np.ones_like(xs)], 1).astype(np.float64) @ K_inv[i].T @ R[i]  # R^T K^-1 [u v 1]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (table_z - centres[i, 2]) / rays[:, 2]
-            on_plane = np.isfinite(s) & (s > 0)
-            P = centres[i] + np.where(on_plane, s, 0.0)[:, None] * rays
+            P, on_plane = table_points(K[i], T[i], xs, ys, table_z)
             own = blurred[i][ys, xs]  # [M, 3]
             ring = ~cur[i][ys, xs]  # band pixels outside the mask: mostly table, for the exposure offset
             diffs = np.full((len(nearby[i]), len(xs)), np.nan, np.float32)
