@@ -59,6 +59,11 @@ def mask_stats(masks: np.ndarray, true: np.ndarray) -> dict:
             "missing": round(float(((~masks & true).reshape(len(true), -1).sum(1) / area).mean()), 4)}  # fmt: skip
 
 
+def parse_spec(spec: str) -> dict:
+    """'KEY=JSON;KEY=JSON' (a --*-variant) -> {KEY: value}."""
+    return {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";") if kv)}
+
+
 def refine_variant(spec: str, images: np.ndarray, field: np.ndarray, K: np.ndarray, T: np.ndarray,
                    table_z: float) -> np.ndarray:  # fmt: skip
     """The mask field's masks refined on the plane and snapped, as add_masks does, with a --plane-variant's
@@ -66,7 +71,7 @@ def refine_variant(spec: str, images: np.ndarray, field: np.ndarray, K: np.ndarr
     from opformer_mf.capture.edge_masks import EdgeSnapConfig, snap_masks_to_edges
     from opformer_mf.capture.plane_masks import PlaneMaskConfig, refine_masks_on_plane
 
-    kw = {k: json.loads(v) for k, _, v in (kv.partition("=") for kv in spec.split(";") if kv)}
+    kw = parse_spec(spec)
     snap = kw.pop("snap", True) is not None
     snap_cfg = EdgeSnapConfig(**{k[5:]: kw.pop(k) for k in list(kw) if k.startswith("snap_")})
     refined = refine_masks_on_plane(images, field, K, T, table_z, PlaneMaskConfig(**kw))
@@ -291,17 +296,15 @@ def main() -> None:
             views.masks, f"derived_edge_{e:g}", cfg=dataclasses.replace(ncfg, edge_band_px=e))
     variants = {}
     for spec in args.nerf_variant:
-        kv = dict(item.partition("=")[::2] for item in spec.split(";") if item)
-        vcfg = dataclasses.replace(ncfg, **{k: json.loads(v) for k, v in kv.items()})
+        vcfg = dataclasses.replace(ncfg, **parse_spec(spec))
         variants[spec], t[f"nerf_train_{spec}"], _ = object_nerf(views.masks, f"variant_{spec}", cfg=vcfg)
     for spec in args.alpha_variant if views.backgrounds is not None else ():
         rgb = views.backgrounds[..., :3]
         if spec == "none":
             bgs = rgb
         else:
-            kv = {k: json.loads(v) for k, v in (item.partition("=")[::2] for item in spec.split(";") if item)}
             bgs = mark_unseen_table(rgb, views.masks, views.K, views.T_cam_from_obj, table_z, res.nerf_box[:, :2],
-                                    **kv)  # fmt: skip
+                                    **parse_spec(spec))  # fmt: skip
         av = dataclasses.replace(views, backgrounds=bgs)
         variants[f"alpha_{spec}"], t[f"nerf_train_alpha_{spec}"], _ = object_nerf(av.masks, f"alpha_{spec}", vs=av)
     by_plane = {}
