@@ -165,7 +165,7 @@ def main() -> None:
     from opformer_mf.image_metrics import mask_iou, masked_psnr
     from opformer_mf.nerf import NerfConfig, train_nerf
     from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
-    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+    from opformer_mf.synthetic.orbit import make_phone_orbit
 
     tmp = None
     if args.out is None:

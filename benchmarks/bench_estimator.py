@@ -242,7 +242,7 @@ def bench_latency(args) -> dict:
         objects = [sphere_templates(o, args.crop, args.level) for o in range(1, args.objects + 1)]
     else:  # CAD-rendered templates of procedural objects: a real object's share of foreground template patches
         from opformer_mf.templates.cad import templates_from_mesh
-        from opformer_mf.templates.procedural import make_textured_object
+        from opformer_mf.synthetic.procedural import make_textured_object
 
         objects = [templates_from_mesh(make_textured_object(o, args.templates), obj_id=o, level=args.level,
                                        size=args.crop, progress=False) for o in range(1, args.objects + 1)]  # fmt: skip
@@ -424,7 +424,7 @@ def bench_oracle_accuracy(args) -> dict:
     from opformer_mf.estimator.pnp import PnPConfig
     from opformer_mf.geometry import rotation_angle_deg
     from opformer_mf.templates.cad import templates_from_mesh
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderer import Renderer
 
     K = make_K(600.0, 600.0, 319.5, 239.5)

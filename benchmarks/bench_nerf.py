@@ -166,9 +166,9 @@ def nerf_config(preset: str, dev: torch.device, **kw):
 # ----------------------------------------------------------------------------------------------------------------------
 def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     from opformer_mf.readers import read_bop_onboarding
-    from opformer_mf.templates.onboard import HeldOut
-    from opformer_mf.templates.procedural import make_textured_object
-    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+    from opformer_mf.workflows.onboard import HeldOut
+    from opformer_mf.synthetic.procedural import make_textured_object
+    from opformer_mf.synthetic.capture import make_synthetic_capture
 
     t0 = time.perf_counter()
     mesh = make_textured_object(seed=1, faces_target=s["faces"])
@@ -289,7 +289,7 @@ def warm_up(views, held, preset: str, dev: torch.device, s: dict) -> dict:
 
 
 def evaluate(model, held) -> dict:
-    from opformer_mf.templates.onboard import quality_report
+    from opformer_mf.workflows.onboard import quality_report
 
     t0 = time.perf_counter()
     q = quality_report(model, held)
@@ -634,7 +634,7 @@ def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s
                    png: Path | None, **overrides) -> dict:
     from opformer_mf.nerf.trainer import train_nerf
     from opformer_mf.templates.from_nerf import templates_from_nerf
-    from opformer_mf.templates.onboard import quality_report
+    from opformer_mf.workflows.onboard import quality_report
 
     cfg = nerf_config(preset, dev, max_seconds=budget, **overrides)
     run_dir = work / f"onboard_{preset}_{budget:g}s"

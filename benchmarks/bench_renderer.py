@@ -67,7 +67,7 @@ def main() -> None:
     ap.add_argument("--no-cull-row", action="store_true", help="skip the row without back-face culling")
     args = ap.parse_args()
 
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderer import Renderer
 
     t0 = time.perf_counter()

@@ -59,9 +59,9 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
                 compile_: bool, loss_layers: str = "each", batched: bool = True, profile: int = 0,
                 data_dir: str | None = None, workers: int = 0, profile_ops: bool = False, sync_debug: bool = False,
                 pad_heads: bool = True) -> dict[str, float]:  # fmt: skip
-    from opformer_mf.estimator import train as train_mod
+    from opformer_mf.estimator.training import loop as train_mod
     from opformer_mf.estimator.model import count_parameters
-    from opformer_mf.estimator.train import TrainConfig, TrainStep, _build_model, make_optimizer
+    from opformer_mf.estimator.training.loop import TrainConfig, TrainStep, _build_model, make_optimizer
 
     train_mod.PAD_HEADS_ON_CUDA = pad_heads
 
@@ -111,13 +111,13 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
 def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: int, k: int, size: int,
                    data_dir: str | None, workers: int, profile_ops: bool) -> dict[str, float]:  # fmt: skip
     """Mean seconds per stage over n steps (device-synchronised stage boundaries); prints a table."""
-    from opformer_mf.estimator.train import check_template_masks
+    from opformer_mf.estimator.training.loop import check_template_masks
 
     pin = device.type == "cuda"
     if data_dir:
         from torch.utils.data import DataLoader
 
-        from opformer_mf.estimator.train_data import ItemConfig, ShardedTrainingSet
+        from opformer_mf.estimator.training.data import ItemConfig, ShardedTrainingSet
 
         ds = ShardedTrainingSet(data_dir, ItemConfig(templates_per_step=k))
         kw = {"persistent_workers": True, "prefetch_factor": 4} if workers > 0 else {}
@@ -182,7 +182,7 @@ def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: i
 
 
 def bench_gen(size: int, n_images: int, egl_device: int) -> dict[str, float]:
-    from opformer_mf.estimator.train_data import DataConfig, ObjectEntry, SceneGenerator, load_object_mesh
+    from opformer_mf.estimator.training.data import DataConfig, ObjectEntry, SceneGenerator, load_object_mesh
     from opformer_mf.templates.cad import templates_from_mesh
     from opformer_mf.templates.renderer import Renderer
 
@@ -214,7 +214,7 @@ def bench_gen(size: int, n_images: int, egl_device: int) -> dict[str, float]:
 def bench_loader(data: str, batch: int, k: int, workers: int, n_batches: int) -> dict[str, float]:
     from torch.utils.data import DataLoader
 
-    from opformer_mf.estimator.train_data import ItemConfig, ShardedTrainingSet
+    from opformer_mf.estimator.training.data import ItemConfig, ShardedTrainingSet
 
     ds = ShardedTrainingSet(data, ItemConfig(templates_per_step=k))
     dl = DataLoader(ds, batch_size=batch, num_workers=workers, persistent_workers=workers > 0)

@@ -9,7 +9,7 @@
     python benchmarks/eval_bop.py --dataset /tmp/es --make-synth 2 --synth-scenes 1 --synth-images 2 \\
         --synth-size 160x120 --weights tiny.safetensors --level 0 --template-size 56 --templates cad --device cpu
 
-Methods (opformer_mf.estimator.evaluation): ``model`` (full pipeline, BOP name "opformer"), ``retrieval`` (top-voted
+Methods (opformer_mf.workflows.evaluation): ``model`` (full pipeline, BOP name "opformer"), ``retrieval`` (top-voted
 template's pose placed in the box, no PnP), ``random`` (same pipeline, untrained network of the same config, BOP name
 "randominit"). Detections: ``gt`` (visible GT masks / boxes) and ``default`` (the dataset's default detections:
 jittered masks + false positives for bop_synth sets). Templates: ``cad`` (rendered from models/) and ``nerf`` (a
@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from opformer_mf.estimator.evaluation import (
+from opformer_mf.workflows.evaluation import (
     METHODS,
     cad_templates_for_dataset,
     evaluate_methods,
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
 
     if args.make_synth is not None and (args.overwrite_synth or not args.dataset.exists()):
-        from opformer_mf.templates.bop_synth import make_bop_synth, procedural_meshes
+        from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 
         w, h = args.synth_size
         meshes = procedural_meshes(args.make_synth, seed=args.synth_seed)

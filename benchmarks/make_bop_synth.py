@@ -21,7 +21,7 @@ import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset
 from opformer_mf.bop.results import read_detections_json
-from opformer_mf.templates.bop_synth import make_bop_synth, procedural_meshes
+from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 from opformer_mf.templates.renderer import Renderer
 
 

@@ -74,7 +74,7 @@ def build(args):
         ts = be.sphere_templates(1, args.crop, 1)
     else:
         from opformer_mf.templates.cad import templates_from_mesh
-        from opformer_mf.templates.procedural import make_textured_object
+        from opformer_mf.synthetic.procedural import make_textured_object
 
         ts = templates_from_mesh(make_textured_object(1, args.templates), obj_id=1, level=1, size=args.crop,
                                  progress=False)  # fmt: skip

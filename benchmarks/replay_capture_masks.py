@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("variant", nargs="*", default=[""], help="--plane-variant specs; \"\" is the defaults")
     ap.add_argument("--orbit", default=None, help="JSON overrides of the orbit (make_phone_orbit's arguments)")
     args = ap.parse_args()
-    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+    from opformer_mf.synthetic.orbit import make_phone_orbit
 
     path = args.dump / "masks.npz"
     if not path.is_file():

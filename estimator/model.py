@@ -582,3 +582,30 @@ class OPFormer(nn.Module):
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+def model_preset(name: str, image_size: int) -> OPFormerConfig:
+    """Architectures by name.
+
+    * ``tiny``: tests / CPU smoke runs: ViT 48-d x 2 blocks, d = 48 (2 heads), 1 encoder block, 2 decoder layers
+      (outputs 1, 2); 0.26 M parameters.
+    * ``small``: trainable from scratch in minutes on one GPU and < 15 MB as float16: ViT 192-d x 6 blocks (3 heads,
+      4 registers), d = 144 (4 heads of 36), SwiGLU 384, 4 encoder blocks, 4 decoder layers (outputs 2, 3, 4),
+      adapter 4 dilated 3x3 convs; 5.8 M parameters, 11 MiB as float16.
+    * ``large``: the paper: frozen DINOv2 ViT-L/14-reg4 (pass ``--backbone-weights``), d = 576, 8 heads.
+
+    Scratch ViTs use LayerScale 0.1 (CaiT's value for shallow nets) instead of DINOv2's 1e-5, so the blocks do
+    something from the first step; their position-embedding grid is the training grid (no resampling).
+    """
+    g = image_size // 14
+    if name == "tiny":
+        bb = ViTConfig(name="vit_tiny_test", dim=48, depth=2, heads=2, pos_grid=g, layerscale_init=0.1)
+        return OPFormerConfig(dim=48, heads=2, encoder_layers=1, decoder_layers=2, ffn_hidden=96, backbone=bb,
+                              image_size=image_size, output_layers=(1, 2))  # fmt: skip
+    if name == "small":
+        bb = ViTConfig(name="vit_small_scratch", dim=192, depth=6, heads=3, pos_grid=g, layerscale_init=0.1)
+        return OPFormerConfig(dim=144, heads=4, encoder_layers=4, decoder_layers=4, ffn_hidden=384, backbone=bb,
+                              image_size=image_size)  # fmt: skip
+    if name == "large":
+        return OPFormerConfig(backbone=vit_large_reg4(), image_size=image_size)
+    raise ValueError(f"unknown model preset {name!r}; choose tiny, small or large")

@@ -92,7 +92,7 @@ def _add_demo(sub) -> None:
 
 
 def _cmd_demo(args) -> int:
-    from opformer_mf.demo import run_demo
+    from opformer_mf.workflows.demo import run_demo
 
     print(run_demo(args.out, level=args.level, size=args.size, seed=args.seed, overwrite=args.overwrite,
                    nerf=not args.no_nerf, device=args.device))  # fmt: skip
@@ -145,7 +145,7 @@ def _add_onboard(sub) -> None:
 def _cmd_onboard(args) -> int:
     from opformer_mf import readers
     from opformer_mf.nerf.config import NerfConfig
-    from opformer_mf.templates.onboard import HeldOut, onboard_views
+    from opformer_mf.workflows.onboard import HeldOut, onboard_views
 
     held_root = args.heldout
     if args.bop_onboarding is not None:
@@ -238,7 +238,7 @@ def _cmd_capture(args) -> int:
     print(res.summary())
     if res.masks is not None and res.units == "mm" and not args.poses_only:
         from opformer_mf.nerf.config import NerfConfig
-        from opformer_mf.templates.onboard import onboard_views
+        from opformer_mf.workflows.onboard import onboard_views
 
         overrides = {} if args.steps is None else {"steps": args.steps}
         onb = onboard_views(res.posed_views(args.obj_id), args.out / "onboarding_result",
@@ -276,7 +276,7 @@ def _add_estimate(sub) -> None:
 
 
 def _cmd_estimate(args) -> int:
-    from opformer_mf.estimator.run import estimate_image, load_detections, parse_K
+    from opformer_mf.workflows.estimate import estimate_image, load_detections, parse_K
 
     K = parse_K(args.K)
     if args.bbox is not None:
@@ -325,7 +325,7 @@ def _add_bop(sub) -> None:
     e.add_argument("--targets", default=None, help="targets file name (default test_targets_bop19/bop24.json)")
     e.add_argument("--out", type=Path, default=None, help="scores JSON (default: next to the results file)")
     e.set_defaults(func=_cmd_bop_evaluate)
-    from opformer_mf.templates.bop_synth import add_synth_parser
+    from opformer_mf.synthetic.bop_synth import add_synth_parser
 
     add_synth_parser(bsub)
 

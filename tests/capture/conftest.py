@@ -35,7 +35,7 @@ def orbit_capture(tmp_path_factory) -> OrbitCapture:
     pytest.importorskip("pycolmap")
     pytest.importorskip("moderngl")
     from opformer_mf.capture import align_cameras, run_capture
-    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+    from opformer_mf.synthetic.orbit import make_phone_orbit
 
     base = tmp_path_factory.mktemp("orbit")
     orbit = make_phone_orbit(base / "orbit", n_frames=36, loops=2, width=320, height=240, seed=0, radius_mm=300.0,

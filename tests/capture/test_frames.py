@@ -159,7 +159,7 @@ def test_bad_paths(tmp_path):
 
 
 def test_video_input(tmp_path):
-    from opformer_mf.templates.synthetic_orbit import video_writer
+    from opformer_mf.synthetic.orbit import video_writer
 
     path = tmp_path / "clip.mp4"
     w = video_writer(path, 10, (W, H))

@@ -60,7 +60,7 @@ def test_table_seen_through_a_hole_is_not_claimed():
     masks; before the hole rule 40% of the hole pixels were kept, now 99%)."""
     pytest.importorskip("moderngl")
     from opformer_mf.capture.plane_masks import _holes
-    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+    from opformer_mf.synthetic.orbit import make_phone_orbit
 
     o = make_phone_orbit(None, n_frames=24, loops=2, width=320, height=240, seed=0, radius_mm=300.0,
                          object_kind="torus", write_video=False)  # fmt: skip

@@ -155,7 +155,7 @@ def test_video_orbit_sequential_matching(tmp_path):
     """The phone path proper: a compressed video, 60 frames, sequential matching (more frames than exhaustive_max)."""
     pytest.importorskip("moderngl")
     from opformer_mf.capture import CaptureConfig, SfmConfig, align_cameras
-    from opformer_mf.templates.synthetic_orbit import make_phone_orbit
+    from opformer_mf.synthetic.orbit import make_phone_orbit
 
     orbit = make_phone_orbit(tmp_path / "orbit", n_frames=60, width=480, height=360, seed=0, radius_mm=300.0)
     if orbit.video_path is None:

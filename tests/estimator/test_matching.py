@@ -243,7 +243,7 @@ def test_template_patch_points_are_the_surface_point_at_the_patch_centre():
     lifting convention is ~0.6 mm here, against a median error of ~0.01 mm.
     """
     from opformer_mf.templates.cad import templates_from_mesh
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderer import Renderer
 
     mesh = make_textured_object(1)

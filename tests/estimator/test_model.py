@@ -15,7 +15,7 @@ from opformer_mf.estimator.checkpoint import (
     save_model,
     weights_fingerprint,
 )
-from opformer_mf.estimator.loss import opformer_loss
+from opformer_mf.estimator.training.loss import opformer_loss
 from opformer_mf.estimator.model import (
     MultiHeadAttention,
     OPFormer,

@@ -29,7 +29,7 @@ from opformer_mf.estimator.pipeline import (
 from opformer_mf.estimator.pnp import PnPConfig, PoseEstimate
 from opformer_mf.geometry import crop_camera, icosphere, make_K, pose_from_crop, pose_to_crop, rotation_angle_deg
 from opformer_mf.templates.cad import templates_from_mesh
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.renderer import Renderer
 
 SIZE = 224  # crop and template size (16 x 16 patches): a multiple of 14, fast on CPU

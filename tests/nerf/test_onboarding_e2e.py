@@ -29,7 +29,7 @@ def e2e_config(**kw) -> NerfConfig:
 
 def render_views(n: int, offset: float, seed: int):
     try:
-        from opformer_mf.templates.procedural import make_textured_object
+        from opformer_mf.synthetic.procedural import make_textured_object
         from opformer_mf.templates.renderer import Light, Renderer
 
         renderer = Renderer(SIZE, SIZE)

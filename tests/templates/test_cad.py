@@ -7,7 +7,7 @@ import trimesh
 from opformer_mf.cli import main
 from opformer_mf.geometry import backproject_depth, transform_points, invert_pose
 from opformer_mf.templates.cad import templates_from_mesh
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.template_set import TemplateSet
 
 

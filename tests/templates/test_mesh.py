@@ -7,7 +7,7 @@ from PIL import Image
 from scipy.spatial import cKDTree
 
 from opformer_mf.templates.mesh import DEFAULT_GREY, Mesh, MeshError, load_mesh, mesh_diameter
-from opformer_mf.templates.procedural import KINDS, make_checker_mesh, make_textured_object
+from opformer_mf.synthetic.procedural import KINDS, make_checker_mesh, make_textured_object
 from opformer_mf.templates.renderer import is_closed_outward
 
 

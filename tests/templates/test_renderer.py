@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from opformer_mf.templates.mesh import Mesh
-from opformer_mf.templates.procedural import checker_colour_at_uv, make_checker_mesh, make_textured_object
+from opformer_mf.synthetic.procedural import checker_colour_at_uv, make_checker_mesh, make_textured_object
 from opformer_mf.templates.renderer import (
     Light, Renderer, RendererError, crease_normals, is_closed_outward, projection_from_K,
 )

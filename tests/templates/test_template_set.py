@@ -107,7 +107,7 @@ def test_resized_matches_rendering_at_that_size():
     network trained at 224 px with 420 px templates this way)."""
     from opformer_mf.geometry import backproject
     from opformer_mf.templates.cad import templates_from_mesh
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.synthetic.procedural import make_textured_object
 
     mesh = make_textured_object(seed=3)
     big = templates_from_mesh(mesh, obj_id=1, level=0, size=112, progress=False)

@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from opformer_mf.estimator.loss import opformer_loss
+from opformer_mf.estimator.training.loss import opformer_loss
 
 # Unit 2D descriptors at known angles, so every dot product is a cosine we can write down.
 IMG_ANGLES = [0.0, 0.5, 1.4]  # P = 3 image patches
@@ -156,7 +156,7 @@ def _random_problem(g, n=5, p=24, q=40, d=16, pad_frac=0.3):
 
 @pytest.mark.parametrize("tau, gamma, reduction", [(0.01, 1.0, "mean"), (0.1, 2.0, "mean"), (0.5, 0.0, "sum")])
 def test_batched_loss_equals_the_per_sample_reference(tau, gamma, reduction):
-    from opformer_mf.estimator.loss import opformer_loss_batched
+    from opformer_mf.estimator.training.loss import opformer_loss_batched
 
     g = torch.Generator().manual_seed(7)
     img, tmpl, t2i, i2t, keep = _random_problem(g)
@@ -184,7 +184,7 @@ def test_batched_loss_equals_the_per_sample_reference(tau, gamma, reduction):
 
 
 def test_batched_loss_checks_shapes():
-    from opformer_mf.estimator.loss import opformer_loss_batched
+    from opformer_mf.estimator.training.loss import opformer_loss_batched
 
     img, tmpl = torch.randn(2, 3, 4), torch.randn(2, 5, 4)
     with pytest.raises(ValueError, match="i2t_pos"):
@@ -195,7 +195,7 @@ def test_batched_loss_checks_shapes():
 
 def test_batched_loss_broadcasts_targets_over_layers():
     """Targets shared by L decoder layers ([B, 1, ...]) = the same targets repeated per layer."""
-    from opformer_mf.estimator.loss import opformer_loss_batched
+    from opformer_mf.estimator.training.loss import opformer_loss_batched
 
     g = torch.Generator().manual_seed(3)
     img, tmpl, t2i, i2t, keep = _random_problem(g)

@@ -11,10 +11,10 @@ import pytest
 
 from opformer_mf.bop.dataset import BopDataset
 from opformer_mf.bop.results import mask_bbox, read_detections_json
-from opformer_mf.templates.bop_synth import (_outside_silhouette, _projected_bbox, add_synth_parser, expand_mesh_paths,
+from opformer_mf.synthetic.bop_synth import (_outside_silhouette, _projected_bbox, add_synth_parser, expand_mesh_paths,
                                              make_bop_synth, synth_camera)  # fmt: skip
 from opformer_mf.templates.mesh import Mesh, MeshError, load_mesh
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.renderer import Renderer, RendererError
 
 W, H = 160, 120

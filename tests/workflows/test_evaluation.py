@@ -7,7 +7,7 @@ import pytest
 from opformer_mf.bop.dataset import BopDataset
 from opformer_mf.bop.results import parse_result_filename, read_pose_csv
 from opformer_mf.estimator.checkpoint import save_model
-from opformer_mf.estimator.evaluation import (
+from opformer_mf.workflows.evaluation import (
     METHOD_NAMES,
     cad_templates_for_dataset,
     default_detections_path,
@@ -17,9 +17,9 @@ from opformer_mf.estimator.evaluation import (
     retrieval_pose,
 )
 from opformer_mf.estimator.model import OPFormer
-from opformer_mf.estimator.train import model_preset
+from opformer_mf.estimator.training.loop import model_preset
 from opformer_mf.geometry import crop_camera, make_K, rotation_angle_deg
-from opformer_mf.templates.bop_synth import make_bop_synth, procedural_meshes
+from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 from opformer_mf.templates.renderer import Renderer
 
 W, H = 160, 120

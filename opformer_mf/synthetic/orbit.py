@@ -28,9 +28,9 @@ import numpy as np
 from opformer_mf.files import atomic_dir, write_png
 from opformer_mf.geometry import look_at, make_K
 
-from .mesh import Mesh
-from .procedural import make_textured_object
-from .renderer import Light, Renderer
+from opformer_mf.templates.mesh import Mesh
+from opformer_mf.synthetic.procedural import make_textured_object
+from opformer_mf.templates.renderer import Light, Renderer
 
 __all__ = ["PhoneOrbit", "make_phone_orbit", "orbit_scene", "surface_texture", "video_writer"]
 

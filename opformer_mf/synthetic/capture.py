@@ -34,8 +34,8 @@ from opformer_mf.nocs import ObjectFrame, object_frame_from_points
 from opformer_mf.posed_views import PosedViews
 from opformer_mf.readers import read_bop_scene, write_bop_onboarding
 
-from .mesh import Mesh
-from .renderer import Light, Renderer
+from opformer_mf.templates.mesh import Mesh
+from opformer_mf.templates.renderer import Light, Renderer
 
 __all__ = ["SyntheticCapture", "make_synthetic_capture", "heldout_views", "random_background", "capture_cameras"]
 

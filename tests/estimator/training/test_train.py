@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from opformer_mf.estimator.train import TrainConfig, Validator, build_parser, draw_plot, model_preset, train
-from opformer_mf.estimator.train_data import (
+from opformer_mf.estimator.training.loop import TrainConfig, Validator, build_parser, draw_plot, model_preset, train
+from opformer_mf.estimator.training.data import (
     DataConfig,
     ShardedTrainingSet,
     ItemConfig,
@@ -100,7 +100,7 @@ def test_stream_splits_samples_over_ranks_and_items_are_well_formed(data_dir):
 
 
 def test_online_stream_renders_items_like_the_shards(data_dir):
-    from opformer_mf.estimator.train_data import OnlineTrainingSet
+    from opformer_mf.estimator.training.data import OnlineTrainingSet
 
     ds = OnlineTrainingSet(data_dir, ItemConfig(templates_per_step=4), seed=3)
     it = iter(ds)
@@ -176,7 +176,7 @@ def _free_port() -> int:
 def test_two_process_ddp_keeps_ranks_identical(data_dir, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc-per-node=2",
-           f"--master-port={_free_port()}", "-m", "opformer_mf.estimator.train", "--data", str(data_dir), "--out",
+           f"--master-port={_free_port()}", "-m", "opformer_mf.estimator.training.loop", "--data", str(data_dir), "--out",
            str(run), "--model-preset", "tiny", "--steps", "3", "--batch", "1", "--templates-per-step", "3",
            "--workers", "0", "--val-every", "0", "--log-every", "1", "--device", "cpu", "--warmup", "1", "--lr", "1e-3",
            "--no-progress", "--write-rank-hashes"]
@@ -222,7 +222,7 @@ def test_batched_encoder_decoder_equals_the_per_sample_model_path():
     """The training's one-pass encoder/decoder (per-sample key masks) = OPFormer.encode/decode per sample, and the
     loss through both paths is the same."""
     from opformer_mf.estimator.model import OPFormer
-    from opformer_mf.estimator.train import TrainStep, batched_descriptors, sample_descriptors
+    from opformer_mf.estimator.training.loop import TrainStep, batched_descriptors, sample_descriptors
 
     torch.manual_seed(0)
     model = OPFormer(model_preset("tiny", S)).eval()
@@ -255,7 +255,7 @@ def test_batched_encoder_decoder_equals_the_per_sample_model_path():
 
 
 def test_schedule_warmup_cosine_and_time_budget(data_dir, tmp_path):
-    from opformer_mf.estimator.train import lr_factor
+    from opformer_mf.estimator.training.loop import lr_factor
 
     f = [lr_factor(s, 10, 110, 0.01) for s in range(111)]
     assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0) and f[10] == pytest.approx(1.0)
@@ -274,7 +274,7 @@ def test_sync_free_attention_equals_the_model_attention_and_head_padding_is_exac
     model's MultiHeadAttention, with and without padding, on the small preset's 36-wide heads."""
     from opformer_mf.estimator.model import MultiHeadAttention
     from opformer_mf.estimator.rope import nocs_rope_frequencies, rope_table
-    from opformer_mf.estimator.train import _attend
+    from opformer_mf.estimator.training.loop import _attend
 
     torch.manual_seed(0)
     attn = MultiHeadAttention(144, 4).eval()
@@ -298,7 +298,7 @@ def test_step_checks_template_masks_and_needs_no_device_sync_for_its_loss():
     """An all-background template set is refused (an all-masked attention row would be NaN); the step's loss and
     every part are device tensors (no .item() in the step)."""
     from opformer_mf.estimator.model import OPFormer
-    from opformer_mf.estimator.train import TrainStep, check_template_masks
+    from opformer_mf.estimator.training.loop import TrainStep, check_template_masks
 
     fg = torch.ones(3, 2, 64, dtype=torch.bool)
     check_template_masks(fg)
@@ -307,7 +307,7 @@ def test_step_checks_template_masks_and_needs_no_device_sync_for_its_loss():
         check_template_masks(fg)
     torch.manual_seed(0)
     model = OPFormer(model_preset("tiny", S))
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "benchmarks"))
     from bench_train import synthetic_batch
 
     batch = synthetic_batch(2, 2, S, torch.device("cpu"))
@@ -351,7 +351,7 @@ def _augment_reference(rgb, rng, strength=1.0):
 
 
 def test_fast_augmentation_reproduces_the_reference(data_dir):
-    from opformer_mf.estimator.train_data import augment_image
+    from opformer_mf.estimator.training.data import augment_image
 
     rgb = read_shard(data_dir / read_index(data_dir)["shards"][0]["file"])["rgb"]
     differing = total = 0

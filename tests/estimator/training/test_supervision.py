@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from opformer_mf.estimator.supervision import correspondence_targets, patch_footprint_mm, patch_points
+from opformer_mf.estimator.training.supervision import correspondence_targets, patch_footprint_mm, patch_points
 
 PATCH = 14
 
@@ -58,7 +58,7 @@ def test_targets_nearest_within_tolerance_and_validity():
 def rendered_pair():
     from opformer_mf.geometry import crop_camera, look_at, make_K, pose_to_crop
     from opformer_mf.templates.cad import templates_from_mesh
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderer import Renderer
 
     S = 112

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from opformer_mf.cli import main
-from opformer_mf.templates.procedural import make_textured_object
-from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+from opformer_mf.synthetic.procedural import make_textured_object
+from opformer_mf.synthetic.capture import make_synthetic_capture
 from opformer_mf.templates.template_set import TemplateSet
 
 

@@ -47,7 +47,7 @@ class HeldOut:
     @classmethod
     def from_synthetic_capture(cls, root: str | Path) -> "HeldOut":
         from opformer_mf.files import read_json
-        from opformer_mf.templates.synthetic_capture import heldout_views
+        from opformer_mf.synthetic.capture import heldout_views
 
         views, depth, nocs, frame = heldout_views(root)
         held = Path(root) / "heldout" if (Path(root) / "heldout").is_dir() else Path(root)

@@ -30,15 +30,15 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
     import torch
 
     from opformer_mf.estimator.overlay import draw_pose_overlay
-    from opformer_mf.estimator.run import SHIPPED_WEIGHTS, build_estimator
+    from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, build_estimator
     from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.cad import templates_from_mesh
     from opformer_mf.templates.contact_sheet import save_contact_sheet
-    from opformer_mf.templates.onboard import HeldOut, onboard_views
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.workflows.onboard import HeldOut, onboard_views
+    from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderer import Renderer
-    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+    from opformer_mf.synthetic.capture import make_synthetic_capture
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -90,7 +90,7 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
         # No trained weights in the repo yet: run the small architecture untrained so the whole loop is exercised.
         from opformer_mf.estimator.model import OPFormer
         from opformer_mf.estimator.pipeline import PoseEstimator
-        from opformer_mf.estimator.train import model_preset
+        from opformer_mf.estimator.training.loop import model_preset
 
         torch.manual_seed(0)
         net = OPFormer(model_preset("small", 224)).eval()

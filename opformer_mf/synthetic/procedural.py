@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh import Mesh
+from opformer_mf.templates.mesh import Mesh
 
 KINDS = ("box", "cylinder", "blob", "torus", "composite")
 PATTERNS = ("checker", "stripes", "noise", "blobs")

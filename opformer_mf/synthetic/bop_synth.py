@@ -43,11 +43,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .mesh import Mesh, load_mesh
+from opformer_mf.templates.mesh import Mesh, load_mesh
 from opformer_mf.geometry import random_rotation
 
-from .renderer import Light, Renderer
-from .synthetic_capture import random_background
+from opformer_mf.templates.renderer import Light, Renderer
+from opformer_mf.synthetic.capture import random_background
 
 __all__ = ["BopSynthSummary", "make_bop_synth", "synth_camera", "procedural_meshes", "expand_mesh_paths",
            "add_synth_parser", "run_synth_command", "DETECTIONS_METHOD"]  # fmt: skip
@@ -94,7 +94,7 @@ def synth_camera(width: int, height: int, hfov_deg: float = 58.0) -> np.ndarray:
 def procedural_meshes(n: int, seed: int = 0, size_mm: tuple[float, float] = (70.0, 180.0),
                       faces_target: int | None = None, texture_size: int = 512) -> list[Mesh]:
     """n random textured objects (templates.procedural) with bounding-sphere diameters drawn from ``size_mm``."""
-    from .procedural import make_textured_object
+    from opformer_mf.synthetic.procedural import make_textured_object
 
     if n < 1:
         raise ValueError(f"need at least one procedural object, got {n}")
@@ -411,7 +411,7 @@ def _write_models(root: Path, meshes: list[Mesh], obj_ids: list[int]) -> None:
     from opformer_mf.bop.writers import compute_model_info, write_models_info
     from opformer_mf.files import write_png
 
-    from .synthetic_capture import _write_ply
+    from opformer_mf.synthetic.capture import _write_ply
 
     models, models_eval = root / "models", root / "models_eval"
     infos = {}
@@ -636,7 +636,7 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
     camera = {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale), "fx": float(K[0, 0]),
               "fy": float(K[1, 1]), "height": int(height), "width": int(width)}  # fmt: skip
     settings = {
-        "generator": "opformer_mf.templates.bop_synth", "dataset_name": dataset_name, "split": split,
+        "generator": "opformer_mf.synthetic.bop_synth", "dataset_name": dataset_name, "split": split,
         "obj_ids": obj_ids, "meshes": [m.name for m in meshes], "n_scenes": n_scenes,
         "images_per_scene": images_per_scene, "objects_per_image": list(n_range), "max_instances": max_instances,
         "width": width, "height": height, "hfov_deg": hfov_deg, "cam_K": K.reshape(9).tolist(),

@@ -167,8 +167,8 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
     from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.mesh import load_mesh
-    from opformer_mf.templates.onboard import HeldOut, onboard_views
-    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+    from opformer_mf.workflows.onboard import HeldOut, onboard_views
+    from opformer_mf.synthetic.capture import make_synthetic_capture
 
     ds = BopDataset(dataset_dir)
     ids = list(obj_ids) if obj_ids is not None else sorted(ds.models_info(eval=False))

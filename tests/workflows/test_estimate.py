@@ -8,12 +8,12 @@ import pytest
 from opformer_mf.cli import main
 from opformer_mf.estimator.checkpoint import save_model
 from opformer_mf.estimator.model import OPFormer
-from opformer_mf.estimator.run import SHIPPED_WEIGHTS, parse_K
-from opformer_mf.estimator.train import model_preset
+from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, parse_K
+from opformer_mf.estimator.training.loop import model_preset
 from opformer_mf.files import write_png
 from opformer_mf.geometry import look_at, make_K
 from opformer_mf.templates.cad import templates_from_mesh
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.renderer import Renderer
 
 

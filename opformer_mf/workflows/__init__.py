@@ -1,0 +1,1 @@
+"""Workflows: the recipes that chain the layers (onboarding, capture, estimation, evaluation, demo)."""
