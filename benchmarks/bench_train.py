@@ -59,18 +59,19 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
                 compile_: bool, loss_layers: str = "each", batched: bool = True, profile: int = 0,
                 data_dir: str | None = None, workers: int = 0, profile_ops: bool = False, sync_debug: bool = False,
                 pad_heads: bool = True) -> dict[str, float]:  # fmt: skip
-    from opformer_mf.estimator.training import loop as train_mod
     from opformer_mf.estimator.model import count_parameters
-    from opformer_mf.estimator.training.loop import TrainConfig, TrainStep, _build_model, make_optimizer
+    from opformer_mf.estimator.training import step as step_mod
+    from opformer_mf.estimator.training.loop import TrainConfig, TrainStep, build_model
+    from opformer_mf.estimator.training.state import make_optimizer
 
-    train_mod.PAD_HEADS_ON_CUDA = pad_heads
+    step_mod.PAD_HEADS_ON_CUDA = pad_heads
 
     cfg = TrainConfig(data="", model_preset=preset, batch=batch, templates_per_step=k, loss_layers=loss_layers)
-    model = _build_model(cfg, size).to(device).train()
+    model = build_model(cfg, size).to(device).train()
     step = TrainStep(model, cfg, batched=batched)
     if compile_:
         step.embed = torch.compile(step.embed)
-    opt = make_optimizer(model, cfg)
+    opt = make_optimizer(model, cfg.lr, cfg.weight_decay, cfg.betas)
     data = synthetic_batch(batch, k, size, device)
     from contextlib import nullcontext
 
@@ -111,13 +112,13 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
 def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: int, k: int, size: int,
                    data_dir: str | None, workers: int, profile_ops: bool) -> dict[str, float]:  # fmt: skip
     """Mean seconds per stage over n steps (device-synchronised stage boundaries); prints a table."""
-    from opformer_mf.estimator.training.loop import check_template_masks
+    from opformer_mf.estimator.training.step import check_template_masks
 
     pin = device.type == "cuda"
     if data_dir:
         from torch.utils.data import DataLoader
 
-        from opformer_mf.estimator.training.data import ItemConfig, ShardedTrainingSet
+        from opformer_mf.estimator.training.datasets import ItemConfig, ShardedTrainingSet
 
         ds = ShardedTrainingSet(data_dir, ItemConfig(templates_per_step=k))
         kw = {"persistent_workers": True, "prefetch_factor": 4} if workers > 0 else {}
@@ -182,7 +183,8 @@ def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: i
 
 
 def bench_gen(size: int, n_images: int, egl_device: int) -> dict[str, float]:
-    from opformer_mf.estimator.training.data import DataConfig, ObjectEntry, SceneGenerator, load_object_mesh
+    from opformer_mf.synthetic.objects import ObjectEntry, load_object_mesh
+    from opformer_mf.synthetic.scenes import DataConfig, SceneGenerator
     from opformer_mf.templates.cad import templates_from_mesh
     from opformer_mf.templates.renderer import Renderer
 
@@ -214,7 +216,7 @@ def bench_gen(size: int, n_images: int, egl_device: int) -> dict[str, float]:
 def bench_loader(data: str, batch: int, k: int, workers: int, n_batches: int) -> dict[str, float]:
     from torch.utils.data import DataLoader
 
-    from opformer_mf.estimator.training.data import ItemConfig, ShardedTrainingSet
+    from opformer_mf.estimator.training.datasets import ItemConfig, ShardedTrainingSet
 
     ds = ShardedTrainingSet(data, ItemConfig(templates_per_step=k))
     dl = DataLoader(ds, batch_size=batch, num_workers=workers, persistent_workers=workers > 0)

@@ -41,12 +41,16 @@ class RendererError(RuntimeError):
 
 @dataclass
 class Light:
-    """Directional light in the camera frame: colour = albedo * colour_light * (ambient + diffuse * max(n.l, 0))."""
+    """Directional light in the camera frame: colour = albedo * colour_light * (ambient + diffuse * max(n.l, 0))
+    + specular * colour_light * max(n.h, 0) ^ shininess (Blinn-Phong, h = half vector of light and view; off at the
+    default specular = 0, which renders exactly the Lambertian image)."""
 
     direction: np.ndarray = field(default_factory=lambda: np.array([0.0, -0.3, -1.0]))  # from surface towards light
     ambient: float = 0.35
     diffuse: float = 0.65
     colour: np.ndarray = field(default_factory=lambda: np.ones(3))
+    specular: float = 0.0  # highlight strength (0 = matte)
+    shininess: float = 32.0  # Blinn-Phong exponent (larger = smaller, sharper highlight)
 
     def __post_init__(self) -> None:
         d = np.asarray(self.direction, np.float64).reshape(3)
@@ -296,6 +300,8 @@ uniform vec3 u_light_dir;   // camera frame, towards the light
 uniform vec3 u_light_col;
 uniform float u_ambient;
 uniform float u_diffuse;
+uniform float u_specular;
+uniform float u_shininess;
 uniform float u_instance;   // written as instance + 1 so that the cleared value 0 means background
 in vec3 v_cam;
 in vec3 v_nrm;
@@ -316,7 +322,11 @@ void main() {
     }
     vec3 albedo = u_use_tex ? texture(u_tex, v_attr.xy).rgb : v_attr;
     float lambert = max(dot(n, u_light_dir), 0.0);
-    f_rgb = vec4(clamp(albedo * u_light_col * (u_ambient + u_diffuse * lambert), 0.0, 1.0), 1.0);
+    vec3 c = albedo * u_light_col * (u_ambient + u_diffuse * lambert);
+    if (u_specular > 0.0 && lambert > 0.0) {
+        c += u_specular * u_light_col * pow(max(dot(n, normalize(u_light_dir + view)), 0.0), u_shininess);
+    }
+    f_rgb = vec4(clamp(c, 0.0, 1.0), 1.0);
     f_xyz = vec4(u_obj_R * v_cam + u_obj_t, u_instance);
     f_depth = v_cam.z;
 }
@@ -576,6 +586,8 @@ class Renderer:
         p["u_light_col"].value = tuple(float(x) for x in light.colour)
         p["u_ambient"].value = float(light.ambient)
         p["u_diffuse"].value = float(light.diffuse)
+        p["u_specular"].value = float(light.specular)
+        p["u_shininess"].value = float(light.shininess)
 
     def _raster_state(self, g: _GpuMesh) -> None:
         # Front faces are clockwise in window space: we render with y not flipped (see module doc).

@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# One stretch of a training run longer than one GPU job (one device call, <= 600 s): generate this chunk's data on
+# the machine, resume the run from a carried state (or start it), train until the chunk's budget, validate on the
+# fixed unseen split, score BOP19 AR with GT boxes, and leave under $OUT (<= 8 files, each <= 16 MiB):
+#   state/{state.json,weights-00,moments-00,moments-01,rng}.safetensors   resumable state (compact: ~33 MiB)
+#   model.safetensors (float16)   metrics.jsonl (the run's log: train, val/, heldout/, bop/ rows)   report.txt
+# Run from the repository root (device_setup.sh is sourced here). Settings (environment):
+#   RESUME      folder holding state/ and metrics.jsonl of the previous chunk (absent: a new run)
+#   CHUNK_MIN   training minutes in this job (default 4)      TOTAL_MIN  the whole run's cosine schedule (default 12)
+#   OBJECTS     new procedural objects of this chunk (default 500; chunk k uses seeds k*OBJECTS..)   DATA_MIN (1.4)
+#   PRESET (small)  VIT_DEPTH (preset's)  INIT (a model file to start a new run from)  RUN_NAME (run)
+#   EVAL (1: BOP19 AR with GT boxes of this model on the model card's 10 test objects and on 10 of the held-out family)
+#   BASELINES / BASELINES_EV10: eval_bop methods (e.g. model,retrieval,random) run with the shipped model on the
+#   held-out-family / model-card set        BUDGET_S (560: the whole script's deadline)
+REPO=$PWD
+source benchmarks/device_setup.sh
+cd /tmp/pkg  # the repo root would shadow the package shim (device_setup.sh)
+set -o pipefail
+T0=$(date +%s); BUDGET_S=${BUDGET_S:-560}
+left() { echo $(( BUDGET_S - $(date +%s) + T0 )); }
+CHUNK_MIN=${CHUNK_MIN:-4}; TOTAL_MIN=${TOTAL_MIN:-12}; OBJECTS=${OBJECTS:-500}; DATA_MIN=${DATA_MIN:-1.4}
+PRESET=${PRESET:-small}; RUN=/tmp/${RUN_NAME:-run}; EVAL=${EVAL:-1}
+mkdir -p $OUT $RUN; R=$OUT/report.txt
+CHUNK=0
+if [ -n "$RESUME" ] && [ -f "$REPO/$RESUME/state/state.json" ]; then
+  cp $REPO/$RESUME/metrics.jsonl $RUN/metrics.jsonl
+  CHUNK=$(python -c "import json,sys; print(1 + max([-1] + [json.loads(l).get('chunk', -1) for l in open(sys.argv[1])]))" $RUN/metrics.jsonl)
+  EXTRA="--resume-from $REPO/$RESUME/state"
+fi
+[ -n "$VIT_DEPTH" ] && EXTRA="$EXTRA --vit-depth $VIT_DEPTH"
+[ -n "$INIT" ] && EXTRA="$EXTRA --init-weights $REPO/$INIT"  # a new run starting from a model file (ignored on resume)
+{ echo "chunk $CHUNK  preset $PRESET ${VIT_DEPTH:+vit_depth $VIT_DEPTH}  $(date -u +%FT%TZ)"
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+  python -c "import torch, skimage; print('torch', torch.__version__, 'skimage', skimage.__version__)"; } | tee $R
+timeout 150 python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects $OBJECTS --images 100000 --size 224 \
+  --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $CHUNK --object-seed $(( CHUNK * OBJECTS )) \
+  --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
+echo "data done at +$(( $(date +%s) - T0 )) s" | tee -a $R
+timeout $(( $(left) - 20 )) python -m opformer_mf.estimator.train --data /tmp/d224 --out $RUN --model-preset $PRESET \
+  --batch 32 --templates-per-step 8 --lr 5e-4 --warmup 200 --steps 1000000 --max-minutes $TOTAL_MIN \
+  --job-minutes $CHUNK_MIN --time-schedule --workers 12 --val-every 1500 --ckpt-every 100000 --log-every 50 \
+  --val-objects 8 --val-heldout-objects 8 --val-images 48 --val-workers 8 --state-precision compact \
+  --no-progress $EXTRA 2>&1 | grep -v Warning | grep "train:\|step .*val/\|resumed\|Error\|error" | tail -12 | tee -a $R
+echo "train done at +$(( $(date +%s) - T0 )) s" | tee -a $R
+python - $RUN $CHUNK <<'PY'
+import json, sys; from pathlib import Path
+run, chunk = Path(sys.argv[1]), int(sys.argv[2])
+s = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
+row = {"step": s.get("steps"), "chunk": chunk, "chunk_summary": {k: s.get(k) for k in ("start_step", "steps", "samples",
+       "job_train_seconds", "train_minutes_total", "final_loss", "parameters")}}
+with open(run / "metrics.jsonl", "a") as f: f.write(json.dumps(row) + "\n")
+PY
+bop() {  # name dataset weights methods
+  [ $(left) -lt 60 ] && { echo "skip $1: $(left) s left" | tee -a $R; return; }
+  timeout $(( $(left) - 15 )) python $REPO/benchmarks/eval_bop.py --dataset $2 --weights $3 --methods $4 --templates cad \
+    --detections gt --level 1 --device cuda --out /tmp/ev_$1 2>&1 | grep -A8 "^BOP19" | tee -a $R
+  python - $RUN /tmp/ev_$1/eval_bop.json $1 <<'PY'
+import json, sys; from pathlib import Path
+run, res, name = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
+if res.is_file():
+    d = json.loads(res.read_text()); step = json.loads((run / "state" / "state.json").read_text())["step"]
+    for r in d["rows"]:
+        key = name if r["method"] == "model" else f"{name}_{r['method']}"
+        row = {"step": step, f"{key}/ar": r["AR"], f"{key}/ar_vsd": r["AR_VSD"], f"{key}/ar_mssd": r["AR_MSSD"],
+               f"{key}/ar_mspd": r["AR_MSPD"], f"{key}/estimates": r["n_estimates"], f"{key}/targets": r["n_targets"]}
+        with open(run / "metrics.jsonl", "a") as f: f.write(json.dumps(row) + "\n")
+PY
+}
+if [ "$EVAL" = 1 ]; then
+  python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
+import numpy as np
+from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
+from opformer_mf.synthetic.objects import HELD_OUT_FAMILY
+from opformer_mf.synthetic.procedural import make_object
+print(make_bop_synth(procedural_meshes(10, seed=3000), "/tmp/ev10", n_scenes=5, images_per_scene=10,
+                     objects_per_image=(3, 5), width=640, height=480, seed=3000, progress=False))
+sizes = np.random.default_rng(3500).uniform(70, 180, 10)
+meshes = [make_object(3_500_000 + i, HELD_OUT_FAMILY, size_mm=float(s)) for i, s in enumerate(sizes)]
+print(make_bop_synth(meshes, "/tmp/evh", n_scenes=5, images_per_scene=10, objects_per_image=(3, 5), width=640,
+                     height=480, seed=3500, progress=False))
+PY
+  bop bop /tmp/ev10 $RUN/model.safetensors model
+  bop bop_heldout /tmp/evh $RUN/model.safetensors model
+  # BASELINES: methods (model,retrieval,random) run with the model file SHIPPED (the repo's, or $SHIPPED)
+  SHIPPED=${SHIPPED:-estimator/weights/opformer_small.safetensors}
+  [ -n "$BASELINES" ] && bop shipped_heldout /tmp/evh $REPO/$SHIPPED $BASELINES
+  [ -n "$BASELINES_EV10" ] && bop shipped /tmp/ev10 $REPO/$SHIPPED $BASELINES_EV10
+fi
+mkdir -p $OUT/state
+cp $RUN/state/* $OUT/state/; cp $RUN/model.safetensors $RUN/metrics.jsonl $OUT/
+echo "all done at +$(( $(date +%s) - T0 )) s" | tee -a $R
+ls -la $OUT $OUT/state
