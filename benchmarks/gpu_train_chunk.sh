@@ -12,11 +12,10 @@
 #   EVAL (1: BOP19 AR with GT boxes of this model on the model card's 10 test objects and on 10 of the held-out family)
 #   BASELINES / BASELINES_EV10: eval_bop methods (e.g. model,retrieval,random) run with the shipped model on the
 #   held-out-family / model-card set        BUDGET_S (560: the whole script's deadline)
-REPO=$PWD
+REPO=$PWD; T0=$(date +%s); BUDGET_S=${BUDGET_S:-560}
 source benchmarks/device_setup.sh
 cd /tmp/pkg  # the repo root would shadow the package shim (device_setup.sh)
 set -o pipefail
-T0=$(date +%s); BUDGET_S=${BUDGET_S:-560}
 left() { echo $(( BUDGET_S - $(date +%s) + T0 )); }
 CHUNK_MIN=${CHUNK_MIN:-4}; TOTAL_MIN=${TOTAL_MIN:-12}; OBJECTS=${OBJECTS:-500}; DATA_MIN=${DATA_MIN:-1.4}
 PRESET=${PRESET:-small}; RUN=/tmp/${RUN_NAME:-run}; EVAL=${EVAL:-1}
@@ -67,7 +66,7 @@ if res.is_file():
 PY
 }
 if [ "$EVAL" = 1 ]; then
-  python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
+  timeout $(( $(left) - 30 )) python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
 import numpy as np
 from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 from opformer_mf.synthetic.objects import HELD_OUT_FAMILY
