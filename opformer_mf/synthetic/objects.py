@@ -23,7 +23,6 @@ import dataclasses
 import logging
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -179,20 +178,17 @@ def mesh_cache_path(root: str | os.PathLike, index: int) -> Path:
 
 def write_mesh_cache(path: Path, mesh) -> None:
     """The built mesh (mm, after scaling / material variation) as a plain .npz, written atomically."""
+    import io
+
+    from opformer_mf.files import atomic_write_bytes
+
     arrays = {"vertices": mesh.vertices, "faces": mesh.faces}
     for k in ("vertex_colors", "uvs", "texture"):
         if getattr(mesh, k) is not None:
             arrays[k] = getattr(mesh, k)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def read_mesh_cache(path: Path):
