@@ -5,7 +5,9 @@
 #   state/{state.json,weights-00,moments-00,moments-01,rng}.safetensors   resumable state (compact: ~33 MiB)
 #   model.safetensors (float16)   metrics.jsonl (the run's log: train, val/, heldout/, bop/ rows)   report.txt
 # Run from the repository root (device_setup.sh is sourced here). Settings (environment):
-#   RESUME      folder holding state/ and metrics.jsonl of the previous chunk (absent: a new run)
+#   RESUME      folder holding state/ and metrics.jsonl of the previous chunk, absolute or relative to the repository
+#               root (absent: a new run). Two chunks in one call: run the script twice, the second with RESUME=$OUT
+#               copied elsewhere (the second's $OUT then replaces the first's files; report.txt keeps both)
 #   CHUNK_MIN   training minutes in this job (default 4)      TOTAL_MIN  the whole run's cosine schedule (default 12)
 #   OBJECTS     new procedural objects of this chunk (default 500; chunk k uses seeds k*OBJECTS..)   DATA_MIN (1.4)
 #   PRESET (small)  VIT_DEPTH (preset's)  INIT (a model file to start a new run from)  RUN_NAME (run)
@@ -21,16 +23,17 @@ CHUNK_MIN=${CHUNK_MIN:-4}; TOTAL_MIN=${TOTAL_MIN:-12}; OBJECTS=${OBJECTS:-500}; 
 PRESET=${PRESET:-small}; RUN=/tmp/${RUN_NAME:-run}; EVAL=${EVAL:-1}
 mkdir -p $OUT $RUN; R=$OUT/report.txt
 CHUNK=0
-if [ -n "$RESUME" ] && [ -f "$REPO/$RESUME/state/state.json" ]; then
-  cp $REPO/$RESUME/metrics.jsonl $RUN/metrics.jsonl
+case "$RESUME" in /*|"") ;; *) RESUME=$REPO/$RESUME ;; esac  # relative to the repository root
+if [ -n "$RESUME" ] && [ -f "$RESUME/state/state.json" ]; then
+  cp $RESUME/metrics.jsonl $RUN/metrics.jsonl
   CHUNK=$(python -c "import json,sys; print(1 + max([-1] + [json.loads(l).get('chunk', -1) for l in open(sys.argv[1])]))" $RUN/metrics.jsonl)
-  EXTRA="--resume-from $REPO/$RESUME/state"
+  EXTRA="--resume-from $RESUME/state"
 fi
 [ -n "$VIT_DEPTH" ] && EXTRA="$EXTRA --vit-depth $VIT_DEPTH"
 [ -n "$INIT" ] && EXTRA="$EXTRA --init-weights $REPO/$INIT"  # a new run starting from a model file (ignored on resume)
 { echo "chunk $CHUNK  preset $PRESET ${VIT_DEPTH:+vit_depth $VIT_DEPTH}  $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-  python -c "import torch, skimage; print('torch', torch.__version__, 'skimage', skimage.__version__)"; } | tee $R
+  python -c "import torch, skimage; print('torch', torch.__version__, 'skimage', skimage.__version__)"; } | tee -a $R
 timeout 150 python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects $OBJECTS --images 100000 --size 224 \
   --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $CHUNK --object-seed $(( CHUNK * OBJECTS )) \
   --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
