@@ -10,6 +10,7 @@
 #               copied elsewhere (the second's $OUT then replaces the first's files; report.txt keeps both)
 #   CHUNK_MIN   training minutes in this job (default 4)      TOTAL_MIN  the whole run's cosine schedule (default 12)
 #   OBJECTS     new procedural objects of this chunk (default 500; chunk k uses seeds k*OBJECTS..)   DATA_MIN (1.4)
+#   LR (5e-4)  WARMUP (200)  VAL_OBJECTS (8 per validation set)  VAL_IMAGES (48)
 #   PRESET (small)  VIT_DEPTH (preset's)  INIT (a model file to start a new run from)  RUN_NAME (run)
 #   EVAL (1: BOP19 AR with GT boxes of this model on the model card's 10 test objects and on 10 of the held-out family)
 #   BASELINES / BASELINES_EV10: eval_bop methods (e.g. model,retrieval,random) run with the shipped model on the
@@ -39,9 +40,9 @@ timeout 150 python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects
   --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
 echo "data done at +$(( $(date +%s) - T0 )) s" | tee -a $R
 timeout $(( $(left) - 20 )) python -m opformer_mf.estimator.train --data /tmp/d224 --out $RUN --model-preset $PRESET \
-  --batch 32 --templates-per-step 8 --lr 5e-4 --warmup 200 --steps 1000000 --max-minutes $TOTAL_MIN \
+  --batch 32 --templates-per-step 8 --lr ${LR:-5e-4} --warmup ${WARMUP:-200} --steps 1000000 --max-minutes $TOTAL_MIN \
   --job-minutes $CHUNK_MIN --time-schedule --workers 12 --val-every 1500 --ckpt-every 100000 --log-every 50 \
-  --val-objects 8 --val-heldout-objects 8 --val-images 48 --val-workers 8 --state-precision compact \
+  --val-objects ${VAL_OBJECTS:-8} --val-heldout-objects ${VAL_OBJECTS:-8} --val-images ${VAL_IMAGES:-48} --val-workers 8 --state-precision compact \
   --no-progress $EXTRA 2>&1 | grep -v Warning | grep "train:\|step .*val/\|resumed\|Error\|error" | tail -12 | tee -a $R
 echo "train done at +$(( $(date +%s) - T0 )) s" | tee -a $R
 python - $RUN $CHUNK <<'PY'
