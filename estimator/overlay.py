@@ -1,7 +1,9 @@
-"""Pose overlays: the projected silhouette contour and the object axes of each estimate, drawn on the test image.
+"""Pose overlays: the projected silhouette contour and the object axes of each estimate, drawn on the test image;
+and the refinement overlay: coarse and refined contours side by side, with ground truth and scores when given.
 
 Shapes per object: a ``Mesh`` (triangles rasterised with ``cv2.fillPoly``: exact silhouette), a ``TemplateSet``
 (its views' object points, splatted and closed: a silhouette good to a few pixels) or an [N, 3] point array (mm).
+Text is drawn with Pillow's bundled font.
 """
 
 from __future__ import annotations
@@ -13,9 +15,13 @@ import numpy as np
 
 from opformer_mf.geometry import check_K
 
-__all__ = ["draw_pose_overlay", "silhouette_mask"]
+__all__ = ["COARSE_COLOUR", "GT_COLOUR", "REFINED_COLOUR", "draw_pose_overlay", "draw_refinement_overlay",
+           "silhouette_mask"]
 
 _AXIS_COLOURS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x red, y green, z blue (RGB)
+COARSE_COLOUR = (255, 140, 0)  # orange
+REFINED_COLOUR = (0, 220, 90)  # green
+GT_COLOUR = (255, 255, 255)  # white
 
 
 def _pose_of(e: Any) -> tuple[int, np.ndarray] | None:
@@ -117,9 +123,7 @@ def draw_pose_overlay(
         shape = shapes.get(obj_id)
         if shape is None:
             continue
-        mask = silhouette_mask(shape, K, T, (H, W))
-        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(img, contours, -1, tuple(int(c) for c in colour), int(thickness), lineType=cv2.LINE_AA)
+        _draw_contour(img, shape, K, T, colour, thickness)
         if axes:
             _, _, centre, radius = _shape_data(shape)
             ends = np.concatenate([centre[None], centre[None] + np.eye(3) * 0.5 * radius])
@@ -131,3 +135,75 @@ def draw_pose_overlay(
                     p = tuple(int(round(v)) for v in uv[k + 1])
                     cv2.line(img, o, p, _AXIS_COLOURS[k], int(thickness), lineType=cv2.LINE_AA)
     return img
+
+
+def _draw_contour(img: np.ndarray, shape: Any, K: np.ndarray, T: np.ndarray, colour: tuple[int, int, int],
+                  thickness: int) -> np.ndarray:  # fmt: skip
+    """Draw (in place) the silhouette contour of ``shape`` at T; returns its mask [H, W] bool."""
+    import cv2
+
+    mask = silhouette_mask(shape, K, T, img.shape[:2])
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, tuple(int(c) for c in colour), int(thickness), lineType=cv2.LINE_AA)
+    return mask
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)  # Pillow >= 10.1: the bundled scalable font
+    except TypeError:
+        return ImageFont.load_default()
+
+
+def draw_refinement_overlay(
+    image: np.ndarray,  # [H, W, 3] uint8 RGB
+    K: np.ndarray,  # [3, 3]
+    result: Any,  # estimator.refine.RefineResult
+    shapes: Mapping[int, Any],  # obj_id -> Mesh | TemplateSet | [N, 3] points (mm)
+    gt: Iterable[Any] | None = None,  # ground-truth poses: (obj_id, T) pairs, PoseEstimates or BOP-like dicts
+    thickness: int = 2,
+) -> np.ndarray:
+    """[H + header, 2 W, 3] uint8: the coarse poses' contours (left) and the refined ones (right), each labelled with
+    its score, ground truth in white on both when given, and a header naming the panels, the mode and the colours.
+    Instances without a coarse pose or a shape are skipped."""
+    from PIL import Image, ImageDraw
+
+    img = np.ascontiguousarray(np.asarray(image, dtype=np.uint8))
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"draw_refinement_overlay: image must be [H, W, 3] uint8, got {img.shape}")
+    K = check_K(K, "draw_refinement_overlay: K")
+    H, W = img.shape[:2]
+    left, right = img.copy(), img.copy()
+    for obj_id, T in [p for p in (_pose_of(g) for g in (gt or [])) if p is not None]:
+        if obj_id in shapes:
+            for panel in (left, right):
+                _draw_contour(panel, shapes[obj_id], K, T, GT_COLOUR, 1)
+    labels: list[tuple[int, int, str, tuple[int, int, int]]] = []  # (x, y, text, colour) in panel coordinates
+    for r in result.instances:
+        shape = shapes.get(int(r.obj_id))
+        if shape is None or r.reason == "no coarse pose":
+            continue
+        for x0, panel, T, score, colour in ((0, left, r.T_coarse, r.score_coarse, COARSE_COLOUR),
+                                            (W, right, r.T, r.score, REFINED_COLOUR)):  # fmt: skip
+            m = _draw_contour(panel, shape, K, T, colour, thickness)
+            v, u = np.nonzero(m)
+            if len(v) and np.isfinite(score):
+                labels.append((x0 + int(u.min()), max(0, int(v.min()) - 14), f"{score:.2f}", colour))
+    size = max(10, min(16, H // 24))
+    head = size + 8
+    canvas = Image.new("RGB", (2 * W, H + head), (0, 0, 0))
+    canvas.paste(Image.fromarray(np.concatenate([left, right], axis=1)), (0, head))
+    draw = ImageDraw.Draw(canvas)
+    font = _font(size)
+    changed = sum(r.changed for r in result.instances)
+    draw.text((4, 3), "coarse", fill=COARSE_COLOUR, font=font)
+    draw.text((W + 4, 3), f"refined ({result.mode}, {changed} changed)", fill=REFINED_COLOUR, font=font)
+    if gt is not None:
+        draw.text((2 * W - 4 - draw.textlength("ground truth", font=font), 3), "ground truth", fill=GT_COLOUR,
+                  font=font)  # fmt: skip
+    small = _font(max(9, size - 3))
+    for x, y, text, colour in labels:
+        draw.text((x, y + head), text, fill=colour, font=small)
+    return np.asarray(canvas)

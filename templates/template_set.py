@@ -5,7 +5,9 @@ On disk a TemplateSet is a valid BOP scene plus ``nocs/`` and ``templates.json``
     rgb/000000.png  depth/000000.png  mask_visib/000000_000000.png  nocs/000000.png
     scene_camera.json  scene_gt.json  scene_gt_info.json  templates.json
 
-CAD- and NeRF-made sets are written and read by the same code; ``source`` says which made it.
+CAD- and NeRF-made sets are written and read by the same code; ``source`` says which made it, and
+``source["object"]`` (optional) names the object file it was rendered from (a mesh, or the NeRF of onboarding), so
+pose refinement can render that object again (``templates.renderable.renderable_for_templates``).
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ from opformer_mf.files import (
 from opformer_mf.geometry import check_K, check_pose, icosphere, rescale_K
 from opformer_mf.nocs import ObjectFrame
 
-__all__ = ["TemplateSet", "TemplateSetError", "FORMAT_VERSION"]
+__all__ = ["TemplateSet", "TemplateSetError", "FORMAT_VERSION", "OBJECT_KEY"]
 
 FORMAT_VERSION = 1
 NOCS_SCALE = 65535.0
+OBJECT_KEY = "object"  # source[OBJECT_KEY]: the object file (absolute, or relative to the set's directory)
 
 
 class TemplateSetError(DataError):
@@ -52,8 +55,9 @@ class TemplateSet:
     frame: ObjectFrame  # normalisation used for NOCS
     level: int  # icosphere level of the viewpoints
     view_vertex: np.ndarray  # [N] int64: icosphere vertex of each view
-    source: dict = field(default_factory=dict)  # {"type": "cad" | "nerf", "from": ..., ...}
+    source: dict = field(default_factory=dict)  # {"type": "cad" | "nerf", "from": ..., "object": file, ...}
     render_settings: dict = field(default_factory=dict)
+    directory: Path | None = field(default=None, compare=False)  # where it was loaded from / saved to, if anywhere
 
     # ---------------------------------------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -75,6 +79,10 @@ class TemplateSet:
         """Object coordinates (mm) [H, W, 3] of view ``i``, decoded from NOCS (0 outside the mask)."""
         pts = self.frame.from_nocs(self.nocs[i])
         return np.where(self.mask[i][..., None], pts, 0.0)
+
+    def with_object(self, path: str | Path) -> "TemplateSet":
+        """The same set recording ``path`` as the object file it was made from (``source["object"]``)."""
+        return dataclasses.replace(self, source={**self.source, OBJECT_KEY: str(Path(path).resolve())})
 
     def fingerprint(self) -> str:
         """Content hash: changes whenever pixels, poses or intrinsics change (for embedding caches)."""
@@ -194,7 +202,7 @@ class TemplateSet:
                 "obj_id": int(self.obj_id),
                 "num_views": int(n),
                 "image_size": [int(H), int(W)],
-                "source": self.source,
+                "source": _source_for(self.source, out_dir),
                 "icosphere_level": int(self.level),
                 "view_vertex": [int(v) for v in self.view_vertex],
                 "neighbours": self.neighbours,
@@ -209,6 +217,7 @@ class TemplateSet:
             (tmp / "scene_gt.json").write_text(json.dumps(scene_gt, indent=1))
             (tmp / "scene_gt_info.json").write_text(json.dumps(scene_gt_info, indent=1))
             (tmp / "templates.json").write_text(json.dumps(meta, indent=1))
+        self.directory = out_dir
         return out_dir
 
     @classmethod
@@ -289,7 +298,23 @@ class TemplateSet:
         ts = cls(
             obj_id=int(meta["obj_id"]), rgb=rgb, depth=depth, mask=mask, nocs=nocs, K=K, poses=poses, frame=frame,
             level=level, view_vertex=view_vertex, source=meta.get("source", {}),
-            render_settings=meta.get("render_settings", {}),
+            render_settings=meta.get("render_settings", {}), directory=path,
         )  # fmt: skip
         ts.validate(str(path))
         return ts
+
+
+def _source_for(source: dict, out_dir: Path) -> dict:
+    """``source`` as written into ``out_dir``: an absolute object path inside the folder that holds ``out_dir`` (e.g.
+    onboarding's ``OUT/nerf/nerf.pt`` next to ``OUT/templates``) becomes relative, so the folder can move."""
+    obj = source.get(OBJECT_KEY)
+    if not isinstance(obj, str) or not Path(obj).is_absolute():
+        return source
+    parent = Path(out_dir).resolve().parent
+    try:
+        Path(obj).relative_to(parent)
+    except ValueError:
+        return source
+    import os
+
+    return {**source, OBJECT_KEY: os.path.relpath(obj, Path(out_dir).resolve())}
