@@ -176,10 +176,6 @@ def draw_refinement_overlay(
     K = check_K(K, "draw_refinement_overlay: K")
     H, W = img.shape[:2]
     left, right = img.copy(), img.copy()
-    for obj_id, T in [p for p in (_pose_of(g) for g in (gt or [])) if p is not None]:
-        if obj_id in shapes:
-            for panel in (left, right):
-                _draw_contour(panel, shapes[obj_id], K, T, GT_COLOUR, 1)
     labels: list[tuple[int, int, str, tuple[int, int, int]]] = []  # (x, y, text, colour) in panel coordinates
     for r in result.instances:
         shape = shapes.get(int(r.obj_id))
@@ -191,6 +187,10 @@ def draw_refinement_overlay(
             v, u = np.nonzero(m)
             if len(v) and np.isfinite(score):
                 labels.append((x0 + int(u.min()), max(0, int(v.min()) - 14), f"{score:.2f}", colour))
+    for obj_id, T in [p for p in (_pose_of(g) for g in (gt or [])) if p is not None]:
+        if obj_id in shapes:  # on top: where an estimate is right, its contour shows on both sides of the line
+            for panel in (left, right):
+                _draw_contour(panel, shapes[obj_id], K, T, GT_COLOUR, 1)
     size = max(10, min(16, H // 24))
     head = size + 8
     canvas = Image.new("RGB", (2 * W, H + head), (0, 0, 0))
