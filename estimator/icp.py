@@ -9,6 +9,9 @@ for all instances, restricted per instance to its detection mask (or box).
 * Residual: the signed distance of the observed point from the model point's tangent plane (the model's normals
   are clean, a sensor's are not). Linearised about the model points' centroid (better conditioned than about the
   camera centre), solved by damped Gauss-Newton on se(3), re-associating after every step.
+* First the pose slides along the viewing ray of the object until the median depth difference of the associated
+  pairs vanishes (``ray_init``): an RGB pose is least sure of its distance, often by more than the gate below, and
+  along that ray the object's image hardly moves, so the association survives the move.
 * Robustness (occluders, background, a loose mask): pairs further apart than a gate are dropped (``gate_mm``, then
   3 robust standard deviations of the current residuals, never below ``min_gate_mm``), and the rest are Huber-
   weighted at 1.345 robust standard deviations. Occluders lie in front of the model surface, the background behind
@@ -37,6 +40,7 @@ class ICPConfig:
     min_points: int = 12  # fewer associated points: the instance keeps its pose
     damping: float = 1e-4  # Levenberg-Marquardt damping, relative to the normal matrix's diagonal
     max_points: int = 600  # model points per instance (subsampled from the render)
+    ray_init: bool = True  # slide along the viewing ray to the median depth difference first (module notes)
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.min_points < 6 or self.max_points < self.min_points:
@@ -140,6 +144,8 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
     eye = torch.eye(6, device=dev, dtype=dt)
     inl = torch.zeros(B, dtype=torch.long, device=dev)
     rmse = torch.full((B,), float("nan"), device=dev, dtype=dt)
+    if cfg.ray_init:
+        T = _slide_along_ray(points, normals, valid, T, depth, K, masks, cfg.min_points)
     for _ in range(cfg.steps):
         pc, nc, q, ok = _associate(points, normals, valid, T, depth, K, masks)
         dist = (q - pc).norm(dim=-1)
@@ -162,6 +168,26 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
         delta = torch.where((inl >= cfg.min_points)[:, None], delta, torch.zeros_like(delta))
         T = _apply(T, delta, c)
     return ICPResult(T, inl, rmse)
+
+
+def _median(x: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
+    """[B] median of x [B, n] over ok, and the count of ok."""
+    n = ok.sum(1)
+    srt = torch.where(ok, x, torch.full_like(x, float("inf"))).sort(dim=1).values
+    return srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0], n
+
+
+def _slide_along_ray(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Tensor, masks: Tensor,
+                     min_points: int) -> Tensor:  # fmt: skip
+    """T moved along the ray through its translation (t scaled) so that the median (observed - model) depth of the
+    associated pairs becomes 0. Unchanged with fewer than ``min_points`` pairs."""
+    pc, _, q, ok = _associate(P, N, w, T, depth, K, masks)
+    dz, n = _median(q[..., 2] - pc[..., 2], ok)
+    zc, _ = _median(pc[..., 2], ok)
+    s = torch.where(n >= min_points, (zc + dz) / zc.clamp_min(1e-6), torch.ones_like(zc))
+    out = T.clone()
+    out[:, :3, 3] = T[:, :3, 3] * s[:, None]
+    return out
 
 
 def _apply(T: Tensor, delta: Tensor, c: Tensor) -> Tensor:

@@ -79,7 +79,7 @@ class RefineConfig:
     min_translation_mm: float = 0.05
     # refinement is local: a pose further than this from the coarse one is not kept, whatever its score (a wrong
     # object or a wrong match can raise a score far away)
-    max_rotation_deg: float = 30.0
+    max_rotation_deg: float = 60.0
     max_translation_radii: float = 1.0  # object radii
     max_depth_jump: float = 0.1  # lifting / surface points: max depth spread of neighbouring pixels, object radii
     depth_render_size: int = 128  # depth: px of the render whose surface points ICP fits
