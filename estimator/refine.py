@@ -470,13 +470,30 @@ def _lift(depth: np.ndarray, K: np.ndarray, T: np.ndarray, uv: np.ndarray, max_j
     return (cam - T[:3, 3]) @ T[:3, :3], ok
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    u = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / u) if u else 0.0
+def _soft_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of a bool mask and a soft one in [0, 1] (sum of minima over sum of maxima)."""
+    a = a.astype(np.float32)
+    u = np.maximum(a, b).sum()
+    return float(np.minimum(a, b).sum() / u) if u > 0 else 0.0
+
+
+@dataclass
+class _View:
+    """One instance's crop at the current pose and what it holds."""
+
+    crop: CropCamera
+    pixels: np.ndarray  # [S, S, 3] uint8 the image in the crop
+    inside: np.ndarray  # [P] bool patch centres inside the image
+    test_fg: np.ndarray  # [P] bool ... and on the detection mask (when there is one)
+    mask: np.ndarray | None  # [S, S] float32 detection mask in the crop (bilinear), None without one
+    nocs: np.ndarray | None  # [S, S, 3] ground-truth NOCS in the crop (oracle descriptors), None without
 
 
 class _RgbObserver:
-    """Render at the given poses, compare each crop with its render: the poses' scores and the next poses."""
+    """Render at the given poses, compare each crop with its render: the poses' scores and the next poses.
+
+    The crop follows the pose (centred on its projected bounding sphere), so a pose's score is a function of the pose
+    alone, and the patch grid meets the object at a new phase every iteration."""
 
     def __init__(self, image, K, dets, obj, provider, cfg: RefineConfig, timings: dict[str, float]) -> None:
         self.image, self.K, self.dets, self.obj, self.provider, self.cfg = image, K, dets, obj, provider, cfg
@@ -485,22 +502,36 @@ class _RgbObserver:
         if cfg.crop_size % self.patch:
             raise ValueError(f"RefineConfig.crop_size {cfg.crop_size} is not a multiple of the patch size {self.patch}")
 
+    def _view(self, i: int, T: np.ndarray) -> _View | str:
+        """Instance i's crop at pose T, or why there is none."""
+        import cv2
+
+        d, p, S, hw = self.dets[i], self.patch, self.cfg.crop_size, self.image.shape[:2]
+        try:
+            crop = crop_camera(self.K, sphere_box(T, self.obj.frame, self.K), S, self.cfg.crop_pad)
+        except ValueError as e:
+            return str(e)
+        mask = None if d.mask is None else warp_to_crop(np.asarray(d.mask, np.float32), crop, cv2.INTER_LINEAR)
+        return _View(crop, warp_to_crop(self.image, crop), _test_patches(None, crop, hw, p), _test_patches(d, crop, hw, p),
+                     mask, None if d.nocs is None else _crop_nocs(d.nocs, crop))  # fmt: skip
+
     def __call__(self, idx: np.ndarray, Ts: np.ndarray) -> _Obs:
-        cfg, S = self.cfg, self.cfg.crop_size
+        S = self.cfg.crop_size
         k = len(idx)
         score, cand, why = np.zeros(k), [None] * k, [None] * k
-        crops, keep = [], []
-        for j, T in enumerate(Ts):
-            try:
-                crops.append(crop_camera(self.K, sphere_box(T, self.obj.frame, self.K), S, cfg.crop_pad))
+        views, keep = [], []
+        for j, (i, T) in enumerate(zip(idx, Ts)):
+            v = self._view(int(i), T)
+            if isinstance(v, str):
+                why[j] = v
+            else:
+                views.append(v)
                 keep.append(j)
-            except ValueError as e:
-                why[j] = str(e)
         if not keep:
             return _Obs(score, cand, why)
-        Tc = np.stack([pose_to_crop(Ts[j], c) for j, c in zip(keep, crops)])
+        Tc = np.stack([pose_to_crop(Ts[j], v.crop) for j, v in zip(keep, views)])
         t0 = time.perf_counter()
-        rb = self.obj.render(np.stack([c.K for c in crops]), Tc, S, S)
+        rb = self.obj.render(np.stack([v.crop.K for v in views]), Tc, S, S)
         self.timings["render"] += time.perf_counter() - t0
         full = rb.mask.reshape(len(rb), -1).any(1)
         for n in np.nonzero(~full)[0]:
@@ -508,49 +539,48 @@ class _RgbObserver:
         sel = np.nonzero(full)[0]
         if len(sel):
             rb = RenderBatch(rb.rgb[sel], rb.depth[sel], rb.xyz[sel]) if len(sel) < len(rb) else rb
-            self._compare([keep[n] for n in sel], [crops[n] for n in sel], Tc[sel], rb, [self.dets[idx[keep[n]]]
-                          for n in sel], score, cand, why)  # fmt: skip
+            self._compare([keep[n] for n in sel], [views[n] for n in sel], Tc[sel], rb, score, cand, why)
         return _Obs(score, cand, why)
 
-    def _describe(self, crops: list[CropCamera], Tc: np.ndarray, rb: RenderBatch, dets: list):
+    def _describe(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch):
         """Descriptors of the B test crops (rows 0..B-1) and, for the sub-patch step, of the renders as images (rows
         B..2B-1), against the renders as a B-view template set (view n = instance n)."""
         cfg, dev, frame = self.cfg, self.provider.device, self.obj.frame
-        B = len(crops)
+        B = len(views)
         # level 0 / vertex 0: the views have no icosphere meaning (nothing here asks for neighbours)
-        ts = TemplateSet(obj_id=int(dets[0].obj_id), rgb=rb.rgb, depth=rb.depth, mask=rb.mask, nocs=rb.nocs(frame),
-                         K=np.stack([c.K for c in crops]), poses=Tc, frame=frame, level=0,
+        ts = TemplateSet(obj_id=int(self.dets[0].obj_id), rgb=rb.rgb, depth=rb.depth, mask=rb.mask,
+                         nocs=rb.nocs(frame), K=np.stack([v.crop.K for v in views]), poses=Tc, frame=frame, level=0,
                          view_vertex=np.zeros(B, np.int64))  # fmt: skip
         emb = self.provider.encode_templates(ts)
-        x = [np.stack([warp_to_crop(self.image, c) for c in crops])] + ([rb.rgb] if cfg.subpatch else [])
+        x = [np.stack([v.pixels for v in views])] + ([rb.rgb] if cfg.subpatch else [])
         x = torch.from_numpy(np.concatenate(x)).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
         oracle = None
-        if all(d.nocs is not None for d in dets):  # ground truth for oracle descriptors (tests)
+        if all(v.nocs is not None for v in views):  # ground truth for oracle descriptors (tests)
             from .pipeline import OracleInputs
 
-            nocs = [_crop_nocs(d.nocs, c) for d, c in zip(dets, crops)]
+            nocs = [v.nocs for v in views]
             if cfg.subpatch:
                 nocs += list(np.where(rb.mask[..., None], rb.nocs(frame), np.nan))
             oracle = OracleInputs(torch.from_numpy(np.stack(nocs).astype(np.float32)).to(dev))
         return self.provider.describe(x, oracle, emb, {})
 
-    def _compare(self, js: list[int], crops: list[CropCamera], Tc: np.ndarray, rb: RenderBatch, dets: list,
-                 score: np.ndarray, cand: list, why: list) -> None:  # fmt: skip
+    def _compare(self, js: list[int], views: list[_View], Tc: np.ndarray, rb: RenderBatch, score: np.ndarray,
+                 cand: list, why: list) -> None:  # fmt: skip
         """Scores and candidate poses of instances ``js`` (written into score / cand / why)."""
         cfg, p, dev = self.cfg, self.patch, self.provider.device
         B, S = len(js), cfg.crop_size
         t0 = time.perf_counter()
-        desc = self._describe(crops, Tc, rb, dets)
+        desc = self._describe(views, Tc, rb)
         self.timings["describe"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        inside = np.stack([_test_patches(None, c, self.image.shape[:2], p) for c in crops])
-        test_fg = np.stack([_test_patches(d, c, self.image.shape[:2], p) for d, c in zip(dets, crops)])
-        views = torch.arange(B, device=dev).repeat(2 if cfg.subpatch else 1)
-        own, vr = _own_render(desc, views, B)
+        inside = np.stack([v.inside for v in views])
+        test_fg = np.stack([v.test_fg for v in views])
+        rows = torch.arange(B, device=dev).repeat(2 if cfg.subpatch else 1)  # render of each row
+        own, vr = _own_render(desc, rows, B)
         Pt = vr.shape[1]
         L = list(cfg.match.layers) if cfg.match.layers is not None else list(range(desc.image.shape[1]))
-        a = desc.image.float()[:, L].transpose(1, 2).reshape(len(views), desc.image.shape[2], -1) / len(L)
-        t = own[:, L].transpose(1, 2).reshape(len(views), Pt, -1)
+        a = desc.image.float()[:, L].transpose(1, 2).reshape(len(rows), desc.image.shape[2], -1) / len(L)
+        t = own[:, L].transpose(1, 2).reshape(len(rows), Pt, -1)
         # Score: similarity of each crop patch to the render patch at the same place, over the render's foreground
         # (relative to the render's own, with the sub-patch rows), and the silhouette IoU with the detection mask.
         w = vr[:B] & torch.from_numpy(inside).to(dev)
@@ -579,11 +609,9 @@ class _RgbObserver:
             b, tp, q, off = b[keep], tp[keep], q[keep], off[keep]
         host = torch.cat([b[:, None].float(), tp[:, None].float(), q[:, None].float(), off.float()], 1).cpu().numpy()
         self.timings["match"] += time.perf_counter() - t0
-        for n, j in enumerate(js):
-            score[j] = aligned[n]
-            if dets[n].mask is not None:
-                score[j] = 0.5 * (score[j] + _iou(rb.mask[n], _mask_in(dets[n].mask, crops[n])))
-        self._solve(js, crops, Tc, rb.depth, host, cand, why)
+        for n, (j, v) in enumerate(zip(js, views)):
+            score[j] = aligned[n] if v.mask is None else 0.5 * (aligned[n] + _soft_iou(rb.mask[n], v.mask))
+        self._solve(js, [v.crop for v in views], Tc, rb.depth, host, cand, why)
 
     def _solve(self, js: list[int], crops: list[CropCamera], Tc: np.ndarray, depth: np.ndarray, host: np.ndarray,
                cand: list, why: list) -> None:  # fmt: skip
