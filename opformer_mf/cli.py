@@ -1,7 +1,9 @@
-"""The ``opformer-mf`` command line.
+"""The ``opformer-mf`` command line: it parses arguments and calls a workflow (``opformer_mf.workflows``).
 
-Each sub-command imports what it needs when it runs, so ``opformer-mf --help`` is instant and a missing optional
-dependency only affects the command that needs it.
+One ``_add_X(sub)`` (the parser) and ``_cmd_X(args)`` (the call) per command. Each command imports what it needs
+when it runs, so ``opformer-mf --help`` is instant and a missing optional dependency only affects the command that
+needs it. Exit codes: 0 done, 1 done but a result failed (a pose, the demo's estimate), 2 bad input or an error
+(one line; ``-v`` shows the traceback), 130 interrupted, 143 terminated (SIGTERM).
 """
 
 from __future__ import annotations
@@ -9,7 +11,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from pathlib import Path
 
 log = logging.getLogger("opformer_mf")
@@ -28,24 +29,55 @@ class CliError(Exception):
     """An error to report to the user in one line, without a traceback."""
 
 
+class _Choices:
+    """argparse choices read from a preset table only when needed (parsing that option, or --help), so that
+    building the parser imports nothing heavy."""
+
+    def __init__(self, module: str, name: str) -> None:
+        self.module, self.name = module, name
+
+    def _names(self) -> list[str]:
+        import importlib
+
+        return sorted(getattr(importlib.import_module(self.module), self.name))
+
+    def __contains__(self, item) -> bool:
+        return item in self._names()
+
+    def __iter__(self):
+        return iter(self._names())
+
+
+NERF_PRESETS = _Choices("opformer_mf.nerf.config", "PRESETS")
+DEVICE_HELP = "auto | cpu | cuda | cuda:N (default auto: CUDA when available)"
+
+
+def _verbose() -> argparse.ArgumentParser:
+    """``-v`` for a sub-command's parser too, so it may come after the sub-command."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log debug messages")
+    return p
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # templates
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_templates(sub) -> None:
-    p = sub.add_parser("templates", help="make TemplateSets (RGB, depth, NOCS at icosphere views)")
+    p = sub.add_parser("templates", parents=[_verbose()], help="make TemplateSets (RGB, depth, NOCS at icosphere views)")
     tsub = p.add_subparsers(dest="templates_cmd", required=True, metavar="{from-mesh}")
     m = tsub.add_parser(
-        "from-mesh",
+        "from-mesh", parents=[_verbose()],
         help="render templates of a CAD mesh",
         description="Render a mesh (OBJ+MTL, PLY with vertex colours or a BOP texture_file, GLB) at the vertices of "
         "an icosphere and write a TemplateSet directory plus a contact-sheet PNG of all views.",
     )
     m.add_argument("mesh", type=Path, help="mesh file")
     m.add_argument("--out", type=Path, required=True, help="output TemplateSet directory (must not exist)")
-    m.add_argument("--obj-id", type=int, default=1, help="object id stored in the set (default 1)")
+    m.add_argument("--obj-id", type=int, default=1, help="object id stored in the set (positive; default 1)")
     m.add_argument("--level", type=int, default=1, choices=range(4),
                    help="icosphere level: 0=12, 1=42 (paper default), 2=162, 3=642 views")  # fmt: skip
-    m.add_argument("--size", type=int, default=420, help="template size in pixels (default 420 = 30 x 30 patches)")
+    m.add_argument("--size", type=int, default=420,
+                   help="template size in pixels, a multiple of 14 (default 420 = 30 x 30 patches)")  # fmt: skip
     m.add_argument("--units", choices=["mm", "m", "auto"], default="mm",
                    help="units of the mesh file; metres are converted to mm (default mm)")  # fmt: skip
     m.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
@@ -53,19 +85,12 @@ def _add_templates(sub) -> None:
 
 
 def _cmd_templates_from_mesh(args) -> int:
-    from opformer_mf.templates.cad import templates_from_mesh
-    from opformer_mf.templates.contact_sheet import save_contact_sheet
-    from opformer_mf.templates.mesh import load_mesh
+    from opformer_mf.workflows.cad import templates_from_mesh_file
 
-    if args.out.exists() and not args.overwrite:
-        raise CliError(f"{args.out}: output directory exists (pass --overwrite to replace it)")
-    t0 = time.perf_counter()
-    mesh = load_mesh(args.mesh, units=args.units)
-    ts = templates_from_mesh(mesh, obj_id=args.obj_id, level=args.level, size=args.size, source=str(args.mesh))
-    ts.save(args.out, overwrite=args.overwrite)
-    sheet = save_contact_sheet(ts, args.out / "contact_sheet.png")
-    print(f"wrote {len(ts)} templates of obj {args.obj_id} ({args.size} px, level {args.level}) to {args.out} "
-          f"in {time.perf_counter() - t0:.1f} s; contact sheet {sheet}")  # fmt: skip
+    r = templates_from_mesh_file(args.mesh, args.out, obj_id=args.obj_id, level=args.level, size=args.size,
+                                 units=args.units, overwrite=args.overwrite)  # fmt: skip
+    print(f"wrote {r.n_templates} templates of obj {args.obj_id} ({args.size} px, level {args.level}) to {r.out_dir} "
+          f"in {r.seconds:.1f} s; contact sheet {r.contact_sheet}")  # fmt: skip
     return 0
 
 
@@ -74,7 +99,7 @@ def _cmd_templates_from_mesh(args) -> int:
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_demo(sub) -> None:
     p = sub.add_parser(
-        "demo",
+        "demo", parents=[_verbose()],
         help="run the whole toolkit on an embedded example (no data needed)",
         description="On a procedurally textured object: (1) CAD templates and their contact sheet; (2) a synthetic "
         "posed, masked capture -> hash-grid NeRF -> NeRF templates with a held-out quality report; (3) the "
@@ -86,7 +111,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--size", type=int, default=420, help="CAD template size in pixels")
     p.add_argument("--seed", type=int, default=0, help="seed of the procedural object")
     p.add_argument("--no-nerf", action="store_true", help="skip the model-free (NeRF) stage")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=_cmd_demo)
 
@@ -94,9 +119,10 @@ def _add_demo(sub) -> None:
 def _cmd_demo(args) -> int:
     from opformer_mf.workflows.demo import run_demo
 
-    print(run_demo(args.out, level=args.level, size=args.size, seed=args.seed, overwrite=args.overwrite,
-                   nerf=not args.no_nerf, device=args.device))  # fmt: skip
-    return 0
+    res = run_demo(args.out, level=args.level, size=args.size, seed=args.seed, overwrite=args.overwrite,
+                   nerf=not args.no_nerf, device=args.device)  # fmt: skip
+    print(res.summary)
+    return 0 if res.estimate_ok else 1
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -104,7 +130,7 @@ def _cmd_demo(args) -> int:
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_onboard(sub) -> None:
     p = sub.add_parser(
-        "onboard",
+        "onboard", parents=[_verbose()],
         help="posed, masked views -> NeRF -> TemplateSet (no CAD model)",
         description="Train a hash-grid NeRF on posed, masked views of one object and render its templates (RGB, "
         "depth, NOCS) at icosphere views, in the same format as CAD templates. Input: a BOP model-free onboarding "
@@ -123,16 +149,17 @@ def _add_onboard(sub) -> None:
     p.add_argument("--scale-mm", type=float, default=None,
                    help="millimetres per unit of transforms.json / COLMAP poses (1000 for metres); required there")
     p.add_argument("--out", type=Path, required=True, help="output folder (NeRF checkpoints, templates, report)")
-    p.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="default",
-                   help="NeRF preset: tiny (CPU, minutes), fast, default, quality (GPU)")
+    p.add_argument("--preset", choices=NERF_PRESETS, default="default", metavar="NAME",
+                   help="NeRF preset, one of %(choices)s (default %(default)s): tiny is the CPU one (minutes), the "
+                        "others are for a GPU")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the preset)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
                    help="training time budget: stop after S seconds of training (whichever of --steps and this comes "
                         "first; the lr decay follows the elapsed time) and write the checkpoint; a run resumed with "
                         "the same --out counts the time already spent")  # fmt: skip
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
-    p.add_argument("--size", type=int, default=420, help="template size in pixels")
+    p.add_argument("--size", type=int, default=420, help="template size in pixels (a multiple of 14)")
     p.add_argument("--max-views", type=int, default=None, help="use at most this many views (evenly spread)")
     p.add_argument("--image-scale", type=float, default=1.0, help="downscale input images by this factor")
     p.add_argument("--heldout", type=Path, default=None,
@@ -143,47 +170,15 @@ def _add_onboard(sub) -> None:
 
 
 def _cmd_onboard(args) -> int:
-    from opformer_mf import readers
-    from opformer_mf.nerf.config import NerfConfig
-    from opformer_mf.workflows.onboard import HeldOut, onboard_views
+    from opformer_mf.workflows.onboard import ViewSource, onboard, onboard_summary
 
-    held_root = args.heldout
-    if args.bop_onboarding is not None:
-        views = readers.read_bop_onboarding(args.bop_onboarding, args.obj_id, max_views=args.max_views,
-                                            image_scale=args.image_scale)  # fmt: skip
-        if held_root is None:
-            for cand in (args.bop_onboarding, args.bop_onboarding.parent):
-                if (cand / "heldout" / "gt.json").is_file():
-                    held_root = cand
-    else:
-        if args.scale_mm is None:
-            raise CliError("--scale-mm is required with --transforms / --colmap (e.g. 1000 for metres)")
-        if args.transforms is not None:
-            views = readers.read_transforms_json(args.transforms, args.scale_mm, masks_dir=args.masks,
-                                                 obj_id=args.obj_id, max_views=args.max_views,
-                                                 image_scale=args.image_scale)  # fmt: skip
-        else:
-            if args.images is None:
-                raise CliError("--colmap needs --images")
-            views = readers.read_colmap(args.colmap, args.images, args.masks, args.scale_mm, obj_id=args.obj_id,
-                                        max_views=args.max_views, image_scale=args.image_scale)  # fmt: skip
-    overrides = {"device": args.device, "max_seconds": args.max_seconds}
-    if args.steps is not None:
-        overrides["steps"] = args.steps
-    config = NerfConfig.preset(args.preset, **overrides)
-    held = HeldOut.from_synthetic_capture(held_root) if held_root is not None else None
-    res = onboard_views(views, args.out, config=config, level=args.level, size=args.size, heldout=held,
-                        overwrite=args.overwrite)  # fmt: skip
-    q = res.quality
-    extra = ""
-    if "psnr" in q:
-        extra = (f"; held-out PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE {q['depth_mae_mm']:.2f} mm "
-                 f"({q['depth_mae_pct_diameter']:.2f}% of diameter)")
-    st = q.get("train", {})
-    if st:
-        extra = f"; {st['steps']} steps, {st['seconds']:.1f} s training (stopped by {st['stopped_by']})" + extra
-    print(f"onboarded obj {views.obj_id} from {len(views)} views: NeRF {res.seconds_train:.1f} s, "
-          f"{len(res.templates)} templates {res.seconds_templates:.1f} s -> {args.out}{extra}")
+    source = ViewSource(bop_onboarding=args.bop_onboarding, transforms=args.transforms, colmap=args.colmap,
+                        images=args.images, masks=args.masks, scale_mm=args.scale_mm, obj_id=args.obj_id,
+                        max_views=args.max_views, image_scale=args.image_scale)  # fmt: skip
+    res = onboard(source, args.out, preset=args.preset, steps=args.steps, max_seconds=args.max_seconds,
+                  device=args.device, level=args.level, size=args.size, heldout=args.heldout,
+                  overwrite=args.overwrite)  # fmt: skip
+    print(onboard_summary(res))
     return 0
 
 
@@ -192,7 +187,7 @@ def _cmd_onboard(args) -> int:
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_capture(sub) -> None:
     p = sub.add_parser(
-        "capture",
+        "capture", parents=[_verbose()],
         help="phone video or image folder -> SfM poses -> object -> (NeRF -> templates)",
         description="Select sharp, well-spread frames from a video (or an image folder), register them with "
         "pycolmap SfM (SIFT, one shared camera, undistorted to PINHOLE), find the object as the region the cameras "
@@ -211,39 +206,26 @@ def _add_capture(sub) -> None:
     p.add_argument("--masks", type=Path, default=None, help="per-frame masks named like the frames (override)")
     p.add_argument("--obj-id", type=int, default=1, help="object id of the output")
     p.add_argument("--poses-only", action="store_true", help="stop after SfM and the object box")
-    p.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="default",
-                   help="NeRF preset: tiny (CPU, minutes), fast, default, quality (GPU); without --masks, tiny also "
-                        "picks the CPU preset of the mask field, the others its GPU one")
+    p.add_argument("--preset", choices=NERF_PRESETS, default="default", metavar="NAME",
+                   help="NeRF preset, one of %(choices)s (default %(default)s): tiny is the CPU one, the others are "
+                        "for a GPU; without --masks it also picks the mask field's preset of that name, else its "
+                        "default (GPU) one")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")
     p.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
-    p.add_argument("--size", type=int, default=420, help="template size in pixels")
+    p.add_argument("--size", type=int, default=420, help="template size in pixels (a multiple of 14)")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=_cmd_capture)
 
 
 def _cmd_capture(args) -> int:
-    from opformer_mf.capture.pipeline import run_capture
+    from opformer_mf.workflows.capture import capture_and_onboard
 
-    train = None
-    if args.masks is None and not args.poses_only:
-        # No masks: they come from the object opacity of a layered radiance field fitted to the unmasked frames.
-        from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
-
-        train = capture_mask_trainer(MaskFieldConfig.preset("tiny" if args.preset == "tiny" else "default"))
-    res = run_capture(args.input, args.out, scale_mm=args.scale_mm, object_size_mm=args.object_size_mm,
-                      masks_dir=args.masks, obj_id=args.obj_id, poses_only=args.poses_only, train_nerf=train,
-                      overwrite=args.overwrite)  # fmt: skip
-    for w in res.warnings:
-        log.warning(w)
-    print(res.summary())
-    if res.masks is not None and res.units == "mm" and not args.poses_only:
-        from opformer_mf.nerf.config import NerfConfig
-        from opformer_mf.workflows.onboard import onboard_views
-
-        overrides = {} if args.steps is None else {"steps": args.steps}
-        onb = onboard_views(res.posed_views(args.obj_id), args.out / "onboarding_result",
-                            config=NerfConfig.preset(args.preset, **overrides), level=args.level, size=args.size)  # fmt: skip
-        print(f"templates: {len(onb.templates)} views in {args.out / 'onboarding_result' / 'templates'}")
+    run = capture_and_onboard(args.input, args.out, scale_mm=args.scale_mm, object_size_mm=args.object_size_mm,
+                              masks_dir=args.masks, obj_id=args.obj_id, poses_only=args.poses_only, preset=args.preset,
+                              steps=args.steps, level=args.level, size=args.size, device=args.device,
+                              overwrite=args.overwrite)  # fmt: skip
+    print(run.summary())
     return 0
 
 
@@ -252,7 +234,7 @@ def _cmd_capture(args) -> int:
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_estimate(sub) -> None:
     p = sub.add_parser(
-        "estimate",
+        "estimate", parents=[_verbose()],
         help="templates + image + K + detections -> 6D poses (OPFormer)",
         description="Estimate the 6D pose (mm, OpenCV camera) of each detection in an image from the objects' "
         "TemplateSets (CAD- or NeRF-made alike). Writes the poses (obj_id, R, t, score, inliers, or a failure "
@@ -260,45 +242,41 @@ def _add_estimate(sub) -> None:
     )
     p.add_argument("--templates", type=Path, nargs="+", required=True, metavar="DIR", help="TemplateSet directories")
     p.add_argument("--image", type=Path, required=True, help="RGB test image")
-    p.add_argument("--K", required=True, help="intrinsics fx,fy,cx,cy or a JSON file with cam_K")
+    p.add_argument("--K", required=True,
+                   help="intrinsics fx,fy,cx,cy, a JSON file with cam_K, or a BOP scene_camera.json (with --im-id)")
     det = p.add_mutually_exclusive_group(required=True)
     det.add_argument("--detections", type=Path, help="BOP default-detections JSON or a list of {obj_id, bbox}")
     det.add_argument("--bbox", help="one box x,y,w,h (with --obj-id)")
     p.add_argument("--obj-id", type=int, default=None, help="object of --bbox (default: the only template set's)")
     p.add_argument("--scene-id", type=int, default=None, help="keep only detections of this BOP scene")
-    p.add_argument("--im-id", type=int, default=None, help="keep only detections of this BOP image")
+    p.add_argument("--im-id", type=int, default=None,
+                   help="BOP image id: its camera in a scene_camera.json --K, and only its detections")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="poses JSON; the overlay goes next to it")
     w = p.add_mutually_exclusive_group()
     w.add_argument("--weights", type=Path, default=None, help="model file (default: the shipped small model)")
     w.add_argument("--random-init", action="store_true", help="untrained network of the default architecture (timing)")
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
+    p.add_argument("--allow-failures", action="store_true",
+                   help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
     p.set_defaults(func=_cmd_estimate)
 
 
 def _cmd_estimate(args) -> int:
-    from opformer_mf.workflows.estimate import estimate_image, load_detections, parse_K
+    from opformer_mf.workflows.estimate import run_estimate
 
-    K = parse_K(args.K)
-    if args.bbox is not None:
-        try:
-            box = [float(v) for v in args.bbox.split(",")]
-        except ValueError:
-            raise CliError(f"--bbox {args.bbox!r}: expected x,y,w,h") from None
-        obj = args.obj_id
-        if obj is None:
-            if len(args.templates) != 1:
-                raise CliError("--bbox with several template sets needs --obj-id")
-            from opformer_mf.files import read_json
-
-            obj = int(read_json(args.templates[0] / "templates.json")["obj_id"])
-        dets = [{"obj_id": obj, "bbox": box, "score": 1.0}]
-    else:
-        dets = load_detections(args.detections, args.scene_id, args.im_id)
-    res = estimate_image(args.templates, args.image, K, dets, args.out, weights=args.weights,
-                         random_init=args.random_init, device=args.device)  # fmt: skip
+    res = run_estimate(args.templates, args.image, args.K, args.out, bbox=args.bbox, obj_id=args.obj_id,
+                       detections=args.detections, scene_id=args.scene_id, im_id=args.im_id, weights=args.weights,
+                       random_init=args.random_init, device=args.device)  # fmt: skip
+    n = len(res["poses"])
     ok = sum(p["success"] for p in res["poses"])
-    print(f"{ok}/{len(res['poses'])} poses estimated in {res['seconds']:.2f} s -> {args.out} "
-          f"(overlay {args.out.with_name(args.out.stem + '_overlay.png')})")
+    print(f"{ok}/{n} poses estimated in {res['seconds_total']:.2f} s ({res['seconds']:.2f} s estimating, the rest "
+          f"loading the model and embedding the templates) -> {args.out} "
+          f"(overlay {args.out.with_name(args.out.stem + '_overlay.png')})")  # fmt: skip
+    if ok < n and not args.allow_failures:
+        reasons = sorted({p["reason"] for p in res["poses"] if not p["success"]})
+        print(f"opformer-mf: {n - ok} of {n} detections got no pose ({'; '.join(reasons)}); pass --allow-failures "
+              "to exit 0 anyway", file=sys.stderr)  # fmt: skip
+        return 1
     return 0
 
 
@@ -306,15 +284,20 @@ def _cmd_estimate(args) -> int:
 # bop
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_bop(sub) -> None:
-    p = sub.add_parser("bop", help="BOP datasets: score results, make synthetic test sets")
+    p = sub.add_parser("bop", parents=[_verbose()], help="BOP datasets: score results, make synthetic test sets")
     bsub = p.add_subparsers(dest="bop_cmd", required=True, metavar="{evaluate,synth}")
+    _add_bop_evaluate(bsub)
+    _add_bop_synth(bsub)
+
+
+def _add_bop_evaluate(bsub) -> None:
     e = bsub.add_parser(
-        "evaluate",
+        "evaluate", parents=[_verbose()],
         help="score a pose CSV exactly as the BOP toolkit does",
         description="Score a BOP results file ({method}_{dataset}-{split}.csv: scene_id,im_id,obj_id,score,R,t,time) "
         "against a dataset's ground truth with models_eval/. localization = BOP19 average recall (VSD, MSSD, MSPD); "
         "detection = BOP24 mAP (MSSD, MSPD). Prints a per-object and overall table and writes the scores JSON with "
-        "the toolkit's key names.",
+        "the toolkit's key names. A file whose name names another dataset is refused.",
     )
     e.add_argument("--dataset", type=Path, required=True, help="BOP dataset root (models_eval/, SPLIT/, targets)")
     e.add_argument("--split", default="test", help="split folder (default test)")
@@ -324,26 +307,63 @@ def _add_bop(sub) -> None:
     e.add_argument("--no-vsd", action="store_true", help="skip VSD (no rendering); the BOP19 AR is then not reported")
     e.add_argument("--targets", default=None, help="targets file name (default test_targets_bop19/bop24.json)")
     e.add_argument("--out", type=Path, default=None, help="scores JSON (default: next to the results file)")
+    e.add_argument("--strict", action="store_true", help="fail (instead of warning) when no row matches a target")
     e.set_defaults(func=_cmd_bop_evaluate)
-    from opformer_mf.synthetic.bop_synth import add_synth_parser
-
-    add_synth_parser(bsub)
 
 
 def _cmd_bop_evaluate(args) -> int:
-    from opformer_mf.bop.evaluate import EvalOptions, evaluate, format_table
+    from opformer_mf.bop.evaluate import format_table
+    from opformer_mf.workflows.evaluation import score_results
 
-    task = "bop19" if args.task == "localization" else "bop24"
-    renderer = None
-    if task == "bop19" and not args.no_vsd:
-        from opformer_mf.templates.bop_depth import DatasetDepthRenderer
-
-        renderer = DatasetDepthRenderer(args.dataset)
-    out = args.out or args.results.with_name(args.results.stem + f"_scores_{task}.json")
-    res = evaluate(args.dataset, args.split, args.results, task=task, use_vsd=not args.no_vsd,
-                   depth_renderer=renderer, out_json=out, options=EvalOptions(targets_filename=args.targets))  # fmt: skip
+    res, out = score_results(args.dataset, args.results, split=args.split, task=args.task, use_vsd=not args.no_vsd,
+                             targets_filename=args.targets, out_json=args.out, strict=args.strict)  # fmt: skip
     print(format_table(res))
     print(f"scores written to {out}")
+    return 0
+
+
+def _add_bop_synth(bsub) -> None:
+    p = bsub.add_parser(
+        "synth", parents=[_verbose()],
+        help="render a synthetic BOP test split (GT, targets, default detections) from meshes",
+        description="Render textured meshes into cluttered multi-object scenes at random poses and write a BOP "
+        "dataset: models/ + models_eval/ with models_info.json, {split}/{scene}/ with rgb, depth, mask, mask_visib and "
+        "scene_camera/gt/gt_info JSON (as bop_toolkit computes them), test_targets_bop19/24.json, camera.json and "
+        "default detections (CNOS format: ground-truth masks with jitter plus false positives).",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--meshes", nargs="+", type=Path, metavar="MESH",
+                     help="mesh files (PLY/OBJ/GLB, textured or vertex-coloured) or folders of them (a BOP models/ "
+                     "folder: ids from the obj_XXXXXX.ply names)")  # fmt: skip
+    src.add_argument("--procedural", type=int, metavar="N", help="use N procedurally textured objects instead")
+    p.add_argument("--out", type=Path, required=True, help="output dataset folder (must not exist)")
+    p.add_argument("--obj-ids", type=int, nargs="+", help="object id of each mesh (default: from BOP names, else 1..N)")
+    p.add_argument("--scenes", type=int, default=2, help="number of scenes (default 2)")
+    p.add_argument("--images-per-scene", type=int, default=10, help="images per scene (default 10)")
+    p.add_argument("--objects-per-image", type=int, nargs=2, default=(3, 5), metavar=("MIN", "MAX"),
+                   help="objects per image, inclusive range (default 3 5)")  # fmt: skip
+    p.add_argument("--max-instances", type=int, default=2, help="max instances of one object per image (default 2)")
+    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    p.add_argument("--split", default="test", help="split folder name (default test)")
+    p.add_argument("--dataset-name", default="synth", help="dataset name used in the detections file name")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--det-jitter", type=float, default=0.05, help="default-detection jitter, fraction of bbox size")
+    p.add_argument("--fp-rate", type=float, default=0.1, help="false positive detections per true one (default 0.1)")
+    p.add_argument("--units", choices=["mm", "cm", "m", "auto"], default="mm", help="units of the mesh files")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=_cmd_bop_synth)
+
+
+def _cmd_bop_synth(args) -> int:
+    from opformer_mf.workflows.synth import make_synthetic_dataset
+
+    print(make_synthetic_dataset(args.out, meshes=args.meshes, procedural=args.procedural, obj_ids=args.obj_ids,
+                                 overwrite=args.overwrite, n_scenes=args.scenes, images_per_scene=args.images_per_scene,
+                                 objects_per_image=tuple(args.objects_per_image), width=args.width, height=args.height,
+                                 split=args.split, dataset_name=args.dataset_name, seed=args.seed,
+                                 detections_jitter=args.det_jitter, false_positive_rate=args.fp_rate,
+                                 max_instances=args.max_instances, units=args.units))  # fmt: skip
     return 0
 
 
@@ -368,16 +388,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from opformer_mf.workflows.outputs import Terminated, sigterm_as_interrupt
+
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.verbose:
+        logging.getLogger().setLevel(logging.DEBUG)  # also when logging was set up before (in-process calls)
     try:
-        return int(args.func(args) or 0)
-    except (CliError, OSError, ValueError, RuntimeError) as e:  # RuntimeError: e.g. no EGL; -v shows the traceback
+        with sigterm_as_interrupt():
+            return int(args.func(args) or 0)
+    except (CliError, OSError, ValueError, RuntimeError, ImportError) as e:  # RuntimeError: e.g. no EGL
         if args.verbose:
             raise
         print(f"opformer-mf: error: {e}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("opformer-mf: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("opformer-mf: interrupted", file=sys.stderr)
         return 130

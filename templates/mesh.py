@@ -312,6 +312,10 @@ def _part_from_trimesh(g, path: Path) -> _Part:
     return part
 
 
+_IMAGE_MAGIC = ((b"\x89PNG\r\n\x1a\n", "PNG"), (b"\xff\xd8\xff", "JPEG"), (b"GIF8", "GIF"), (b"II*\x00", "TIFF"),
+                (b"MM\x00*", "TIFF"), (b"RIFF", "RIFF (WebP?)"))  # a picture renamed to a mesh's extension
+
+
 def _referenced_textures(path: Path, head: bytes) -> list[str]:
     """Texture file names a PLY/OBJ says it uses, so a missing one is an error rather than a grey model."""
     ext = path.suffix.lower()
@@ -473,6 +477,9 @@ def load_mesh(path: str | os.PathLike, units: str = "mm", max_bytes: int = 512 *
         raise MeshError(f"{path}: empty file")
     with open(path, "rb") as f:
         head = f.read(1 << 20)
+    for magic, kind in _IMAGE_MAGIC:
+        if head.startswith(magic):
+            raise MeshError(f"{path}: not a mesh (the file is a {kind} image)")
 
     import trimesh
 
@@ -496,6 +503,10 @@ def load_mesh(path: str | os.PathLike, units: str = "mm", max_bytes: int = 512 *
 
     referenced = _referenced_textures(path, head)
     if referenced and not any(p.image is not None for p in parts):
+        found = [n for n in referenced if (path.parent / n).is_file()]
+        if found:
+            raise MeshError(f"{path}: texture {', '.join(str(path.parent / n) for n in found)} could not be decoded "
+                            "(corrupt or not an image)")  # fmt: skip
         raise MeshError(f"{path}: references texture/material {', '.join(referenced)} that could not be loaded (missing file?)")
 
     vertices, faces, colors, uvs, texture = _merge_parts(parts, path)

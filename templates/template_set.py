@@ -30,7 +30,7 @@ from opformer_mf.files import (
 from opformer_mf.geometry import check_K, check_pose, icosphere, rescale_K
 from opformer_mf.nocs import ObjectFrame
 
-__all__ = ["TemplateSet", "TemplateSetError", "FORMAT_VERSION"]
+__all__ = ["TemplateSet", "TemplateSetError", "FORMAT_VERSION", "read_metadata"]
 
 FORMAT_VERSION = 1
 NOCS_SCALE = 65535.0
@@ -38,6 +38,32 @@ NOCS_SCALE = 65535.0
 
 class TemplateSetError(DataError):
     """A TemplateSet on disk is missing, corrupt or inconsistent; the message names the file."""
+
+
+def read_metadata(path: str | Path) -> dict:
+    """The checked ``templates.json`` of a TemplateSet directory (obj_id, num_views, source, ...), without its images.
+
+    For callers that need only the object id or the source of a set; ``TemplateSet.load`` reads it the same way.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise TemplateSetError(f"{path}: not a TemplateSet directory")
+    meta_path = path / "templates.json"
+    try:
+        meta = read_json(meta_path)
+    except FileNotFoundError:
+        raise TemplateSetError(f"{meta_path}: missing (not a TemplateSet directory?)") from None
+    if not isinstance(meta, dict) or meta.get("format") != "opformer-mf-templates":
+        raise TemplateSetError(f"{meta_path}: not an opformer-mf templates.json")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise TemplateSetError(
+            f"{meta_path}: format version {meta.get('format_version')} is not supported (expected {FORMAT_VERSION})"
+        )
+    try:
+        meta["obj_id"] = int(meta["obj_id"])
+    except (KeyError, TypeError, ValueError):
+        raise TemplateSetError(f"{meta_path}: missing or invalid obj_id") from None
+    return meta
 
 
 @dataclass
@@ -215,19 +241,8 @@ class TemplateSet:
     def load(cls, path: str | Path) -> "TemplateSet":
         """Read and validate a TemplateSet directory; errors name the offending file."""
         path = Path(path)
-        if not path.is_dir():
-            raise TemplateSetError(f"{path}: not a TemplateSet directory")
+        meta = read_metadata(path)
         meta_path = path / "templates.json"
-        try:
-            meta = read_json(meta_path)
-        except FileNotFoundError:
-            raise TemplateSetError(f"{meta_path}: missing (not a TemplateSet directory?)") from None
-        if meta.get("format") != "opformer-mf-templates":
-            raise TemplateSetError(f"{meta_path}: not an opformer-mf templates.json")
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise TemplateSetError(
-                f"{meta_path}: format version {meta.get('format_version')} is not supported (expected {FORMAT_VERSION})"
-            )
         try:
             n = int(meta["num_views"])
             H, W = (int(v) for v in meta["image_size"])

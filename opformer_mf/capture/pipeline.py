@@ -40,6 +40,7 @@ Output folder (written atomically: a failed run leaves nothing)::
     sparse_points.npz          SfM points in the object frame (xyz, rgb, is_object)
     onboarding/obj_XXXXXX_up/  BOP onboarding scene (when masks are known and the units are mm)
     nerf/                      what the mask trainer saved (derived masks only)
+    colmap.log                 COLMAP's own log lines (they stay off the terminal)
     sfm/                       COLMAP database and model (only with keep_sfm)
 """
 
@@ -296,11 +297,12 @@ def _box_in_front(T_cam_from_obj: np.ndarray, K: np.ndarray, W: int, H: int) -> 
 
 
 def reconstruct(input: str | os.PathLike, scale_mm: float | None = None, object_size_mm: float | None = None,
-                config: CaptureConfig | None = None, sfm_dir: str | os.PathLike | None = None) -> CaptureResult:
+                config: CaptureConfig | None = None, sfm_dir: str | os.PathLike | None = None,
+                log_path: str | os.PathLike | None = None) -> CaptureResult:
     """Frames -> SfM -> object box -> metric scale: a CaptureResult without masks, nothing written.
 
     ``sfm_dir``: keep COLMAP's database and model there (a new or empty folder); by default they go to a temporary
-    folder that is removed.
+    folder that is removed. ``log_path``: COLMAP's own log lines go to this file (default: the terminal).
     """
     import tempfile
 
@@ -316,7 +318,8 @@ def reconstruct(input: str | os.PathLike, scale_mm: float | None = None, object_
         names = [f"{j:06d}.png" for j in range(len(sel))]
         for name, img in zip(names, sel.images):
             write_png(img_dir / name, img)
-        sfm = run_sfm(img_dir, Path(sfm_dir) if sfm_dir is not None else scratch / "sfm", names, cfg.sfm)
+        sfm = run_sfm(img_dir, Path(sfm_dir) if sfm_dir is not None else scratch / "sfm", names, cfg.sfm, name=str(src),
+                      log_path=log_path)  # fmt: skip
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     roi = find_object(sfm.T_cam_from_world, sfm.points, sfm.point_track_length, sfm.point_errors, cfg.roi)
@@ -438,7 +441,7 @@ def run_capture(input: str | os.PathLike, out_dir: str | os.PathLike | None, sca
     if not src.exists():
         raise FileNotFoundError(f"{src}: no such video file or image folder")
     if out_dir is not None and Path(out_dir).exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: output directory exists (pass overwrite=True / --overwrite to replace it)")
+        raise FileExistsError(f"{out_dir}: output directory exists (pass --overwrite to replace it)")
     if masks_dir is not None and not Path(masks_dir).is_dir():
         raise FileNotFoundError(f"{masks_dir}: mask folder not found")
     if masks_dir is None and train_nerf is None and not poses_only:
@@ -456,7 +459,8 @@ def run_capture(input: str | os.PathLike, out_dir: str | os.PathLike | None, sca
     else:
         final = Path(out_dir)
         with atomic_dir(final, overwrite=overwrite) as tmp:
-            res = reconstruct(src, scale_mm, object_size_mm, cfg, sfm_dir=tmp / "sfm" if keep_sfm else None)
+            res = reconstruct(src, scale_mm, object_size_mm, cfg, sfm_dir=tmp / "sfm" if keep_sfm else None,
+                              log_path=tmp / "colmap.log")  # fmt: skip
             if not poses_only:
                 add_masks(res, masks_dir, train_nerf, tmp / "nerf", cfg, obj_id)
             _write_contents(tmp, res, obj_id)

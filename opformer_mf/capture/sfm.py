@@ -8,8 +8,11 @@ the principal point loses half a pixel on the way out. COLMAP's ``cam_from_world
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,7 +111,35 @@ def _pycolmap():
         import pycolmap
     except ImportError:
         raise ImportError("SfM needs pycolmap: pip install 'opformer-mf[colmap]' (or pip install pycolmap)") from None
+    # Importing pycolmap installs glog's crash handler on SIGTERM, which prints a C++ stack dump; give SIGTERM back
+    # to Python's handler (or the default), so that a terminated capture exits as Python would.
+    with contextlib.suppress(ValueError, TypeError):  # ValueError: not the main thread
+        signal.signal(signal.SIGTERM, signal.getsignal(signal.SIGTERM))
     return pycolmap
+
+
+@contextlib.contextmanager
+def _native_stderr_to(path: Path | None):
+    """Send what native code writes to the process's stderr (COLMAP's glog lines) to ``path`` instead.
+
+    Python's own ``sys.stderr`` is flushed before and after, so its messages keep their place on the terminal.
+    """
+    if path is None:
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(path, "ab") as f:
+            os.dup2(f.fileno(), 2)
+            try:
+                yield
+            finally:
+                sys.stderr.flush()
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
 
 
 def _silence(pycolmap, quiet: bool) -> None:
@@ -153,21 +184,26 @@ def _remap(image: np.ndarray, map_xy: np.ndarray | None, nearest: bool = False) 
 
 
 def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_names: list[str] | None = None,
-            config: SfmConfig | None = None) -> SfmResult:
+            config: SfmConfig | None = None, name: str | None = None, log_path: str | os.PathLike | None = None
+            ) -> SfmResult:
     """Reconstruct the images of ``image_dir`` (in the order of ``image_names``, else sorted) into ``work_dir``.
 
     ``work_dir`` receives COLMAP's database and sparse models; it must be empty or new. The frames are returned
     undistorted to a pinhole camera of the same size (``SfmResult.undistort`` warps masks the same way).
+    ``name``: what error messages call the input (default ``image_dir``; the capture passes the user's video, not
+    its temporary frame folder). ``log_path``: COLMAP's own log lines go to this file instead of the terminal.
     Raises SfmError when no model is found or too few frames register.
     """
     pycolmap = _pycolmap()
     cfg = config or SfmConfig()
     _silence(pycolmap, cfg.quiet)
-    t0 = time.perf_counter()
     image_dir, work_dir = Path(image_dir), Path(work_dir)
+    name = name or str(image_dir)
+    log_path = Path(log_path) if log_path is not None else None
+    t0 = time.perf_counter()
     names = list(image_names) if image_names is not None else sorted(p.name for p in image_dir.iterdir() if p.is_file())
     if len(names) < 3:
-        raise SfmError(f"{image_dir}: {len(names)} images; SfM needs at least 3 (and a good capture 30 or more)")
+        raise SfmError(f"{name}: {len(names)} images; SfM needs at least 3 (and a good capture 30 or more)")
     work_dir.mkdir(parents=True, exist_ok=True)
     if any(work_dir.iterdir()):
         raise FileExistsError(f"{work_dir}: SfM work folder is not empty")
@@ -185,27 +221,28 @@ def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_nam
     extraction.sift.max_num_features = cfg.max_num_features
     if cfg.sift_peak_threshold is not None:
         extraction.sift.peak_threshold = cfg.sift_peak_threshold
-    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extraction,
-                              device=pycolmap.Device.cpu)  # fmt: skip
+    with _native_stderr_to(log_path):
+        pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=extraction,
+                                  device=pycolmap.Device.cpu)  # fmt: skip
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
     matching.num_threads = cfg.num_threads
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = cfg.seed
-    if len(names) <= cfg.exhaustive_max_images:
-        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
-                                  device=pycolmap.Device.cpu)  # fmt: skip
-        how = "exhaustive"
-    else:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = cfg.sequential_overlap
-        pairing.quadratic_overlap = True
-        pairing.loop_detection = False  # needs a vocabulary tree file, which cannot be downloaded here
-        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)  # fmt: skip
-        how = "sequential"
+    how = "exhaustive" if len(names) <= cfg.exhaustive_max_images else "sequential"
+    with _native_stderr_to(log_path):
+        if how == "exhaustive":
+            pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification,
+                                      device=pycolmap.Device.cpu)  # fmt: skip
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = cfg.sequential_overlap
+            pairing.quadratic_overlap = True
+            pairing.loop_detection = False  # needs a vocabulary tree file, which cannot be downloaded here
+            pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification, device=pycolmap.Device.cpu)  # fmt: skip
     t_match = time.perf_counter()
 
     opts = pycolmap.IncrementalPipelineOptions()
@@ -218,9 +255,10 @@ def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_nam
     opts.ba_refine_principal_point = False
     sparse = work_dir / "sparse"
     sparse.mkdir()
-    models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)
+    with _native_stderr_to(log_path):
+        models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)
     if not models:
-        raise SfmError(f"{image_dir}: SfM found no model among {len(names)} frames: too few matches between frames "
+        raise SfmError(f"{name}: SfM found no model among {len(names)} frames: too few matches between frames "
                        "(textureless or shiny scene, motion blur, too little overlap, or a camera that only rotates "
                        "in place). Capture a textured scene, move around the object slowly")  # fmt: skip
     ranked = sorted(models.values(), key=lambda m: m.num_reg_images(), reverse=True)
@@ -238,12 +276,12 @@ def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_nam
                         f"({sizes[0]} frames). The others lost track (fast motion or a textureless stretch)")
     n_reg = rec.num_reg_images()
     if n_reg < cfg.min_registered_ratio * len(names):
-        raise SfmError(f"{image_dir}: SfM registered only {n_reg} of {len(names)} frames (need "
+        raise SfmError(f"{name}: SfM registered only {n_reg} of {len(names)} frames (need "
                        f"{cfg.min_registered_ratio:.0%}); model sizes {sizes}. Move more slowly or add texture")
     if n_reg < cfg.warn_registered_ratio * len(names):
         warnings.append(f"only {n_reg} of {len(names)} frames registered")
     if len(rec.cameras) != 1:
-        raise SfmError(f"{image_dir}: expected one shared camera, the model has {len(rec.cameras)}")
+        raise SfmError(f"{name}: expected one shared camera, the model has {len(rec.cameras)}")
     cam = rec.cameras[next(iter(rec.cameras))]
     cam_model, cam_params = str(cam.model_name), [float(p) for p in cam.params]
     mre = float(rec.compute_mean_reprojection_error())

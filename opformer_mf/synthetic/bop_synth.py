@@ -29,7 +29,6 @@ centre), as in most BOP test sets.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import re
@@ -50,7 +49,7 @@ from opformer_mf.templates.renderer import Light, Renderer
 from opformer_mf.synthetic.capture import random_background
 
 __all__ = ["BopSynthSummary", "make_bop_synth", "synth_camera", "procedural_meshes", "expand_mesh_paths",
-           "add_synth_parser", "run_synth_command", "DETECTIONS_METHOD"]  # fmt: skip
+           "DETECTIONS_METHOD"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -706,54 +705,3 @@ def expand_mesh_paths(paths: Sequence[Path]) -> tuple[list[Path], list[int] | No
             ids.append(int(m.group(1)) if m else None)
     known = [i for i in ids if i is not None]
     return files, (known if len(known) == len(ids) and len(set(known)) == len(known) else None)
-
-
-def add_synth_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``synth`` command to an argparse sub-parser collection (that of ``opformer-mf bop``)."""
-    p = subparsers.add_parser(
-        "synth",
-        help="render a synthetic BOP test split (GT, targets, default detections) from meshes",
-        description="Render textured meshes into cluttered multi-object scenes at random poses and write a BOP "
-        "dataset: models/ + models_eval/ with models_info.json, {split}/{scene}/ with rgb, depth, mask, mask_visib and "
-        "scene_camera/gt/gt_info JSON (as bop_toolkit computes them), test_targets_bop19/24.json, camera.json and "
-        "default detections (CNOS format: ground-truth masks with jitter plus false positives).",
-    )
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--meshes", nargs="+", type=Path, metavar="MESH",
-                     help="mesh files (PLY/OBJ/GLB, textured or vertex-coloured) or folders of them (a BOP models/ "
-                     "folder: ids from the obj_XXXXXX.ply names)")  # fmt: skip
-    src.add_argument("--procedural", type=int, metavar="N", help="use N procedurally textured objects instead")
-    p.add_argument("--out", type=Path, required=True, help="output dataset folder (must not exist)")
-    p.add_argument("--obj-ids", type=int, nargs="+", help="object id of each mesh (default: from BOP names, else 1..N)")
-    p.add_argument("--scenes", type=int, default=2, help="number of scenes (default 2)")
-    p.add_argument("--images-per-scene", type=int, default=10, help="images per scene (default 10)")
-    p.add_argument("--objects-per-image", type=int, nargs=2, default=(3, 5), metavar=("MIN", "MAX"),
-                   help="objects per image, inclusive range (default 3 5)")  # fmt: skip
-    p.add_argument("--max-instances", type=int, default=2, help="max instances of one object per image (default 2)")
-    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
-    p.add_argument("--height", type=int, default=480, help="image height (default 480)")
-    p.add_argument("--split", default="test", help="split folder name (default test)")
-    p.add_argument("--dataset-name", default="synth", help="dataset name used in the detections file name")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--det-jitter", type=float, default=0.05, help="default-detection jitter, fraction of bbox size")
-    p.add_argument("--fp-rate", type=float, default=0.1, help="false positive detections per true one (default 0.1)")
-    p.add_argument("--units", choices=["mm", "cm", "m", "auto"], default="mm", help="units of the mesh files")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    p.set_defaults(func=run_synth_command)
-    return p
-
-
-def run_synth_command(args: argparse.Namespace) -> int:
-    if args.procedural is not None:
-        meshes: list = procedural_meshes(args.procedural, seed=args.seed)
-        obj_ids = args.obj_ids
-    else:
-        meshes, obj_ids = expand_mesh_paths(args.meshes)
-        obj_ids = args.obj_ids if args.obj_ids is not None else obj_ids
-    summary = make_bop_synth(meshes, args.out, obj_ids=obj_ids, n_scenes=args.scenes,
-                             images_per_scene=args.images_per_scene, objects_per_image=tuple(args.objects_per_image),
-                             width=args.width, height=args.height, split=args.split, dataset_name=args.dataset_name,
-                             seed=args.seed, detections_jitter=args.det_jitter, false_positive_rate=args.fp_rate,
-                             overwrite=args.overwrite, max_instances=args.max_instances, units=args.units)  # fmt: skip
-    print(summary)
-    return 0

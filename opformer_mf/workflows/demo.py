@@ -3,15 +3,25 @@
 1. a procedurally textured object -> CAD templates + contact sheet;
 2. a synthetic posed, masked capture of it -> hash-grid NeRF -> NeRF templates + quality report (model-free path);
 3. a rendered test image of the object at a known pose -> OPFormer pose from the CAD templates -> error vs truth,
-   and an overlay PNG.
+   and an overlay PNG (ground-truth outline, estimate, errors).
 
-Part of the CLI layer (like ``cli.py``), so it may import every subpackage.
+Output folder::
+
+    templates_cad/          CAD TemplateSet (stage 1)      templates_cad.png   its contact sheet
+    capture/                the synthetic capture: BOP onboarding views + held-out ground truth (stage 2)
+    onboarding/             NeRF checkpoints, NeRF TemplateSet, contact sheet, heldout.png, quality.json (stage 2)
+    test_image.png          the rendered test image (stage 3)
+    estimate.json           the estimated pose, the truth and the errors (stage 3)
+    estimate_overlay.png    the test image with the true outline, the estimate and the errors (stage 3)
+
+The device is checked before the first stage, and a run that fails or is interrupted removes the folder it made.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,17 +29,40 @@ import numpy as np
 from opformer_mf.files import atomic_write_json, write_png
 from opformer_mf.geometry import look_at, make_K, rotation_angle_deg
 
-__all__ = ["run_demo"]
+__all__ = ["DemoResult", "run_demo"]
 
 log = logging.getLogger(__name__)
 
+GT_COLOUR = (0, 230, 0)  # ground-truth outline in the overlay
+EST_COLOUR = (255, 0, 255)  # estimate (draw_pose_overlay's default)
+
+
+@dataclass
+class DemoResult:
+    summary: str  # one line per stage, then the verdict
+    estimate_ok: bool  # the pose of stage 3 was found
+
+    def __str__(self) -> str:
+        return self.summary
+
 
 def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrite: bool = False,
-             nerf: bool = True, device: str = "auto") -> str:
-    """Run the three stages into ``out``; returns a one-paragraph summary."""
+             nerf: bool = True, device: str = "auto") -> DemoResult:
+    """Run the three stages into ``out``; returns the summary and whether the pose estimate succeeded."""
+    from opformer_mf.devices import resolve_device
+    from opformer_mf.workflows.checks import check_template_size
+    from opformer_mf.workflows.outputs import check_output_dir, output_dir
+
+    dev = resolve_device(device)  # before any work: a bad or missing device fails here
+    check_template_size(size)
+    out = check_output_dir(out, overwrite)
+    with output_dir(out):
+        return _run_demo(out, level, size, seed, overwrite, nerf, dev)
+
+
+def _run_demo(out: Path, level: int, size: int, seed: int, overwrite: bool, nerf: bool, dev) -> DemoResult:
     import torch
 
-    from opformer_mf.estimator.overlay import draw_pose_overlay
     from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, build_estimator
     from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.readers import read_bop_onboarding
@@ -41,12 +74,9 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
     from opformer_mf.synthetic.capture import make_synthetic_capture
 
     t0 = time.perf_counter()
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: output folder exists (pass --overwrite to replace it)")
     out.mkdir(parents=True, exist_ok=True)
     lines = []
-    on_gpu = torch.cuda.is_available() and device != "cpu"
+    on_gpu = dev.type == "cuda"
 
     # 1. CAD templates
     mesh = make_textured_object(seed=seed)
@@ -62,7 +92,7 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
                                      n_down=24 if not on_gpu else 50, width=res_px, height=res_px, n_heldout=4,
                                      seed=seed, overwrite=overwrite)  # fmt: skip
         views = read_bop_onboarding(cap.root, 1)
-        config = NerfConfig.preset("fast" if on_gpu else "tiny", device="cuda" if on_gpu else "cpu")
+        config = NerfConfig.preset("fast" if on_gpu else "tiny", device=str(dev))
         nerf_size = size if on_gpu else 112
         onb = onboard_views(views, out / "onboarding", config=config, level=level, size=nerf_size,
                             heldout=HeldOut.from_synthetic_capture(cap.root), overwrite=overwrite)  # fmt: skip
@@ -84,7 +114,7 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
     box = [float(u.min()), float(v.min()), float(u.max() - u.min() + 1), float(v.max() - v.min() + 1)]
     shipped = SHIPPED_WEIGHTS.is_file()
     if shipped:
-        est, _ = build_estimator(None, False, device)
+        est, _ = build_estimator(None, False, str(dev))
         which = f"shipped model {SHIPPED_WEIGHTS.name}"
     else:
         # No trained weights in the repo yet: run the small architecture untrained so the whole loop is exercised.
@@ -94,7 +124,7 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
 
         torch.manual_seed(0)
         net = OPFormer(model_preset("small", 224)).eval()
-        est = PoseEstimator(net, crop_size=224, device="cuda" if on_gpu else "cpu")
+        est = PoseEstimator(net, crop_size=224, device=dev)
         which = "UNTRAINED small network (no model shipped yet: the error below is not meaningful)"
     est.add_templates(cad, template_dir=out / "templates_cad")
     pose = est.estimate(image, K, [{"obj_id": 1, "bbox": box}])[0]
@@ -104,11 +134,36 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
         trans = float(np.linalg.norm(pose.t - T_gt[:3, 3]))
         result.update({"R": pose.R.tolist(), "t": pose.t.tolist(), "rotation_error_deg": rot,
                        "translation_error_mm": trans, "inliers": pose.inliers})  # fmt: skip
-        write_png(out / "estimate_overlay.png", draw_pose_overlay(image, K, [pose], {1: mesh}))
         lines.append(f"estimate ({which}): rotation error {rot:.1f} deg, translation error {trans:.1f} mm "
                      f"({pose.inliers} inliers); overlay estimate_overlay.png")  # fmt: skip
     else:
-        lines.append(f"estimate ({which}): failed ({pose.reason})")
+        lines.append(f"estimate ({which}): FAILED ({pose.reason}); overlay estimate_overlay.png shows the truth only")
+    write_png(out / "estimate_overlay.png", demo_overlay(image, K, T_gt, pose, mesh, result))
     atomic_write_json(out / "estimate.json", result)
-    lines.append(f"demo finished in {time.perf_counter() - t0:.1f} s; outputs in {out}")
-    return "\n".join(lines)
+    took = f"{time.perf_counter() - t0:.1f} s; outputs in {out}"
+    if pose.success:
+        lines.append(f"demo finished in {took}")
+    else:
+        lines.append(f"demo finished in {took}, but the pose estimate FAILED (see above; a coarse --level or a small "
+                     "--size gives the estimator few views to match)")
+    return DemoResult(summary="\n".join(lines), estimate_ok=bool(pose.success))
+
+
+def demo_overlay(image: np.ndarray, K: np.ndarray, T_gt: np.ndarray, pose, mesh, result: dict) -> np.ndarray:
+    """The test image with the true outline (green), the estimate (magenta) and a caption band with the errors."""
+    from opformer_mf.estimator.overlay import draw_pose_overlay
+    from opformer_mf.templates.contact_sheet import caption_band
+
+    img = draw_pose_overlay(image, K, [(1, T_gt)], {1: mesh}, colour=GT_COLOUR, axes=False)
+    lines, colours = ["green: ground truth"], [GT_COLOUR]
+    if pose.success:
+        img = draw_pose_overlay(img, K, [pose], {1: mesh}, colour=EST_COLOUR)
+        lines.append(f"magenta: estimate (score {pose.score:.2f}, {pose.inliers} inliers): rotation error "
+                     f"{result['rotation_error_deg']:.1f} deg, translation error {result['translation_error_mm']:.1f} mm")
+        colours.append(EST_COLOUR)
+    else:
+        lines.append(f"estimate failed: {pose.reason}")
+        colours.append((255, 90, 90))
+    lines.append(f"model: {result['weights']}")
+    colours.append((200, 200, 200))
+    return np.concatenate([img, caption_band(img.shape[1], lines, colours=colours)], axis=0)

@@ -1,4 +1,8 @@
-"""``opformer-mf estimate``: templates + an image + its K + detections -> poses.json and an overlay PNG."""
+"""``opformer-mf estimate``: templates + an image + its K + detections -> poses.json and an overlay PNG.
+
+``run_estimate`` checks every input (device, templates, image, K, the box and its object, the output path) before
+the model is built, so a bad argument costs nothing and writes nothing.
+"""
 
 from __future__ import annotations
 
@@ -8,23 +12,42 @@ from pathlib import Path
 
 import numpy as np
 
+import opformer_mf.estimator as _estimator_pkg
 from opformer_mf.files import atomic_write_json, read_image, read_json, write_png
 from opformer_mf.geometry import check_K, make_K
-from opformer_mf.templates.template_set import TemplateSet
+from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
-__all__ = ["SHIPPED_WEIGHTS", "parse_K", "load_detections", "build_estimator", "estimate_image"]
+__all__ = ["SHIPPED_WEIGHTS", "parse_K", "parse_bbox", "check_box_in_image", "load_detections", "build_estimator",
+           "estimate_image", "run_estimate"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
-# The small model trained by this project (estimator/weights/, model card beside it). Absent until trained.
-SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "opformer_small.safetensors"
+# The small model trained by this project (estimator/weights/, model card beside it).
+SHIPPED_WEIGHTS = Path(_estimator_pkg.__file__).parent / "weights" / "opformer_small.safetensors"
 
 
-def parse_K(spec: str) -> np.ndarray:
-    """``fx,fy,cx,cy`` or a JSON file holding ``cam_K`` (9 numbers, BOP) / ``K`` (3x3) / fx, fy, cx, cy."""
+def _scene_camera_entry(d: dict, p: Path, im_id: int | None) -> dict:
+    """The entry of image ``im_id`` in a BOP scene_camera.json ({"im_id": {"cam_K": ...}}); the only one if one."""
+    if im_id is None:
+        if len(d) != 1:
+            raise ValueError(f"{p}: a BOP scene_camera.json of {len(d)} images: pass --im-id to choose one")
+        return next(iter(d.values()))
+    if str(im_id) not in d:
+        ids = sorted(int(k) for k in d)
+        raise ValueError(f"{p}: no image {im_id} in this scene_camera.json (it holds images {ids[0]} .. {ids[-1]})")
+    return d[str(im_id)]
+
+
+def parse_K(spec: str, im_id: int | None = None) -> np.ndarray:
+    """``fx,fy,cx,cy`` or a JSON file holding ``cam_K`` (9 numbers, BOP) / ``K`` (3x3) / fx, fy, cx, cy, or a BOP
+    ``scene_camera.json`` (one entry per image id: ``im_id`` chooses one)."""
     p = Path(spec)
     if p.suffix == ".json" or p.is_file():
         d = read_json(p)
+        if not isinstance(d, dict):
+            raise ValueError(f"{p}: a camera file must hold a JSON object")
+        if d and all(k.isdigit() and isinstance(v, dict) for k, v in d.items()):
+            d = _scene_camera_entry(d, p, im_id)
         if "cam_K" in d:
             K = np.asarray(d["cam_K"], dtype=np.float64).reshape(3, 3)
         elif "K" in d:
@@ -39,6 +62,26 @@ def parse_K(spec: str) -> np.ndarray:
     except ValueError:
         raise ValueError(f"--K {spec!r}: expected fx,fy,cx,cy or a JSON camera file") from None
     return check_K(make_K(fx, fy, cx, cy), "--K")
+
+
+def parse_bbox(spec: str) -> list[float]:
+    """``x,y,w,h`` (pixels) -> 4 floats; refuses another count, non-numbers and a box of no positive size."""
+    try:
+        box = [float(v) for v in spec.split(",")]
+    except ValueError:
+        box = []
+    if len(box) != 4 or not np.isfinite(box).all():
+        raise ValueError(f"--bbox {spec!r}: expected four numbers x,y,w,h")
+    if box[2] <= 0 or box[3] <= 0:
+        raise ValueError(f"--bbox {spec!r}: width and height must be positive (the box is x,y,w,h)")
+    return box
+
+
+def check_box_in_image(box, width: int, height: int, what: str = "--bbox") -> None:
+    """Refuse a box [x, y, w, h] that lies wholly outside a ``width`` x ``height`` image."""
+    x, y, w, h = (float(v) for v in box)
+    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
+        raise ValueError(f"{what} {x:g},{y:g},{w:g},{h:g}: lies wholly outside the {width}x{height} image")
 
 
 def load_detections(path: Path, scene_id: int | None = None, im_id: int | None = None,
@@ -69,13 +112,12 @@ def load_detections(path: Path, scene_id: int | None = None, im_id: int | None =
 
 def build_estimator(weights: Path | None, random_init: bool, device: str = "auto", crop_size: int | None = None):
     """A PoseEstimator from a model file (default: the shipped one) or, for timing, an untrained network."""
-    import torch
-
+    from opformer_mf.devices import resolve_device
     from opformer_mf.estimator.checkpoint import load_model
     from opformer_mf.estimator.model import OPFormer, OPFormerConfig
     from opformer_mf.estimator.pipeline import PoseEstimator
 
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    dev = resolve_device(device)
     if random_init:
         model, meta = OPFormer(OPFormerConfig()), {"weights": "random-init"}
     else:
@@ -97,6 +139,7 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     """Run the estimator on one image; writes ``out`` (poses JSON) and ``out``'s stem + ``_overlay.png``."""
     from opformer_mf.estimator.overlay import draw_pose_overlay
 
+    t_start = time.perf_counter()
     image = read_image(image_path)
     est, meta = build_estimator(weights, random_init, device)
     sets = {}
@@ -110,6 +153,7 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     t0 = time.perf_counter()
     poses = est.estimate(image, K, detections)
     seconds = time.perf_counter() - t0
+    seconds_total = time.perf_counter() - t_start  # with loading the model and embedding the templates
     records = []
     for p in poses:
         rec = {"obj_id": p.obj_id, "success": p.success, "score": p.score, "inliers": p.inliers}
@@ -119,8 +163,53 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
             rec["reason"] = p.reason
         records.append(rec)
     result = {"image": str(image_path), "K": K.tolist(), "weights": meta.get("weights", str(weights or SHIPPED_WEIGHTS)),
-              "seconds": seconds, "timings": est.last_timings, "poses": records}  # fmt: skip
+              "seconds": seconds, "seconds_total": seconds_total, "timings": est.last_timings,
+              "poses": records}  # fmt: skip
     atomic_write_json(out, result)
     overlay = draw_pose_overlay(image, K, [p for p in poses if p.success], sets)
     write_png(out.with_name(out.stem + "_overlay.png"), overlay)
     return result
+
+
+def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path, bbox: str | None = None,
+                 obj_id: int | None = None, detections: Path | None = None, scene_id: int | None = None,
+                 im_id: int | None = None, weights: Path | None = None, random_init: bool = False,
+                 device: str = "auto") -> dict:
+    """``opformer-mf estimate``: every input checked first (see the module doc), then :func:`estimate_image`.
+
+    ``K``: the --K string (fx,fy,cx,cy or a camera JSON / BOP scene_camera.json with ``im_id``). Either ``bbox``
+    (x,y,w,h, of ``obj_id``: default the only template set's object) or a ``detections`` file.
+    """
+    from opformer_mf.devices import resolve_device
+
+    resolve_device(device)
+    out = Path(out)
+    if out.is_dir():
+        raise IsADirectoryError(f"--out {out}: is a folder; give the poses JSON file to write")
+    objs = {}
+    for d in template_dirs:
+        o = read_metadata(d)["obj_id"]
+        if o in objs:
+            raise ValueError(f"--templates {d}: object {o} again (also {objs[o]})")
+        objs[o] = d
+    image = read_image(image_path)
+    K_ = parse_K(K, im_id)
+    if (bbox is None) == (detections is None):
+        raise ValueError("give one of --bbox or --detections")
+    if bbox is not None:
+        box = parse_bbox(bbox)
+        check_box_in_image(box, image.shape[1], image.shape[0])
+        if obj_id is None:
+            if len(objs) != 1:
+                raise ValueError("--bbox with several template sets needs --obj-id")
+            obj_id = next(iter(objs))
+        if obj_id not in objs:
+            raise ValueError(f"--obj-id {obj_id}: no template set of this object (the templates hold "
+                             f"{', '.join(str(o) for o in sorted(objs))})")  # fmt: skip
+        dets = [{"obj_id": int(obj_id), "bbox": box, "score": 1.0}]
+    else:
+        dets = load_detections(detections, scene_id, im_id)
+    if weights is not None and not random_init and not Path(weights).is_file():
+        raise FileNotFoundError(f"--weights {weights}: model file not found")
+    return estimate_image(template_dirs, image_path, K_, dets, out, weights=weights, random_init=random_init,
+                          device=device)  # fmt: skip

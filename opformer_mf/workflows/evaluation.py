@@ -21,7 +21,6 @@ Results are written as ``{out_dir}/{method}_{dataset}-{split}.csv`` with BOP met
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import shutil
 import time
@@ -33,8 +32,10 @@ import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
 from opformer_mf.bop.results import read_detections_json, result_filename, write_pose_csv
+from opformer_mf.devices import resolve_device
+from opformer_mf.files import read_json
 from opformer_mf.geometry import crop_camera, pose_from_crop
-from opformer_mf.templates.template_set import TemplateSet
+from opformer_mf.templates.template_set import TemplateSet, TemplateSetError, read_metadata
 
 __all__ = [
     "METHODS",
@@ -52,6 +53,9 @@ __all__ = [
     "evaluate_methods",
     "evaluate_estimator",
     "summary_row",
+    "ResultsMismatchError",
+    "check_results_match",
+    "score_results",
 ]
 
 log = logging.getLogger(__name__)
@@ -68,7 +72,7 @@ def dataset_name(ds: BopDataset) -> str:
     """The dataset part of result file names: bop_synth.json's ``dataset_name`` if there is one, else the folder's."""
     p = ds.root / "bop_synth.json"
     if p.is_file():
-        name = json.loads(p.read_text()).get("dataset_name")
+        name = read_json(p).get("dataset_name")
         if name:
             return str(name)
     name = "".join(c for c in ds.name if c.isalnum())
@@ -136,7 +140,7 @@ def cad_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, le
         for o in ids:
             d = base / f"obj_{int(o):06d}"
             digest = _model_digest(ds, o)
-            if _cached_digest(d / "templates.json") == digest:
+            if _cached_digest(d) == digest:
                 out[int(o)] = d
                 continue
             renderer = renderer or Renderer(size, size)
@@ -162,8 +166,6 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
     Each lands in ``cache_dir/nerf_{preset}_L{level}_S{size}/obj_{id:06d}/templates`` (with the onboarding report
     beside it); existing ones are reused. Returns {obj_id: TemplateSet directory}.
     """
-    import torch
-
     from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.mesh import load_mesh
@@ -173,8 +175,7 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
     ds = BopDataset(dataset_dir)
     ids = list(obj_ids) if obj_ids is not None else sorted(ds.models_info(eval=False))
     base = Path(cache_dir) / f"nerf_{preset}_L{level}_S{size}"
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    overrides: dict[str, Any] = {"device": dev}
+    overrides: dict[str, Any] = {"device": str(resolve_device(device))}
     if steps is not None:
         overrides["steps"] = int(steps)
     config = NerfConfig.preset(preset, **overrides)
@@ -184,7 +185,7 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
         tdir = root / "templates"
         key = root / "model_sha256.txt"  # written last: its presence means the templates of this model are complete
         digest = _model_digest(ds, o)
-        if (tdir / "templates.json").is_file() and key.is_file() and key.read_text().strip() == digest:
+        if _cached_digest(tdir) is not None and key.is_file() and key.read_text().strip() == digest:
             out[int(o)] = tdir
             continue
         if root.exists():  # stale (another model, or an interrupted run): the NeRF must not resume from it
@@ -209,10 +210,10 @@ def _model_digest(ds: BopDataset, obj_id: int) -> str:
     return h.hexdigest()[:16]
 
 
-def _cached_digest(meta_path: Path) -> str | None:
+def _cached_digest(template_dir: Path) -> str | None:
     try:
-        return json.loads(meta_path.read_text()).get("source", {}).get("model_sha256")
-    except (OSError, ValueError, AttributeError):
+        return read_metadata(template_dir).get("source", {}).get("model_sha256")
+    except (OSError, TemplateSetError, AttributeError):
         return None
 
 
@@ -277,7 +278,7 @@ def build_estimator(model_or_path: Any, random_init: bool = False, device: str =
     from opformer_mf.estimator.model import OPFormer
     from opformer_mf.estimator.pipeline import PoseEstimator
 
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    dev = resolve_device(device)
     if isinstance(model_or_path, (str, Path)):
         model, _ = load_model(model_or_path, device=dev)
     else:
@@ -406,3 +407,70 @@ def summary_row(res: Mapping[str, Any]) -> dict[str, float | None]:
             "AR_VSD": res.get("bop19_average_recall_vsd"), "AR_MSSD": res.get("bop19_average_recall_mssd"),
             "AR_MSPD": res.get("bop19_average_recall_mspd")}  # fmt: skip
 
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# scoring a results file (opformer-mf bop evaluate)
+# --------------------------------------------------------------------------------------------------------------------
+class ResultsMismatchError(ValueError):
+    """A results file that does not belong to the dataset, or none of whose rows is a target."""
+
+
+def check_results_match(dataset_dir: str | Path, results_csv: str | Path, task: str = "localization",
+                        targets_filename: str | None = None, strict: bool = False) -> int:
+    """Refuse a results file whose name's dataset is not ``dataset_dir``'s (see :func:`dataset_name`); warn (raise
+    with ``strict``) when none of its rows is a target of the task. Returns the number of rows that are targets (-1:
+    no targets file, which the scoring then reports)."""
+    from opformer_mf.bop.dataset import TARGETS_BOP19, TARGETS_BOP24
+    from opformer_mf.bop.results import parse_result_filename, read_pose_csv
+
+    ds = BopDataset(dataset_dir)
+    name = parse_result_filename(results_csv)
+    want = dataset_name(ds)
+    if name.dataset not in (want, ds.root.name):
+        raise ResultsMismatchError(f"{results_csv}: the file name says dataset {name.dataset!r}, but --dataset "
+                                   f"{dataset_dir} is {want!r}: pass the dataset these results are for (or rename "
+                                   f"the file {{method}}_{want}-{{split}}.csv)")  # fmt: skip
+    bop19 = task in ("localization", "bop19")
+    tfile = targets_filename or (TARGETS_BOP19 if bop19 else TARGETS_BOP24)
+    try:
+        targets = ds.targets_bop19(tfile) if bop19 else ds.targets_bop24(tfile)
+    except FileNotFoundError:
+        return -1  # evaluate() reports the missing targets file
+    est = read_pose_csv(results_csv)
+    if bop19:
+        keys = {(t.scene_id, t.im_id, t.obj_id) for t in targets}
+        rows = zip(est.scene_id.tolist(), est.im_id.tolist(), est.obj_id.tolist())
+    else:
+        keys = {(t.scene_id, t.im_id) for t in targets}
+        rows = zip(est.scene_id.tolist(), est.im_id.tolist())
+    n = sum(r in keys for r in rows)
+    if n == 0:
+        msg = (f"{results_csv}: none of its {len(est.scene_id)} rows matches a target of {tfile} (scene, image"
+               f"{', object' if bop19 else ''}): every target counts as missed")  # fmt: skip
+        if strict:
+            raise ResultsMismatchError(msg + " (--strict)")
+        log.warning("%s", msg)
+    return n
+
+
+def score_results(dataset_dir: str | Path, results_csv: str | Path, split: str = "test", task: str = "localization",
+                  use_vsd: bool = True, targets_filename: str | None = None, out_json: str | Path | None = None,
+                  strict: bool = False) -> tuple[dict, Path]:
+    """``opformer-mf bop evaluate``: check the file against the dataset (:func:`check_results_match`), then score
+    it. ``task``: "localization" (BOP19 AR; VSD rendered unless ``use_vsd`` is False) or "detection" (BOP24 mAP).
+    Returns (scores, the scores JSON path: ``out_json`` or ``{results}_scores_{bop19|bop24}.json``)."""
+    from opformer_mf.bop.evaluate import EvalOptions, evaluate
+
+    results_csv = Path(results_csv)
+    bop_task = "bop19" if task == "localization" else "bop24"
+    out = Path(out_json) if out_json is not None else results_csv.with_name(results_csv.stem + f"_scores_{bop_task}.json")
+    check_results_match(dataset_dir, results_csv, task, targets_filename, strict)
+    renderer = None
+    if bop_task == "bop19" and use_vsd:
+        from opformer_mf.templates.bop_depth import DatasetDepthRenderer
+
+        renderer = DatasetDepthRenderer(dataset_dir)
+    res = evaluate(dataset_dir, split, results_csv, task=bop_task, use_vsd=use_vsd, depth_renderer=renderer,
+                   out_json=out, options=EvalOptions(targets_filename=targets_filename))  # fmt: skip
+    return res, out

@@ -25,11 +25,13 @@ from opformer_mf.files import atomic_write_json, write_png
 from opformer_mf.image_metrics import depth_errors, mask_iou, masked_psnr, masked_ssim, nocs_error_mm
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews
-from opformer_mf.templates.contact_sheet import colorize_depth, save_contact_sheet
+from opformer_mf.templates.contact_sheet import (colorize_depth, colorize_error, colour_scale, save_contact_sheet,
+                                                 titled_grid)
 from opformer_mf.templates.from_nerf import render_views, templates_from_nerf
 from opformer_mf.templates.template_set import TemplateSet
 
-__all__ = ["HeldOut", "OnboardResult", "onboard_views", "quality_report"]
+__all__ = ["HeldOut", "OnboardResult", "ViewSource", "find_heldout", "nerf_config",
+           "onboard", "onboard_views", "onboard_summary", "quality_report", "heldout_picture"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,120 @@ class OnboardResult:
     quality: dict = field(default_factory=dict)
     seconds_train: float = 0.0
     seconds_templates: float = 0.0
+    n_views: int = 0  # posed views the NeRF trained on
+
+
+@dataclass
+class ViewSource:
+    """Where onboarding's posed views come from: exactly one of ``bop_onboarding`` (a BOP dataset root or its
+    onboarding folder), ``transforms`` (transforms.json) or ``colmap`` (a sparse model, with ``images``)."""
+
+    bop_onboarding: Path | None = None
+    transforms: Path | None = None
+    colmap: Path | None = None
+    images: Path | None = None  # COLMAP image folder
+    masks: Path | None = None  # transforms.json / COLMAP mask folder (default: alpha channel)
+    scale_mm: float | None = None  # mm per unit of transforms.json / COLMAP poses
+    obj_id: int = 1
+    max_views: int | None = None
+    image_scale: float = 1.0
+
+    def check(self) -> None:
+        """The argument combinations, checked before anything is read."""
+        given = [n for n in ("bop_onboarding", "transforms", "colmap") if getattr(self, n) is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of --bop-onboarding, --transforms, --colmap")
+        if self.bop_onboarding is None and self.scale_mm is None:
+            raise ValueError("--scale-mm is required with --transforms / --colmap (e.g. 1000 for metres)")
+        if self.colmap is not None and self.images is None:
+            raise ValueError("--colmap needs --images")
+        if self.scale_mm is not None and not self.scale_mm > 0:
+            raise ValueError(f"--scale-mm {self.scale_mm}: must be positive")
+        if not self.image_scale > 0:
+            raise ValueError(f"--image-scale {self.image_scale}: must be positive")
+
+    def read(self) -> PosedViews:
+        """The posed views, through the reader of the source given."""
+        from opformer_mf import readers
+
+        self.check()
+        kw = {"max_views": self.max_views, "image_scale": self.image_scale}
+        if self.bop_onboarding is not None:
+            return readers.read_bop_onboarding(self.bop_onboarding, self.obj_id, **kw)
+        if self.transforms is not None:
+            return readers.read_transforms_json(self.transforms, self.scale_mm, masks_dir=self.masks, obj_id=self.obj_id,
+                                                **kw)  # fmt: skip
+        return readers.read_colmap(self.colmap, self.images, self.masks, self.scale_mm, obj_id=self.obj_id, **kw)
+
+    def heldout_root(self) -> Path | None:
+        """Ground truth that came with the source (a synthetic capture's ``heldout/``), if any."""
+        return find_heldout(self.bop_onboarding) if self.bop_onboarding is not None else None
+
+
+def find_heldout(bop_onboarding: str | Path) -> Path | None:
+    """The synthetic capture root whose ``heldout/gt.json`` sits in or next to a BOP onboarding folder, or None."""
+    p = Path(bop_onboarding)
+    for cand in (p, p.parent):
+        if (cand / "heldout" / "gt.json").is_file():
+            return cand
+    return None
+
+
+def nerf_config(preset: str = "default", steps: int | None = None, max_seconds: float | None = None,
+                device: str = "auto"):
+    """The NerfConfig of a named preset with the command-line overrides (``device`` is resolved first, so a bad
+    one fails here)."""
+    from opformer_mf.devices import resolve_device
+    from opformer_mf.nerf.config import NerfConfig
+
+    overrides: dict = {"device": str(resolve_device(device))}
+    if max_seconds is not None:
+        overrides["max_seconds"] = max_seconds
+    if steps is not None:
+        if steps <= 0:
+            raise ValueError(f"--steps {steps}: must be positive")
+        overrides["steps"] = steps
+    return NerfConfig.preset(preset, **overrides)
+
+
+def onboard(source: ViewSource, out_dir: str | Path, preset: str = "default", steps: int | None = None,
+            max_seconds: float | None = None, device: str = "auto", level: int = 1, size: int = 420,
+            heldout: str | Path | None = None, overwrite: bool = False) -> OnboardResult:
+    """``opformer-mf onboard``: read the views, train the NeRF into ``out_dir``, write its templates and report.
+
+    Every argument is checked before the views are read. ``heldout``: a synthetic capture root for the quality
+    report (default: the one found next to a BOP onboarding source). A run that fails or is interrupted removes
+    ``out_dir`` if it made it and no checkpoint is in it yet (with one, the same command resumes).
+    """
+    from opformer_mf.workflows.checks import check_obj_id, check_template_size
+    from opformer_mf.workflows.outputs import check_output_dir, output_dir
+
+    source.check()
+    check_obj_id(source.obj_id)
+    check_template_size(size)
+    config = nerf_config(preset, steps, max_seconds, device)
+    out = check_output_dir(out_dir, overwrite, resumable=True)
+    if (out / "templates").exists() and not overwrite:
+        raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
+    with output_dir(out, keep_partial=True):
+        views = source.read()
+        held_root = Path(heldout) if heldout is not None else source.heldout_root()
+        held = HeldOut.from_synthetic_capture(held_root) if held_root is not None else None
+        return onboard_views(views, out, config=config, level=level, size=size, heldout=held, overwrite=overwrite)
+
+
+def onboard_summary(res: OnboardResult) -> str:
+    """One line: views, NeRF and template times, held-out quality when known."""
+    q = res.quality
+    extra = ""
+    if "psnr" in q:
+        extra = (f"; held-out PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE {q['depth_mae_mm']:.2f} mm "
+                 f"({q['depth_mae_pct_diameter']:.2f}% of diameter)")
+    st = q.get("train", {})
+    if st:
+        extra = f"; {st['steps']} steps, {st['seconds']:.1f} s training (stopped by {st['stopped_by']})" + extra
+    return (f"onboarded obj {res.templates.obj_id} from {res.n_views} views: NeRF {res.seconds_train:.1f} s, "
+            f"{len(res.templates)} templates {res.seconds_templates:.1f} s -> {res.out_dir}{extra}")
 
 
 def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
@@ -85,17 +201,38 @@ def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
     report["views"] = len(per)
     report["diameter_mm"] = held.diameter
     if png_path is not None:
-        rows = []
-        for i in range(min(len(v), 6)):
-            gm = held.depth[i] > 0
-            err = np.abs(r["depth"][i] - held.depth[i]) * (gm & (r["depth"][i] > 0))
-            err_img = (np.clip(err / (0.02 * held.diameter), 0, 1) * 255).astype(np.uint8)
-            rows.append(np.concatenate([
-                (v.images[i] * gm[..., None]).astype(np.uint8), r["rgb"][i] * r["mask"][i][..., None],
-                colorize_depth(held.depth[i]), colorize_depth(r["depth"][i]), np.repeat(err_img[..., None], 3, 2),
-            ], axis=1))  # fmt: skip
-        write_png(png_path, np.concatenate(rows, axis=0))
+        write_png(png_path, heldout_picture(held, r))
     return report
+
+
+HELDOUT_COLUMNS = ("GT RGB", "NeRF RGB", "GT depth", "NeRF depth", "GT NOCS", "NeRF NOCS", "depth error")
+
+
+def heldout_picture(held: HeldOut, r: dict, max_views: int = 6) -> np.ndarray:
+    """[h, w, 3] uint8: per held-out view (rows) the ground truth and the NeRF's render side by side (columns
+    ``HELDOUT_COLUMNS``), the depth error in mm under its colour scale (0 .. 2% of the object's diameter)."""
+    v = held.views
+    H = v.images.shape[1]
+    cell = int(np.clip(H, 160, 256))  # small captures are enlarged to a readable size
+    vmax = 0.02 * held.diameter
+    rows = []
+    for i in range(min(len(v), max_views)):
+        gm = held.depth[i] > 0
+        pm = r["depth"][i] > 0
+        err = np.abs(r["depth"][i] - held.depth[i])
+        nerf_nocs = np.clip(held.frame.to_nocs(r["xyz"][i]), 0, 1) * pm[..., None]
+        rows.append([
+            (v.images[i] * gm[..., None]).astype(np.uint8), (r["rgb"][i] * r["mask"][i][..., None]).astype(np.uint8),
+            colorize_depth(held.depth[i]), colorize_depth(r["depth"][i]),
+            (np.clip(held.nocs[i], 0, 1) * 255 * gm[..., None]).astype(np.uint8), (nerf_nocs * 255).astype(np.uint8),
+            colorize_error(err, vmax, gm & pm),
+        ])  # fmt: skip
+    grid = titled_grid(rows, HELDOUT_COLUMNS, cell)
+    scale = colour_scale(min(grid.shape[1], 2 * cell + 8), vmax, f"depth error, mm (2% of the {held.diameter:.0f} mm "
+                                                                   "diameter = top of the scale)")  # fmt: skip
+    band = np.full((scale.shape[0], grid.shape[1], 3), scale[0, 0], np.uint8)
+    band[:, grid.shape[1] - scale.shape[1]:] = scale
+    return np.concatenate([grid, band], axis=0)
 
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
@@ -128,4 +265,5 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
         quality["frame_center_error_mm"] = float(np.linalg.norm(ts.frame.center - heldout.frame.center))
         quality["frame_radius_error_pct"] = float(100 * abs(ts.frame.radius - heldout.frame.radius) / heldout.frame.radius)
     atomic_write_json(out / "quality.json", quality)
-    return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1)
+    return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1,
+                         n_views=len(views))

@@ -3,7 +3,6 @@ re-render, with ground truth as bop_toolkit defines it."""
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 
 from opformer_mf.bop.dataset import BopDataset
 from opformer_mf.bop.results import mask_bbox, read_detections_json
-from opformer_mf.synthetic.bop_synth import (_outside_silhouette, _projected_bbox, add_synth_parser, expand_mesh_paths,
+from opformer_mf.synthetic.bop_synth import (_outside_silhouette, _projected_bbox, expand_mesh_paths,
                                              make_bop_synth, synth_camera)  # fmt: skip
 from opformer_mf.templates.mesh import Mesh, MeshError, load_mesh
 from opformer_mf.synthetic.procedural import make_textured_object
@@ -292,11 +291,12 @@ def test_bad_input_leaves_no_output(tmp_path, renderer, meshes, synth):
 
 
 def test_cli_parser(tmp_path, capsys):
-    parser = argparse.ArgumentParser(prog="opformer-mf bop")
-    add_synth_parser(parser.add_subparsers(dest="bop_cmd", required=True))
+    from opformer_mf.cli import build_parser
+
+    parser = build_parser()
     with pytest.raises(SystemExit):  # a mesh source is required
-        parser.parse_args(["synth", "--out", str(tmp_path / "x")])
-    args = parser.parse_args(["synth", "--procedural", "2", "--out", str(tmp_path / "cli"), "--scenes", "1",
+        parser.parse_args(["bop", "synth", "--out", str(tmp_path / "x")])
+    args = parser.parse_args(["bop", "synth", "--procedural", "2", "--out", str(tmp_path / "cli"), "--scenes", "1",
                               "--images-per-scene", "1", "--objects-per-image", "1", "2", "--width", "64",
                               "--height", "48", "--fp-rate", "0"])  # fmt: skip
     try:

@@ -40,10 +40,12 @@ def test_estimate_cli_writes_poses_and_overlay(scene, capsys):
             {"obj_id": 99, "bbox": [float(v) for v in box]}]  # fmt: skip
     (d / "dets.json").write_text(json.dumps(dets))
     out = d / "poses.json"
-    rc = main(["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
-               "--detections", str(d / "dets.json"), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
-               "--device", "cpu"])  # fmt: skip
-    assert rc == 0
+    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
+            "--detections", str(d / "dets.json"), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
+            "--device", "cpu"]  # fmt: skip
+    assert main(argv) == 1  # detections without a pose: a failure unless allowed
+    assert "--allow-failures" in capsys.readouterr().err
+    assert main(argv + ["--allow-failures"]) == 0
     res = json.loads(out.read_text())
     assert len(res["poses"]) == 3
     assert not res["poses"][1]["success"] and "outside" in res["poses"][1]["reason"]
