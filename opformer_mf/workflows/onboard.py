@@ -210,13 +210,16 @@ HELDOUT_COLUMNS = ("GT RGB", "NeRF RGB", "GT depth", "NeRF depth", "GT NOCS", "N
 
 def heldout_picture(held: HeldOut, r: dict, max_views: int = 6) -> np.ndarray:
     """[h, w, 3] uint8: per held-out view (rows) the ground truth and the NeRF's render side by side (columns
-    ``HELDOUT_COLUMNS``), the depth error in mm under its colour scale (0 .. 2% of the object's diameter)."""
+    ``HELDOUT_COLUMNS``), the depth error in mm under its colour scale (0 .. about the 95th percentile)."""
     v = held.views
     H = v.images.shape[1]
     cell = int(np.clip(H, 160, 256))  # small captures are enlarged to a readable size
-    vmax = 0.02 * held.diameter
+    n = min(len(v), max_views)
+    both = (held.depth[:n] > 0) & (r["depth"][:n] > 0)
+    errs = np.abs(r["depth"][:n] - held.depth[:n])[both]
+    vmax = _nice_ceil(float(np.percentile(errs, 95)) if errs.size else 1.0)
     rows = []
-    for i in range(min(len(v), max_views)):
+    for i in range(n):
         gm = held.depth[i] > 0
         pm = r["depth"][i] > 0
         err = np.abs(r["depth"][i] - held.depth[i])
@@ -228,11 +231,22 @@ def heldout_picture(held: HeldOut, r: dict, max_views: int = 6) -> np.ndarray:
             colorize_error(err, vmax, gm & pm),
         ])  # fmt: skip
     grid = titled_grid(rows, HELDOUT_COLUMNS, cell)
-    scale = colour_scale(min(grid.shape[1], 2 * cell + 8), vmax, f"depth error, mm (2% of the {held.diameter:.0f} mm "
-                                                                   "diameter = top of the scale)")  # fmt: skip
+    pct = 100 * vmax / held.diameter
+    scale = colour_scale(min(grid.shape[1], 2 * cell + 8), vmax, f"depth error, mm ({vmax:g} mm = {pct:.2g}% of "
+                                                                   f"the diameter)")  # fmt: skip
     band = np.full((scale.shape[0], grid.shape[1], 3), scale[0, 0], np.uint8)
     band[:, grid.shape[1] - scale.shape[1]:] = scale
     return np.concatenate([grid, band], axis=0)
+
+
+def _nice_ceil(x: float) -> float:
+    """The smallest of 1, 2, 5 x 10^k that is >= x (> 0): a colour scale's round top."""
+    x = max(x, 1e-6)
+    k = np.floor(np.log10(x))
+    for m in (1, 2, 5, 10):
+        if m * 10**k >= x:
+            return float(m * 10**k)
+    return float(10 ** (k + 1))
 
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,

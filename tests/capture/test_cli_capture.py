@@ -28,7 +28,7 @@ def test_capture_cli_without_masks_makes_templates(orbit_capture, tmp_path, monk
     out = tmp_path / "cap"
     size = float(orbit_capture.orbit.object_size.max())
     rc = main(["capture", str(orbit_capture.root / "images"), "--out", str(out), "--object-size-mm", str(size),
-               "--preset", "tiny", "--steps", "150", "--level", "0", "--size", "64"])  # fmt: skip
+               "--preset", "tiny", "--steps", "150", "--level", "0", "--size", "56"])  # fmt: skip
     assert rc == 0
     printed = capsys.readouterr().out
     assert "masks: nerf" in printed and "templates: 12 views" in printed

@@ -57,7 +57,7 @@ def test_onboard_cli_time_budget(capture, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(trainer, "_clock", lambda: 0.01 * next(clock))
     out = tmp_path / "onb"
     rc = main(["onboard", "--bop-onboarding", str(capture), "--obj-id", "1", "--out", str(out), "--preset", "tiny",
-               "--device", "cpu", "--level", "0", "--size", "32", "--steps", "1000000",
+               "--device", "cpu", "--level", "0", "--size", "28", "--steps", "1000000",
                "--max-seconds", "2"])  # fmt: skip
     assert rc == 0
     assert "stopped by time" in capsys.readouterr().out
