@@ -58,3 +58,30 @@ def test_evaluate_bad_file_name(synth, tmp_path, capsys):
     csv.write_text("scene_id,im_id,obj_id,score,R,t,time\n")
     assert main(["bop", "evaluate", "--dataset", str(synth), "--results", str(csv)]) == 2
     assert "bad_name" in capsys.readouterr().err
+
+
+def test_evaluate_refuses_another_datasets_results(synth, tmp_path, capsys):
+    csv = tmp_path / "gt_lmo-test.csv"
+    write_pose_csv(csv, _gt_records(synth))
+    assert main(["bop", "evaluate", "--dataset", str(synth), "--results", str(csv), "--no-vsd"]) == 2
+    err = capsys.readouterr().err
+    assert "'lmo'" in err and "'synth'" in err and "\n" not in err.strip()
+    assert not list(tmp_path.glob("*scores*"))
+
+
+def test_evaluate_warns_when_no_row_is_a_target(synth, tmp_path, capsys, caplog):
+    recs = _gt_records(synth)
+    for r in recs:
+        r["scene_id"] = 99  # no such scene: no row is a target
+    csv = tmp_path / "off_synth-test.csv"
+    write_pose_csv(csv, recs)
+    out = tmp_path / "scores.json"
+    with caplog.at_level("WARNING"):
+        assert main(["bop", "evaluate", "--dataset", str(synth), "--results", str(csv), "--no-vsd", "--out",
+                     str(out)]) == 0  # fmt: skip
+    assert "none of its" in caplog.text
+    assert json.loads(out.read_text())["bop19_average_recall_mssd"] == 0.0
+    out.unlink()
+    assert main(["bop", "evaluate", "--dataset", str(synth), "--results", str(csv), "--no-vsd", "--out", str(out),
+                 "--strict"]) == 2  # fmt: skip
+    assert "--strict" in capsys.readouterr().err and not out.exists()

@@ -54,6 +54,22 @@ def test_estimate_cli_writes_poses_and_overlay(scene, capsys):
     assert "poses estimated" in capsys.readouterr().out
 
 
+def test_estimate_K_from_bop_scene_camera(scene, capsys):
+    """--K takes a BOP scene_camera.json as bop synth writes it; --im-id picks the image's camera."""
+    d, K, box = scene
+    cams = {"0": {"cam_K": [1.0, 0, 0, 0, 1, 0, 0, 0, 1], "depth_scale": 0.1},
+            "1": {"cam_K": K.reshape(-1).tolist(), "depth_scale": 0.1}}  # fmt: skip
+    (d / "scene_camera.json").write_text(json.dumps(cams))
+    out = d / "p_cam.json"
+    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", str(d / "scene_camera.json"),
+            "--bbox", ",".join(str(v) for v in box), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
+            "--device", "cpu", "--allow-failures"]  # fmt: skip
+    assert main(argv) == 2 and "--im-id" in capsys.readouterr().err and not out.exists()
+    assert main(argv + ["--im-id", "1"]) == 0
+    np.testing.assert_allclose(json.loads(out.read_text())["K"], K)
+    assert "loading the model and embedding the templates" in capsys.readouterr().out
+
+
 def test_estimate_without_shipped_weights_says_what_to_do(scene, capsys):
     d, K, box = scene
     if SHIPPED_WEIGHTS.is_file():
