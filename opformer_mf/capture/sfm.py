@@ -183,33 +183,9 @@ def _remap(image: np.ndarray, map_xy: np.ndarray | None, nearest: bool = False) 
     return cv2.remap(image, map_xy[..., 0], map_xy[..., 1], interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_names: list[str] | None = None,
-            config: SfmConfig | None = None, name: str | None = None, log_path: str | os.PathLike | None = None
-            ) -> SfmResult:
-    """Reconstruct the images of ``image_dir`` (in the order of ``image_names``, else sorted) into ``work_dir``.
-
-    ``work_dir`` receives COLMAP's database and sparse models; it must be empty or new. The frames are returned
-    undistorted to a pinhole camera of the same size (``SfmResult.undistort`` warps masks the same way).
-    ``name``: what error messages call the input (default ``image_dir``; the capture passes the user's video, not
-    its temporary frame folder). ``log_path``: COLMAP's own log lines go to this file instead of the terminal.
-    Raises SfmError when no model is found or too few frames register.
-    """
-    pycolmap = _pycolmap()
-    cfg = config or SfmConfig()
-    _silence(pycolmap, cfg.quiet)
-    image_dir, work_dir = Path(image_dir), Path(work_dir)
-    name = name or str(image_dir)
-    log_path = Path(log_path) if log_path is not None else None
-    t0 = time.perf_counter()
-    names = list(image_names) if image_names is not None else sorted(p.name for p in image_dir.iterdir() if p.is_file())
-    if len(names) < 3:
-        raise SfmError(f"{name}: {len(names)} images; SfM needs at least 3 (and a good capture 30 or more)")
-    work_dir.mkdir(parents=True, exist_ok=True)
-    if any(work_dir.iterdir()):
-        raise FileExistsError(f"{work_dir}: SfM work folder is not empty")
-    db = work_dir / "database.db"
-    pycolmap.set_random_seed(cfg.seed)
-
+def _extract_and_match(pycolmap, db: Path, image_dir: Path, names: list[str], cfg: SfmConfig,
+                       log_path: Path | None) -> str:
+    """SIFT features of ``names`` into the database ``db``, then matched exhaustively or sequentially (returned)."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
     if cfg.camera_params:
@@ -243,6 +219,37 @@ def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_nam
             pairing.loop_detection = False  # needs a vocabulary tree file, which cannot be downloaded here
             pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
                                       verification_options=verification, device=pycolmap.Device.cpu)  # fmt: skip
+    return how
+
+
+def run_sfm(image_dir: str | os.PathLike, work_dir: str | os.PathLike, image_names: list[str] | None = None,
+            config: SfmConfig | None = None, name: str | None = None, log_path: str | os.PathLike | None = None
+            ) -> SfmResult:
+    """Reconstruct the images of ``image_dir`` (in the order of ``image_names``, else sorted) into ``work_dir``.
+
+    ``work_dir`` receives COLMAP's database and sparse models; it must be empty or new. The frames are returned
+    undistorted to a pinhole camera of the same size (``SfmResult.undistort`` warps masks the same way).
+    ``name``: what error messages call the input (default ``image_dir``; the capture passes the user's video, not
+    its temporary frame folder). ``log_path``: COLMAP's own log lines go to this file instead of the terminal.
+    Raises SfmError when no model is found or too few frames register.
+    """
+    pycolmap = _pycolmap()
+    cfg = config or SfmConfig()
+    _silence(pycolmap, cfg.quiet)
+    image_dir, work_dir = Path(image_dir), Path(work_dir)
+    name = name or str(image_dir)
+    log_path = Path(log_path) if log_path is not None else None
+    t0 = time.perf_counter()
+    names = list(image_names) if image_names is not None else sorted(p.name for p in image_dir.iterdir() if p.is_file())
+    if len(names) < 3:
+        raise SfmError(f"{name}: {len(names)} images; SfM needs at least 3 (and a good capture 30 or more)")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    if any(work_dir.iterdir()):
+        raise FileExistsError(f"{work_dir}: SfM work folder is not empty")
+    db = work_dir / "database.db"
+    pycolmap.set_random_seed(cfg.seed)
+
+    how = _extract_and_match(pycolmap, db, image_dir, names, cfg, log_path)
     t_match = time.perf_counter()
 
     opts = pycolmap.IncrementalPipelineOptions()
