@@ -149,8 +149,8 @@ def _add_onboard(sub) -> None:
     p.add_argument("--scale-mm", type=float, default=None,
                    help="millimetres per unit of transforms.json / COLMAP poses (1000 for metres); required there")
     p.add_argument("--out", type=Path, required=True, help="output folder (NeRF checkpoints, templates, report)")
-    p.add_argument("--preset", choices=NERF_PRESETS, default="default", metavar="NAME",
-                   help="NeRF preset, one of %(choices)s (default %(default)s): tiny is the CPU one (minutes), the "
+    p.add_argument("--preset", choices=NERF_PRESETS, default=None, metavar="NAME",
+                   help="NeRF preset, one of %(choices)s (default: default): tiny is the CPU one (minutes), the "
                         "others are for a GPU")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the preset)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
@@ -206,8 +206,8 @@ def _add_capture(sub) -> None:
     p.add_argument("--masks", type=Path, default=None, help="per-frame masks named like the frames (override)")
     p.add_argument("--obj-id", type=int, default=1, help="object id of the output")
     p.add_argument("--poses-only", action="store_true", help="stop after SfM and the object box")
-    p.add_argument("--preset", choices=NERF_PRESETS, default="default", metavar="NAME",
-                   help="NeRF preset, one of %(choices)s (default %(default)s): tiny is the CPU one, the others are "
+    p.add_argument("--preset", choices=NERF_PRESETS, default=None, metavar="NAME",
+                   help="NeRF preset, one of %(choices)s (default: default): tiny is the CPU one, the others are "
                         "for a GPU; without --masks it also picks the mask field's preset of that name, else its "
                         "default (GPU) one")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")

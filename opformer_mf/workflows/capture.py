@@ -40,7 +40,7 @@ def mask_preset_for(nerf_preset: str) -> str:
 
 def capture_and_onboard(input: str | Path, out_dir: str | Path, scale_mm: float | None = None,
                         object_size_mm: float | None = None, masks_dir: str | Path | None = None, obj_id: int = 1,
-                        poses_only: bool = False, preset: str = "default", steps: int | None = None, level: int = 1,
+                        poses_only: bool = False, preset: str | None = None, steps: int | None = None, level: int = 1,
                         size: int = 420, device: str = "auto", overwrite: bool = False) -> CaptureRun:
     """Run the capture into ``out_dir`` and, when it has masks and metric units, onboard it into
     ``out_dir/onboarding_result``. Arguments (device, preset, sizes, the output folder) are checked first."""
@@ -56,7 +56,7 @@ def capture_and_onboard(input: str | Path, out_dir: str | Path, scale_mm: float 
         # No masks: they come from the object opacity of a layered radiance field fitted to the unmasked frames.
         from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
 
-        train = capture_mask_trainer(MaskFieldConfig.preset(mask_preset_for(preset), device=config.device))
+        train = capture_mask_trainer(MaskFieldConfig.preset(mask_preset_for(config.preset_name), device=config.device))
     res = run_capture(input, out_dir, scale_mm=scale_mm, object_size_mm=object_size_mm, masks_dir=masks_dir,
                       obj_id=obj_id, poses_only=poses_only, train_nerf=train, overwrite=overwrite)  # fmt: skip
     run = CaptureRun(capture=res, out_dir=Path(out_dir))

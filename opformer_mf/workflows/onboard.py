@@ -123,13 +123,18 @@ def find_heldout(bop_onboarding: str | Path) -> Path | None:
     return None
 
 
-def nerf_config(preset: str = "default", steps: int | None = None, max_seconds: float | None = None,
+DEFAULT_PRESET = "default"
+
+
+def nerf_config(preset: str | None = None, steps: int | None = None, max_seconds: float | None = None,
                 device: str = "auto"):
     """The NerfConfig of a named preset with the command-line overrides (``device`` is resolved first, so a bad
-    one fails here)."""
+    one fails here). ``preset=None`` (no --preset given) is where a machine-aware choice belongs; it is
+    ``DEFAULT_PRESET`` for now."""
     from opformer_mf.devices import resolve_device
     from opformer_mf.nerf.config import NerfConfig
 
+    preset = DEFAULT_PRESET if preset is None else preset
     overrides: dict = {"device": str(resolve_device(device))}
     if max_seconds is not None:
         overrides["max_seconds"] = max_seconds
@@ -140,7 +145,7 @@ def nerf_config(preset: str = "default", steps: int | None = None, max_seconds: 
     return NerfConfig.preset(preset, **overrides)
 
 
-def onboard(source: ViewSource, out_dir: str | Path, preset: str = "default", steps: int | None = None,
+def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, steps: int | None = None,
             max_seconds: float | None = None, device: str = "auto", level: int = 1, size: int = 420,
             heldout: str | Path | None = None, overwrite: bool = False) -> OnboardResult:
     """``opformer-mf onboard``: read the views, train the NeRF into ``out_dir``, write its templates and report.

@@ -1,0 +1,45 @@
+"""`opformer-mf capture` as a recipe: the mask-field preset follows the NeRF preset, warnings are said once, and the
+arguments are checked before the capture starts (SfM replaced by a stub: no pycolmap needed)."""
+
+import logging
+from types import SimpleNamespace
+
+import pytest
+
+import opformer_mf.capture.pipeline as pipeline
+from opformer_mf.cli import main
+from opformer_mf.nerf.config import PRESETS
+from opformer_mf.nerf.object_masks import MASK_PRESETS
+from opformer_mf.workflows.capture import mask_preset_for
+
+
+def test_mask_preset_follows_the_nerf_preset():
+    assert mask_preset_for("tiny") == "tiny"  # the CPU one
+    for name in PRESETS:
+        assert mask_preset_for(name) in MASK_PRESETS
+        assert mask_preset_for(name) == (name if name in MASK_PRESETS else "default")
+
+
+def test_capture_warnings_are_logged_once(tmp_path, monkeypatch, caplog, capsys):
+    msg = "only 7 of 9 frames registered"
+
+    def fake_run_capture(input, out_dir, **kw):
+        logging.getLogger("opformer_mf.capture.sfm").warning("%s", msg)  # where SfM says it
+        return SimpleNamespace(masks=None, units="sfm", warnings=[msg], summary=lambda: "stub capture")
+
+    monkeypatch.setattr(pipeline, "run_capture", fake_run_capture)
+    with caplog.at_level(logging.WARNING):
+        assert main(["capture", str(tmp_path), "--out", str(tmp_path / "cap"), "--poses-only"]) == 0
+    assert caplog.text.count(msg) == 1
+    assert "stub capture" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, word", [(["--size", "50"], "--size"), (["--obj-id", "-1"], "--obj-id"),
+                                         (["--device", "banana"], "--device")])  # fmt: skip
+def test_capture_arguments_checked_first(tmp_path, monkeypatch, capsys, extra, word):
+    def no_work(*a, **k):
+        raise AssertionError("the capture started before its arguments were checked")
+
+    monkeypatch.setattr(pipeline, "run_capture", no_work)
+    assert main(["capture", str(tmp_path), "--out", str(tmp_path / "cap")] + extra) == 2
+    assert word in capsys.readouterr().err and not (tmp_path / "cap").exists()
