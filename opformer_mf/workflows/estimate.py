@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import logging
 import time
+from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
 
-import opformer_mf.estimator as _estimator_pkg
 from opformer_mf.files import atomic_write_json, read_image, read_json, write_png
 from opformer_mf.geometry import check_K, make_K
 from opformer_mf.templates.template_set import TemplateSet, read_metadata
@@ -22,8 +22,8 @@ __all__ = ["SHIPPED_WEIGHTS", "parse_K", "parse_bbox", "check_box_in_image", "lo
 
 log = logging.getLogger(__name__)
 
-# The small model trained by this project (estimator/weights/, model card beside it).
-SHIPPED_WEIGHTS = Path(_estimator_pkg.__file__).parent / "weights" / "opformer_small.safetensors"
+# The small model trained by this project (estimator/weights/, model card beside it). Absent until trained.
+SHIPPED_WEIGHTS = Path(find_spec("opformer_mf.estimator").origin).parent / "weights" / "opformer_small.safetensors"
 
 
 def _scene_camera_entry(d: dict, p: Path, im_id: int | None) -> dict:
