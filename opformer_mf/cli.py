@@ -13,6 +13,8 @@ import logging
 import sys
 from pathlib import Path
 
+from opformer_mf import devices  # light: torch is imported only when a device is resolved
+
 log = logging.getLogger("opformer_mf")
 
 EPILOG = """\
@@ -49,7 +51,7 @@ class _Choices:
 
 
 NERF_PRESETS = _Choices("opformer_mf.nerf.config", "PRESETS")
-DEVICE_HELP = "auto | cpu | cuda | cuda:N (default auto: CUDA when available)"
+DEVICE_HELP = f"{devices.DEVICE_HELP} (default auto: CUDA when available)"
 
 
 def _verbose() -> argparse.ArgumentParser:

@@ -242,3 +242,19 @@ def test_overwrite_never_deletes_a_file(tiny_set, tmp_path, capsys):
     assert main(["templates", "from-mesh", str(mesh), "--out", str(tiny_set / "tpl"), "--level", "0"]) == 2
     err = _one_line_error(capsys, "--overwrite")
     assert "overwrite=True" not in err
+
+
+def test_parser_reads_presets_lazily():
+    """The preset choices come from the preset tables, and building the parser imports no torch."""
+    import subprocess
+    import sys
+
+    from opformer_mf.nerf.config import PRESETS
+
+    code = ("import sys\nfrom opformer_mf.cli import build_parser\nbuild_parser()\n"
+            "assert 'torch' not in sys.modules, 'the parser imported torch'\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    act = next(a for a in build_parser()._subparsers._group_actions[0].choices["onboard"]._actions
+               if a.dest == "preset")
+    assert sorted(act.choices) == sorted(PRESETS) and "banana" not in act.choices
