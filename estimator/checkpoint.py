@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from opformer_mf.files import atomic_write_bytes
+from opformer_mf.files import DataError, atomic_write_bytes
 
 from .backbone import ViTWeightsError, check_state_dict
 from .model import OPFormer, OPFormerConfig
@@ -36,7 +36,7 @@ FORMAT = "opformer-mf.model"
 FORMAT_VERSION = 1
 
 
-class ModelFileError(ValueError):
+class ModelFileError(DataError):
     """A model file is unreadable, of another format / version, or does not match its config."""
 
 

@@ -29,7 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from opformer_mf.files import DataError, atomic_dir, atomic_write_json, inside, read_image, read_json, read_mask, write_png
+from opformer_mf.files import (
+    DataError, atomic_dir, atomic_write_json, image_size, inside, read_image, read_json, read_mask, write_png,
+)
 from opformer_mf.geometry import check_K, check_pose, invert_pose, make_K, rescale_K
 from opformer_mf.posed_views import PosedViews, PosedViewsError
 
@@ -195,17 +197,6 @@ def _positive_scale(scale_mm_per_unit, what: str) -> float:
         raise ValueError(f"{what}: scale_mm_per_unit must be a positive number (1000 for a world in metres), "
                          f"got {scale_mm_per_unit!r}")  # fmt: skip
     return s
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    """(W, H) from the header (the pixels are size-checked and decoded later)."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except Exception as e:  # PIL raises many types for corrupt headers
-        raise DataError(f"{path}: not a readable image ({e})") from None
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -519,7 +510,7 @@ def read_transforms_json(path: str | os.PathLike, scale_mm_per_unit: float, mask
         H = fr.get("h", meta.get("h"))
         size = None if W is None or H is None else (int(W), int(H))
         if size is None:  # intrinsics defaults (cx = w / 2, camera_angle_x) need the size: read the header only
-            size = _image_size(image)
+            size = image_size(image)
         K = _transforms_K(meta, fr, size[0], size[1], where)
         frames.append(_Frame(image=image, mask=mask, K=K, T=invert_pose(c2w_cv), size=size))
     frames = [frames[i] for i in _subsample(len(frames), max_views)]

@@ -149,7 +149,7 @@ def test_bop_unreadable_image_and_wrong_object(onboarding):
     with pytest.raises(DataError, match="no annotation of obj_id 3"):
         read_bop_onboarding(scene, 3)
     (scene / "rgb" / "000002.png").write_bytes(b"this is not a png")
-    with pytest.raises(DataError, match="rgb/000002.png: not a readable image"):
+    with pytest.raises(DataError, match="rgb/000002.png: unreadable image header"):
         read_bop_onboarding(scene, OBJ)
 
 

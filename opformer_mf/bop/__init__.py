@@ -1,6 +1,6 @@
 """BOP benchmark support: dataset reading/writing, result files and the BOP19 / BOP24 metrics.
 
-Conventions follow the BOP toolkit (thodan/bop_toolkit); see docs/BOP.md of the project.
+Conventions follow the BOP toolkit (thodan/bop_toolkit: docs/bop_datasets_format.md and its scripts).
 
     from opformer_mf.bop import evaluate, format_table
     res = evaluate("/data/bop/hopev2", "test", "opf_hopev2-test.csv", task="bop24")
@@ -16,8 +16,6 @@ from .dataset import (
     ImageRecord,
     ModelInfo,
     ObjectModel,
-    OnboardingFrame,
-    OnboardingSequence,
     Scene,
     TargetBop19,
     TargetBop24,
@@ -41,7 +39,7 @@ from .errors import (
     vsd_from_depths,
 )
 from .evaluate import EvalOptions, evaluate, format_table
-from .files import BopFormatError
+from opformer_mf.files import BopFormatError
 from .results import (
     Detection,
     PoseEstimates,
@@ -59,8 +57,7 @@ from .symmetry import symmetry_transformations
 
 __all__ = [
     "BopDataset", "BopFormatError", "CameraInfo", "ContinuousSymmetry", "DepthRenderer", "Detection", "EvalOptions",
-    "GTInfo", "GTPose", "ImageRecord", "ModelInfo", "ObjectModel", "OnboardingFrame", "OnboardingSequence",
-    "PoseEstimates", "PreparedModel", "Scene", "TargetBop19", "TargetBop24", "evaluate", "format_table", "load_model",
+    "GTInfo", "GTPose", "ImageRecord", "ModelInfo", "ObjectModel", "PoseEstimates", "PreparedModel", "Scene", "TargetBop19", "TargetBop24", "evaluate", "format_table", "load_model",
     "load_models_info", "load_scene_camera", "load_scene_gt", "load_scene_gt_info", "load_targets_bop19",
     "load_targets_bop24", "make_detection", "mspd", "mspd_batch", "mssd", "mssd_batch", "parse_result_filename",
     "prepare_model", "read_detections_json", "read_pose_csv", "result_filename", "rle_decode", "rle_encode",

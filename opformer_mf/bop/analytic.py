@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from .dataset import CameraInfo, ContinuousSymmetry, GTInfo, GTPose
 from .errors import depth_to_dist, estimate_visib_mask_gt, nonzero_box
-from .files import atomic_write_json
+from opformer_mf.files import atomic_write_json
 from .writers import (
     compute_model_info,
     targets_from_gt,
@@ -162,7 +162,7 @@ def write_sphere_dataset(root: str | Path, n_scenes: int = 2, n_images: int = 3,
     write_models_info(root / "models" / "models_info.json", infos)
     write_models_info(root / "models_eval" / "models_info.json", infos)
     atomic_write_json(root / "camera.json", {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": depth_scale, "fx": K[0, 0],
-                                             "fy": K[1, 1], "height": height, "width": width})
+                                             "fy": K[1, 1], "height": height, "width": width}, lines=True)
     ren = SphereRenderer(radii)
     obj_list = sorted(radii)
     all_gt, all_info, t19, t24 = {}, {}, [], []

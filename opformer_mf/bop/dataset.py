@@ -15,15 +15,14 @@ from typing import Any, Iterator, Literal
 
 import numpy as np
 
-from .files import (
+from opformer_mf.files import (
     BopFormatError,
     image_size,
-    int_key,
     join_inside,
-    load_json,
     read_depth_mm,
+    read_image,
+    read_json,
     read_mask,
-    read_rgb,
     safe_relpath,
 )
 
@@ -38,6 +37,21 @@ TARGETS_BOP24 = "test_targets_bop24.json"
 # ---------------------------------------------------------------------------------------------------------------------
 # Small parsing helpers
 # ---------------------------------------------------------------------------------------------------------------------
+
+
+def int_key(key: Any, path: Path, what: str) -> int:
+    """BOP JSON dicts are keyed by decimal id strings; reject anything else."""
+    if isinstance(key, bool):
+        raise BopFormatError(f"{path}: {what} {key!r} is not an integer id")
+    if isinstance(key, int):
+        k = key
+    elif isinstance(key, str) and key.strip().isdigit():
+        k = int(key)
+    else:
+        raise BopFormatError(f"{path}: {what} {key!r} is not a non-negative integer id")
+    if k < 0:
+        raise BopFormatError(f"{path}: {what} {k} is negative")
+    return k
 
 
 def _floats(value: Any, n: int, path: Path, what: str) -> np.ndarray:
@@ -151,7 +165,7 @@ def parse_model_info(obj_id: int, entry: Any, path: Path) -> ModelInfo:
 
 def load_models_info(path: Path) -> dict[int, ModelInfo]:
     path = Path(path)
-    content = _dict(load_json(path, "models_info.json"), path, "models_info")
+    content = _dict(read_json(path, "models_info.json"), path, "models_info")
     return {int_key(k, path, "object id"): parse_model_info(int_key(k, path, "object id"), v, path) for k, v in content.items()}
 
 
@@ -280,7 +294,7 @@ def parse_camera_entry(entry: Any, path: Path, what: str) -> CameraInfo:
 
 def load_scene_camera(path: Path) -> dict[int, CameraInfo]:
     path = Path(path)
-    content = _dict(load_json(path, "scene_camera.json"), path, "scene_camera")
+    content = _dict(read_json(path, "scene_camera.json"), path, "scene_camera")
     out = {}
     for k, v in content.items():
         im_id = int_key(k, path, "image id")
@@ -290,7 +304,7 @@ def load_scene_camera(path: Path) -> dict[int, CameraInfo]:
 
 def load_scene_gt(path: Path) -> dict[int, list[GTPose]]:
     path = Path(path)
-    content = _dict(load_json(path, "scene_gt.json"), path, "scene_gt")
+    content = _dict(read_json(path, "scene_gt.json"), path, "scene_gt")
     out: dict[int, list[GTPose]] = {}
     for k, gts in content.items():
         im_id = int_key(k, path, "image id")
@@ -310,7 +324,7 @@ def load_scene_gt(path: Path) -> dict[int, list[GTPose]]:
 
 def load_scene_gt_info(path: Path) -> dict[int, list[GTInfo]]:
     path = Path(path)
-    content = _dict(load_json(path, "scene_gt_info.json"), path, "scene_gt_info")
+    content = _dict(read_json(path, "scene_gt_info.json"), path, "scene_gt_info")
     out: dict[int, list[GTInfo]] = {}
     known = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
     for k, infos in content.items():
@@ -372,7 +386,7 @@ class ImageRecord:
     def load_rgb(self, expect_wh: tuple[int, int] | None = None) -> np.ndarray:  # [H, W, 3] uint8
         if self.rgb_path is None:
             raise FileNotFoundError(f"{self.scene_dir}: no rgb/ or gray/ image {self.stem}.*")
-        return read_rgb(self.rgb_path, expect_wh)
+        return read_image(self.rgb_path, expect_wh)
 
     def load_depth(self, expect_wh: tuple[int, int] | None = None) -> np.ndarray:  # [H, W] float32 mm
         if self.depth_path is None:
@@ -461,7 +475,7 @@ class TargetBop24:
 
 def _load_target_list(path: Path, keys: tuple[str, ...]) -> list[dict[str, int]]:
     path = Path(path)
-    content = load_json(path, "targets file")
+    content = read_json(path, "targets file")
     if not isinstance(content, list):
         raise BopFormatError(f"{path}: targets must be a JSON list")
     out = []
@@ -481,75 +495,6 @@ def load_targets_bop19(path: Path) -> list[TargetBop19]:
 
 def load_targets_bop24(path: Path) -> list[TargetBop24]:
     return [TargetBop24(**r) for r in _load_target_list(path, ("scene_id", "im_id"))]
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Model-free onboarding
-# ---------------------------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class OnboardingFrame:
-    im_id: int
-    rgb_path: Path | None
-    mask_path: Path | None  # mask_visib/{im:06d}_000000.png
-    depth_path: Path | None
-    K: np.ndarray  # [3, 3]
-    depth_scale: float | None
-    T_cam_from_obj: np.ndarray | None  # [4, 4] mm; None where the sequence has no pose for this frame
-
-    def load_rgb(self) -> np.ndarray:
-        if self.rgb_path is None:
-            raise FileNotFoundError(f"no rgb image for onboarding frame {self.im_id}")
-        return read_rgb(self.rgb_path)
-
-    def load_mask(self) -> np.ndarray:
-        if self.mask_path is None:
-            raise FileNotFoundError(f"no mask for onboarding frame {self.im_id}")
-        return read_mask(self.mask_path)
-
-    def load_depth(self) -> np.ndarray:
-        if self.depth_path is None or self.depth_scale is None:
-            raise FileNotFoundError(f"no depth (or depth_scale) for onboarding frame {self.im_id}")
-        return read_depth_mm(self.depth_path, self.depth_scale)
-
-
-@dataclass
-class OnboardingSequence:
-    obj_id: int
-    kind: Literal["static_up", "static_down", "dynamic"]
-    path: Path
-    frames: list[OnboardingFrame]
-
-    @property
-    def posed_frames(self) -> list[OnboardingFrame]:
-        return [f for f in self.frames if f.T_cam_from_obj is not None]
-
-
-def load_onboarding_sequence(seq_dir: Path, obj_id: int, kind: str) -> OnboardingSequence:
-    seq_dir = Path(seq_dir)
-    if not seq_dir.is_dir():
-        raise FileNotFoundError(f"onboarding folder not found: {seq_dir}")
-    cams = load_scene_camera(seq_dir / "scene_camera.json")
-    gt_path = seq_dir / "scene_gt.json"
-    gts = load_scene_gt(gt_path) if gt_path.is_file() else {}
-    frames = []
-    for im_id in sorted(cams):
-        T = None
-        g = [x for x in gts.get(im_id, []) if x.obj_id == obj_id]
-        if gts.get(im_id) and not g:
-            log.warning("%s: image %d has poses only for other objects than %d; frame left unposed", gt_path, im_id, obj_id)
-        if g:
-            if len(g) > 1:
-                raise BopFormatError(f"{gt_path}: image {im_id} has {len(g)} poses for object {obj_id}, expected one")
-            T = g[0].T_cam_from_obj
-        stem = f"{im_id:06d}"
-        mask = seq_dir / "mask_visib" / f"{stem}_000000.png"
-        frames.append(OnboardingFrame(im_id, _find_file(seq_dir / "rgb", stem, RGB_EXTS), mask if mask.is_file() else None,
-                                      _find_file(seq_dir / "depth", stem, DEPTH_EXTS), cams[im_id].K, cams[im_id].depth_scale, T))
-    if not frames:
-        raise BopFormatError(f"{seq_dir / 'scene_camera.json'}: no frames")
-    return OnboardingSequence(obj_id, kind, seq_dir, frames)  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -624,7 +569,7 @@ class BopDataset:
         p = join_inside(self.root, name, what="camera file")
         if not p.is_file():
             return None
-        c = load_json(p, "camera file")
+        c = read_json(p, "camera file")
         if not isinstance(c, dict):
             raise BopFormatError(f"{p}: must be a JSON object")
         return c
@@ -637,16 +582,6 @@ class BopDataset:
         return load_targets_bop24(join_inside(self.root, filename, what="targets file"))
 
     # onboarding ----------------------------------------------------------------------------------------------------
-    def onboarding_static(self, obj_id: int, side: Literal["up", "down"]) -> OnboardingSequence:
-        if side not in ("up", "down"):
-            raise ValueError(f"side must be 'up' or 'down', got {side!r}")
-        d = join_inside(self.root, "onboarding_static", f"obj_{int(obj_id):06d}_{side}", what="onboarding folder")
-        return load_onboarding_sequence(d, int(obj_id), f"static_{side}")
-
-    def onboarding_dynamic(self, obj_id: int) -> OnboardingSequence:
-        d = join_inside(self.root, "onboarding_dynamic", f"obj_{int(obj_id):06d}", what="onboarding folder")
-        return load_onboarding_sequence(d, int(obj_id), "dynamic")
-
     def onboarding_obj_ids(self, kind: Literal["static", "dynamic"]) -> list[int]:
         d = self.root / f"onboarding_{kind}"
         if not d.is_dir():

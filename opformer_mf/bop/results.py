@@ -16,7 +16,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .files import BopFormatError, atomic_write_json, atomic_write_text, load_json
+from opformer_mf.files import BopFormatError, atomic_write_json, atomic_write_text, read_json
 
 log = logging.getLogger(__name__)
 
@@ -390,7 +390,7 @@ def _req_int(d: dict, keys: tuple[str, ...], path: Path, i: int) -> int:
 def read_detections_json(path: str | Path, decode_check: bool = True, check_times: bool = True) -> list[Detection]:
     """Default detections (e.g. CNOS) / 2D detection results: a JSON(.gz) list of COCO-style entries."""
     path = Path(path)
-    content = load_json(path, "detections file")
+    content = read_json(path, "detections file")
     if not isinstance(content, list):
         raise BopFormatError(f"{path}: detections must be a JSON list")
     dets = []
@@ -447,10 +447,11 @@ def make_detection(scene_id: int, im_id: int, obj_id: int, score: float, mask: n
     return Detection(int(scene_id), int(im_id), int(obj_id), float(score), bb, float(time), seg)  # type: ignore[arg-type]
 
 
-def write_detections_json(path: str | Path, dets: Iterable[Detection], compress: bool = False) -> None:
+def write_detections_json(path: str | Path, dets: Iterable[Detection]) -> None:
+    """BOP's detections JSON (gzipped when the name ends in .gz)."""
     dets = list(dets)
     ok, msg, _, _ = check_consistent_timings(np.array([d.scene_id for d in dets], np.int64),
                                              np.array([d.im_id for d in dets], np.int64), np.array([d.time for d in dets]))
     if not ok:
         raise ValueError(f"{path}: {msg}")
-    atomic_write_json(Path(path), [d.to_json() for d in dets], compress=compress)
+    atomic_write_json(Path(path), [d.to_json() for d in dets], lines=True)

@@ -20,7 +20,7 @@ from .dataset import (
     TargetBop19,
     TargetBop24,
 )
-from .files import atomic_write_bytes, atomic_write_json, write_png
+from opformer_mf.files import atomic_write_bytes, atomic_write_json, write_png, write_png16
 
 
 def _json(x: Any) -> Any:
@@ -28,19 +28,19 @@ def _json(x: Any) -> Any:
 
 
 def write_scene_camera(path: str | Path, cameras: Mapping[int, CameraInfo | dict]) -> None:
-    atomic_write_json(Path(path), {str(int(k)): _json(v) for k, v in cameras.items()})
+    atomic_write_json(Path(path), {str(int(k)): _json(v) for k, v in cameras.items()}, lines=True)
 
 
 def write_scene_gt(path: str | Path, scene_gt: Mapping[int, Sequence[GTPose | dict]]) -> None:
-    atomic_write_json(Path(path), {str(int(k)): [_json(g) for g in v] for k, v in scene_gt.items()})
+    atomic_write_json(Path(path), {str(int(k)): [_json(g) for g in v] for k, v in scene_gt.items()}, lines=True)
 
 
 def write_scene_gt_info(path: str | Path, scene_gt_info: Mapping[int, Sequence[GTInfo | dict]]) -> None:
-    atomic_write_json(Path(path), {str(int(k)): [_json(g) for g in v] for k, v in scene_gt_info.items()})
+    atomic_write_json(Path(path), {str(int(k)): [_json(g) for g in v] for k, v in scene_gt_info.items()}, lines=True)
 
 
 def write_models_info(path: str | Path, models_info: Mapping[int, ModelInfo | dict]) -> None:
-    atomic_write_json(Path(path), {str(int(k)): _json(v) for k, v in models_info.items()})
+    atomic_write_json(Path(path), {str(int(k)): _json(v) for k, v in models_info.items()}, lines=True)
 
 
 def write_targets_bop19(path: str | Path, targets: Iterable[TargetBop19 | dict]) -> None:
@@ -48,7 +48,7 @@ def write_targets_bop19(path: str | Path, targets: Iterable[TargetBop19 | dict])
     for t in targets:
         d = t if isinstance(t, dict) else {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
         rows.append({k: int(d[k]) for k in ("im_id", "inst_count", "obj_id", "scene_id")})
-    atomic_write_json(Path(path), rows)
+    atomic_write_json(Path(path), rows, lines=True)
 
 
 def write_targets_bop24(path: str | Path, targets: Iterable[TargetBop24 | dict]) -> None:
@@ -56,7 +56,7 @@ def write_targets_bop24(path: str | Path, targets: Iterable[TargetBop24 | dict])
     for t in targets:
         d = t if isinstance(t, dict) else {"scene_id": t.scene_id, "im_id": t.im_id}
         rows.append({"im_id": int(d["im_id"]), "scene_id": int(d["scene_id"])})
-    atomic_write_json(Path(path), rows)
+    atomic_write_json(Path(path), rows, lines=True)
 
 
 def targets_from_gt(scene_id: int, scene_gt: Mapping[int, Sequence[GTPose]], scene_gt_info: Mapping[int, Sequence[GTInfo]],
@@ -81,11 +81,11 @@ def write_depth_png(path: str | Path, depth_mm: np.ndarray, depth_scale: float =
     raw = np.round(np.asarray(depth_mm, np.float64) / depth_scale)
     if raw.size and (raw.min() < 0 or raw.max() > 65535):
         raise ValueError(f"{path}: depth / depth_scale out of the uint16 range; use a larger depth_scale")
-    write_png(Path(path), raw.astype(np.uint16))
+    write_png16(Path(path), raw.astype(np.uint16))
 
 
 def write_mask_png(path: str | Path, mask: np.ndarray) -> None:
-    write_png(Path(path), np.asarray(mask, bool).astype(np.uint8) * 255)
+    write_png(Path(path), np.asarray(mask, bool))
 
 
 def write_rgb_png(path: str | Path, rgb: np.ndarray) -> None:

@@ -622,7 +622,7 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
 
     from tqdm.auto import tqdm
 
-    from opformer_mf.bop.files import atomic_write_json
+    from opformer_mf.files import atomic_write_json
     from opformer_mf.bop.results import result_filename, write_detections_json
     from opformer_mf.bop.writers import write_targets_bop19, write_targets_bop24
     from opformer_mf.files import atomic_dir
@@ -660,7 +660,7 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
             writer = _Writer(write_workers)
             try:  # the writer's threads must be done before atomic_dir removes the temp folder on an error
                 _write_models(tmp, meshes, obj_ids)
-                atomic_write_json(tmp / "camera.json", camera)
+                atomic_write_json(tmp / "camera.json", camera, lines=True)
                 with tqdm(total=n_scenes * images_per_scene, desc="bop synth", unit="img", disable=not progress) as bar:
                     for scene_id in range(n_scenes):
                         a, b, c, n = _write_scene(tmp / split / f"{scene_id:06d}", scene_id, images_per_scene, renderer,
@@ -669,7 +669,7 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
                 write_targets_bop19(tmp / "test_targets_bop19.json", t19)
                 write_targets_bop24(tmp / "test_targets_bop24.json", t24)
                 write_detections_json(tmp / "default_detections" / det_name, dets)
-                atomic_write_json(tmp / "bop_synth.json", settings)
+                atomic_write_json(tmp / "bop_synth.json", settings, lines=True)
                 writer.finish()
             finally:
                 writer.close()

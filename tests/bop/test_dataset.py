@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import opformer_mf.bop.files as files
+import opformer_mf.files as files
 from opformer_mf.bop.dataset import (
     BopDataset,
     CameraInfo,
@@ -16,7 +16,8 @@ from opformer_mf.bop.dataset import (
     TargetBop24,
     load_model,
 )
-from opformer_mf.bop.files import BopFormatError, join_inside, safe_relpath
+from opformer_mf.readers import read_bop_onboarding
+from opformer_mf.files import BopFormatError, DataError, ImageError, JsonError, join_inside, safe_relpath
 from opformer_mf.bop.writers import (
     compute_model_info,
     points_diameter,
@@ -64,13 +65,15 @@ def _tiny_dataset(root, rng):
     write_targets_bop19(root / "test_targets_bop19.json", t19)
     write_targets_bop24(root / "test_targets_bop24.json", t24)
     # onboarding: static (poses on every frame) and dynamic (first frame only)
+    K1 = K.copy()
+    K1[:2] *= 1.01
     for folder, posed in (("onboarding_static/obj_000001_up", [0, 1]), ("onboarding_dynamic/obj_000001", [0])):
         d = root / folder
-        write_scene_camera(d / "scene_camera.json", {0: CameraInfo(K), 1: CameraInfo(K * 1.01)})
+        write_scene_camera(d / "scene_camera.json", {0: CameraInfo(K), 1: CameraInfo(K1)})
         write_scene_gt(d / "scene_gt.json", {i: [GTPose(1, R, np.array([0, 0, 400.0 + i]))] for i in posed})
         for i in (0, 1):
-            write_rgb_png(d / "rgb" / f"{i:06d}.png", np.zeros((8, 8, 3), np.uint8))
-            write_mask_png(d / "mask_visib" / f"{i:06d}_000000.png", np.eye(8, dtype=bool))
+            write_rgb_png(d / "rgb" / f"{i:06d}.png", np.zeros((48, 64, 3), np.uint8))
+            write_mask_png(d / "mask_visib" / f"{i:06d}_000000.png", np.pad(np.ones((10, 8), bool), ((10, 28), (20, 36))))
     return infos, gts, infos_gt, depth, mask
 
 
@@ -107,22 +110,19 @@ def test_writers_round_trip_through_the_reader(tmp_path, rng):
     assert t24 == [TargetBop24(3, 0), TargetBop24(3, 5)]
 
 
-def test_onboarding_sequences(tmp_path, rng):
+def test_onboarding_folders_read_through_the_one_reader(tmp_path, rng):
+    """The dataset lists onboarding objects; their views are read by readers.read_bop_onboarding, the one reader."""
     _tiny_dataset(tmp_path, rng)
     ds = BopDataset(tmp_path)
     assert ds.onboarding_obj_ids("static") == [1] and ds.onboarding_obj_ids("dynamic") == [1]
-    up = ds.onboarding_static(1, "up")
-    assert up.kind == "static_up" and len(up.frames) == 2 and len(up.posed_frames) == 2
-    f1 = up.frames[1]
-    assert f1.rgb_path.name == "000001.png" and f1.mask_path.name == "000001_000000.png"
-    assert np.allclose(f1.K, K * 1.01) and f1.T_cam_from_obj[2, 3] == 401.0
-    assert f1.load_mask().sum() == 8 and f1.load_rgb().shape == (8, 8, 3)
-    dyn = ds.onboarding_dynamic(1)
-    assert [f.T_cam_from_obj is not None for f in dyn.frames] == [True, False]
-    with pytest.raises(FileNotFoundError):
-        ds.onboarding_static(1, "down")
+    views = read_bop_onboarding(tmp_path, 1, "static")
+    assert len(views.images) == 2 and views.images.shape[1:] == (48, 64, 3)
+    assert np.allclose(views.K[1][:2], K[:2] * 1.01) and views.T_cam_from_obj[1][2, 3] == 401.0
+    assert views.masks[1].sum() == 80
+    with pytest.raises(NotImplementedError, match="first frame only"):
+        read_bop_onboarding(tmp_path, 1, "dynamic")
     with pytest.raises(ValueError):
-        ds.onboarding_static(1, "sideways")
+        read_bop_onboarding(tmp_path, 1, "sideways")
 
 
 def test_model_loader_keeps_unreferenced_vertices(tmp_path):
@@ -140,14 +140,14 @@ def test_points_diameter_is_exact(rng):
 
 def test_paths_cannot_leave_the_dataset(tmp_path):
     for bad in ("../x", "a/../../b", "/etc/passwd", "C:\\x", "\\\\server\\share"):
-        with pytest.raises(BopFormatError):
+        with pytest.raises(DataError):
             safe_relpath(bad)
     assert join_inside(tmp_path, "a/b.json") == tmp_path / "a" / "b.json"
     (tmp_path / "models_eval").mkdir()
     ds = BopDataset(tmp_path)
-    with pytest.raises(BopFormatError):
+    with pytest.raises(DataError):
         ds.split_dir("../test")
-    with pytest.raises(BopFormatError):
+    with pytest.raises(DataError):
         ds.targets_bop19("../../etc/targets.json")
 
 
@@ -160,7 +160,7 @@ def test_clear_errors_for_bad_files(tmp_path, rng):
     with pytest.raises(BopFormatError, match=r"scene_gt.json: image 0 gt 0 cam_R_m2c has 3 values"):
         BopDataset(tmp_path).scene("test", 3)
     p.write_text("{not json")
-    with pytest.raises(BopFormatError, match="scene_gt.json: cannot parse"):
+    with pytest.raises(JsonError, match="scene_gt.json: cannot parse"):
         BopDataset(tmp_path).scene("test", 3)
     content["0"][0]["cam_R_m2c"] = [1, 0, 0, 0, 1, 0, 0, 0, 1]
     content["x1"] = []
@@ -191,17 +191,17 @@ def test_gt_info_count_must_match_gt(tmp_path, rng):
 def test_image_size_is_checked_before_decoding(tmp_path, rng, monkeypatch):
     p = tmp_path / "rgb.png"
     write_rgb_png(p, rng.integers(0, 255, (20, 30, 3), dtype=np.uint8))
-    assert files.read_rgb(p).shape == (20, 30, 3)
-    with pytest.raises(BopFormatError, match="expected 31x20"):
-        files.read_rgb(p, expect_wh=(31, 20))
+    assert files.read_image(p).shape == (20, 30, 3)
+    with pytest.raises(ImageError, match="expected 31x20"):
+        files.read_image(p, expect_wh=(31, 20))
     monkeypatch.setattr(files, "MAX_IMAGE_PIXELS", 100)
     decoded = []
-    monkeypatch.setattr(files, "_decode", lambda *a: decoded.append(1))
-    with pytest.raises(BopFormatError, match="exceeds the 100 pixel limit"):
-        files.read_rgb(p)
+    monkeypatch.setattr(files, "_decode_bytes", lambda *a: decoded.append(1))
+    with pytest.raises(ImageError, match="exceeds the 100 pixel limit"):
+        files.read_image(p)
     assert decoded == []  # refused from the header alone
     (tmp_path / "bad.png").write_bytes(b"\x89PNG not really")
-    with pytest.raises(BopFormatError, match="unreadable image header"):
+    with pytest.raises(ImageError, match="unreadable image header"):
         files.read_mask(tmp_path / "bad.png")
 
 

@@ -11,7 +11,7 @@ from opformer_mf.bop.dataset import BopDataset
 from opformer_mf.bop.errors import mspd as our_mspd
 from opformer_mf.bop.errors import prepare_model
 from opformer_mf.bop.evaluate import CORRECT_TH_MSPD, EvalOptions, evaluate, format_table
-from opformer_mf.bop.files import BopFormatError, load_json
+from opformer_mf.files import BopFormatError, read_json as load_json
 from opformer_mf.bop.results import PoseEstimates, write_pose_csv
 
 

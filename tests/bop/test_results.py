@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from opformer_mf.bop.files import BopFormatError
+from opformer_mf.files import BopFormatError, JsonError
 from opformer_mf.bop.results import (
     CSV_HEADER,
     PoseEstimates,
@@ -183,5 +183,5 @@ def test_detections_json_errors(tmp_path):
     with pytest.raises(BopFormatError, match="sum to 6"):
         read_detections_json(p)
     p.write_text("[{]")
-    with pytest.raises(BopFormatError, match="cannot parse"):
+    with pytest.raises(JsonError, match="cannot parse"):
         read_detections_json(p)
