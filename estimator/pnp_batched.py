@@ -36,10 +36,10 @@ device -> host copy of all results; none per problem or hypothesis. K is inverte
 systems by ``solve_ex`` (neither checks errors on the host); inputs go up in one pinned, non-blocking copy. On a GPU
 the cost is the ~1300 small kernel launches of a call (one round), not the arithmetic, so "auto" runs all
 hypotheses in one round there (``_round_sizes``), and that round replays as a CUDA graph captured once per padded
-shape (problems padded to a multiple of 8, points to a multiple of 64; ``cuda_graph``): H100, 10 instances x 7
-templates, 30.6 -> 18.2 ms per image. The graph still replays ~2,100 small kernels (12.8 ms of wall time for 7.2 ms
-of kernel time, H100), so on CUDA the two big parts (steps 2-4 and step 5) run by default as one Triton kernel each
-(:mod:`._triton_pnp`, ``kernels``), the torch ops here being their twin (tests compare them).
+shape (problems padded to a multiple of 8, points to a multiple of 64; ``cuda_graph``). The graph still replays
+~2,100 small kernels, so on CUDA the two big parts (steps 2-4 and step 5) run by default as one Triton kernel each
+(:mod:`._triton_pnp`, ``kernels``), the torch ops here being their twin (tests compare them). Timings:
+BENCHMARKS.md, PnP.
 
 Validation (tests/estimator/test_pnp_batched.py, CPU): on non-planar and planar synthetic problems with 40-70 %
 outliers the P3P solver recovers the pose as well as OpenCV SQPnP (rotation within 0.5 deg of each other at 1 px
@@ -444,8 +444,8 @@ def _collinear_batch(X: np.ndarray, w: np.ndarray) -> np.ndarray:
 def _round_sizes(total: int, round_size: int | str | Sequence[int] | None, device: torch.device) -> list[int]:
     """Hypotheses per adaptive-stop round: ``None`` = one round of ``total``; an int = rounds of that size; a sequence
     = those rounds (the last one repeated until ``total``); "auto": on CUDA one round (a round costs a fixed ~600
-    kernel launches plus a host sync whatever its size, and 800 hypotheses x a few hundred points are nothing to an
-    H100, so stopping early saves less than a second round costs), on the CPU rounds of 100 (cost ~ hypotheses)."""
+    kernel launches plus a host sync whatever its size, and 800 hypotheses x a few hundred points are nothing to a
+    data-centre GPU, so stopping early saves less than a second round costs), on the CPU rounds of 100 (cost ~ hypotheses)."""
     if round_size is None:
         return [total]
     if isinstance(round_size, str):
@@ -755,42 +755,9 @@ def _graph_solve(pts_t: Tensor, Kt: Tensor, hypotheses: int, seed: int | None, o
     return None if g is None else g(pts_t, Kt, uniforms)
 
 
-def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
-                             config: PnPConfig | None = None, device: torch.device | str | None = None,
-                             round_size: int | str | Sequence[int] | None = "auto", local_opt: int = 8,
-                             sample_gn: int | None = None,
-                             minimal: str = "p3p", lo_iterations: tuple[int, int] = (4, 2),
-                             cuda_graph: bool | None = None, kernels: str = "auto") -> list[PnPResult]:
-    """RANSAC PnP of many problems at once; one PnPResult per (points3d [n, 3] mm, points2d [n, 2] px, K [3, 3]).
-
-    minimal: "p3p" (default; P3P on 3 points + a 4th to pick the solution, planar sets fine) or "dlt6" (6-point DLT
-    + ``sample_gn`` LM steps; fails on planar sets; problems with 4-5 correspondences go to OpenCV).
-    round_size: hypotheses per problem and round before the adaptive-stop test ("auto": see ``_round_sizes``;
-    None = all ``iterations`` at once). Host syncs: one per round after the first plus one for the results, none per
-    problem or hypothesis.
-    local_opt: with ``refine``, the top-k hypotheses per problem are each LM-refined on their inliers and re-scored,
-    the best after refinement wins (LO-RANSAC). lo_iterations: LM iterations of the two refit rounds.
-    sample_gn: LM iterations of every hypothesis on its own sample points before scoring (None = the solver's default:
-    3 for DLT-6, whose 11-dof fit is very noise-sensitive, 0 for P3P, which is exact on its three points).
-    cuda_graph: replay the device part as a CUDA graph captured once per (padded) shape (None = on CUDA whenever it
-    runs in one round). Why: that part is ~1,300 small kernels whose launches, not their work, cost the time.
-    kernels: "torch" (tensor ops), "triton" (:mod:`._triton_pnp`: sampling + P3P + scoring in one kernel, the LO
-    refits in another; P3P without ``sample_gn`` only; on CPU tensors only under ``TRITON_INTERPRET=1``) or "auto"
-    (Triton on CUDA where it is installed; if its kernels fail once, a warning and torch from then on).
-
-    Same contract as :func:`.pnp.solve_pnp_ransac` (never raises on bad geometry; success=False with a reason).
-    """
-    cfg = config or PnPConfig()
-    if minimal not in _MINIMAL:
-        raise ValueError(f"minimal solver must be one of {sorted(_MINIMAL)}, got {minimal!r}")
-    size, _, gn_default = _MINIMAL[minimal]
-    gn = gn_default if sample_gn is None else int(sample_gn)
-    dev = torch.device(device) if device is not None else torch.device("cpu")
-    kern = _resolve_kernels(kernels, dev, minimal, gn)
-    thr = float(cfg.reprojection_error)
-    min_inl = max(4, cfg.min_inliers)
-    need_n = max(4, cfg.min_correspondences)
-    out: list[PnPResult | None] = [None] * len(problems)
+def _screen_problems(problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], cfg: PnPConfig, need_n: int,
+                     size: int, out: list) -> tuple[list[int], list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """The problems worth a device solve, as (indices, (X, x, K)); the others get their result in ``out`` now."""
     batch: list[int] = []
     data = []
     for i, (X, x, K) in enumerate(problems):
@@ -830,6 +797,67 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
                 keep.append(b)
         batch = [batch[b] for b in keep]
         data = [data[b] for b in keep]
+    return batch, data
+
+
+def _check_results(res: np.ndarray, pts: np.ndarray, data: list, batch: list[int], min_inl: int, out: list) -> None:
+    """OpenCV's acceptance rules on the device results, one PnPResult per solved problem into ``out``."""
+    inl_np = res[:, 15:] > 0.5
+    line = _collinear_batch(pts[..., :3], inl_np)
+    for b, i in enumerate(batch):
+        nb = len(data[b][0])
+        Rb, tb = res[b, :9].reshape(3, 3), res[b, 9:12].copy()
+        best, kb = int(res[b, 12]), inl_np[b, :nb]
+        need = max(min_inl, 4 if nb == 4 else 5)  # OpenCV: as many inliers as its kernel samples (5; 4 if n = 4)
+        if best < need or kb.sum() < need:
+            out[i] = _fail(f"RANSAC found no pose with >= {need} inliers ({max(best, 0)} inliers, {nb} matches)")
+        elif not (np.isfinite(Rb).all() and np.isfinite(tb).all()):
+            out[i] = _fail("PnP returned a non-finite pose")
+        elif tb[2] <= 0 or res[b, 14] <= 0.5:
+            out[i] = _fail(f"PnP put the object behind the camera (t_z = {tb[2]:.1f} mm)")
+        elif line[b]:
+            out[i] = _fail("degenerate inliers: the inlier 3D points are collinear")
+        else:
+            out[i] = PnPResult(True, Rb.copy(), tb, np.nonzero(kb)[0].astype(np.int64), None, float(res[b, 13]))
+
+
+def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                             config: PnPConfig | None = None, device: torch.device | str | None = None,
+                             round_size: int | str | Sequence[int] | None = "auto", local_opt: int = 8,
+                             sample_gn: int | None = None,
+                             minimal: str = "p3p", lo_iterations: tuple[int, int] = (4, 2),
+                             cuda_graph: bool | None = None, kernels: str = "auto") -> list[PnPResult]:
+    """RANSAC PnP of many problems at once; one PnPResult per (points3d [n, 3] mm, points2d [n, 2] px, K [3, 3]).
+
+    minimal: "p3p" (default; P3P on 3 points + a 4th to pick the solution, planar sets fine) or "dlt6" (6-point DLT
+    + ``sample_gn`` LM steps; fails on planar sets; problems with 4-5 correspondences go to OpenCV).
+    round_size: hypotheses per problem and round before the adaptive-stop test ("auto": see ``_round_sizes``;
+    None = all ``iterations`` at once). Host syncs: one per round after the first plus one for the results, none per
+    problem or hypothesis.
+    local_opt: with ``refine``, the top-k hypotheses per problem are each LM-refined on their inliers and re-scored,
+    the best after refinement wins (LO-RANSAC). lo_iterations: LM iterations of the two refit rounds.
+    sample_gn: LM iterations of every hypothesis on its own sample points before scoring (None = the solver's default:
+    3 for DLT-6, whose 11-dof fit is very noise-sensitive, 0 for P3P, which is exact on its three points).
+    cuda_graph: replay the device part as a CUDA graph captured once per (padded) shape (None = on CUDA whenever it
+    runs in one round). Why: that part is ~1,300 small kernels whose launches, not their work, cost the time.
+    kernels: "torch" (tensor ops), "triton" (:mod:`._triton_pnp`: sampling + P3P + scoring in one kernel, the LO
+    refits in another; P3P without ``sample_gn`` only; on CPU tensors only under ``TRITON_INTERPRET=1``) or "auto"
+    (Triton on CUDA where it is installed; if its kernels fail once, a warning and torch from then on).
+
+    Same contract as :func:`.pnp.solve_pnp_ransac` (never raises on bad geometry; success=False with a reason).
+    """
+    cfg = config or PnPConfig()
+    if minimal not in _MINIMAL:
+        raise ValueError(f"minimal solver must be one of {sorted(_MINIMAL)}, got {minimal!r}")
+    size, _, gn_default = _MINIMAL[minimal]
+    gn = gn_default if sample_gn is None else int(sample_gn)
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    kern = _resolve_kernels(kernels, dev, minimal, gn)
+    thr = float(cfg.reprojection_error)
+    min_inl = max(4, cfg.min_inliers)
+    need_n = max(4, cfg.min_correspondences)
+    out: list[PnPResult | None] = [None] * len(problems)
+    batch, data = _screen_problems(problems, cfg, need_n, size, out)
     if not batch:
         return out  # type: ignore[return-value]
 
@@ -874,21 +902,5 @@ def solve_pnp_ransac_batched(problems: Sequence[tuple[np.ndarray, np.ndarray, np
     pts = pts[:B, :N]
     res = np.concatenate([res[:, :15], res[:, 15 : 15 + N]], 1)
 
-    inl_np = res[:, 15:] > 0.5
-    line = _collinear_batch(pts[..., :3], inl_np)
-    for b, i in enumerate(batch):
-        nb = len(data[b][0])
-        Rb, tb = res[b, :9].reshape(3, 3), res[b, 9:12].copy()
-        best, kb = int(res[b, 12]), inl_np[b, :nb]
-        need = max(min_inl, 4 if nb == 4 else 5)  # OpenCV: as many inliers as its kernel samples (5; 4 if n = 4)
-        if best < need or kb.sum() < need:
-            out[i] = _fail(f"RANSAC found no pose with >= {need} inliers ({max(best, 0)} inliers, {nb} matches)")
-        elif not (np.isfinite(Rb).all() and np.isfinite(tb).all()):
-            out[i] = _fail("PnP returned a non-finite pose")
-        elif tb[2] <= 0 or res[b, 14] <= 0.5:
-            out[i] = _fail(f"PnP put the object behind the camera (t_z = {tb[2]:.1f} mm)")
-        elif line[b]:
-            out[i] = _fail("degenerate inliers: the inlier 3D points are collinear")
-        else:
-            out[i] = PnPResult(True, Rb.copy(), tb, np.nonzero(kb)[0].astype(np.int64), None, float(res[b, 13]))
+    _check_results(res, pts, data, batch, min_inl, out)
     return out  # type: ignore[return-value]

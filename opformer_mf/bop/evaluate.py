@@ -41,7 +41,7 @@ from .errors import (
     prepare_model,
     vsd_from_depths,
 )
-from .files import BopFormatError, atomic_write_json, image_size
+from opformer_mf.files import BopFormatError, atomic_write_json, image_size
 from .results import PoseEstimates, average_time_per_image, parse_result_filename, read_pose_csv
 from .scoring import MatchInput, detection_scores, localization_scores, match_greedy, mean_ap
 from .symmetry import MAX_SYM_DISC_STEP
@@ -305,6 +305,73 @@ def _vsd_errors(ds: BopDataset, split: str, P: _Problem, est: PoseEstimates, ren
     return out
 
 
+def _bop19_scores(res: dict, m: MatchInput, n_mssd: np.ndarray, n_mspd: np.ndarray, obj_ids: list[int],
+                  use_vsd: bool, vsd_inputs: tuple, name, opts: EvalOptions, timing: dict) -> dict[str, dict]:
+    """BOP19 average recalls into ``res``; returns the per-object rows."""
+    per_object: dict[str, dict[str, Any]] = {}
+    recalls = {}
+    for err_name, err, th in (("mssd", n_mssd, CORRECT_TH_MSSD), ("mspd", n_mspd, CORRECT_TH_MSPD)):
+        gt_match, _ = match_greedy(m, err, th)
+        recalls[err_name] = localization_scores(m, gt_match, obj_ids)
+    if use_vsd:
+        delta = opts.vsd_delta if opts.vsd_delta is not None else VSD_DELTA_PER_DATASET.get(name.dataset, VSD_DELTA)
+        t3 = time.perf_counter()
+        e_vsd = _vsd_errors(*vsd_inputs, delta, np.asarray(opts.vsd_taus, np.float64), opts, timing)
+        timing["vsd_s"] = time.perf_counter() - t3
+        n_tau, n_th = e_vsd.shape[1], len(CORRECT_TH_VSD)
+        err = np.repeat(e_vsd, n_th, axis=1)  # thread (tau i, th j) -> column i * n_th + j
+        gt_match, _ = match_greedy(m, err, np.tile(CORRECT_TH_VSD, n_tau))
+        recalls["vsd"] = localization_scores(m, gt_match, obj_ids)
+        res["vsd_delta"] = float(delta)
+    ar = {k: float(np.mean(v.recall)) for k, v in recalls.items()}
+    res["bop19_average_recall_vsd"] = ar.get("vsd")
+    res["bop19_average_recall_mssd"] = ar["mssd"]
+    res["bop19_average_recall_mspd"] = ar["mspd"]
+    res["bop19_average_recall"] = float(np.mean([ar["vsd"], ar["mssd"], ar["mspd"]])) if use_vsd else None
+    if not use_vsd:
+        res["bop19_average_recall_mssd_mspd"] = float(np.mean([ar["mssd"], ar["mspd"]]))
+    res["n_targets"] = recalls["mssd"].n_targets
+    res["recalls"] = {k: v.recall.tolist() for k, v in recalls.items()}
+    for o in obj_ids:
+        n = recalls["mssd"].obj_targets[o]
+        if n == 0:
+            continue
+        row = {f"ar_{k}": float(np.mean(v.obj_recall[o])) for k, v in recalls.items()}
+        row["ar"] = float(np.mean([row["ar_vsd"], row["ar_mssd"], row["ar_mspd"]])) if use_vsd else None
+        row["n_targets"] = n
+        per_object[str(o)] = row
+    return per_object
+
+
+def _bop24_scores(res: dict, m: MatchInput, n_mssd: np.ndarray, n_mspd: np.ndarray, e_mssd: np.ndarray,
+                  obj_ids: list[int]) -> dict[str, dict]:
+    """BOP24 mAPs into ``res``; returns the per-object rows."""
+    per_object: dict[str, dict[str, Any]] = {}
+    rank_order = np.arange(m.n_est)  # P lists estimates in the toolkit's order
+    aps = {}
+    for err_name, err, th in (("mssd", n_mssd, CORRECT_TH_MSSD), ("mspd", n_mspd, CORRECT_TH_MSPD),
+                              ("mssd_mm", e_mssd, CORRECT_TH_MSSD_MM)):
+        _, est_match = match_greedy(m, err, th)
+        aps[err_name] = detection_scores(m, est_match, rank_order, obj_ids, VISIB_GT_MIN_BOP24)
+    maps = {k: mean_ap(v) for k, v in aps.items()}
+    res["bop24_mAP_mssd"] = maps["mssd"][0]
+    res["bop24_mAP_mspd"] = maps["mspd"][0]
+    res["bop24_mAP"] = float(np.mean([maps["mssd"][0], maps["mspd"][0]]))
+    res["bop24_mAP_mssd_mm"] = maps["mssd_mm"][0]
+    res["bop25_mAP"] = maps["mssd"][0]
+    res["bop25_mAP_mm"] = maps["mssd_mm"][0]
+    res["n_gt_visible"] = int(sum(aps["mssd"].obj_targets.values()))
+    for o in obj_ids:
+        n = aps["mssd"].obj_targets[o]
+        if n == 0:
+            continue
+        row = {f"ap_{k}": maps[k][1][o] for k in maps}
+        row["ap"] = float(np.mean([row["ap_mssd"], row["ap_mspd"]]))
+        row["n_gt"] = n
+        per_object[str(o)] = row
+    return per_object
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 # Public entry point
 # ---------------------------------------------------------------------------------------------------------------------
@@ -370,70 +437,18 @@ def evaluate(dataset_dir: str | Path, split: str, results_csv: str | Path, task:
         "n_estimates_evaluated": m.n_est, "n_gt": m.n_gt,
     }
     timing = {"build_s": t1 - t0, "mssd_mspd_s": t2 - t1}
-    per_object: dict[str, dict[str, Any]] = {}
     if task == "bop19":
-        recalls = {}
-        for err_name, err, th in (("mssd", n_mssd, CORRECT_TH_MSSD), ("mspd", n_mspd, CORRECT_TH_MSPD)):
-            gt_match, _ = match_greedy(m, err, th)
-            recalls[err_name] = localization_scores(m, gt_match, obj_ids)
-        if use_vsd:
-            delta = opts.vsd_delta if opts.vsd_delta is not None else VSD_DELTA_PER_DATASET.get(name.dataset, VSD_DELTA)
-            t3 = time.perf_counter()
-            e_vsd = _vsd_errors(ds, split, P, est, depth_renderer, delta, np.asarray(opts.vsd_taus, np.float64), opts,
-                                timing)
-            timing["vsd_s"] = time.perf_counter() - t3
-            n_tau, n_th = e_vsd.shape[1], len(CORRECT_TH_VSD)
-            err = np.repeat(e_vsd, n_th, axis=1)  # thread (tau i, th j) -> column i * n_th + j
-            gt_match, _ = match_greedy(m, err, np.tile(CORRECT_TH_VSD, n_tau))
-            recalls["vsd"] = localization_scores(m, gt_match, obj_ids)
-            res["vsd_delta"] = float(delta)
-        ar = {k: float(np.mean(v.recall)) for k, v in recalls.items()}
-        res["bop19_average_recall_vsd"] = ar.get("vsd")
-        res["bop19_average_recall_mssd"] = ar["mssd"]
-        res["bop19_average_recall_mspd"] = ar["mspd"]
-        res["bop19_average_recall"] = float(np.mean([ar["vsd"], ar["mssd"], ar["mspd"]])) if use_vsd else None
-        if not use_vsd:
-            res["bop19_average_recall_mssd_mspd"] = float(np.mean([ar["mssd"], ar["mspd"]]))
+        per_object = _bop19_scores(res, m, n_mssd, n_mspd, obj_ids, use_vsd, (ds, split, P, est, depth_renderer), name,
+                                   opts, timing)
         res["bop19_average_time_per_image"] = avg_time
-        res["n_targets"] = recalls["mssd"].n_targets
-        res["recalls"] = {k: v.recall.tolist() for k, v in recalls.items()}
-        for o in obj_ids:
-            n = recalls["mssd"].obj_targets[o]
-            if n == 0:
-                continue
-            row = {f"ar_{k}": float(np.mean(v.obj_recall[o])) for k, v in recalls.items()}
-            row["ar"] = float(np.mean([row["ar_vsd"], row["ar_mssd"], row["ar_mspd"]])) if use_vsd else None
-            row["n_targets"] = n
-            per_object[str(o)] = row
     else:
-        rank_order = np.arange(m.n_est)  # P lists estimates in the toolkit's order
-        aps = {}
-        for err_name, err, th in (("mssd", n_mssd, CORRECT_TH_MSSD), ("mspd", n_mspd, CORRECT_TH_MSPD),
-                                  ("mssd_mm", e_mssd, CORRECT_TH_MSSD_MM)):
-            _, est_match = match_greedy(m, err, th)
-            aps[err_name] = detection_scores(m, est_match, rank_order, obj_ids, VISIB_GT_MIN_BOP24)
-        maps = {k: mean_ap(v) for k, v in aps.items()}
-        res["bop24_mAP_mssd"] = maps["mssd"][0]
-        res["bop24_mAP_mspd"] = maps["mspd"][0]
-        res["bop24_mAP"] = float(np.mean([maps["mssd"][0], maps["mspd"][0]]))
-        res["bop24_mAP_mssd_mm"] = maps["mssd_mm"][0]
-        res["bop25_mAP"] = maps["mssd"][0]
-        res["bop25_mAP_mm"] = maps["mssd_mm"][0]
+        per_object = _bop24_scores(res, m, n_mssd, n_mspd, e_mssd, obj_ids)
         res["bop24_average_time_per_image"] = avg_time
-        res["n_gt_visible"] = int(sum(aps["mssd"].obj_targets.values()))
-        for o in obj_ids:
-            n = aps["mssd"].obj_targets[o]
-            if n == 0:
-                continue
-            row = {f"ap_{k}": maps[k][1][o] for k in maps}
-            row["ap"] = float(np.mean([row["ap_mssd"], row["ap_mspd"]]))
-            row["n_gt"] = n
-            per_object[str(o)] = row
     res["per_object"] = per_object
     timing["total_s"] = time.perf_counter() - t_start
     res["timing"] = timing
     if out_json is not None:
-        atomic_write_json(Path(out_json), res)
+        atomic_write_json(Path(out_json), res, lines=True)
     return res
 
 
