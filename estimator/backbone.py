@@ -326,7 +326,7 @@ class VisionTransformer(nn.Module):
         # Weights cast to a 16-bit dtype (``to(torch.bfloat16)``, what the estimator does on CUDA) run in it without
         # autocast: the residual stream, LayerNorm outputs and LayerScale products stay 16-bit (LayerNorm still
         # accumulates its statistics in float32), where autocast would keep a float32 stream and recast every
-        # projection's input (ViT-L, ten 420 px crops on an H100: 22.7 -> 17.7 ms).
+        # projection's input (faster: BENCHMARKS.md, estimator latency).
         amp = torch.autocast(dev, enabled=False) if low is not None else nullcontext()
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen), amp:
             x = self.prepare_tokens(images)

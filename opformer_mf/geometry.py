@@ -1,6 +1,6 @@
 """Cameras, poses, icosphere viewpoints and perspective crops.
 
-Conventions (DESIGN.md): millimetres, OpenCV cameras (x right, y down, z forward), poses are ``T_cam_from_obj``
+Conventions (docs/CONVENTIONS.md): millimetres, OpenCV cameras (x right, y down, z forward), poses are ``T_cam_from_obj``
 4x4 float64. Pixel (u, v) with integer u (column) and v (row) is the ray ``K^-1 [u, v, 1]`` (OpenCV pixel centres).
 Everything here is numpy float64: these are small arrays where exactness matters more than speed.
 """

@@ -1,4 +1,4 @@
-"""Object normalisation and NOCS (DESIGN.md).
+"""Object normalisation and NOCS (docs/CONVENTIONS.md).
 
 centre = centre of the object's 3D bounding box, radius = bounding-sphere radius about that centre,
 NOCS(p) = (p - centre) / (2 * radius) + 0.5, which lies in [0, 1]^3 for every point of the object.

@@ -2,9 +2,8 @@
 
 Depth is the NeRF's median termination depth, where a ray's transmittance crosses 0.5 (camera z, mm; 0 where it does
 not, i.e. opacity <= 0.5), the mask is depth > 0, and NOCS comes from those surface points through the object frame
-estimated from the density. The median is the sharper surface: on the benchmark capture (one H100, fast preset,
-14.5 s) its held-out depth error is 0.46% of the diameter against 0.53% for the expected termination depth of the
-same model, and 0.51% against 0.59% after 40 s without the distortion loss.
+estimated from the density. The median is the sharper surface: its held-out depth error is lower than the
+expected termination depth's (BENCHMARKS.md, NeRF onboarding).
 """
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ class RenderOutput:
         self.mask = self.depth > 0
 
     def nocs(self, center: np.ndarray, radius: float) -> np.ndarray:
-        """[B, H, W, 3] float32: (xyz - center) / (2 radius) + 0.5 on the mask, 0 outside (DESIGN.md's NOCS)."""
+        """[B, H, W, 3] float32: (xyz - center) / (2 radius) + 0.5 on the mask, 0 outside (NOCS, docs/CONVENTIONS.md)."""
         return _nocs(self.xyz, self.mask, np.asarray(center, np.float32), float(radius))
 
     def __len__(self) -> int:

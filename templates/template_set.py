@@ -1,6 +1,6 @@
 """The one template format: RGB, depth, mask and NOCS of an object at icosphere viewpoints.
 
-On disk a TemplateSet is a valid BOP scene plus ``nocs/`` and ``templates.json`` (DESIGN.md)::
+On disk a TemplateSet is a valid BOP scene plus ``nocs/`` and ``templates.json``::
 
     rgb/000000.png  depth/000000.png  mask_visib/000000_000000.png  nocs/000000.png
     scene_camera.json  scene_gt.json  scene_gt_info.json  templates.json

@@ -1,18 +1,13 @@
-"""What the object NeRF composites over near a derived mask's edge: the mask field's table and room, less the table that
-no view sees.
+"""What the object NeRF composites over near a derived mask's edge: the mask field's table and room, less the table
+that no view sees.
 
-Within ``NerfConfig.edge_band_px`` of a derived mask's outline the object NeRF's target is the pixel's real colour
-over the scene behind the object, so the image rather than the mask settles the outline. That only works where the
-scene behind is known. The table under the object is not: no view sees it, and the mask field's table layer there
-takes whatever colour explains the object's lowest sliver, which its object layer leaves out (``mask_box``'s table
-cut). On the box orbit, |image - background| on the mask's inner ring is about 22/255 along the base against 34
-elsewhere, and 35 against 78 at 2-4 px in (bench_capture.py's CPU orbit). The NeRF can then leave the base
-half-transparent at no cost: that ring held 56-79% of the object pixels its held-out renders missed, and the missed
-pixels were the whole gap to the true masks' PSNR (H100, the GPU orbit's seeds 0-2). With the alpha: +0.3 and +0.1 dB
-held-out, a third of the missed area gone (H200, seeds 2 and 1; BENCHMARKS.md, session 11).
+Within ``NerfConfig.edge_band_px`` of a derived mask's outline the object NeRF's target is the pixel's colour over
+the scene behind the object, so the image rather than the mask settles the outline. That works only where the scene
+behind is known. The table under the object is not: no view sees it, and the mask field's table layer there takes
+the colour of the object's lowest sliver, so the NeRF could leave the base half-transparent at no cost.
 
-``mark_unseen_table`` gives the backgrounds an alpha channel: 0 where the pixel's ray meets the table at a point that
-fewer than ``min_views`` views see (outside their masks), 255 elsewhere. The trainer trusts the mask at alpha-0
+``mark_unseen_table`` gives the backgrounds an alpha channel: 0 where the pixel's ray meets the table at a point
+that fewer than ``min_views`` views see (outside their masks), 255 elsewhere. The trainer trusts the mask at alpha-0
 pixels (``nerf.rays.PixelPool``).
 """
 

@@ -1,20 +1,15 @@
 """Derived masks snapped to the image's own colour edges, in a thin band around their outlines.
 
-After the plane refinement (plane_masks.py) a derived mask is right to a pixel or two, but it errs where the plane
-tests cannot decide: along the object's base, where the object's lowest millimetres and the table under them show the
-same colour from every nearby view (no parallax), and as a thin rim of table along the outline. The image itself
-still shows where the object ends: a colour edge. A graph cut over colour models (GrabCut, Rother et al. 2004, as
-OpenCV implements it) restricted to a band of ``band_px`` around the outline puts the outline on that edge; outside
-the band the mask is kept as it is, so the cut can move the outline by at most ``band_px``.
+After the plane refinement (plane_masks.py) a derived mask can still err where the plane tests cannot decide: along
+the base, where the object's lowest millimetres and the table under them look alike from every nearby view, and as
+a thin rim of table along the outline. The image still shows where the object ends: a colour edge. A graph cut over
+colour models (GrabCut, Rother et al. 2004, as OpenCV implements it) restricted to a band of ``band_px`` around the
+outline puts the outline on that edge; outside the band the mask is kept, so the outline moves by at most
+``band_px``.
 
-By default the cut only adds to the mask: it also trims the outline's mixed pixels (which the true masks, coverage
->= 0.5, hold), and an object NeRF scores lower on trimmed masks. Measured on the GPU benchmark's orbit (80 frames,
-640x480, the default mask field, plane-refined masks, one H100 call; BENCHMARKS.md, "Phone capture without masks"),
-IoU against the true masks / missing area / held-out PSNR of the object NeRF (3 px edge band then): no snap 0.982 /
-1.3% / 26.5 dB, adding 0.989 / 0.5% / 27.2 dB, trimming 0.990 / 1.0% / 27.1 dB; with the plane footprint fraction at
-0.65 (now the default) 0.986 / 0.7% / 27.2, 0.991 / 0.2% / 27.6 and 0.993 / 0.7% / 27.4. On the tests' orbit with
-masks degraded like the derived ones (shifted by up to 2 px, the base rows cut) adding takes the missing area from
-2.9% to 1.0% with no extra, and the true masks come back unchanged. About 3 s for 80 views of 640x480 on 2 CPU cores.
+By default the cut only adds to the mask: trimming also removes the outline's mixed pixels, which true masks
+(coverage >= 0.5) hold, and an object NeRF trained on trimmed masks scores lower (BENCHMARKS.md, "Phone capture
+without masks").
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ downstream. Where the masks come from:
   model's table and surroundings behind the object come along as ``backgrounds`` for the object NeRF's edge band,
   with alpha 0 on the table no view sees (``backgrounds.mark_unseen_table``).
   ``opformer_mf.nerf.object_masks.capture_mask_trainer`` is one such trainer. The core package never imports
-  ``opformer_mf.nerf`` (DESIGN.md's dependency rule): the CLI passes the trainer in.
+  ``opformer_mf.nerf`` (docs/ARCHITECTURE.md: capture sits below nerf): the workflow passes the trainer in.
 * neither: NotImplementedError before any work, unless ``poses_only`` (SfM poses + object box, no masks).
 
 A box projected into the views is *not* used as a mask: it is far larger than the object in most views, and a NeRF

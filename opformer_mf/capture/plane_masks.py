@@ -1,44 +1,21 @@
 """Derived masks refined against the table plane: plane-induced photo-consistency and the object's footprint.
 
-A mask derived from a radiance field (``add_masks``) errs along its outline (a pixel or two of wobble: the mask
-field's voxels) and along the object's base (the table under the object, which no camera sees, is free to paint the
-object's lower sides). Two facts about an object standing on a table settle most of that, near the outline, with no
-learned model and no extra training:
+A mask derived from a radiance field errs along its outline (the mask field's voxels) and along the object's base
+(the table under the object, which no camera sees, may paint the object's lower sides). Two facts about an object
+standing on a table settle most of that near the outline, with no learned model:
 
-* A pixel that shows the table shows a point P of the plane z = ``table_z`` (object frame). Every view that sees P
-  sees it with the same colour (a matte, static table). A pixel that shows the object hides its P: the views around
-  see there the table, elsewhere than the object point (parallax), so another colour. Near the outline, the median
-  colour difference between the pixel and P's projections into nearby views that see P (outside their own dilated
-  masks) tells the two apart: on the 36-frame CPU orbit below, 0.005 for table pixels and 0.23 for object pixels.
+* A pixel that shows the table shows a point P of the plane z = ``table_z`` (object frame), which every view that
+  sees P sees with the same colour. A pixel that shows the object hides its P, so nearby views see another colour
+  there (parallax). The median colour difference to P's projections in nearby views that see P tells them apart.
 * A pixel whose P no nearby view sees, and which lands inside most other views' masks, has P under the object (in
-  the visual hull's footprint on the table): its ray meets the object first. This recovers the base.
+  the visual hull's footprint): its ray meets the object first. This recovers the base.
 
-A flat patch (a plain object side, a plain table) matches under any warp, so there photo-consistency is no evidence
-of table (``texture_min``): such a pixel goes to the footprint test instead. This is what lets the base of a plain
-object whose colour is close to the table's come back: on the GPU benchmark's seed-1 orbit (a green box on a
-green-blue table) the mask field misses 5.3% of the object's area, the refined and snapped masks 1.2% without this
-test and 0.4% with it (IoU 0.984 -> 0.992; seed 0: 0.991 -> 0.992; offline on one H100 run's masks).
-
-The footprint test never claims a hole of the mask (background the object encloses, as a torus's or a handle's):
-the visual hull fills such holes on the table, since most views see the object in front of them, but the table seen
-through a hole is not under the object. On the CPU orbits (36 frames 320x240, tiny mask field) this takes a torus's
-refined and snapped masks from 0.895 to 0.943 IoU and a torus with a sphere from 0.877 to 0.919; objects with
-overhangs still lose against the field's masks (0.953 and 0.950): the table under and in front of a curved base is in
-the hull's footprint too, and no view's colour tells it apart there.
-
-Pixels with neither kind of evidence (rays that miss the plane, P seen by fewer than two nearby views and outside
-the footprint) keep the derived mask. Both tests use the other views' masks, so a few rounds improve on each other.
-Exposure differences between views (phones adjust it) are taken out per pair and channel: the median colour
-offset over the pixels of the outer band, which are mostly table.
-
-Measured on the bench's 36-frame 320x240 orbits (``benchmarks/bench_capture.py --frames 36 --width 320 --height 240
---radius 300 --mask-preset tiny ...``, SfM poses, the tiny mask field), mask IoU against the true masks before ->
-after: see BENCHMARKS.md ("Phone capture without masks"). The defaults come from a sweep on the H100 orbit (80 frames,
-640x480, the default mask field: footprint fraction 0.65, 0.958 -> 0.988 mean, 0.907 -> 0.983 worst frame; the field's
-masks there mostly miss the base, which a fraction below 0.8 recovers). The tests' degraded masks (every base cut by
-4 rows) prefer 0.8: lower fractions claim table in front of the base there. With the edge snap after it
-(edge_masks.py) the GPU orbit's masks score 0.991 at 0.65 against 0.989 at 0.7, and its object NeRF 27.6 against
-27.2 dB (one H100 run, 3 px edge band).
+A flat patch matches under any warp, so there photo-consistency is no evidence of table (``texture_min``): such a
+pixel goes to the footprint test. The footprint test never claims a hole of the mask (a torus's or a handle's): the
+hull fills such holes on the table, but the table seen through a hole is not under the object. Pixels with neither
+kind of evidence keep the derived mask. Both tests use the other views' masks, so a few rounds improve on each
+other. Exposure differences between views are taken out per pair and channel (the median offset over the outer
+band, which is mostly table). Measurements behind the defaults: BENCHMARKS.md, "Phone capture without masks".
 """
 
 from __future__ import annotations
@@ -57,7 +34,7 @@ class PlaneMaskConfig:
     band_px: int = 6  # pixels within this distance of a mask's outline are decided again
     threshold: float = 0.08  # median colour difference (RGB in [0, 1], mean over channels) above which: object
     footprint_fraction: float = 0.65  # P inside at least this fraction of the other views' masks: under the object
-    rounds: int = 3  # each round moves the outline by up to band_px (H100 orbit: 3 rounds as good as 5)
+    rounds: int = 3  # each round moves the outline by up to band_px; 3 rounds did as well as 5
     neighbours: int = 8  # nearest views by viewing direction, between min_angle_deg and max_angle_deg away
     min_angle_deg: float = 4.0  # closer views have too little parallax to tell the object from the table
     max_angle_deg: float = 45.0  # farther ones see the table too obliquely differently (texture blur, occlusion)

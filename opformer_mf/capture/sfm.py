@@ -37,10 +37,8 @@ class SfmConfig:
     max_num_features: int = 8192  # per image; 2048 is plenty for small test images
     max_image_size: int = 1600  # SIFT runs on images downscaled to this long side
     sift_peak_threshold: float | None = None  # lower finds more (weaker) features on small images; None: COLMAP's
-    # Match all pairs up to this many frames, else sequentially (video order). Sequential pairs barely link an
-    # orbit's loops at different heights and the model drifts: 80 frames of two loops at 640x480 put the object's
-    # points 0.72 px (mean) off where the true cameras put them and rotations 0.34 deg off sequentially, 0.35 px and
-    # 0.14 deg exhaustively (2-core CPU, 26 s in all); an object NeRF loses ~5 dB held-out to a ~1 px drift
+    # Match all pairs up to this many frames, else sequentially (video order): sequential pairs barely link an
+    # orbit's loops at different heights, the model drifts, and an object NeRF loses several dB to a pixel of drift
     # (BENCHMARKS.md, phone capture).
     exhaustive_max_images: int = 150
     sequential_overlap: int = 12  # sequential matching: each frame against its next `overlap` frames (+ quadratic)
