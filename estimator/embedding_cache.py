@@ -1,14 +1,14 @@
 """Template embeddings, computed once per (TemplateSet, weights) and cached in memory and optionally on disk.
 
 Key = (``TemplateSet.fingerprint()``, weights fingerprint). A change of either gives a different key, so a stale
-embedding is never used. On disk the embedding of a TemplateSet directory lives INSIDE that directory::
+embedding is never used. On disk the embeddings live in a cache folder of their own, never in the user's template
+folders (which may be read-only or shared)::
 
-    <template_dir>/.embedding_cache/<sha256(weights fingerprint)[:32]>.safetensors
+    <cache_dir>/<sha256(templates fingerprint, weights fingerprint)[:32]>.safetensors
 
-with the full fingerprints in the safetensors header; a file whose template fingerprint differs from the set being
-added (the set was re-rendered in place) or whose header is broken is recomputed and atomically replaced. Rewriting
-a TemplateSet with ``TemplateSet.save(overwrite=True)`` replaces the whole directory, cache included. One file per
-weights fingerprint, so several models can share a template directory.
+with the full fingerprints in the safetensors header; a file whose header is broken or whose fingerprints differ is
+recomputed and atomically replaced. ``default_cache_dir()`` is ``$OPFORMER_MF_CACHE`` or the user's cache folder
+(``$XDG_CACHE_HOME`` or ``~/.cache``) + ``opformer-mf/embeddings``; the CLI's ``--cache-dir`` moves it.
 
 The payload is a flat ``dict[str, Tensor]`` (e.g. ``TemplateEmbedding.tensors()``); turning it back into an
 embedding is the caller's job, so this module knows nothing about the network.
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -28,20 +29,28 @@ from torch import Tensor
 
 from opformer_mf.files import atomic_write_bytes
 
-__all__ = ["CACHE_DIRNAME", "EmbeddingCache", "cache_file", "read_cached", "write_cached"]
+__all__ = ["EmbeddingCache", "cache_file", "default_cache_dir", "read_cached", "write_cached"]
 
 log = logging.getLogger(__name__)
 
-CACHE_DIRNAME = ".embedding_cache"
 FORMAT = "opformer-mf.template-embedding"
 FORMAT_VERSION = "1"
 
 
-def cache_file(template_dir: str | Path, weights_fp: str) -> Path:
-    """``<template_dir>/.embedding_cache/<sha256(weights fingerprint)[:32]>.safetensors`` (any fingerprint string
-    gives a safe, collision-free name; the full fingerprints are in the file's header)."""
-    name = hashlib.sha256(weights_fp.encode()).hexdigest()[:32]
-    return Path(template_dir) / CACHE_DIRNAME / f"{name}.safetensors"
+def default_cache_dir() -> Path:
+    """``$OPFORMER_MF_CACHE``, else ``$XDG_CACHE_HOME/opformer-mf/embeddings`` (``~/.cache`` when unset)."""
+    env = os.environ.get("OPFORMER_MF_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "opformer-mf" / "embeddings"
+
+
+def cache_file(cache_dir: str | Path, templates_fp: str, weights_fp: str) -> Path:
+    """``<cache_dir>/<sha256(both fingerprints)[:32]>.safetensors``: any fingerprint strings give a safe name; the
+    full fingerprints are in the file's header."""
+    name = hashlib.sha256(f"{templates_fp}\n{weights_fp}".encode()).hexdigest()[:32]
+    return Path(cache_dir) / f"{name}.safetensors"
 
 
 def read_cached(path: Path, templates_fp: str, weights_fp: str) -> dict[str, Tensor] | None:
@@ -79,10 +88,12 @@ def write_cached(path: Path, tensors: Mapping[str, Tensor], templates_fp: str, w
 class EmbeddingCache:
     """In-memory LRU of embeddings keyed by (templates fingerprint, weights fingerprint), backed by optional files.
 
-    ``stats`` counts memory hits, disk hits and computations (tests and logs use it).
+    ``directory``: where embeddings are kept on disk (None: memory only). ``stats`` counts memory hits, disk hits and
+    computations (tests and logs use it).
     """
 
-    def __init__(self, max_items: int = 64) -> None:
+    def __init__(self, directory: str | Path | None = None, max_items: int = 64) -> None:
+        self.directory = Path(directory) if directory is not None else None
         self.max_items = int(max_items)
         self._mem: OrderedDict[tuple[str, str], Any] = OrderedDict()
         self.stats = {"memory": 0, "disk": 0, "computed": 0}
@@ -100,16 +111,15 @@ class EmbeddingCache:
         compute: Callable[[], Any],
         to_tensors: Callable[[Any], Mapping[str, Tensor]],
         from_tensors: Callable[[Mapping[str, Tensor]], Any],
-        template_dir: str | Path | None = None,
     ) -> Any:
-        """Memory -> disk (if ``template_dir``) -> ``compute()``; a computed embedding is written to disk too."""
+        """Memory -> disk (with a ``directory``) -> ``compute()``; a computed embedding is written to disk too."""
         key = (templates_fp, weights_fp)
         if key in self._mem:
             self._mem.move_to_end(key)
             self.stats["memory"] += 1
             return self._mem[key]
         emb = None
-        path = cache_file(template_dir, weights_fp) if template_dir is not None else None
+        path = cache_file(self.directory, templates_fp, weights_fp) if self.directory is not None else None
         if path is not None:
             tensors = read_cached(path, templates_fp, weights_fp)
             if tensors is not None:
@@ -126,7 +136,7 @@ class EmbeddingCache:
             if path is not None:
                 try:
                     write_cached(path, to_tensors(emb), templates_fp, weights_fp)
-                except OSError as e:  # read-only dataset folders are common: caching is best effort
+                except OSError as e:  # caching is best effort: a read-only cache folder must not stop a run
                     log.warning("could not write embedding cache %s (%s)", path, e)
         self._mem[key] = emb
         while len(self._mem) > self.max_items:

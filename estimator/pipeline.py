@@ -1,7 +1,7 @@
 """Inference: detections -> perspective crops -> descriptors -> matching -> PnP -> poses in the original camera.
 
 ``PoseEstimator`` owns the per-object template data (embedding + patch 3D points), computed once per
-(TemplateSet fingerprint, weights fingerprint) and cached in memory and optionally next to the TemplateSet on disk
+(TemplateSet fingerprint, weights fingerprint) and cached in memory and optionally in a cache folder on disk
 (:mod:`.embedding_cache`). ``estimate`` handles one image: instances are grouped by object, and the crops of one
 object go through ONE network forward (in chunks of ``max_batch``), one batched matching (read back in one copy),
 then the PnP problems of all instances x kept templates either in one batched RANSAC on the device
@@ -525,11 +525,8 @@ class PoseEstimator:
         return self.provider.device
 
     # ---------------------------------------------------------------------------------------------- templates
-    def add_templates(self, ts: TemplateSet, template_dir: str | Path | None = None) -> _ObjectEntry:
-        """Register one object's templates; the embedding is computed once (memory / disk cache).
-
-        template_dir: the TemplateSet's directory, to keep the embedding in ``<template_dir>/.embedding_cache/``.
-        """
+    def add_templates(self, ts: TemplateSet) -> _ObjectEntry:
+        """Register one object's templates; the embedding is computed once (the estimator's `EmbeddingCache`)."""
         t0 = time.perf_counter()
         n = len(ts)
         if n == 0:
@@ -556,7 +553,7 @@ class PoseEstimator:
             return entry
         p = self.provider
         emb = self.cache.get_or_compute(ts_fp, p.fingerprint(), lambda: p.encode_templates(ts), p.embedding_to_tensors,
-                                        p.embedding_from_tensors, template_dir)  # fmt: skip
+                                        p.embedding_from_tensors)  # fmt: skip
         pts, valid = template_patch_points(ts.depth, ts.K, ts.poses, self.patch,
                                            self.config.max_depth_jump * ts.frame.radius)  # fmt: skip
         fg = p.template_fg(emb).to(self.device).bool()

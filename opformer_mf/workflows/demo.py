@@ -30,7 +30,7 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
     import torch
 
     from opformer_mf.estimator.overlay import draw_pose_overlay
-    from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, build_estimator
+    from opformer_mf.estimator.build import SHIPPED_WEIGHTS, build_estimator
     from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.cad import templates_from_mesh
@@ -82,21 +82,9 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
     write_png(out / "test_image.png", image)
     v, u = np.nonzero(test.mask[0])
     box = [float(u.min()), float(v.min()), float(u.max() - u.min() + 1), float(v.max() - v.min() + 1)]
-    shipped = SHIPPED_WEIGHTS.is_file()
-    if shipped:
-        est, _ = build_estimator(None, False, device)
-        which = f"shipped model {SHIPPED_WEIGHTS.name}"
-    else:
-        # No trained weights in the repo yet: run the small architecture untrained so the whole loop is exercised.
-        from opformer_mf.estimator.model import OPFormer
-        from opformer_mf.estimator.pipeline import PoseEstimator
-        from opformer_mf.estimator.training.loop import model_preset
-
-        torch.manual_seed(0)
-        net = OPFormer(model_preset("small", 224)).eval()
-        est = PoseEstimator(net, crop_size=224, device="cuda" if on_gpu else "cpu")
-        which = "UNTRAINED small network (no model shipped yet: the error below is not meaningful)"
-    est.add_templates(cad, template_dir=out / "templates_cad")
+    est, _ = build_estimator(device=device)
+    which = f"shipped model {SHIPPED_WEIGHTS.name}"
+    est.add_templates(cad)
     pose = est.estimate(image, K, [{"obj_id": 1, "bbox": box}])[0]
     result = {"weights": which, "success": pose.success, "reason": pose.reason, "T_gt": T_gt.tolist()}
     if pose.success:

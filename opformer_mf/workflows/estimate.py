@@ -9,15 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from opformer_mf.files import atomic_write_json, read_image, read_json, write_png
+from opformer_mf.estimator.build import build_estimator
+from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
 from opformer_mf.geometry import check_K, make_K
 from opformer_mf.templates.template_set import TemplateSet
 
-__all__ = ["SHIPPED_WEIGHTS", "parse_K", "load_detections", "build_estimator", "estimate_image"]
+__all__ = ["parse_K", "load_detections", "estimate_image"]
 
 log = logging.getLogger(__name__)
-
-# The small model trained by this project (estimator/weights/, model card beside it). Absent until trained.
-SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "opformer_small.safetensors"
 
 
 def parse_K(spec: str) -> np.ndarray:
@@ -67,42 +66,19 @@ def load_detections(path: Path, scene_id: int | None = None, im_id: int | None =
     return out
 
 
-def build_estimator(weights: Path | None, random_init: bool, device: str = "auto", crop_size: int | None = None):
-    """A PoseEstimator from a model file (default: the shipped one) or, for timing, an untrained network."""
-    import torch
-
-    from opformer_mf.estimator.checkpoint import load_model
-    from opformer_mf.estimator.model import OPFormer, OPFormerConfig
-    from opformer_mf.estimator.pipeline import PoseEstimator
-
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    if random_init:
-        model, meta = OPFormer(OPFormerConfig()), {"weights": "random-init"}
-    else:
-        path = Path(weights) if weights is not None else SHIPPED_WEIGHTS
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"{path}: model file not found"
-                + (" (no model has been shipped yet: pass --weights FILE, or --random-init to time the untrained "
-                   "architecture)" if weights is None else "")  # fmt: skip
-            )
-        model, meta = load_model(path, device=dev)
-    model = model.to(dev).eval()
-    size = crop_size or int(model.config.image_size)
-    return PoseEstimator(model, crop_size=size, device=dev), meta
-
-
 def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, detections: list[dict], out: Path,
-                   weights: Path | None = None, random_init: bool = False, device: str = "auto") -> dict:
+                   weights: Path | None = None, random_init: bool = False, device: str = "auto",
+                   cache_dir: Path | None = None) -> dict:
     """Run the estimator on one image; writes ``out`` (poses JSON) and ``out``'s stem + ``_overlay.png``."""
     from opformer_mf.estimator.overlay import draw_pose_overlay
 
     image = read_image(image_path)
-    est, meta = build_estimator(weights, random_init, device)
+    est, meta = build_estimator(weights, random_init=random_init, device=device,
+                                cache=EmbeddingCache(cache_dir or default_cache_dir()))
     sets = {}
     for d in template_dirs:
         ts = TemplateSet.load(d)
-        est.add_templates(ts, template_dir=d)
+        est.add_templates(ts)
         sets[ts.obj_id] = ts
     unknown = sorted({int(d["obj_id"]) for d in detections} - set(sets))
     if unknown:
@@ -118,7 +94,7 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
         else:
             rec["reason"] = p.reason
         records.append(rec)
-    result = {"image": str(image_path), "K": K.tolist(), "weights": meta.get("weights", str(weights or SHIPPED_WEIGHTS)),
+    result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"],
               "seconds": seconds, "timings": est.last_timings, "poses": records}  # fmt: skip
     atomic_write_json(out, result)
     overlay = draw_pose_overlay(image, K, [p for p in poses if p.success], sets)

@@ -33,6 +33,7 @@ import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
 from opformer_mf.bop.results import read_detections_json, result_filename, write_pose_csv
+from opformer_mf.estimator.build import build_estimator
 from opformer_mf.geometry import crop_camera, pose_from_crop
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -47,7 +48,6 @@ __all__ = [
     "nerf_templates_for_dataset",
     "load_template_sets",
     "retrieval_pose",
-    "build_estimator",
     "run_methods",
     "evaluate_methods",
     "evaluate_estimator",
@@ -268,29 +268,6 @@ def retrieval_pose(ts: TemplateSet, view: int, K: np.ndarray, bbox_xywh: Sequenc
 # --------------------------------------------------------------------------------------------------------------------
 # running
 # --------------------------------------------------------------------------------------------------------------------
-def build_estimator(model_or_path: Any, random_init: bool = False, device: str = "auto", crop_size: int | None = None,
-                    seed: int = 0, config=None):
-    """A PoseEstimator from a model file / OPFormer; ``random_init``: an untrained network of the same config."""
-    import torch
-
-    from opformer_mf.estimator.checkpoint import load_model
-    from opformer_mf.estimator.model import OPFormer
-    from opformer_mf.estimator.pipeline import PoseEstimator
-
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    if isinstance(model_or_path, (str, Path)):
-        model, _ = load_model(model_or_path, device=dev)
-    else:
-        model = model_or_path
-    if random_init:  # every weight random, the backbone too (a pretrained one would not be "untrained")
-        with torch.random.fork_rng(devices=[]):  # leave the caller's RNG stream alone
-            torch.manual_seed(int(seed))
-            model = OPFormer(model.config)
-    model = model.to(dev).eval()
-    size = int(crop_size or model.config.image_size)
-    return PoseEstimator(model, crop_size=size, device=dev, config=config)
-
-
 def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods: Sequence[str] = METHODS,
                 detections: str = "gt", out_dir: str | Path = ".", split: str = "test", device: str = "auto",
                 crop_size: int | None = None, seed: int = 0, max_images: int | None = None,
@@ -330,9 +307,10 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
         passes.append((True, ["random"]))
     paths: dict[str, Path] = {}
     for random_init, ms in passes:
-        est = build_estimator(model_or_path, random_init, device, crop_size, seed, estimator_config)
-        for ts, d in sets:
-            est.add_templates(ts, template_dir=d)
+        est, _ = build_estimator(model_or_path, random_init=random_init, device=device, crop_size=crop_size, seed=seed,
+                                 config=estimator_config)
+        for ts, _ in sets:
+            est.add_templates(ts)
         rows: dict[str, list[dict]] = {m: [] for m in ms}
         for scene_id, im_id in tqdm(images, desc=f"eval {'/'.join(ms)}", unit="img", disable=not progress):
             rec = ds.scene(split, scene_id).image(im_id)

@@ -15,7 +15,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from opformer_mf.estimator.embedding_cache import CACHE_DIRNAME, EmbeddingCache, cache_file
+from opformer_mf.estimator.embedding_cache import EmbeddingCache, cache_file, default_cache_dir
 from opformer_mf.estimator.overlay import draw_pose_overlay
 from opformer_mf.estimator.pipeline import (
     Detection,
@@ -295,40 +295,53 @@ def test_oracle_needs_ground_truth(renderer, objects, oracle):
 # ------------------------------------------------------------------------------------------------ caches
 def test_embedding_cache_memory_disk_and_invalidation(objects, tmp_path):
     _, ts = objects[1]
-    cache = EmbeddingCache()
+    d = tmp_path / "cache"
+    cache = EmbeddingCache(d)
     est = PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache)
-    est.add_templates(ts, template_dir=tmp_path)
-    est.add_templates(ts, template_dir=tmp_path)
+    est.add_templates(ts)
+    est.add_templates(ts)
     assert cache.stats == {"memory": 1, "disk": 0, "computed": 1}
-    f = cache_file(tmp_path, est.provider.fingerprint())
-    assert f.is_file() and f.parent.name == CACHE_DIRNAME
+    f = cache_file(d, ts.fingerprint(), est.provider.fingerprint())
+    assert f.is_file() and list(d.iterdir()) == [f]
     # A fresh process (empty memory cache) reads the file instead of computing
-    cache2 = EmbeddingCache()
+    cache2 = EmbeddingCache(d)
     est2 = PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache2)
-    e2 = est2.add_templates(ts, template_dir=tmp_path)
+    e2 = est2.add_templates(ts)
     assert cache2.stats == {"memory": 0, "disk": 1, "computed": 0}
     torch.testing.assert_close(e2.embedding.coords, est.objects[1].embedding.coords)
-    # Templates changed (one pixel) -> new fingerprint -> recomputed, file rewritten for the new set
+    # Templates changed (one pixel) -> new fingerprint -> another file, computed
     ts_changed = dataclasses.replace(ts, rgb=ts.rgb.copy())
     ts_changed.rgb[0, 0, 0, 0] ^= 1
-    cache3 = EmbeddingCache()
-    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache3).add_templates(ts_changed, tmp_path)
+    cache3 = EmbeddingCache(d)
+    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache3).add_templates(ts_changed)
     assert cache3.stats["computed"] == 1 and cache3.stats["disk"] == 0
-    # ... and the original set is now stale on disk too
-    cache4 = EmbeddingCache()
-    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache4).add_templates(ts, tmp_path)
+    # A file whose header names other fingerprints is stale, not trusted
+    f_changed = cache_file(d, ts_changed.fingerprint(), est.provider.fingerprint())
+    f.write_bytes(f_changed.read_bytes())
+    cache4 = EmbeddingCache(d)
+    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache4).add_templates(ts)
     assert cache4.stats["computed"] == 1
     # Other weights -> another file; the first one stays usable for its weights
     other = OracleProvider(OracleConfig(seed=1))
-    cache5 = EmbeddingCache()
-    PoseEstimator(provider=other, crop_size=SIZE, cache=cache5).add_templates(ts, tmp_path)
-    assert cache5.stats["computed"] == 1 and cache_file(tmp_path, other.fingerprint()) != f
-    assert len(list((tmp_path / CACHE_DIRNAME).glob("*.safetensors"))) == 2
-    # A corrupt file is recomputed, not fatal
+    cache5 = EmbeddingCache(d)
+    PoseEstimator(provider=other, crop_size=SIZE, cache=cache5).add_templates(ts)
+    assert cache5.stats["computed"] == 1 and cache_file(d, ts.fingerprint(), other.fingerprint()) != f
+    assert len(list(d.glob("*.safetensors"))) == 3
+    # A corrupt file is recomputed, not fatal; a memory-only cache writes nothing
     f.write_bytes(b"garbage")
-    cache6 = EmbeddingCache()
-    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache6).add_templates(ts, tmp_path)
+    cache6 = EmbeddingCache(d)
+    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=cache6).add_templates(ts)
     assert cache6.stats["computed"] == 1 and f.stat().st_size > 100
+    PoseEstimator(provider=OracleProvider(), crop_size=SIZE, cache=EmbeddingCache()).add_templates(ts)
+    assert len(list(d.glob("*.safetensors"))) == 3
+
+
+def test_default_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("OPFORMER_MF_CACHE", str(tmp_path / "c"))
+    assert default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("OPFORMER_MF_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == tmp_path / "opformer-mf" / "embeddings"
 
 
 # ------------------------------------------------------------------------------------------------ the network
@@ -343,12 +356,12 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
     mesh, _ = objects[1]
     small = 112  # 12 templates of 8 x 8 patches keep the template encoder's attention small on CPU
     ts = templates_from_mesh(mesh, obj_id=1, level=0, size=small, progress=False)
-    cache = EmbeddingCache()
+    cache = EmbeddingCache(tmp_path)
     with pytest.raises(ValueError, match="backbone_dtype"):
         PoseEstimator(model, crop_size=small, config=EstimatorConfig(backbone_dtype="float16"))
     est = PoseEstimator(model, crop_size=small, cache=cache)
     assert next(model.backbone.parameters()).dtype == torch.float32  # backbone_dtype is a CUDA setting
-    entry = est.add_templates(ts, template_dir=tmp_path)
+    entry = est.add_templates(ts)
     assert entry.embedding.tokens.shape == (1, 12 * 64, 48)
     rng = np.random.default_rng(3)
     img, mask, det = _render_detection(renderer, mesh, ts, _random_pose(rng), rng, with_pose=False)
@@ -365,16 +378,16 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
         assert k in t and t[k] >= 0
     assert t["total"] >= t["backbone"] + t["decoder"]
     # The disk cache round-trips a TemplateEmbedding exactly
-    est2 = PoseEstimator(model, crop_size=small, cache=EmbeddingCache())
-    e2 = est2.add_templates(ts, template_dir=tmp_path)
+    est2 = PoseEstimator(model, crop_size=small, cache=EmbeddingCache(tmp_path))
+    e2 = est2.add_templates(ts)
     assert est2.cache.stats["disk"] == 1
     torch.testing.assert_close(e2.embedding.tokens, entry.embedding.tokens)
     assert torch.equal(e2.embedding.fg, entry.embedding.fg)
     # Changing the weights invalidates (another fingerprint)
     with torch.no_grad():
         model.adapter.norm.bias.add_(0.1)
-    est3 = PoseEstimator(model, crop_size=small, cache=EmbeddingCache())
-    est3.add_templates(ts, template_dir=tmp_path)
+    est3 = PoseEstimator(model, crop_size=small, cache=EmbeddingCache(tmp_path))
+    est3.add_templates(ts)
     assert est3.cache.stats["computed"] == 1
 
 

@@ -8,7 +8,8 @@ import pytest
 from opformer_mf.cli import main
 from opformer_mf.estimator.checkpoint import save_model
 from opformer_mf.estimator.model import OPFormer
-from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, parse_K
+from opformer_mf.estimator.build import SHIPPED_WEIGHTS
+from opformer_mf.workflows.estimate import parse_K
 from opformer_mf.estimator.training.loop import model_preset
 from opformer_mf.files import write_png
 from opformer_mf.geometry import look_at, make_K
