@@ -8,6 +8,7 @@ after a header-only size check. Units: mm, OpenCV camera, `T_cam_from_obj` = [ca
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -302,47 +303,43 @@ def load_scene_camera(path: Path) -> dict[int, CameraInfo]:
     return out
 
 
-def load_scene_gt(path: Path) -> dict[int, list[GTPose]]:
+def _per_image_lists(path: Path, name: str, parse: Callable[[dict, str], Any]) -> dict[int, list]:
+    """``{"im_id": [entry, ...]}`` files (scene_gt, scene_gt_info): every entry parsed, errors naming image and gt."""
     path = Path(path)
-    content = _dict(read_json(path, "scene_gt.json"), path, "scene_gt")
-    out: dict[int, list[GTPose]] = {}
-    for k, gts in content.items():
+    content = _dict(read_json(path, f"{name}.json"), path, name)
+    out: dict[int, list] = {}
+    for k, entries in content.items():
         im_id = int_key(k, path, "image id")
-        if not isinstance(gts, list):
+        if not isinstance(entries, list):
             raise BopFormatError(f"{path}: image {im_id}: value must be a list of GT entries")
-        lst = []
-        for i, g in enumerate(gts):
-            what = f"image {im_id} gt {i}"
-            if not isinstance(g, dict) or not {"obj_id", "cam_R_m2c", "cam_t_m2c"} <= set(g):
-                raise BopFormatError(f"{path}: {what}: needs obj_id, cam_R_m2c, cam_t_m2c")
-            lst.append(GTPose(_int(g["obj_id"], path, f"{what} obj_id"),
-                              _floats(g["cam_R_m2c"], 9, path, f"{what} cam_R_m2c").reshape(3, 3),
-                              _floats(g["cam_t_m2c"], 3, path, f"{what} cam_t_m2c")))
-        out[im_id] = lst
+        out[im_id] = [parse(g, f"image {im_id} gt {i}") for i, g in enumerate(entries)]
     return out
+
+
+def load_scene_gt(path: Path) -> dict[int, list[GTPose]]:
+    def parse(g: Any, what: str) -> GTPose:
+        if not isinstance(g, dict) or not {"obj_id", "cam_R_m2c", "cam_t_m2c"} <= set(g):
+            raise BopFormatError(f"{path}: {what}: needs obj_id, cam_R_m2c, cam_t_m2c")
+        return GTPose(_int(g["obj_id"], path, f"{what} obj_id"),
+                      _floats(g["cam_R_m2c"], 9, path, f"{what} cam_R_m2c").reshape(3, 3),
+                      _floats(g["cam_t_m2c"], 3, path, f"{what} cam_t_m2c"))
+
+    return _per_image_lists(path, "scene_gt", parse)
 
 
 def load_scene_gt_info(path: Path) -> dict[int, list[GTInfo]]:
-    path = Path(path)
-    content = _dict(read_json(path, "scene_gt_info.json"), path, "scene_gt_info")
-    out: dict[int, list[GTInfo]] = {}
     known = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
-    for k, infos in content.items():
-        im_id = int_key(k, path, "image id")
-        if not isinstance(infos, list):
-            raise BopFormatError(f"{path}: image {im_id}: value must be a list")
-        lst = []
-        for i, g in enumerate(infos):
-            what = f"image {im_id} gt {i}"
-            if not isinstance(g, dict) or "visib_fract" not in g:
-                raise BopFormatError(f"{path}: {what}: missing 'visib_fract'")
-            bo = tuple(int(v) for v in _floats(g.get("bbox_obj", [-1] * 4), 4, path, f"{what} bbox_obj"))
-            bv = tuple(int(v) for v in _floats(g.get("bbox_visib", [-1] * 4), 4, path, f"{what} bbox_visib"))
-            lst.append(GTInfo(bo, bv, int(g.get("px_count_all", 0)), int(g.get("px_count_valid", 0)),
-                              int(g.get("px_count_visib", 0)), float(_floats([g["visib_fract"]], 1, path, f"{what} visib_fract")[0]),
-                              {kk: vv for kk, vv in g.items() if kk not in known}))
-        out[im_id] = lst
-    return out
+
+    def parse(g: Any, what: str) -> GTInfo:
+        if not isinstance(g, dict) or "visib_fract" not in g:
+            raise BopFormatError(f"{path}: {what}: missing 'visib_fract'")
+        bo = tuple(int(v) for v in _floats(g.get("bbox_obj", [-1] * 4), 4, path, f"{what} bbox_obj"))
+        bv = tuple(int(v) for v in _floats(g.get("bbox_visib", [-1] * 4), 4, path, f"{what} bbox_visib"))
+        visib = float(_floats([g["visib_fract"]], 1, path, f"{what} visib_fract")[0])
+        return GTInfo(bo, bv, int(g.get("px_count_all", 0)), int(g.get("px_count_valid", 0)),
+                      int(g.get("px_count_visib", 0)), visib, {kk: vv for kk, vv in g.items() if kk not in known})
+
+    return _per_image_lists(path, "scene_gt_info", parse)
 
 
 @dataclass
