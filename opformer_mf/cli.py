@@ -258,6 +258,9 @@ def _add_estimate(sub) -> None:
     w.add_argument("--weights", type=Path, default=None, help="model file (default: the shipped small model)")
     w.add_argument("--random-init", action="store_true", help="untrained network of the default architecture (timing)")
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
+    p.add_argument("--cache-dir", type=Path, default=None, metavar="DIR",
+                   help="where template embeddings are cached (default $OPFORMER_MF_CACHE, else "
+                        "~/.cache/opformer-mf/embeddings)")  # fmt: skip
     p.add_argument("--allow-failures", action="store_true",
                    help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
     p.set_defaults(func=_cmd_estimate)
@@ -268,7 +271,7 @@ def _cmd_estimate(args) -> int:
 
     res = run_estimate(args.templates, args.image, args.K, args.out, bbox=args.bbox, obj_id=args.obj_id,
                        detections=args.detections, scene_id=args.scene_id, im_id=args.im_id, weights=args.weights,
-                       random_init=args.random_init, device=args.device)  # fmt: skip
+                       random_init=args.random_init, device=args.device, cache_dir=args.cache_dir)  # fmt: skip
     n = len(res["poses"])
     ok = sum(p["success"] for p in res["poses"])
     print(f"{ok}/{n} poses estimated in {res['seconds_total']:.2f} s ({res['seconds']:.2f} s estimating, the rest "

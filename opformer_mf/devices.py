@@ -16,7 +16,7 @@ class DeviceError(ValueError):
 
 
 def resolve_device(spec, what: str = "--device"):
-    """``spec`` -> torch.device. "auto": CUDA when available, else the CPU.
+    """``spec`` -> torch.device. "auto" (or None): CUDA when available, else the CPU.
 
     ``spec`` may also be a torch.device. Raises DeviceError naming ``what`` for an unknown device ("banana"), CUDA
     on a machine without it, or a CUDA index this machine does not have.
@@ -26,7 +26,7 @@ def resolve_device(spec, what: str = "--device"):
     if isinstance(spec, torch.device):
         name = str(spec)
     else:
-        name = str(spec).strip().lower()
+        name = "auto" if spec is None else str(spec).strip().lower()
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:

@@ -8,22 +8,19 @@ from __future__ import annotations
 
 import logging
 import time
-from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
 
 from opformer_mf.files import atomic_write_json, read_image, read_json, write_png
+from opformer_mf.estimator.build import build_estimator
+from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
 from opformer_mf.geometry import check_K, make_K
 from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
-__all__ = ["SHIPPED_WEIGHTS", "parse_K", "parse_bbox", "check_box_in_image", "load_detections", "build_estimator",
-           "estimate_image", "run_estimate"]  # fmt: skip
+__all__ = ["parse_K", "parse_bbox", "check_box_in_image", "load_detections", "estimate_image", "run_estimate"]
 
 log = logging.getLogger(__name__)
-
-# The small model trained by this project (estimator/weights/, model card beside it). Absent until trained.
-SHIPPED_WEIGHTS = Path(find_spec("opformer_mf.estimator").origin).parent / "weights" / "opformer_small.safetensors"
 
 
 def _scene_camera_entry(d: dict, p: Path, im_id: int | None) -> dict:
@@ -110,42 +107,20 @@ def load_detections(path: Path, scene_id: int | None = None, im_id: int | None =
     return out
 
 
-def build_estimator(weights: Path | None, random_init: bool, device: str = "auto", crop_size: int | None = None):
-    """A PoseEstimator from a model file (default: the shipped one) or, for timing, an untrained network."""
-    from opformer_mf.devices import resolve_device
-    from opformer_mf.estimator.checkpoint import load_model
-    from opformer_mf.estimator.model import OPFormer, OPFormerConfig
-    from opformer_mf.estimator.pipeline import PoseEstimator
-
-    dev = resolve_device(device)
-    if random_init:
-        model, meta = OPFormer(OPFormerConfig()), {"weights": "random-init"}
-    else:
-        path = Path(weights) if weights is not None else SHIPPED_WEIGHTS
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"{path}: model file not found"
-                + (" (no model has been shipped yet: pass --weights FILE, or --random-init to time the untrained "
-                   "architecture)" if weights is None else "")  # fmt: skip
-            )
-        model, meta = load_model(path, device=dev)
-    model = model.to(dev).eval()
-    size = crop_size or int(model.config.image_size)
-    return PoseEstimator(model, crop_size=size, device=dev), meta
-
-
 def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, detections: list[dict], out: Path,
-                   weights: Path | None = None, random_init: bool = False, device: str = "auto") -> dict:
+                   weights: Path | None = None, random_init: bool = False, device: str = "auto",
+                   cache_dir: Path | None = None) -> dict:
     """Run the estimator on one image; writes ``out`` (poses JSON) and ``out``'s stem + ``_overlay.png``."""
     from opformer_mf.estimator.overlay import draw_pose_overlay
 
     t_start = time.perf_counter()
     image = read_image(image_path)
-    est, meta = build_estimator(weights, random_init, device)
+    est, meta = build_estimator(weights, random_init=random_init, device=device,
+                                cache=EmbeddingCache(cache_dir or default_cache_dir()))
     sets = {}
     for d in template_dirs:
         ts = TemplateSet.load(d)
-        est.add_templates(ts, template_dir=d)
+        est.add_templates(ts)
         sets[ts.obj_id] = ts
     unknown = sorted({int(d["obj_id"]) for d in detections} - set(sets))
     if unknown:
@@ -162,7 +137,7 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
         else:
             rec["reason"] = p.reason
         records.append(rec)
-    result = {"image": str(image_path), "K": K.tolist(), "weights": meta.get("weights", str(weights or SHIPPED_WEIGHTS)),
+    result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"],
               "seconds": seconds, "seconds_total": seconds_total, "timings": est.last_timings,
               "poses": records}  # fmt: skip
     atomic_write_json(out, result)
@@ -174,11 +149,12 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
 def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path, bbox: str | None = None,
                  obj_id: int | None = None, detections: Path | None = None, scene_id: int | None = None,
                  im_id: int | None = None, weights: Path | None = None, random_init: bool = False,
-                 device: str = "auto") -> dict:
+                 device: str = "auto", cache_dir: Path | None = None) -> dict:
     """``opformer-mf estimate``: every input checked first (see the module doc), then :func:`estimate_image`.
 
     ``K``: the --K string (fx,fy,cx,cy or a camera JSON / BOP scene_camera.json with ``im_id``). Either ``bbox``
-    (x,y,w,h, of ``obj_id``: default the only template set's object) or a ``detections`` file.
+    (x,y,w,h, of ``obj_id``: default the only template set's object) or a ``detections`` file. ``cache_dir``: where
+    template embeddings are kept (default ``default_cache_dir()``).
     """
     from opformer_mf.devices import resolve_device
 
@@ -212,4 +188,4 @@ def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path,
     if weights is not None and not random_init and not Path(weights).is_file():
         raise FileNotFoundError(f"--weights {weights}: model file not found")
     return estimate_image(template_dirs, image_path, K_, dets, out, weights=weights, random_init=random_init,
-                          device=device)  # fmt: skip
+                          device=device, cache_dir=cache_dir)  # fmt: skip
