@@ -50,13 +50,13 @@ import time
 from collections.abc import Iterable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from opformer_mf.bop.results import pose_row
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -900,9 +900,4 @@ def _safe_pnp_batched(problems: list, cfg: PnPConfig, device: torch.device) -> l
 def estimates_to_bop_rows(scene_id: int, im_id: int, estimates: Sequence[PoseEstimate], time_s: float = -1.0
                           ) -> list[dict]:
     """Successful estimates as BOP results rows (scene_id, im_id, obj_id, score, R, t, time); failures are skipped."""
-    return [
-        {"scene_id": int(scene_id), "im_id": int(im_id), "obj_id": int(e.obj_id), "score": float(e.score),
-         "R": e.R.reshape(-1).tolist(), "t": e.t.reshape(-1).tolist(), "time": float(time_s)}  # fmt: skip
-        for e in estimates
-        if e.success
-    ]
+    return [pose_row(scene_id, im_id, e.obj_id, e.score, e.R, e.t, time_s) for e in estimates if e.success]

@@ -242,6 +242,14 @@ def top_per_image(est: PoseEstimates, n: int) -> np.ndarray:
     return order[rank < n]
 
 
+def pose_row(scene_id: int, im_id: int, obj_id: int, score: float, R: np.ndarray, t: np.ndarray,
+             time_s: float = -1.0) -> dict:
+    """One row of a BOP pose CSV: R [3, 3] and t [3] mm as lists, ``time`` in seconds for the whole image."""
+    return {"scene_id": int(scene_id), "im_id": int(im_id), "obj_id": int(obj_id), "score": float(score),
+            "R": np.asarray(R, np.float64).reshape(9).tolist(), "t": np.asarray(t, np.float64).reshape(3).tolist(),
+            "time": float(time_s)}  # fmt: skip
+
+
 def write_pose_csv(path: str | Path, est: PoseEstimates | Sequence[dict], check_name: bool = True,
                    rot_tol: float | None = DEFAULT_ROT_TOL) -> None:
     """Atomic write; floats are written with repr() so a read gives back the same numbers."""

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
-from opformer_mf.bop.results import read_detections_json, result_filename, write_pose_csv
+from opformer_mf.bop.results import pose_row, read_detections_json, result_filename, write_pose_csv
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.geometry import crop_camera, pose_from_crop
 from opformer_mf.templates.template_set import TemplateSet
@@ -323,25 +323,19 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
             for p in poses:
                 if "random" in rows or "model" in rows:
                     if p.success:
-                        rows["random" if random_init else "model"].append(_row(scene_id, im_id, p.obj_id, p.score,
+                        rows["random" if random_init else "model"].append(pose_row(scene_id, im_id, p.obj_id, p.score,
                                                                                p.R, p.t, t_est))  # fmt: skip
                 if "retrieval" in rows and p.top_template >= 0 and p.obj_id in by_obj:
                     det = dets[p.det_index]
                     T = retrieval_pose(by_obj[p.obj_id], int(p.top_template), K, det["bbox"], est.config.crop_size,
                                        est.config.crop_pad)  # fmt: skip
-                    rows["retrieval"].append(_row(scene_id, im_id, p.obj_id, float(det["score"]), T[:3, :3], T[:3, 3],
+                    rows["retrieval"].append(pose_row(scene_id, im_id, p.obj_id, float(det["score"]), T[:3, :3], T[:3, 3],
                                                   t_est))  # fmt: skip
         for m, r in rows.items():
             path = out_dir / result_filename(METHOD_NAMES[m], name, split)
             write_pose_csv(path, r)
             paths[m] = path
     return paths
-
-
-def _row(scene_id: int, im_id: int, obj_id: int, score: float, R: np.ndarray, t: np.ndarray, time_s: float) -> dict:
-    return {"scene_id": int(scene_id), "im_id": int(im_id), "obj_id": int(obj_id), "score": float(score),
-            "R": np.asarray(R, np.float64).reshape(9).tolist(), "t": np.asarray(t, np.float64).reshape(3).tolist(),
-            "time": float(time_s)}  # fmt: skip
 
 
 def evaluate_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods: Sequence[str] = METHODS,
