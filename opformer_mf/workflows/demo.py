@@ -63,13 +63,11 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
 def _run_demo(out: Path, level: int, size: int, seed: int, overwrite: bool, nerf: bool, dev) -> DemoResult:
     from opformer_mf.estimator.build import SHIPPED_WEIGHTS, build_estimator
     from opformer_mf.nerf.config import NerfConfig
-    from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.cad import templates_from_mesh
     from opformer_mf.templates.contact_sheet import save_contact_sheet
-    from opformer_mf.workflows.onboard import HeldOut, onboard_views
+    from opformer_mf.workflows.onboard import onboard_views, synthetic_views
     from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderer import Renderer
-    from opformer_mf.synthetic.capture import make_synthetic_capture
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
@@ -86,14 +84,12 @@ def _run_demo(out: Path, level: int, size: int, seed: int, overwrite: bool, nerf
     # 2. model-free: synthetic capture -> NeRF -> templates
     if nerf:
         res_px = 256 if on_gpu else 80
-        cap = make_synthetic_capture(mesh, out / "capture", n_up=24 if not on_gpu else 50,
-                                     n_down=24 if not on_gpu else 50, width=res_px, height=res_px, n_heldout=4,
-                                     seed=seed, overwrite=overwrite)  # fmt: skip
-        views = read_bop_onboarding(cap.root, 1)
+        views, held, _ = synthetic_views(mesh, out / "capture", n_views=50 if on_gpu else 24, size_px=res_px,
+                                         seed=seed, overwrite=overwrite)  # fmt: skip
         config = NerfConfig.preset("fast" if on_gpu else "tiny", device=str(dev))
         nerf_size = size if on_gpu else 112
         onb = onboard_views(views, out / "onboarding", config=config, level=level, size=nerf_size,
-                            heldout=HeldOut.from_synthetic_capture(cap.root), overwrite=overwrite)  # fmt: skip
+                            heldout=held, overwrite=overwrite)  # fmt: skip
         q = onb.quality
         lines.append(
             f"NeRF: {len(views)} views of {res_px} px, {config.steps} steps in {onb.seconds_train:.1f} s; "

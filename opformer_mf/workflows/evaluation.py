@@ -167,10 +167,8 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
     beside it); existing ones are reused. Returns {obj_id: TemplateSet directory}.
     """
     from opformer_mf.nerf.config import NerfConfig
-    from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.mesh import load_mesh
-    from opformer_mf.workflows.onboard import HeldOut, onboard_views
-    from opformer_mf.synthetic.capture import make_synthetic_capture
+    from opformer_mf.workflows.onboard import onboard_views, synthetic_views
 
     ds = BopDataset(dataset_dir)
     ids = list(obj_ids) if obj_ids is not None else sorted(ds.models_info(eval=False))
@@ -190,13 +188,11 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
             continue
         if root.exists():  # stale (another model, or an interrupted run): the NeRF must not resume from it
             shutil.rmtree(root)
-        cap = root / "capture"
         mesh = load_mesh(ds.model_path(o, eval=False))
-        make_synthetic_capture(mesh, cap, obj_id=int(o), n_up=n_views, n_down=n_views, width=capture_size,
-                               height=capture_size, n_heldout=4, seed=int(o), overwrite=True)  # fmt: skip
-        views = read_bop_onboarding(cap, int(o))
-        onboard_views(views, root, config=config, level=level, size=size, heldout=HeldOut.from_synthetic_capture(cap),
-                      overwrite=True, progress=progress)  # fmt: skip
+        views, held, _ = synthetic_views(mesh, root / "capture", obj_id=int(o), n_views=n_views, size_px=capture_size,
+                                         seed=int(o), overwrite=True)  # fmt: skip
+        onboard_views(views, root, config=config, level=level, size=size, heldout=held, overwrite=True,
+                      progress=progress)  # fmt: skip
         key.write_text(digest + "\n")
         out[int(o)] = tdir
     return out

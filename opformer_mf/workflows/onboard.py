@@ -30,8 +30,8 @@ from opformer_mf.templates.contact_sheet import (colorize_depth, colorize_error,
 from opformer_mf.templates.from_nerf import render_views, templates_from_nerf
 from opformer_mf.templates.template_set import TemplateSet
 
-__all__ = ["HeldOut", "OnboardResult", "ViewSource", "find_heldout", "nerf_config",
-           "onboard", "onboard_views", "onboard_summary", "quality_report", "heldout_picture"]
+__all__ = ["HeldOut", "OnboardResult", "ViewSource", "find_heldout", "nerf_config", "onboard", "onboard_views",
+           "onboard_summary", "quality_report", "heldout_picture", "synthetic_views"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,20 @@ class HeldOut:
         held = Path(root) / "heldout" if (Path(root) / "heldout").is_dir() else Path(root)
         diameter = float(read_json(held / "gt.json")["diameter_mm"])
         return cls(views=views, depth=depth, nocs=nocs, frame=frame, diameter=diameter)
+
+
+def synthetic_views(mesh, capture_dir: str | Path, *, obj_id: int = 1, n_views: int = 24, size_px: int = 128,
+                    n_heldout: int = 4, seed: int = 0, overwrite: bool = False
+                    ) -> tuple[PosedViews, HeldOut, "SyntheticCapture"]:  # noqa: F821
+    """Render ``mesh`` (mm) as a synthetic capture (``n_views`` up + ``n_views`` down, square ``size_px``) into
+    ``capture_dir`` and read it back the way a user's capture is read: (views, held-out truth, the capture)."""
+    from opformer_mf.readers import read_bop_onboarding
+    from opformer_mf.synthetic.capture import make_synthetic_capture
+
+    cap = make_synthetic_capture(mesh, capture_dir, obj_id=int(obj_id), n_up=n_views, n_down=n_views, width=size_px,
+                                 height=size_px, n_heldout=n_heldout, seed=seed, overwrite=overwrite)  # fmt: skip
+    views = read_bop_onboarding(cap.root, int(obj_id))
+    return views, HeldOut.from_synthetic_capture(cap.root), cap
 
 
 @dataclass
