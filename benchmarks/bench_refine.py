@@ -60,9 +60,9 @@ def _provider(kind: str, device: str, weights: Path | None):
     """(DescriptorProvider, estimator or None, crop size)."""
     if kind == "oracle":
         return OracleProvider(device=device), None, 224
-    from opformer_mf.estimator.run import build_estimator
+    from opformer_mf.estimator.build import build_estimator
 
-    est, _ = build_estimator(weights, False, device)
+    est, _ = build_estimator(weights, device=device)
     return est.provider, est, est.config.crop_size
 
 
@@ -75,8 +75,8 @@ def _stats(errs: list[tuple[float, float, float]]) -> dict:
 
 def bench_timing(args, provider, crop: int) -> dict:
     """Refinement time per instance per step and the pose errors on one image of ``args.instances`` instances."""
-    from opformer_mf.templates.bop_synth import synth_camera
-    from opformer_mf.templates.procedural import make_textured_object
+    from opformer_mf.synthetic.bop_synth import synth_camera
+    from opformer_mf.synthetic.procedural import make_textured_object
     from opformer_mf.templates.renderable import MeshRenderable
     from opformer_mf.templates.renderer import Renderer
 
@@ -144,13 +144,13 @@ def bench_bop(args, provider, est, crop: int) -> dict:
     from opformer_mf.bop.dataset import BopDataset
     from opformer_mf.bop.evaluate import evaluate
     from opformer_mf.bop.results import result_filename, write_pose_csv
-    from opformer_mf.estimator.evaluation import cad_templates_for_dataset, dataset_name, summary_row
+    from opformer_mf.workflows.evaluation import cad_templates_for_dataset, dataset_name, summary_row
     from opformer_mf.templates.renderable import renderable_for_templates
     from opformer_mf.templates.template_set import TemplateSet
 
     root = args.bop_dataset
     if args.make_synth and not root.exists():
-        from opformer_mf.templates.bop_synth import make_bop_synth, procedural_meshes
+        from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 
         w, h = args.synth_size
         make_bop_synth(procedural_meshes(args.make_synth, seed=SYNTH_SEED), root, n_scenes=args.synth_scenes,

@@ -20,7 +20,7 @@ from opformer_mf.estimator.refine import (
 )
 from opformer_mf.files import write_png16
 from opformer_mf.geometry import make_K, rotation_angle_deg
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.renderable import MeshRenderable, RenderableError, load_renderable
 from opformer_mf.templates.renderer import Renderer
 

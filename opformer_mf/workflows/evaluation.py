@@ -21,7 +21,6 @@ Results are written as ``{out_dir}/{method}_{dataset}-{split}.csv`` with BOP met
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import shutil
 import time
@@ -32,9 +31,12 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
-from opformer_mf.bop.results import read_detections_json, result_filename, write_pose_csv
+from opformer_mf.bop.results import pose_row, read_detections_json, result_filename, write_pose_csv
+from opformer_mf.devices import resolve_device
+from opformer_mf.estimator.build import build_estimator
+from opformer_mf.files import read_json
 from opformer_mf.geometry import crop_camera, pose_from_crop
-from opformer_mf.templates.template_set import TemplateSet
+from opformer_mf.templates.template_set import TemplateSet, TemplateSetError, read_metadata
 
 __all__ = [
     "METHODS",
@@ -47,11 +49,13 @@ __all__ = [
     "nerf_templates_for_dataset",
     "load_template_sets",
     "retrieval_pose",
-    "build_estimator",
     "run_methods",
     "evaluate_methods",
     "evaluate_estimator",
     "summary_row",
+    "ResultsMismatchError",
+    "check_results_match",
+    "score_results",
 ]
 
 log = logging.getLogger(__name__)
@@ -68,7 +72,7 @@ def dataset_name(ds: BopDataset) -> str:
     """The dataset part of result file names: bop_synth.json's ``dataset_name`` if there is one, else the folder's."""
     p = ds.root / "bop_synth.json"
     if p.is_file():
-        name = json.loads(p.read_text()).get("dataset_name")
+        name = read_json(p).get("dataset_name")
         if name:
             return str(name)
     name = "".join(c for c in ds.name if c.isalnum())
@@ -136,7 +140,7 @@ def cad_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, le
         for o in ids:
             d = base / f"obj_{int(o):06d}"
             digest = _model_digest(ds, o)
-            if _cached_digest(d / "templates.json") == digest:
+            if _cached_digest(d) == digest:
                 out[int(o)] = d
                 continue
             renderer = renderer or Renderer(size, size)
@@ -162,19 +166,14 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
     Each lands in ``cache_dir/nerf_{preset}_L{level}_S{size}/obj_{id:06d}/templates`` (with the onboarding report
     beside it); existing ones are reused. Returns {obj_id: TemplateSet directory}.
     """
-    import torch
-
     from opformer_mf.nerf.config import NerfConfig
-    from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.mesh import load_mesh
-    from opformer_mf.templates.onboard import HeldOut, onboard_views
-    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+    from opformer_mf.workflows.onboard import onboard_views, synthetic_views
 
     ds = BopDataset(dataset_dir)
     ids = list(obj_ids) if obj_ids is not None else sorted(ds.models_info(eval=False))
     base = Path(cache_dir) / f"nerf_{preset}_L{level}_S{size}"
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    overrides: dict[str, Any] = {"device": dev}
+    overrides: dict[str, Any] = {"device": str(resolve_device(device))}
     if steps is not None:
         overrides["steps"] = int(steps)
     config = NerfConfig.preset(preset, **overrides)
@@ -184,18 +183,16 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
         tdir = root / "templates"
         key = root / "model_sha256.txt"  # written last: its presence means the templates of this model are complete
         digest = _model_digest(ds, o)
-        if (tdir / "templates.json").is_file() and key.is_file() and key.read_text().strip() == digest:
+        if _cached_digest(tdir) is not None and key.is_file() and key.read_text().strip() == digest:
             out[int(o)] = tdir
             continue
         if root.exists():  # stale (another model, or an interrupted run): the NeRF must not resume from it
             shutil.rmtree(root)
-        cap = root / "capture"
         mesh = load_mesh(ds.model_path(o, eval=False))
-        make_synthetic_capture(mesh, cap, obj_id=int(o), n_up=n_views, n_down=n_views, width=capture_size,
-                               height=capture_size, n_heldout=4, seed=int(o), overwrite=True)  # fmt: skip
-        views = read_bop_onboarding(cap, int(o))
-        onboard_views(views, root, config=config, level=level, size=size, heldout=HeldOut.from_synthetic_capture(cap),
-                      overwrite=True, progress=progress)  # fmt: skip
+        views, held, _ = synthetic_views(mesh, root / "capture", obj_id=int(o), n_views=n_views, size_px=capture_size,
+                                         seed=int(o), overwrite=True)  # fmt: skip
+        onboard_views(views, root, config=config, level=level, size=size, heldout=held, overwrite=True,
+                      progress=progress)  # fmt: skip
         key.write_text(digest + "\n")
         out[int(o)] = tdir
     return out
@@ -209,10 +206,10 @@ def _model_digest(ds: BopDataset, obj_id: int) -> str:
     return h.hexdigest()[:16]
 
 
-def _cached_digest(meta_path: Path) -> str | None:
+def _cached_digest(template_dir: Path) -> str | None:
     try:
-        return json.loads(meta_path.read_text()).get("source", {}).get("model_sha256")
-    except (OSError, ValueError, AttributeError):
+        return read_metadata(template_dir).get("source", {}).get("model_sha256")
+    except (OSError, TemplateSetError, AttributeError):
         return None
 
 
@@ -268,29 +265,6 @@ def retrieval_pose(ts: TemplateSet, view: int, K: np.ndarray, bbox_xywh: Sequenc
 # --------------------------------------------------------------------------------------------------------------------
 # running
 # --------------------------------------------------------------------------------------------------------------------
-def build_estimator(model_or_path: Any, random_init: bool = False, device: str = "auto", crop_size: int | None = None,
-                    seed: int = 0, config=None):
-    """A PoseEstimator from a model file / OPFormer; ``random_init``: an untrained network of the same config."""
-    import torch
-
-    from opformer_mf.estimator.checkpoint import load_model
-    from opformer_mf.estimator.model import OPFormer
-    from opformer_mf.estimator.pipeline import PoseEstimator
-
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    if isinstance(model_or_path, (str, Path)):
-        model, _ = load_model(model_or_path, device=dev)
-    else:
-        model = model_or_path
-    if random_init:  # every weight random, the backbone too (a pretrained one would not be "untrained")
-        with torch.random.fork_rng(devices=[]):  # leave the caller's RNG stream alone
-            torch.manual_seed(int(seed))
-            model = OPFormer(model.config)
-    model = model.to(dev).eval()
-    size = int(crop_size or model.config.image_size)
-    return PoseEstimator(model, crop_size=size, device=dev, config=config)
-
-
 def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods: Sequence[str] = METHODS,
                 detections: str = "gt", out_dir: str | Path = ".", split: str = "test", device: str = "auto",
                 crop_size: int | None = None, seed: int = 0, max_images: int | None = None,
@@ -330,9 +304,10 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
         passes.append((True, ["random"]))
     paths: dict[str, Path] = {}
     for random_init, ms in passes:
-        est = build_estimator(model_or_path, random_init, device, crop_size, seed, estimator_config)
-        for ts, d in sets:
-            est.add_templates(ts, template_dir=d)
+        est, _ = build_estimator(model_or_path, random_init=random_init, device=device, crop_size=crop_size, seed=seed,
+                                 config=estimator_config)
+        for ts, _ in sets:
+            est.add_templates(ts)
         rows: dict[str, list[dict]] = {m: [] for m in ms}
         for scene_id, im_id in tqdm(images, desc=f"eval {'/'.join(ms)}", unit="img", disable=not progress):
             rec = ds.scene(split, scene_id).image(im_id)
@@ -345,25 +320,19 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
             for p in poses:
                 if "random" in rows or "model" in rows:
                     if p.success:
-                        rows["random" if random_init else "model"].append(_row(scene_id, im_id, p.obj_id, p.score,
+                        rows["random" if random_init else "model"].append(pose_row(scene_id, im_id, p.obj_id, p.score,
                                                                                p.R, p.t, t_est))  # fmt: skip
                 if "retrieval" in rows and p.top_template >= 0 and p.obj_id in by_obj:
                     det = dets[p.det_index]
                     T = retrieval_pose(by_obj[p.obj_id], int(p.top_template), K, det["bbox"], est.config.crop_size,
                                        est.config.crop_pad)  # fmt: skip
-                    rows["retrieval"].append(_row(scene_id, im_id, p.obj_id, float(det["score"]), T[:3, :3], T[:3, 3],
+                    rows["retrieval"].append(pose_row(scene_id, im_id, p.obj_id, float(det["score"]), T[:3, :3], T[:3, 3],
                                                   t_est))  # fmt: skip
         for m, r in rows.items():
             path = out_dir / result_filename(METHOD_NAMES[m], name, split)
             write_pose_csv(path, r)
             paths[m] = path
     return paths
-
-
-def _row(scene_id: int, im_id: int, obj_id: int, score: float, R: np.ndarray, t: np.ndarray, time_s: float) -> dict:
-    return {"scene_id": int(scene_id), "im_id": int(im_id), "obj_id": int(obj_id), "score": float(score),
-            "R": np.asarray(R, np.float64).reshape(9).tolist(), "t": np.asarray(t, np.float64).reshape(3).tolist(),
-            "time": float(time_s)}  # fmt: skip
 
 
 def evaluate_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods: Sequence[str] = METHODS,
@@ -406,3 +375,70 @@ def summary_row(res: Mapping[str, Any]) -> dict[str, float | None]:
             "AR_VSD": res.get("bop19_average_recall_vsd"), "AR_MSSD": res.get("bop19_average_recall_mssd"),
             "AR_MSPD": res.get("bop19_average_recall_mspd")}  # fmt: skip
 
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# scoring a results file (opformer-mf bop evaluate)
+# --------------------------------------------------------------------------------------------------------------------
+class ResultsMismatchError(ValueError):
+    """A results file that does not belong to the dataset, or none of whose rows is a target."""
+
+
+def check_results_match(dataset_dir: str | Path, results_csv: str | Path, task: str = "localization",
+                        targets_filename: str | None = None, strict: bool = False) -> int:
+    """Refuse a results file whose name's dataset is not ``dataset_dir``'s (see :func:`dataset_name`); warn (raise
+    with ``strict``) when none of its rows is a target of the task. Returns the number of rows that are targets (-1:
+    no targets file, which the scoring then reports)."""
+    from opformer_mf.bop.dataset import TARGETS_BOP19, TARGETS_BOP24
+    from opformer_mf.bop.results import parse_result_filename, read_pose_csv
+
+    ds = BopDataset(dataset_dir)
+    name = parse_result_filename(results_csv)
+    want = dataset_name(ds)
+    if name.dataset not in (want, ds.root.name):
+        raise ResultsMismatchError(f"{results_csv}: the file name says dataset {name.dataset!r}, but --dataset "
+                                   f"{dataset_dir} is {want!r}: pass the dataset these results are for (or rename "
+                                   f"the file {{method}}_{want}-{{split}}.csv)")  # fmt: skip
+    bop19 = task in ("localization", "bop19")
+    tfile = targets_filename or (TARGETS_BOP19 if bop19 else TARGETS_BOP24)
+    try:
+        targets = ds.targets_bop19(tfile) if bop19 else ds.targets_bop24(tfile)
+    except FileNotFoundError:
+        return -1  # evaluate() reports the missing targets file
+    est = read_pose_csv(results_csv)
+    if bop19:
+        keys = {(t.scene_id, t.im_id, t.obj_id) for t in targets}
+        rows = zip(est.scene_id.tolist(), est.im_id.tolist(), est.obj_id.tolist())
+    else:
+        keys = {(t.scene_id, t.im_id) for t in targets}
+        rows = zip(est.scene_id.tolist(), est.im_id.tolist())
+    n = sum(r in keys for r in rows)
+    if n == 0:
+        msg = (f"{results_csv}: none of its {len(est.scene_id)} rows matches a target of {tfile} (scene, image"
+               f"{', object' if bop19 else ''}): every target counts as missed")  # fmt: skip
+        if strict:
+            raise ResultsMismatchError(msg + " (--strict)")
+        log.warning("%s", msg)
+    return n
+
+
+def score_results(dataset_dir: str | Path, results_csv: str | Path, split: str = "test", task: str = "localization",
+                  use_vsd: bool = True, targets_filename: str | None = None, out_json: str | Path | None = None,
+                  strict: bool = False) -> tuple[dict, Path]:
+    """``opformer-mf bop evaluate``: check the file against the dataset (:func:`check_results_match`), then score
+    it. ``task``: "localization" (BOP19 AR; VSD rendered unless ``use_vsd`` is False) or "detection" (BOP24 mAP).
+    Returns (scores, the scores JSON path: ``out_json`` or ``{results}_scores_{bop19|bop24}.json``)."""
+    from opformer_mf.bop.evaluate import EvalOptions, evaluate
+
+    results_csv = Path(results_csv)
+    bop_task = "bop19" if task == "localization" else "bop24"
+    out = Path(out_json) if out_json is not None else results_csv.with_name(results_csv.stem + f"_scores_{bop_task}.json")
+    check_results_match(dataset_dir, results_csv, task, targets_filename, strict)
+    renderer = None
+    if bop_task == "bop19" and use_vsd:
+        from opformer_mf.templates.bop_depth import DatasetDepthRenderer
+
+        renderer = DatasetDepthRenderer(dataset_dir)
+    res = evaluate(dataset_dir, split, results_csv, task=bop_task, use_vsd=use_vsd, depth_renderer=renderer,
+                   out_json=out, options=EvalOptions(targets_filename=targets_filename))  # fmt: skip
+    return res, out

@@ -8,12 +8,13 @@ import pytest
 from opformer_mf.cli import main
 from opformer_mf.estimator.checkpoint import save_model
 from opformer_mf.estimator.model import OPFormer
-from opformer_mf.estimator.run import SHIPPED_WEIGHTS, parse_K
-from opformer_mf.estimator.train import model_preset
+from opformer_mf.estimator.build import SHIPPED_WEIGHTS
+from opformer_mf.workflows.estimate import parse_K
+from opformer_mf.estimator.training.loop import model_preset
 from opformer_mf.files import write_png
 from opformer_mf.geometry import look_at, make_K
 from opformer_mf.templates.cad import templates_from_mesh
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.renderer import Renderer
 
 
@@ -40,16 +41,34 @@ def test_estimate_cli_writes_poses_and_overlay(scene, capsys):
             {"obj_id": 99, "bbox": [float(v) for v in box]}]  # fmt: skip
     (d / "dets.json").write_text(json.dumps(dets))
     out = d / "poses.json"
-    rc = main(["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
-               "--detections", str(d / "dets.json"), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
-               "--device", "cpu"])  # fmt: skip
-    assert rc == 0
+    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
+            "--detections", str(d / "dets.json"), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
+            "--device", "cpu"]  # fmt: skip
+    assert main(argv) == 1  # detections without a pose: a failure unless allowed
+    assert "--allow-failures" in capsys.readouterr().err
+    assert main(argv + ["--allow-failures"]) == 0
     res = json.loads(out.read_text())
     assert len(res["poses"]) == 3
     assert not res["poses"][1]["success"] and "outside" in res["poses"][1]["reason"]
     assert not res["poses"][2]["success"]
     assert (d / "poses_overlay.png").is_file()
     assert "poses estimated" in capsys.readouterr().out
+
+
+def test_estimate_K_from_bop_scene_camera(scene, capsys):
+    """--K takes a BOP scene_camera.json as bop synth writes it; --im-id picks the image's camera."""
+    d, K, box = scene
+    cams = {"0": {"cam_K": [1.0, 0, 0, 0, 1, 0, 0, 0, 1], "depth_scale": 0.1},
+            "1": {"cam_K": K.reshape(-1).tolist(), "depth_scale": 0.1}}  # fmt: skip
+    (d / "scene_camera.json").write_text(json.dumps(cams))
+    out = d / "p_cam.json"
+    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", str(d / "scene_camera.json"),
+            "--bbox", ",".join(str(v) for v in box), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
+            "--device", "cpu", "--allow-failures"]  # fmt: skip
+    assert main(argv) == 2 and "--im-id" in capsys.readouterr().err and not out.exists()
+    assert main(argv + ["--im-id", "1"]) == 0
+    np.testing.assert_allclose(json.loads(out.read_text())["K"], K)
+    assert "loading the model and embedding the templates" in capsys.readouterr().out
 
 
 def test_estimate_without_shipped_weights_says_what_to_do(scene, capsys):
