@@ -23,7 +23,6 @@ model``) or oracle descriptors from GT NOCS (``oracle``); the coarse poses, then
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path

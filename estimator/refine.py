@@ -326,7 +326,8 @@ def refine(image: np.ndarray, K: np.ndarray, detections: Sequence[Any], coarse_p
     if len(coarse_poses) != len(dets):
         raise ValueError(f"refine: {len(coarse_poses)} coarse poses for {len(dets)} detections")
     objs = obj if isinstance(obj, Mapping) else None
-    mode = resolve_mode(cfg.mode, depth_mm is not None, obj is not None, provider is not None)
+    can_render = obj is not None and (objs is None or len(objs) > 0)
+    mode = resolve_mode(cfg.mode, depth_mm is not None, can_render, provider is not None)
     out: list[Refinement] = []
     for i, p in enumerate(coarse_poses):
         T = _pose_of(p)
@@ -482,7 +483,7 @@ class _View:
     """One instance's crop at the current pose and what it holds."""
 
     crop: CropCamera
-    pixels: np.ndarray  # [S, S, 3] uint8 the image in the crop
+    pixels: np.ndarray | None  # [S, S, 3] uint8 the image in the crop (CPU; on CUDA all crops are cut there)
     inside: np.ndarray  # [P] bool patch centres inside the image
     test_fg: np.ndarray  # [P] bool ... and on the detection mask (when there is one)
     mask: np.ndarray | None  # [S, S] float32 detection mask in the crop (bilinear), None without one
@@ -512,8 +513,9 @@ class _RgbObserver:
         except ValueError as e:
             return str(e)
         mask = None if d.mask is None else warp_to_crop(np.asarray(d.mask, np.float32), crop, cv2.INTER_LINEAR)
-        return _View(crop, warp_to_crop(self.image, crop), _test_patches(None, crop, hw, p), _test_patches(d, crop, hw, p),
-                     mask, None if d.nocs is None else _crop_nocs(d.nocs, crop))  # fmt: skip
+        pixels = None if self.provider.device.type == "cuda" else warp_to_crop(self.image, crop)
+        return _View(crop, pixels, _test_patches(None, crop, hw, p), _test_patches(d, crop, hw, p), mask,
+                     None if d.nocs is None else _crop_nocs(d.nocs, crop))  # fmt: skip
 
     def __call__(self, idx: np.ndarray, Ts: np.ndarray) -> _Obs:
         S = self.cfg.crop_size
@@ -552,8 +554,14 @@ class _RgbObserver:
                          nocs=rb.nocs(frame), K=np.stack([v.crop.K for v in views]), poses=Tc, frame=frame, level=0,
                          view_vertex=np.zeros(B, np.int64))  # fmt: skip
         emb = self.provider.encode_templates(ts)
-        x = [np.stack([v.pixels for v in views])] + ([rb.rgb] if cfg.subpatch else [])
-        x = torch.from_numpy(np.concatenate(x)).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
+        if dev.type == "cuda":  # one upload of the image, every crop in one grid_sample (the pipeline's crops)
+            from .crops import image_to_tensor, warp_to_crops
+
+            x = warp_to_crops(image_to_tensor(self.image, dev), [v.crop for v in views])
+        else:
+            x = torch.from_numpy(np.stack([v.pixels for v in views])).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
+        if cfg.subpatch:
+            x = torch.cat([x, torch.from_numpy(rb.rgb).to(dev).permute(0, 3, 1, 2).float().div_(255.0)])
         oracle = None
         if all(v.nocs is not None for v in views):  # ground truth for oracle descriptors (tests)
             from .pipeline import OracleInputs

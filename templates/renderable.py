@@ -12,6 +12,7 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -24,7 +25,7 @@ from .mesh import Mesh, load_mesh
 from .template_set import OBJECT_KEY, TemplateSet
 
 __all__ = ["MESH_SUFFIXES", "MeshRenderable", "NerfRenderable", "RenderBatch", "Renderable", "RenderableError",
-           "find_object_file", "load_renderable", "renderable_for_templates"]  # fmt: skip
+           "find_object_file", "load_renderable", "renderable_for_templates", "renderables_for"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -223,3 +224,26 @@ def renderable_for_templates(ts: TemplateSet, device: str = "auto") -> Renderabl
                               f"(source {ts.source}); pass the object file (--object FILE)")  # fmt: skip
     log.info("object %d: rendering %s", ts.obj_id, p)
     return load_renderable(p, device=device, frame=ts.frame)
+
+
+def renderables_for(sets: Mapping[int, TemplateSet], object_file: str | os.PathLike | None = None,
+                    device: str = "auto") -> dict[int, Renderable]:  # fmt: skip
+    """{obj_id: Renderable} for the objects of an image's TemplateSets (what ``refine`` takes).
+
+    ``object_file`` (``--object FILE``) is the object of the only set; without it each set's recorded object is used,
+    and a set whose object cannot be found is left out with a warning (its poses then stay coarse). Errors of an
+    explicit ``object_file`` (missing, not a NeRF or a mesh) raise.
+    """
+    if object_file is not None:
+        if len(sets) != 1:
+            raise RenderableError(f"--object {object_file}: one object file for {len(sets)} template sets (objects "
+                                  f"{sorted(sets)}); refinement then renders the objects the sets record")  # fmt: skip
+        (oid, ts), = sets.items()
+        return {int(oid): load_renderable(object_file, device=device, frame=ts.frame)}
+    out: dict[int, Renderable] = {}
+    for oid, ts in sets.items():
+        try:
+            out[int(oid)] = renderable_for_templates(ts, device=device)
+        except (RenderableError, FileNotFoundError, ValueError) as e:
+            log.warning("object %d is not refined: %s", oid, e)
+    return out

@@ -22,6 +22,7 @@ from opformer_mf.templates.renderable import (
     find_object_file,
     load_renderable,
     renderable_for_templates,
+    renderables_for,
 )
 from opformer_mf.templates.renderer import Renderer
 from opformer_mf.templates.template_set import TemplateSet
@@ -143,3 +144,16 @@ def test_template_set_finds_its_object(tmp_path, box_ply):
     (out / "nerf" / "nerf.pt").unlink()
     with pytest.raises(RenderableError, match="--object FILE"):
         renderable_for_templates(TemplateSet.load(out / "templates"))
+
+
+def test_renderables_for_an_images_template_sets(tmp_path, box_ply):
+    ts = templates_from_mesh(load_mesh(box_ply), obj_id=3, level=0, size=28, source=str(box_ply), progress=False)
+    lost = templates_from_mesh(load_mesh(box_ply), obj_id=4, level=0, size=28, source="gone.ply", progress=False)
+    objs = renderables_for({3: ts, 4: lost})  # the set whose object is gone is left out (its poses stay coarse)
+    assert set(objs) == {3} and isinstance(objs[3], MeshRenderable)
+    assert isinstance(renderables_for({4: lost}, object_file=box_ply)[4], MeshRenderable)  # --object FILE
+    with pytest.raises(RenderableError, match="one object file for 2 template sets"):
+        renderables_for({3: ts, 4: lost}, object_file=box_ply)
+    (tmp_path / "x.txt").write_text("no")
+    with pytest.raises(RenderableError, match="not a NeRF or a mesh"):
+        renderables_for({4: lost}, object_file=tmp_path / "x.txt")
