@@ -115,12 +115,14 @@ class Refinement:
         return not np.array_equal(self.T, self.T_coarse)
 
     def record(self) -> dict:
-        """JSON-ready fields for the poses file."""
+        """JSON-ready fields for the poses file (the coarse pose too when the refined one differs)."""
         f = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731
-        return {"mode": self.mode, "changed": self.changed, "score_coarse": f(self.score_coarse),
-                "score": f(self.score), "iterations": int(self.iterations), "steps": int(self.steps),
-                "reason": self.reason, "R_coarse": self.T_coarse[:3, :3].tolist(),
-                "t_coarse": self.T_coarse[:3, 3].tolist()}  # fmt: skip
+        out = {"mode": self.mode, "changed": self.changed, "score_coarse": f(self.score_coarse),
+               "score": f(self.score), "iterations": int(self.iterations), "steps": int(self.steps),
+               "reason": self.reason}  # fmt: skip
+        if self.changed:
+            out.update({"R_coarse": self.T_coarse[:3, :3].tolist(), "t_coarse": self.T_coarse[:3, 3].tolist()})
+        return out
 
 
 @dataclass
