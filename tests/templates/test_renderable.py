@@ -33,9 +33,10 @@ FRAME = ObjectFrame(center=np.array([10.0, -5.0, 3.0]), radius=50.0)
 
 @pytest.fixture(scope="module")
 def box_ply(tmp_path_factory):
-    path = tmp_path_factory.mktemp("mesh") / "box.ply"
-    m = trimesh.creation.box(extents=(80.0, 50.0, 30.0))
-    m.visual.vertex_colors = np.tile([200, 120, 40, 255], (len(m.vertices), 1)).astype(np.uint8)
+    """A coloured cylinder (PLY), centred on its bounding box."""
+    path = tmp_path_factory.mktemp("mesh") / "cylinder.ply"
+    m = trimesh.creation.cylinder(radius=30.0, height=70.0, sections=24)
+    m.visual.vertex_colors = (np.abs(m.vertices) / 35.0 * 255).clip(0, 255).astype(np.uint8)
     m.export(path)
     return path
 
