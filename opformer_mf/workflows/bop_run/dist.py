@@ -1,0 +1,88 @@
+"""Ranks of a ``torchrun`` launch: objects and images are sharded round-robin, barriers separate the stages.
+
+Without ``WORLD_SIZE`` > 1 in the environment everything is one process and no process group is made. Under
+``torchrun --nproc-per-node=N`` (one host) or ``torchrun --nnodes=M --rdzv-endpoint=HOST:PORT ...`` (several hosts
+sharing the run folder), the group uses NCCL when the run is on CUDA and gloo on the CPU; each rank takes
+``cuda:LOCAL_RANK``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import os
+from dataclasses import dataclass
+from typing import Sequence, TypeVar
+
+__all__ = ["Ranks", "init_ranks", "resolve_device"]
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+def resolve_device(device: str, local_rank: int = 0, world: int = 1) -> str:
+    """"auto" -> cuda when available; under several ranks a bare "cuda" becomes ``cuda:LOCAL_RANK``."""
+    import torch
+
+    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    if dev == "cuda" and world > 1:
+        dev = f"cuda:{local_rank}"
+    return dev
+
+
+@dataclass
+class Ranks:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    backend: str | None = None  # None: single process
+    owns_group: bool = False  # this object created the process group (and destroys it in close)
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def shard(self, items: Sequence[T]) -> list[T]:
+        """This rank's share of ``items``: every world-th item from its rank (the order is kept)."""
+        return list(items[self.rank :: self.world])
+
+    def barrier(self) -> None:
+        if self.backend is None:
+            return
+        import torch.distributed as tdist
+
+        if self.backend == "nccl":
+            tdist.barrier(device_ids=[self.local_rank])
+        else:
+            tdist.barrier()
+
+    def close(self) -> None:
+        if self.owns_group:
+            import torch.distributed as tdist
+
+            tdist.destroy_process_group()
+            self.owns_group = False
+
+
+def init_ranks(device: str, timeout_s: float) -> Ranks:
+    """The process group of a torchrun launch (created here unless the caller made one), else a single rank."""
+    import torch
+    import torch.distributed as tdist
+
+    if tdist.is_available() and tdist.is_initialized():
+        return Ranks(tdist.get_rank(), tdist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)),
+                     tdist.get_backend(), owns_group=False)  # fmt: skip
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Ranks()
+    if not tdist.is_available():
+        raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
+    local = int(os.environ.get("LOCAL_RANK", 0))
+    dev = resolve_device(device, local, world)
+    backend = "nccl" if dev.startswith("cuda") else "gloo"
+    if backend == "nccl":
+        torch.cuda.set_device(torch.device(dev))
+    tdist.init_process_group(backend, timeout=datetime.timedelta(seconds=float(timeout_s)))
+    r = Ranks(tdist.get_rank(), tdist.get_world_size(), local, backend, owns_group=True)
+    log.info("rank %d of %d (%s, %s)", r.rank, r.world, backend, dev)
+    return r

@@ -1,0 +1,125 @@
+"""Per-image estimation of a run: the task's detection rules, one PoseEstimator per rank, one journal line per image.
+
+Rules (as the BOP challenges define the tasks):
+
+* localization (BOP19): for every (image, object) target, the ``inst_count`` highest-scored detections of that object;
+* detection (BOP24): every detection scoring at least ``det_score_threshold``, at most ``max_dets_per_image`` (100)
+  per image, highest first.
+
+A row's ``time`` is the image's estimation wall time (image decoding, masks, network, PnP) plus the detection time
+that the detections file reports for the image, the same for all rows of the image as BOP requires.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+from opformer_mf.bop.results import Detection
+from opformer_mf.templates.template_set import TemplateSet
+
+from .config import BopRunConfig
+from .dist import Ranks
+from .journal import Journal, image_key, object_key
+from .onboarding import object_dir
+from .plan import ImageKey, RunPlan
+
+__all__ = ["build_run_estimator", "select_detections", "estimate_image_record", "add_all_templates", "run_estimation"]
+
+log = logging.getLogger(__name__)
+
+
+def build_run_estimator(cfg: BopRunConfig, device: str):
+    """The run's PoseEstimator (the place where estimator options of BopRunConfig are passed on)."""
+    from opformer_mf.workflows.estimate import build_estimator
+
+    est, meta = build_estimator(cfg.weights, cfg.random_init, device)
+    return est, meta
+
+
+def select_detections(plan: RunPlan, cfg: BopRunConfig, key: ImageKey) -> list[Detection]:
+    """The detections of one image that the task estimates, by decreasing score."""
+    objs = set(plan.obj_ids)
+    dets = [d for d in plan.detections.get(key, []) if d.obj_id in objs]
+    if cfg.task == "localization":
+        left = dict(plan.inst_counts.get(key, {}))
+        out = []
+        for d in dets:
+            if left.get(d.obj_id, 0) > 0:
+                out.append(d)
+                left[d.obj_id] -= 1
+        return out
+    return [d for d in dets if d.score >= cfg.det_score_threshold][: cfg.max_dets_per_image]
+
+
+def _row_score(cfg: BopRunConfig, det_score: float, pose_score: float) -> float:
+    if cfg.score == "detection":
+        return float(det_score)
+    if cfg.score == "pose":
+        return float(pose_score)
+    return float(det_score) * float(pose_score)
+
+
+def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey) -> dict[str, Any]:
+    """Estimate one image; the journal record (rows without time, timings, failure reasons of detections)."""
+    scene_id, im_id = key
+    dets = select_detections(plan, cfg, key)
+    t0 = time.perf_counter()
+    rec = plan.ds.scene(cfg.split, scene_id).image(im_id)
+    image = rec.load_rgb()
+    inputs = [{"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
+               "mask": d.mask() if d.segmentation is not None else None} for d in dets]  # fmt: skip
+    poses = est.estimate(image, rec.camera.K, inputs) if inputs else []
+    wall = time.perf_counter() - t0
+    rows, reasons = [], {}
+    for p in poses:
+        if p.success:
+            rows.append({"obj_id": int(p.obj_id), "score": _row_score(cfg, dets[p.det_index].score, p.score),
+                         "R": p.R.reshape(9).tolist(), "t": p.t.reshape(3).tolist()})  # fmt: skip
+        else:
+            r = str(p.reason).split(":")[0]
+            reasons[r] = reasons.get(r, 0) + 1
+    det_s = plan.det_time(key)
+    return {"kind": "image", "scene_id": scene_id, "im_id": im_id, "status": "ok", "n_dets": len(dets),
+            "rows": rows, "est_s": wall, "det_s": det_s, "time": wall + det_s, "pose_failures": reasons,
+            "timings": dict(est.last_timings) if inputs else {}}  # fmt: skip
+
+
+def add_all_templates(est, sets: dict[int, TemplateSet], cfg: BopRunConfig, ranks: Ranks, journal: Journal) -> None:
+    """Register every object's templates. Each rank first embeds its share (written to the sets' embedding caches
+    and journaled with the time it took), then, after a barrier, reads the others' from the caches."""
+    mine = ranks.shard(sorted(sets))
+    for o in mine:
+        t0 = time.perf_counter()
+        est.add_templates(sets[o], template_dir=object_dir(cfg.out, o) / "templates")
+        journal.append(object_key(o, "embed"), {"kind": "embed", "obj_id": o, "seconds": time.perf_counter() - t0,
+                                                 "templates": len(sets[o])})  # fmt: skip
+    ranks.barrier()
+    for o in sorted(set(sets) - set(mine)):
+        est.add_templates(sets[o], template_dir=object_dir(cfg.out, o) / "templates")
+
+
+def run_estimation(est, plan: RunPlan, cfg: BopRunConfig, ranks: Ranks, journal: Journal,
+                   done: dict[str, dict]) -> int:
+    """Estimate this rank's share of the images not journaled yet; returns how many it did."""
+    from tqdm.auto import tqdm
+
+    todo = []
+    for key in plan.images:
+        rec = done.get(image_key(*key))
+        if rec is None or (rec.get("status") == "failed" and cfg.retry_failed):
+            todo.append(key)
+    mine = ranks.shard(todo)
+    for key in tqdm(mine, desc=f"bop run (rank {ranks.rank})" if ranks.world > 1 else "bop run", unit="img",
+                    disable=not cfg.progress):  # fmt: skip
+        try:
+            rec = estimate_image_record(est, plan, cfg, key)
+        except Exception as e:  # one bad image must not stop the run: journaled, counted, no rows
+            log.warning("image %s: estimation failed: %s: %s", key, type(e).__name__, e)
+            rec = {"kind": "image", "scene_id": key[0], "im_id": key[1], "status": "failed",
+                   "reason": f"{type(e).__name__}: {e}", "rows": []}  # fmt: skip
+        journal.append(image_key(*key), rec)
+        if cfg.on_item is not None:
+            cfg.on_item("image", key)
+    return len(mine)
