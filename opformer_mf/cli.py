@@ -328,6 +328,7 @@ def _add_bop(sub) -> None:
     from opformer_mf.synthetic.bop_synth import add_synth_parser
 
     add_synth_parser(bsub)
+    _add_bop_run(bsub)
 
 
 def _cmd_bop_evaluate(args) -> int:
@@ -344,6 +345,78 @@ def _cmd_bop_evaluate(args) -> int:
                    depth_renderer=renderer, out_json=out, options=EvalOptions(targets_filename=args.targets))  # fmt: skip
     print(format_table(res))
     print(f"scores written to {out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# bop run (one self-contained block: the parser and the command)
+# ----------------------------------------------------------------------------------------------------------------------
+def _add_bop_run(sub) -> None:
+    r = sub.add_parser(
+        "run",
+        help="BOP dataset -> onboarding -> poses -> METHOD_DATASET-SPLIT.csv -> scores (resumable)",
+        description="Make a BOP submission in one command: onboard every object into RUN_DIR/objects/ (NeRF from "
+        "onboarding_static for the model-free track, CAD templates from models/ with --onboarding models), estimate "
+        "the poses of the target images from the default detections (localization: the inst_count best detections "
+        "per target object; detection: those above --det-threshold, at most 100 per image), write "
+        "METHOD_DATASET-SPLIT.csv with per-image times, score it when the split has ground truth, and write "
+        "summary.json, time_table.txt and overlays.png. Killed and started again with the same command, it goes on "
+        "where it stopped. Under `torchrun --nproc-per-node=N` objects and images are shared among the ranks.",
+    )
+    r.add_argument("--dataset", type=Path, required=True, help="BOP dataset root")
+    r.add_argument("--split", default="test", help="split folder (default test)")
+    r.add_argument("--out", type=Path, required=True, help="run folder RUN_DIR (created, or resumed)")
+    r.add_argument("--task", choices=["localization", "detection"], default="localization",
+                   help="localization (BOP19 targets) or detection (BOP24 targets)")  # fmt: skip
+    r.add_argument("--detections", type=Path, default=None,
+                   help="default-detections JSON (default: the one default_detections/*_DATASET-SPLIT.json)")
+    r.add_argument("--onboarding", choices=["static", "models"], default="static",
+                   help="static: NeRF from onboarding_static (model-free); models: CAD templates from models/")
+    r.add_argument("--objects", default=None, help="comma-separated object ids (default: all of models_info.json)")
+    r.add_argument("--method", default="opformer", help="method name in the CSV name (no '_' or '-')")
+    r.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="fast",
+                   help="NeRF preset of the model-free track (default fast)")
+    r.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")
+    r.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
+    r.add_argument("--size", type=int, default=224, help="template size in pixels (default 224)")
+    w = r.add_mutually_exclusive_group()
+    w.add_argument("--weights", type=Path, default=None, help="model file (default: the shipped small model)")
+    w.add_argument("--random-init", action="store_true", help="untrained network of the default architecture (timing)")
+    r.add_argument("--max-images", type=int, default=None, help="only the first N target images")
+    r.add_argument("--det-threshold", type=float, default=0.1, help="detection task: minimum detection score")
+    r.add_argument("--no-vsd", action="store_true", help="score BOP19 without VSD (no rendering)")
+    r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
+    r.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    r.set_defaults(func=_cmd_bop_run)
+
+
+def _cmd_bop_run(args) -> int:
+    from opformer_mf.workflows.bop_run import BopRunConfig, run_bop
+    from opformer_mf.workflows.bop_run.report import format_time_table
+
+    objects = None
+    if args.objects:
+        try:
+            objects = tuple(int(v) for v in args.objects.split(",") if v.strip())
+        except ValueError:
+            raise CliError(f"--objects {args.objects!r}: expected comma-separated integer ids") from None
+    cfg = BopRunConfig(dataset=args.dataset, out=args.out, split=args.split, task=args.task,
+                       detections=args.detections, onboarding=args.onboarding, objects=objects, method=args.method,
+                       preset=args.preset, nerf_steps=args.steps, level=args.level, template_size=args.size,
+                       weights=args.weights, random_init=args.random_init, max_images=args.max_images,
+                       device=args.device, det_score_threshold=args.det_threshold, use_vsd=not args.no_vsd,
+                       retry_failed=args.retry_failed)  # fmt: skip
+    s = run_bop(cfg)
+    if "csv" not in s:  # a rank other than 0: rank 0 reports
+        return 0
+    print(format_time_table(s["times"]))
+    sc = s["scores"] or {}
+    score = sc.get("bop19_average_recall", sc.get("bop24_mAP"))
+    if score is None:
+        score = sc.get("bop19_average_recall_mssd_mspd")
+    print(f"{s['rows']} poses of {s['images_ok']}/{s['images']} images ({len(s['images_failed'])} failed), "
+          f"{s['objects_ok']}/{s['objects']} objects onboarded -> {s['csv']}"
+          + ("" if score is None else f"; score {100 * score:.2f}") + f"; summary {args.out / 'summary.json'}")
     return 0
 
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.results import write_pose_csv
+from opformer_mf.files import read_json
 from opformer_mf.templates.template_set import TemplateSet
 
 from .config import BopRunConfig
@@ -96,10 +97,16 @@ def _stats(values: list[float]) -> dict[str, float | int]:
             "p90_s": float(np.percentile(v, 90)), "max_s": float(v.max())}  # fmt: skip
 
 
-def time_table(plan: RunPlan, records: dict[str, dict], extra: dict[str, float]) -> dict[str, dict]:
-    """Per-stage times from the journals (every session's work) plus this session's ``extra`` stages (seconds)."""
-    onb = [records[k]["seconds"] for o in plan.obj_ids if (k := object_key(o)) in records
-           and records[k].get("status") == "ok"]  # fmt: skip
+def time_table(plan: RunPlan, cfg: BopRunConfig, records: dict[str, dict], extra: dict[str, float]
+               ) -> dict[str, dict]:
+    """Per-stage times of every session's work (object markers, journals) plus this session's ``extra`` stages."""
+    from .onboarding import MARKER, object_dir
+
+    onb = []
+    for o in plan.obj_ids:
+        marker = object_dir(cfg.out, o) / MARKER
+        if marker.is_file():
+            onb.append(float(read_json(marker).get("seconds", 0.0)))
     emb = [records[k]["seconds"] for o in plan.obj_ids if (k := object_key(o, "embed")) in records]
     imgs = [records[k] for key in plan.images if (k := image_key(*key)) in records and records[k].get("status") == "ok"]
     table = {"onboarding per object": _stats(onb), "template embedding per object": _stats(emb),

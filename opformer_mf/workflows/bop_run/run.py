@@ -116,7 +116,7 @@ def _finish(cfg: BopRunConfig, plan: RunPlan, stages: dict[str, Any], t_start: f
     t2 = time.perf_counter()
     wall = dict(stages["wall"], **{"CSV + scoring": t1 - t0, "overlays": t2 - t1,
                                    "whole run (this session)": t2 - t_start})  # fmt: skip
-    table = time_table(plan, records, wall)
+    table = time_table(plan, cfg, records, wall)
     summary: dict[str, Any] = {
         "csv": str(plan.csv_path), "rows": n_rows, "dataset": str(plan.ds.root), "dataset_name": plan.dataset_name,
         "split": cfg.split, "task": cfg.task, "onboarding": cfg.onboarding, "method": cfg.method,
