@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ __all__ = ["SHIPPED_WEIGHTS", "parse_K", "load_detections", "build_estimator", "
 log = logging.getLogger(__name__)
 
 # The small model trained by this project (estimator/weights/, model card beside it). Absent until trained.
-SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "opformer_small.safetensors"
+SHIPPED_WEIGHTS = Path(find_spec("opformer_mf.estimator").origin).parent / "weights" / "opformer_small.safetensors"
 
 
 def parse_K(spec: str) -> np.ndarray:
