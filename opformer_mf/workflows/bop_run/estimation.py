@@ -32,9 +32,10 @@ log = logging.getLogger(__name__)
 
 def build_run_estimator(cfg: BopRunConfig, device: str):
     """The run's PoseEstimator (the place where estimator options of BopRunConfig are passed on)."""
-    from opformer_mf.workflows.estimate import build_estimator
+    from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, build_estimator
 
     est, meta = build_estimator(cfg.weights, cfg.random_init, device)
+    meta.setdefault("weights", str(cfg.weights or SHIPPED_WEIGHTS))
     return est, meta
 
 

@@ -23,7 +23,7 @@ from .dist import Ranks
 from .journal import Journal, object_key
 from .plan import RunPlan
 
-__all__ = ["object_dir", "template_settings", "load_complete", "run_onboarding"]
+__all__ = ["object_dir", "template_settings", "load_complete", "onboarding_todo", "onboard_objects"]
 
 log = logging.getLogger(__name__)
 
@@ -105,13 +105,11 @@ def _onboard_one(cfg: BopRunConfig, plan: RunPlan, obj_id: int, device: str, ren
     return info
 
 
-def run_onboarding(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, done: dict[str, dict],
-                   device: str) -> dict[int, TemplateSet]:
-    """Onboard this rank's share of the objects still to do; returns the complete TemplateSets found at the start.
-
-    ``done``: the journal's latest records; an object journaled as failed is skipped unless ``cfg.retry_failed``.
-    A failing object is journaled with its reason and the run goes on without it.
-    """
+def onboarding_todo(cfg: BopRunConfig, plan: RunPlan, done: dict[str, dict]
+                    ) -> tuple[dict[int, TemplateSet], list[int]]:
+    """(the complete TemplateSets, the objects still to onboard). ``done``: the journals' latest records; an object
+    journaled as failed is not retried unless ``cfg.retry_failed``. Every rank lists this before any rank onboards,
+    so that all of them shard the same list."""
     complete: dict[int, TemplateSet] = {}
     todo = []
     for o in plan.obj_ids:
@@ -123,6 +121,12 @@ def run_onboarding(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Jour
         if rec is not None and rec.get("status") == "failed" and not cfg.retry_failed:
             continue
         todo.append(o)
+    return complete, todo
+
+
+def onboard_objects(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, todo: list[int],
+                    device: str) -> None:
+    """Onboard this rank's share of ``todo``; a failing object is journaled with its reason and the run goes on."""
     renderers: dict = {}
     try:
         for o in ranks.shard(todo):
@@ -139,4 +143,3 @@ def run_onboarding(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Jour
     finally:
         if "r" in renderers:
             renderers["r"].close()
-    return complete

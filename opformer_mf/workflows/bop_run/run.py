@@ -24,7 +24,7 @@ from .config import BopRunConfig
 from .dist import Ranks, init_ranks, resolve_device
 from .estimation import add_all_templates, build_run_estimator, run_estimation
 from .journal import Journal, latest_records, object_key
-from .onboarding import load_complete, run_onboarding
+from .onboarding import load_complete, onboard_objects, onboarding_todo
 from .plan import RunPlan, check_run_dir, make_plan
 from .report import format_time_table, image_scores, overlay_grid, score_csv, time_table, write_csv
 
@@ -61,8 +61,10 @@ def run_bop(config: BopRunConfig) -> dict[str, Any]:
 
 def _work(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, device: str) -> dict[str, Any]:
     done = latest_records(journal.path.parent)
+    sets, todo = onboarding_todo(cfg, plan, done)
+    ranks.barrier()  # every rank has listed the work before any rank changes it
     t0 = time.perf_counter()
-    sets = run_onboarding(cfg, plan, ranks, journal, done, device)
+    onboard_objects(cfg, plan, ranks, journal, todo, device)
     ranks.barrier()
     t1 = time.perf_counter()
     for o in plan.obj_ids:
@@ -73,7 +75,7 @@ def _work(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, devi
     t2 = time.perf_counter()
     n = run_estimation(est, plan, cfg, ranks, journal, done)
     t3 = time.perf_counter()
-    return {"sets": sets, "weights": meta.get("weights", str(cfg.weights)), "device": device, "world": ranks.world,
+    return {"sets": sets, "weights": meta["weights"], "device": device, "world": ranks.world,
             "images_this_session": n,
             "wall": {"onboarding (this session)": t1 - t0, "templates + estimator (this session)": t2 - t1,
                      "estimation (this session, rank 0)": t3 - t2}}  # fmt: skip
@@ -96,7 +98,8 @@ def _counts(plan: RunPlan, records: dict[str, dict], sets: dict) -> dict[str, An
                 pose_failures[k] = pose_failures.get(k, 0) + v
     return {"objects": len(plan.obj_ids), "objects_ok": len(plan.obj_ids) - len(obj_failed),
             "objects_failed": obj_failed, "images": len(plan.images), "images_ok": n_ok,
-            "images_failed": img_failed, "images_without_pose": no_pose, "detection_failures": pose_failures}  # fmt: skip
+            "images_failed": img_failed, "images_without_pose": no_pose,
+            "detection_failures": pose_failures}  # fmt: skip
 
 
 def _finish(cfg: BopRunConfig, plan: RunPlan, stages: dict[str, Any], t_start: float) -> dict[str, Any]:
