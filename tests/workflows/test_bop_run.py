@@ -5,6 +5,7 @@ The network is a random-init tiny OPFormer saved to a file (the pipeline, not th
 on one thread so that separate processes compute bit-identical poses.
 """
 
+import dataclasses
 import json
 import os
 import shutil
@@ -211,3 +212,20 @@ def test_bad_inputs_fail_in_one_line_before_any_work(data, models_run, tmp_path,
     s = run_bop(_cfg(data, done))
     assert s["images_this_session"] == 0 and _rows(done / CSV) == _rows(models_run[0] / CSV)
     assert np.isclose(s["scores"]["bop19_average_recall"], models_run[1]["scores"]["bop19_average_recall"])
+
+
+def test_failing_object_and_image_are_counted_not_fatal(data, tmp_path):
+    ds = tmp_path / "synth"
+    shutil.copytree(data[0], ds, ignore=shutil.ignore_patterns("onboarding_static"))
+    (ds / "models" / "obj_000002.ply").unlink()  # object 2 cannot be onboarded (models_eval/ still scores it)
+    (ds / "test" / "000000" / "rgb" / "000001.png").write_bytes(b"not a png")
+    out = tmp_path / "run"
+    s = run_bop(dataclasses.replace(_cfg(data, out), dataset=ds))
+    assert list(s["objects_failed"]) == ["2"] and "obj_000002.ply" in s["objects_failed"]["2"]
+    assert list(s["images_failed"]) == ["0/1"] and s["images_ok"] == 3
+    est = read_pose_csv(out / CSV)
+    assert set(est.obj_id.tolist()) <= {1} and 1 not in est.im_id.tolist()
+    assert s["scores"]["n_targets"] > 0
+    # failures are journaled: a restart does not retry them unless asked to
+    again = run_bop(dataclasses.replace(_cfg(data, out), dataset=ds))
+    assert again["images_this_session"] == 0 and list(again["images_failed"]) == ["0/1"]
