@@ -22,7 +22,6 @@ from opformer_mf.templates.template_set import TemplateSet
 from .config import BopRunConfig
 from .dist import Ranks
 from .journal import Journal, image_key, object_key
-from .onboarding import object_dir
 from .plan import ImageKey, RunPlan
 
 __all__ = ["build_run_estimator", "select_detections", "estimate_image_record", "add_all_templates", "run_estimation"]
@@ -32,11 +31,12 @@ log = logging.getLogger(__name__)
 
 def build_run_estimator(cfg: BopRunConfig, device: str):
     """The run's PoseEstimator (the place where estimator options of BopRunConfig are passed on)."""
-    from opformer_mf.workflows.estimate import SHIPPED_WEIGHTS, build_estimator
+    from opformer_mf.estimator.build import build_estimator
+    from opformer_mf.estimator.embedding_cache import EmbeddingCache
 
-    est, meta = build_estimator(cfg.weights, cfg.random_init, device)
-    meta.setdefault("weights", str(cfg.weights or SHIPPED_WEIGHTS))
-    return est, meta
+    # The run's own embedding cache: ranks read from it what the others embedded.
+    return build_estimator(cfg.weights, random_init=cfg.random_init, device=device,
+                           cache=EmbeddingCache(cfg.out / "embeddings"))  # fmt: skip
 
 
 def select_detections(plan: RunPlan, cfg: BopRunConfig, key: ImageKey) -> list[Detection]:
@@ -88,17 +88,17 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey) 
 
 
 def add_all_templates(est, sets: dict[int, TemplateSet], cfg: BopRunConfig, ranks: Ranks, journal: Journal) -> None:
-    """Register every object's templates. Each rank first embeds its share (written to the sets' embedding caches
-    and journaled with the time it took), then, after a barrier, reads the others' from the caches."""
+    """Register every object's templates. Each rank first embeds its share (written to the run's embedding cache
+    and journaled with the time it took), then, after a barrier, reads the others' from the cache."""
     mine = ranks.shard(sorted(sets))
     for o in mine:
         t0 = time.perf_counter()
-        est.add_templates(sets[o], template_dir=object_dir(cfg.out, o) / "templates")
+        est.add_templates(sets[o])
         journal.append(object_key(o, "embed"), {"kind": "embed", "obj_id": o, "seconds": time.perf_counter() - t0,
                                                  "templates": len(sets[o])})  # fmt: skip
     ranks.barrier()
     for o in sorted(set(sets) - set(mine)):
-        est.add_templates(sets[o], template_dir=object_dir(cfg.out, o) / "templates")
+        est.add_templates(sets[o])
 
 
 def run_estimation(est, plan: RunPlan, cfg: BopRunConfig, ranks: Ranks, journal: Journal,

@@ -4,6 +4,7 @@ RUN_DIR layout::
 
     run.json                       the settings the results depend on (a resumed run must match them)
     objects/obj_XXXXXX/            templates/ (+ nerf/, quality.json for the model-free track), onboarding.json
+    embeddings/                    template embeddings (per TemplateSet and weights), shared by the ranks
     journal/rank{R}.jsonl          one fsynced line per finished object, embedding and image (append-only)
     METHOD_DATASET-SPLIT.csv       written from the journals at the end, atomically
     scores_bop19.json | scores_bop24.json, summary.json, time_table.txt, overlays.png
