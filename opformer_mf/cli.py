@@ -377,6 +377,7 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="fast",
                    help="NeRF preset of the model-free track (default fast)")
     r.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")
+    r.add_argument("--max-views", type=int, default=None, help="onboarding views per object (evenly spread)")
     r.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
     r.add_argument("--size", type=int, default=224, help="template size in pixels (default 224)")
     w = r.add_mutually_exclusive_group()
@@ -402,8 +403,9 @@ def _cmd_bop_run(args) -> int:
             raise CliError(f"--objects {args.objects!r}: expected comma-separated integer ids") from None
     cfg = BopRunConfig(dataset=args.dataset, out=args.out, split=args.split, task=args.task,
                        detections=args.detections, onboarding=args.onboarding, objects=objects, method=args.method,
-                       preset=args.preset, nerf_steps=args.steps, level=args.level, template_size=args.size,
-                       weights=args.weights, random_init=args.random_init, max_images=args.max_images,
+                       preset=args.preset, nerf_steps=args.steps, max_views=args.max_views, level=args.level,
+                       template_size=args.size, weights=args.weights, random_init=args.random_init,
+                       max_images=args.max_images,
                        device=args.device, det_score_threshold=args.det_threshold, use_vsd=not args.no_vsd,
                        retry_failed=args.retry_failed)  # fmt: skip
     s = run_bop(cfg)

@@ -80,6 +80,7 @@ def _check_run(out: Path, s: dict, task: str = "bop19") -> None:
     t = s["times"]
     assert t["onboarding per object"]["n"] == 2 and t["estimation per image"]["n"] == 4
     assert t["estimation per image"]["p90_s"] >= t["estimation per image"]["median_s"] > 0
+    assert sorted(s["onboarding_s_per_object"]) == ["1", "2"]
     # time column = estimation wall time + the detection time of the file (0 in generated datasets)
     recs = {(r["scene_id"], r["im_id"]): r for r in read_journals(out / "journal") if r["kind"] == "image"}
     for s_id, i_id, tm in zip(est.scene_id, est.im_id, est.time):

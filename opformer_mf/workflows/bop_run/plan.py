@@ -100,15 +100,23 @@ def _targets(ds: BopDataset, cfg: BopRunConfig) -> tuple[list[ImageKey], dict[Im
 
 
 def find_default_detections(ds: BopDataset, dataset_name: str, split: str) -> Path:
-    """The one ``default_detections/*_{dataset}-{split}.json[.gz]``; none or several is an error naming them."""
+    """The one file under ``default_detections/`` (any depth) named ``{method}_{dataset}-{split}[_{id}].json[.gz]``
+    for this dataset and split; none or several is an error naming them."""
     d = ds.root / "default_detections"
-    cands = sorted(d.glob(f"*_{dataset_name}-{split}.json")) + sorted(d.glob(f"*_{dataset_name}-{split}.json.gz"))
+    cands = []
+    for p in sorted(d.rglob("*.json*")) if d.is_dir() else []:
+        try:
+            rn = parse_result_filename(p.name)
+        except ValueError:
+            continue
+        if rn.dataset == dataset_name and rn.split == split and rn.split_type is None and rn.ext in ("json", "json.gz"):
+            cands.append(p)
     if len(cands) == 1:
         return cands[0]
     if not cands:
         raise BopRunError(f"{d}: no default detections *_{dataset_name}-{split}.json; pass --detections FILE")
     raise BopRunError(f"{d}: {len(cands)} default detection files for {dataset_name}-{split} "
-                      f"({', '.join(c.name for c in cands)}); pick one with --detections FILE")  # fmt: skip
+                      f"({', '.join(str(c.relative_to(d)) for c in cands)}); pick one with --detections FILE")  # fmt: skip
 
 
 def _detections(path: Path, name: str, infos: dict[int, ModelInfo], images: list[ImageKey]

@@ -16,7 +16,7 @@ from .config import BopRunConfig
 from .journal import image_key, object_key
 from .plan import ImageKey, RunPlan
 
-__all__ = ["write_csv", "score_csv", "image_scores", "time_table", "format_time_table", "overlay_grid"]
+__all__ = ["write_csv", "score_csv", "image_scores", "onboarding_seconds", "time_table", "format_time_table", "overlay_grid"]
 
 log = logging.getLogger(__name__)
 
@@ -97,16 +97,22 @@ def _stats(values: list[float]) -> dict[str, float | int]:
             "p90_s": float(np.percentile(v, 90)), "max_s": float(v.max())}  # fmt: skip
 
 
-def time_table(plan: RunPlan, cfg: BopRunConfig, records: dict[str, dict], extra: dict[str, float]
-               ) -> dict[str, dict]:
-    """Per-stage times of every session's work (object markers, journals) plus this session's ``extra`` stages."""
+def onboarding_seconds(plan: RunPlan, cfg: BopRunConfig) -> dict[int, float]:
+    """{obj_id: onboarding seconds} of the onboarded objects, from their markers (whichever session made them)."""
     from .onboarding import MARKER, object_dir
 
-    onb = []
+    out = {}
     for o in plan.obj_ids:
         marker = object_dir(cfg.out, o) / MARKER
         if marker.is_file():
-            onb.append(float(read_json(marker).get("seconds", 0.0)))
+            out[o] = float(read_json(marker).get("seconds", 0.0))
+    return out
+
+
+def time_table(plan: RunPlan, cfg: BopRunConfig, records: dict[str, dict], extra: dict[str, float]
+               ) -> dict[str, dict]:
+    """Per-stage times of every session's work (object markers, journals) plus this session's ``extra`` stages."""
+    onb = list(onboarding_seconds(plan, cfg).values())
     emb = [records[k]["seconds"] for o in plan.obj_ids if (k := object_key(o, "embed")) in records]
     imgs = [records[k] for key in plan.images if (k := image_key(*key)) in records and records[k].get("status") == "ok"]
     table = {"onboarding per object": _stats(onb), "template embedding per object": _stats(emb),

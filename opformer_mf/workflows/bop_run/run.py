@@ -27,7 +27,15 @@ from .estimation import add_all_templates, build_run_estimator, run_estimation
 from .journal import Journal, latest_records, object_key
 from .onboarding import load_complete, onboard_objects, onboarding_todo
 from .plan import RunPlan, check_run_dir, make_plan
-from .report import format_time_table, image_scores, overlay_grid, score_csv, time_table, write_csv
+from .report import (
+    format_time_table,
+    image_scores,
+    onboarding_seconds,
+    overlay_grid,
+    score_csv,
+    time_table,
+    write_csv,
+)
 
 __all__ = ["run_bop"]
 
@@ -129,6 +137,7 @@ def _finish(cfg: BopRunConfig, plan: RunPlan, stages: dict[str, Any], t_start: f
         **_counts(plan, records, sets), "scores": _score_summary(scores), "score_error": score_error,
         "scores_file": None if scores is None else str(cfg.out / f"scores_{scores['task']}.json"),
         "overlays": png, "times": table,
+        "onboarding_s_per_object": {str(o): v for o, v in onboarding_seconds(plan, cfg).items()},
     }  # fmt: skip
     atomic_write_json(cfg.out / "summary.json", summary)
     atomic_write_bytes(cfg.out / "time_table.txt", (format_time_table(table) + "\n").encode())
