@@ -11,6 +11,7 @@ from typing import Any
 
 import torch
 
+from opformer_mf.devices import resolve_device
 from opformer_mf.files import DataError
 
 from .checkpoint import load_model, read_model_meta
@@ -21,20 +22,6 @@ from .pipeline import EstimatorConfig, PoseEstimator
 __all__ = ["SHIPPED_WEIGHTS", "build_estimator", "resolve_device"]
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "opformer_small.safetensors"
-
-
-def resolve_device(spec: str | torch.device | None) -> torch.device:
-    """"auto" (or None): CUDA when available, else the CPU; anything else must name a device that exists here."""
-    if spec is None or str(spec) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(spec)
-    except (RuntimeError, TypeError) as e:
-        raise ValueError(f"--device {spec!r}: not a device name (auto, cpu, cuda, cuda:N): {e}") from None
-    if dev.type == "cuda" and (not torch.cuda.is_available()
-                               or (dev.index is not None and dev.index >= torch.cuda.device_count())):
-        raise ValueError(f"--device {spec}: CUDA is not available on this machine (use --device cpu or auto)")
-    return dev
 
 
 def _load(weights: str | Path | OPFormer | None, device: torch.device) -> tuple[OPFormer, dict[str, Any]]:

@@ -14,20 +14,21 @@ import os
 from dataclasses import dataclass
 from typing import Sequence, TypeVar
 
-__all__ = ["Ranks", "init_ranks", "resolve_device"]
+__all__ = ["Ranks", "init_ranks", "rank_device"]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
-def resolve_device(device: str, local_rank: int = 0, world: int = 1) -> str:
-    """"auto" -> cuda when available; under several ranks a bare "cuda" becomes ``cuda:LOCAL_RANK``."""
-    import torch
+def rank_device(device: str, local_rank: int = 0, world: int = 1) -> str:
+    """This rank's device: ``opformer_mf.devices.resolve_device`` of ``device``, where under several ranks a bare
+    "cuda" (or "auto" on a GPU host) becomes ``cuda:LOCAL_RANK``."""
+    from opformer_mf.devices import resolve_device
 
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    if dev == "cuda" and world > 1:
-        dev = f"cuda:{local_rank}"
-    return dev
+    dev = resolve_device(device)
+    if dev.type == "cuda" and dev.index is None and world > 1:
+        return f"cuda:{local_rank}"
+    return str(dev)
 
 
 @dataclass
@@ -78,7 +79,7 @@ def init_ranks(device: str, timeout_s: float) -> Ranks:
     if not tdist.is_available():
         raise RuntimeError("WORLD_SIZE > 1 but this torch build has no torch.distributed")
     local = int(os.environ.get("LOCAL_RANK", 0))
-    dev = resolve_device(device, local, world)
+    dev = rank_device(device, local, world)
     backend = "nccl" if dev.startswith("cuda") else "gloo"
     if backend == "nccl":
         torch.cuda.set_device(torch.device(dev))

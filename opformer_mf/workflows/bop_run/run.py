@@ -22,7 +22,7 @@ from typing import Any
 from opformer_mf.files import atomic_write_bytes, atomic_write_json
 
 from .config import BopRunConfig
-from .dist import Ranks, init_ranks, resolve_device
+from .dist import Ranks, init_ranks, rank_device
 from .estimation import add_all_templates, build_run_estimator, run_estimation
 from .journal import Journal, latest_records, object_key
 from .onboarding import load_complete, onboard_objects, onboarding_todo
@@ -49,6 +49,7 @@ def run_bop(config: BopRunConfig) -> dict[str, Any]:
     """
     cfg = config
     t_start = time.perf_counter()
+    rank_device(cfg.device)  # a bad --device is refused before any work
     plan = make_plan(cfg)
     check_run_dir(cfg, plan, write=False)
     ranks = init_ranks(cfg.device, cfg.dist_timeout_s)
@@ -57,7 +58,7 @@ def run_bop(config: BopRunConfig) -> dict[str, Any]:
             cfg.out.mkdir(parents=True, exist_ok=True)
             check_run_dir(cfg, plan, write=True)
         ranks.barrier()
-        device = resolve_device(cfg.device, ranks.local_rank, ranks.world)
+        device = rank_device(cfg.device, ranks.local_rank, ranks.world)
         with Journal(cfg.out / "journal", ranks.rank) as journal:
             stages = _work(cfg, plan, ranks, journal, device)
         ranks.barrier()
