@@ -263,15 +263,30 @@ def _add_estimate(sub) -> None:
                         "~/.cache/opformer-mf/embeddings)")  # fmt: skip
     p.add_argument("--allow-failures", action="store_true",
                    help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
+    r = p.add_argument_group("refinement (after the coarse pose)")
+    r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
+                   help="rgb: render the object at the pose and match the image to the render; depth: ICP of the "
+                        "rendered surface to --depth; auto: depth when given, else rgb when the object renders "
+                        "(default none). A refined pose is kept only when a score without ground truth rises")
+    r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="pose updates at most (default 3)")
+    r.add_argument("--depth", type=Path, default=None, metavar="PNG", help="16-bit depth image of --image")
+    r.add_argument("--depth-scale", type=float, default=None, metavar="S",
+                   help="mm per --depth unit (BOP: scene_camera.json's depth_scale)")
+    r.add_argument("--object", type=Path, default=None, metavar="FILE",
+                   help="the object to render: a NeRF (nerf.pt) or a mesh (default: the one the TemplateSet records)")
     p.set_defaults(func=_cmd_estimate)
 
 
 def _cmd_estimate(args) -> int:
-    from opformer_mf.workflows.estimate import run_estimate
+    from opformer_mf.estimator.refine import RefineConfig
+    from opformer_mf.workflows.estimate import RefineRequest, run_estimate
 
+    refinement = RefineRequest(RefineConfig(mode=args.refine, iterations=args.refine_iters), args.depth,
+                               args.depth_scale, args.object)  # fmt: skip
     res = run_estimate(args.templates, args.image, args.K, args.out, bbox=args.bbox, obj_id=args.obj_id,
                        detections=args.detections, scene_id=args.scene_id, im_id=args.im_id, weights=args.weights,
-                       random_init=args.random_init, device=args.device, cache_dir=args.cache_dir)  # fmt: skip
+                       random_init=args.random_init, device=args.device, cache_dir=args.cache_dir,
+                       refinement=refinement)  # fmt: skip
     n = len(res["poses"])
     ok = sum(p["success"] for p in res["poses"])
     print(f"{ok}/{n} poses estimated in {res['seconds_total']:.2f} s ({res['seconds']:.2f} s estimating, the rest "

@@ -6,19 +6,23 @@ the model is built, so a bad argument costs nothing and writes nothing.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from opformer_mf.files import atomic_write_json, read_image, read_json, write_png
+from opformer_mf.estimator.refine import RefineConfig
+from opformer_mf.files import DataError, atomic_write_json, read_image, read_json, write_png
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
 from opformer_mf.geometry import check_K, make_K
 from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
-__all__ = ["parse_K", "parse_bbox", "check_box_in_image", "load_detections", "estimate_image", "run_estimate"]
+__all__ = ["RefineRequest", "parse_K", "parse_bbox", "check_box_in_image", "load_detections", "estimate_image",
+           "run_estimate"]
 
 log = logging.getLogger(__name__)
 
@@ -107,11 +111,37 @@ def load_detections(path: Path, scene_id: int | None = None, im_id: int | None =
     return out
 
 
+@dataclass(frozen=True)
+class RefineRequest:
+    """What ``estimate`` refines with: the mode and iterations (RefineConfig), an optional depth image and an
+    optional object file (default: the object each TemplateSet records)."""
+
+    config: RefineConfig = field(default_factory=lambda: RefineConfig(mode="none"))
+    depth: Path | None = None  # 16-bit depth PNG of the test image
+    depth_scale: float | None = None  # mm per depth unit
+    object_file: Path | None = None  # a NeRF (nerf.pt) or a mesh
+
+
+def _refine(image: np.ndarray, K: np.ndarray, detections: list[dict], poses: list, sets: dict, est,
+            req: RefineRequest, device: str):
+    """(poses, RefineResult or None, summary dict); refinement errors keep the coarse poses and are reported."""
+    from opformer_mf.estimator.refine import load_depth, refine
+    from opformer_mf.templates.renderable import renderables_for
+
+    depth = None if req.depth is None else load_depth(req.depth, req.depth_scale, image.shape[:2])
+    objs = renderables_for(sets, req.object_file, device=device)
+    cfg = dataclasses.replace(req.config, crop_size=est.config.crop_size)
+    res = refine(image, K, detections, poses, objs, depth=depth, config=cfg, provider=est.provider)
+    return res.apply(poses), res, res.summary()
+
+
 def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, detections: list[dict], out: Path,
                    weights: Path | None = None, random_init: bool = False, device: str = "auto",
-                   cache_dir: Path | None = None) -> dict:
-    """Run the estimator on one image; writes ``out`` (poses JSON) and ``out``'s stem + ``_overlay.png``."""
-    from opformer_mf.estimator.overlay import draw_pose_overlay
+                   cache_dir: Path | None = None, refinement: RefineRequest | None = None) -> dict:
+    """Run the estimator (and the refinement asked for) on one image; writes ``out`` (poses JSON), ``out``'s stem
+    + ``_overlay.png`` and, when refined, + ``_refine_overlay.png``. A refinement input that cannot be used (depth
+    of another size, NaN depth, an object file that is no NeRF or mesh) raises after the coarse poses are written."""
+    from opformer_mf.estimator.overlay import draw_pose_overlay, draw_refinement_overlay
 
     t_start = time.perf_counter()
     image = read_image(image_path)
@@ -128,28 +158,44 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     t0 = time.perf_counter()
     poses = est.estimate(image, K, detections)
     seconds = time.perf_counter() - t0
+    req = refinement or RefineRequest()
+    res, refine_info, error = None, {"mode": "none", "requested": req.config.mode}, None
+    if req.config.mode != "none":
+        try:
+            poses, res, refine_info = _refine(image, K, detections, poses, sets, est, req, device)
+            refine_info["requested"] = req.config.mode
+        except DataError as e:  # RefineInputError, RenderableError, ImageError: the coarse poses are still written
+            error = e
+            refine_info["error"] = str(e)
     seconds_total = time.perf_counter() - t_start  # with loading the model and embedding the templates
     records = []
-    for p in poses:
+    for i, p in enumerate(poses):
         rec = {"obj_id": p.obj_id, "success": p.success, "score": p.score, "inliers": p.inliers}
         if p.success:
             rec.update({"R": p.R.tolist(), "t": p.t.tolist()})
         else:
             rec["reason"] = p.reason
+        if res is not None:
+            rec["refine"] = res.instances[i].record()
         records.append(rec)
     result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"],
               "seconds": seconds, "seconds_total": seconds_total, "timings": est.last_timings,
-              "poses": records}  # fmt: skip
+              "refine": refine_info, "poses": records}  # fmt: skip
     atomic_write_json(out, result)
     overlay = draw_pose_overlay(image, K, [p for p in poses if p.success], sets)
     write_png(out.with_name(out.stem + "_overlay.png"), overlay)
+    if res is not None:
+        write_png(out.with_name(out.stem + "_refine_overlay.png"), draw_refinement_overlay(image, K, res, sets))
+    if error is not None:
+        raise error
     return result
 
 
 def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path, bbox: str | None = None,
                  obj_id: int | None = None, detections: Path | None = None, scene_id: int | None = None,
                  im_id: int | None = None, weights: Path | None = None, random_init: bool = False,
-                 device: str = "auto", cache_dir: Path | None = None) -> dict:
+                 device: str = "auto", cache_dir: Path | None = None, refinement: RefineRequest | None = None
+                 ) -> dict:
     """``opformer-mf estimate``: every input checked first (see the module doc), then :func:`estimate_image`.
 
     ``K``: the --K string (fx,fy,cx,cy or a camera JSON / BOP scene_camera.json with ``im_id``). Either ``bbox``
@@ -187,5 +233,20 @@ def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path,
         dets = load_detections(detections, scene_id, im_id)
     if weights is not None and not random_init and not Path(weights).is_file():
         raise FileNotFoundError(f"--weights {weights}: model file not found")
+    _check_refinement(refinement)
     return estimate_image(template_dirs, image_path, K_, dets, out, weights=weights, random_init=random_init,
-                          device=device, cache_dir=cache_dir)  # fmt: skip
+                          device=device, cache_dir=cache_dir, refinement=refinement)  # fmt: skip
+
+
+def _check_refinement(req: RefineRequest | None) -> None:
+    """The flags' combinations, before any work (the files themselves are read when refining)."""
+    if req is None:
+        return
+    if req.depth is not None and req.depth_scale is None:
+        raise ValueError(f"--depth {req.depth}: give --depth-scale S (mm per depth unit; BOP: scene_camera's depth_scale)")
+    if req.depth is not None and not Path(req.depth).is_file():
+        raise FileNotFoundError(f"--depth {req.depth}: file not found")
+    if req.config.mode == "depth" and req.depth is None:
+        raise ValueError("--refine depth needs --depth PNG and --depth-scale S")
+    if req.object_file is not None and not Path(req.object_file).is_file():
+        raise FileNotFoundError(f"--object {req.object_file}: file not found")

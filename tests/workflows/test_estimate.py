@@ -114,3 +114,37 @@ def test_parse_K(tmp_path):
     np.testing.assert_allclose(parse_K(str(tmp_path / "cam.json")), make_K(5, 6, 1, 2))
     with pytest.raises(ValueError, match="NaN"):
         parse_K("nan,1,1,1")
+
+
+def test_estimate_refines_with_depth_and_reports_bad_depth(scene, tmp_path, capsys):
+    """--refine depth: poses JSON records the refinement and a refine overlay is written; a depth of another size
+    is one error after the coarse poses are written; --depth without --depth-scale is refused before any work."""
+    import trimesh
+
+    from opformer_mf.files import write_png16
+
+    d, K, box = scene
+    mesh = make_textured_object(seed=2)
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(tmp_path / "obj.ply")
+    T = look_at([0, -500, 250], [0, 0, 0])
+    depth = Renderer(320, 240).render(mesh, K, T[None]).depth[0]
+    write_png16(tmp_path / "depth.png", np.round(depth / 0.1).astype(np.uint16))
+    write_png16(tmp_path / "small.png", np.zeros((10, 10), np.uint16))
+    base = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
+            "--bbox", ",".join(str(float(v)) for v in box), "--weights", str(d / "tiny.safetensors"),
+            "--device", "cpu", "--allow-failures", "--object", str(tmp_path / "obj.ply")]  # fmt: skip
+    out = tmp_path / "poses.json"
+    assert main(base + ["--out", str(out), "--refine", "depth", "--depth", str(tmp_path / "depth.png")]) == 2
+    assert "--depth-scale" in capsys.readouterr().err and not out.exists()
+    args = base + ["--out", str(out), "--refine", "depth", "--depth", str(tmp_path / "depth.png"),
+                   "--depth-scale", "0.1"]  # fmt: skip
+    assert main(args) == 0
+    res = json.loads(out.read_text())
+    assert res["refine"]["mode"] == "depth" and res["refine"]["requested"] == "depth"
+    assert "refine" in res["poses"][0] and (tmp_path / "poses_refine_overlay.png").is_file()
+    bad = tmp_path / "bad.json"
+    assert main(base + ["--out", str(bad), "--refine", "auto", "--depth", str(tmp_path / "small.png"),
+                        "--depth-scale", "0.1"]) == 2  # fmt: skip
+    assert "small.png: is 10x10 but the image is 320x240" in capsys.readouterr().err
+    res = json.loads(bad.read_text())  # the coarse poses are written all the same
+    assert len(res["poses"]) == 1 and "10x10" in res["refine"]["error"]
