@@ -427,6 +427,9 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--det-threshold", type=float, default=0.1, help="detection task: minimum detection score")
     r.add_argument("--no-vsd", action="store_true", help="score BOP19 without VSD (no rendering)")
     r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
+    r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
+                   help="pose refinement after PnP (as estimate's --refine; depth uses the test images' depth)")
+    r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="refinement updates at most (default 3)")
     r.add_argument("--device", default="auto", help=DEVICE_HELP)
     r.set_defaults(func=_cmd_bop_run)
 
@@ -447,7 +450,7 @@ def _cmd_bop_run(args) -> int:
                        template_size=args.size, weights=args.weights, random_init=args.random_init,
                        max_images=args.max_images,
                        device=args.device, det_score_threshold=args.det_threshold, use_vsd=not args.no_vsd,
-                       retry_failed=args.retry_failed)  # fmt: skip
+                       retry_failed=args.retry_failed, refine=args.refine, refine_iters=args.refine_iters)  # fmt: skip
     s = run_bop(cfg)
     if "csv" not in s:  # a rank other than 0: rank 0 reports
         return 0

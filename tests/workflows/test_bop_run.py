@@ -230,3 +230,16 @@ def test_failing_object_and_image_are_counted_not_fatal(data, tmp_path):
     # failures are journaled: a restart does not retry them unless asked to
     again = run_bop(dataclasses.replace(_cfg(data, out), dataset=ds))
     assert again["images_this_session"] == 0 and list(again["images_failed"]) == ["0/1"]
+
+
+def test_depth_refinement_runs_on_the_test_images_depth(data, models_run):
+    """--refine depth: each image's coarse poses go through ICP against the models' renders; the journal says so."""
+    out = data[2] / "run_refine"
+    shutil.copytree(models_run[0] / "objects", out / "objects")
+    s = run_bop(_cfg(data, out, refine="depth", max_images=2, use_vsd=False))
+    assert s["images_ok"] == 2 and not s["images_failed"]
+    recs = [r for r in read_journals(out / "journal") if r["kind"] == "image"]
+    assert recs and all(r["refine"]["mode"] == "depth" for r in recs if r["n_dets"])
+    assert sum(r["refine"]["instances"] for r in recs if r["n_dets"]) > 0
+    with pytest.raises(ValueError, match="refine"):
+        _cfg(data, out, refine="banana")

@@ -21,12 +21,14 @@ class BopRunError(DataError):
     """A bad dataset, detections file, object id or run folder: reported in one line before any work is done."""
 
 
+REFINE_MODES = ("none", "rgb", "depth", "auto")
+
+
 @dataclass
 class BopRunConfig:
     """One BOP run: dataset + split + task -> ``out/METHOD_DATASET-SPLIT.csv``, scores, summary and overlays.
 
-    The estimator options still to come (pose refinement, other matchers) are meant to be one field each here,
-    passed on by ``estimation.build_run_estimator``.
+    Estimator options are one field each here (``refine``, ``refine_iters``), passed on by ``estimation``.
     """
 
     dataset: Path  # BOP dataset root (models[_eval]/, SPLIT/, test_targets_bop19/24.json, default_detections/)
@@ -49,6 +51,8 @@ class BopRunConfig:
     det_score_threshold: float = 0.1  # detection task: detections scoring below are dropped
     max_dets_per_image: int = 100  # detection task: BOP24 evaluates at most 100 estimates per image
     score: str = "product"  # CSV row score, see SCORES
+    refine: str = "none"  # none | rgb | depth | auto (depth: the test images' depth; estimator.refine)
+    refine_iters: int = 3
     use_vsd: bool = True  # BOP19 scoring with VSD (renders the models_eval meshes)
     score_results: bool = True  # score the CSV when the split has ground truth
     retry_failed: bool = False  # redo objects / images that a previous session journaled as failed
@@ -67,7 +71,8 @@ class BopRunConfig:
         if self.objects is not None:
             self.objects = tuple(int(o) for o in self.objects)
         for name, val, ok in (("task", self.task, TASKS), ("onboarding", self.onboarding, ONBOARDING),
-                              ("score", self.score, SCORES), ("preset", self.preset, NERF_PRESETS)):
+                              ("score", self.score, SCORES), ("preset", self.preset, NERF_PRESETS),
+                              ("refine", self.refine, REFINE_MODES)):
             if val not in ok:
                 raise BopRunError(f"{name} {val!r}: choose one of {', '.join(ok)}")
         if not self.method or any(c in self.method for c in "_-./\\ "):

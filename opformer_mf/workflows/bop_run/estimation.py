@@ -16,6 +16,8 @@ import logging
 import time
 from typing import Any
 
+import numpy as np
+
 from opformer_mf.bop.results import Detection
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -62,8 +64,21 @@ def _row_score(cfg: BopRunConfig, det_score: float, pose_score: float) -> float:
     return float(det_score) * float(pose_score)
 
 
-def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey) -> dict[str, Any]:
-    """Estimate one image; the journal record (rows without time, timings, failure reasons of detections)."""
+def _refine(est, rec, image: np.ndarray, inputs: list[dict], poses: list, objects: dict, cfg: BopRunConfig):
+    """The coarse poses refined as ``cfg.refine`` asks (depth from the test image when the mode wants it)."""
+    from opformer_mf.estimator.refine import RefineConfig, refine
+
+    depth = rec.load_depth() if cfg.refine in ("depth", "auto") and rec.depth_path is not None else None
+    res = refine(image, rec.camera.K, inputs, poses, objects, depth=depth,
+                 config=RefineConfig(mode=cfg.refine, iterations=cfg.refine_iters, crop_size=est.config.crop_size),
+                 provider=est.provider)  # fmt: skip
+    return res.apply(poses), res.summary()
+
+
+def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey,
+                          objects: dict | None = None) -> dict[str, Any]:
+    """Estimate (and refine, with ``objects``: {obj_id: Renderable}) one image; the journal record (rows without
+    time, timings, failure reasons of detections, the refinement's summary)."""
     scene_id, im_id = key
     dets = select_detections(plan, cfg, key)
     t0 = time.perf_counter()
@@ -72,6 +87,9 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey) 
     inputs = [{"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
                "mask": d.mask() if d.segmentation is not None else None} for d in dets]  # fmt: skip
     poses = est.estimate(image, rec.camera.K, inputs) if inputs else []
+    refined = None
+    if inputs and cfg.refine != "none":
+        poses, refined = _refine(est, rec, image, inputs, poses, objects or {}, cfg)
     wall = time.perf_counter() - t0
     rows, reasons = [], {}
     for p in poses:
@@ -84,7 +102,7 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey) 
     det_s = plan.det_time(key)
     return {"kind": "image", "scene_id": scene_id, "im_id": im_id, "status": "ok", "n_dets": len(dets),
             "rows": rows, "est_s": wall, "det_s": det_s, "time": wall + det_s, "pose_failures": reasons,
-            "timings": dict(est.last_timings) if inputs else {}}  # fmt: skip
+            "timings": dict(est.last_timings) if inputs else {}, "refine": refined}  # fmt: skip
 
 
 def add_all_templates(est, sets: dict[int, TemplateSet], cfg: BopRunConfig, ranks: Ranks, journal: Journal) -> None:
@@ -102,9 +120,16 @@ def add_all_templates(est, sets: dict[int, TemplateSet], cfg: BopRunConfig, rank
 
 
 def run_estimation(est, plan: RunPlan, cfg: BopRunConfig, ranks: Ranks, journal: Journal,
-                   done: dict[str, dict]) -> int:
-    """Estimate this rank's share of the images not journaled yet; returns how many it did."""
+                   done: dict[str, dict], sets: dict[int, TemplateSet] | None = None) -> int:
+    """Estimate this rank's share of the images not journaled yet; returns how many it did. ``sets``: the objects'
+    TemplateSets, whose recorded objects (NeRF or mesh) the refinement renders."""
     from tqdm.auto import tqdm
+
+    objects = None
+    if cfg.refine != "none":
+        from opformer_mf.templates.renderable import renderables_for
+
+        objects = renderables_for(sets or {}, device=str(est.device))
 
     todo = []
     for key in plan.images:
@@ -115,7 +140,7 @@ def run_estimation(est, plan: RunPlan, cfg: BopRunConfig, ranks: Ranks, journal:
     for key in tqdm(mine, desc=f"bop run (rank {ranks.rank})" if ranks.world > 1 else "bop run", unit="img",
                     disable=not cfg.progress):  # fmt: skip
         try:
-            rec = estimate_image_record(est, plan, cfg, key)
+            rec = estimate_image_record(est, plan, cfg, key, objects)
         except Exception as e:  # one bad image must not stop the run: journaled, counted, no rows
             log.warning("image %s: estimation failed: %s: %s", key, type(e).__name__, e)
             rec = {"kind": "image", "scene_id": key[0], "im_id": key[1], "status": "failed",

@@ -83,7 +83,7 @@ def _work(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, devi
     est, meta = build_run_estimator(cfg, device)
     add_all_templates(est, sets, cfg, ranks, journal)
     t2 = time.perf_counter()
-    n = run_estimation(est, plan, cfg, ranks, journal, done)
+    n = run_estimation(est, plan, cfg, ranks, journal, done, sets)
     t3 = time.perf_counter()
     return {"sets": sets, "weights": meta["weights"], "device": device, "world": ranks.world,
             "images_this_session": n,
