@@ -420,7 +420,7 @@ def bench_oracle_accuracy(args) -> dict:
     """Pose error of the oracle chain (CAD renderer + oracle descriptors) on random poses with jittered boxes."""
     from scipy.spatial.transform import Rotation
 
-    from opformer_mf.estimator.pipeline import OracleProvider
+    from opformer_mf.estimator.oracle import OracleProvider
     from opformer_mf.estimator.pnp import PnPConfig
     from opformer_mf.geometry import rotation_angle_deg
     from opformer_mf.templates.cad import templates_from_mesh

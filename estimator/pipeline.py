@@ -8,17 +8,16 @@ then the PnP problems of all instances x kept templates either in one batched RA
 (:mod:`.pnp_batched`; ``PnPConfig.backend`` "torch", what the default "auto" picks on CUDA) or in a thread pool of
 OpenCV RANSACs (OpenCV releases the GIL; "opencv", what "auto" picks on the CPU).
 
-The network is behind a *descriptor provider* seam: ``ModelProvider`` wraps an ``OPFormer``; ``OracleProvider``
-replaces it with descriptors that encode each patch's true object coordinate (random Fourier features of NOCS, so
-cosine similarity peaks at equal coordinates). The oracle makes the geometric chain (crop camera, patch centres,
-template lifting, PnP, pose back to the original camera) testable without a trained network.
+The network is behind a *descriptor provider* seam (:class:`DescriptorProvider`): ``ModelProvider`` wraps an
+``OPFormer``; the test oracle (:mod:`.oracle`) replaces it with descriptors computed from ground truth, which makes
+the geometric chain (crop camera, patch centres, template lifting, PnP, pose back to the original camera) testable
+without a trained network.
 
 Decisions:
 
 * Test crops (``EstimatorConfig.crop_backend``): on CUDA ("auto") the image is uploaded once per call and the crops
   of a chunk are one bilinear ``grid_sample`` on the device (:mod:`.crops`, same crop camera and border as
-  ``warp_to_crop``); on the CPU one ``cv2.warpPerspective`` per detection. Masks and oracle NOCS are warped with
-  OpenCV either way (the foreground patches decide on the host which instances go on).
+  ``warp_to_crop``); on the CPU one ``cv2.warpPerspective`` per detection. Masks are warped with OpenCV either way (the foreground patches decide on the host which instances go on).
 * Test patches that vote/match: every patch whose centre maps inside the original image (patches of the black border
   carry nothing), intersected, when a detection mask is given, with the patches whose fraction of mask pixels is at
   least ``mask_patch_fraction`` (0.5). The mask warps run on the host after the chunk's network work is queued, so
@@ -80,15 +79,8 @@ __all__ = [
     "EstimatorConfig",
     "DescriptorProvider",
     "ModelProvider",
-    "OracleConfig",
-    "OracleInputs",
-    "OracleProvider",
-    "OracleTemplates",
     "PoseEstimator",
     "estimates_to_bop_rows",
-    "oracle_descriptors",
-    "random_fourier_features",
-    "viewpoint_of",
 ]
 
 log = logging.getLogger(__name__)
@@ -100,7 +92,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class Detection:
     """A 2D detection. ``nocs`` (the object's NOCS image [H, W, 3], 0 or NaN off the object) and ``pose`` are ground
-    truth for oracle descriptors in tests and analysis; real runs leave them None."""
+    truth for the test oracle's descriptors (:mod:`.oracle`); real runs leave them None."""
 
     obj_id: int
     bbox: np.ndarray  # [4] x, y, w, h in pixels (BOP convention: pixel x covers [x, x + 1))
@@ -178,9 +170,10 @@ class DescriptorProvider(Protocol):
 
     def template_fg(self, emb: Any) -> Tensor: ...  # [N * Pt] bool
 
-    def describe(self, crops: Tensor, oracle: OracleInputs | None, emb: Any, timings: dict[str, float]
-                 ) -> Descriptors:
-        """crops [B, 3, S, S] float in [0, 1]; oracle: ground truth (tests only) or None. Adds its stage times."""
+    def describe(self, crops: Tensor, views: Sequence[tuple[Detection, CropCamera]], emb: Any,
+                 timings: dict[str, float]) -> Descriptors:  # fmt: skip
+        """crops [B, 3, S, S] float in [0, 1]; views: each crop's detection and crop camera (a provider that reads
+        ground truth, like the test oracle, takes it from there). Adds its stage times to ``timings``."""
         ...
 
 
@@ -246,8 +239,8 @@ class ModelProvider:
         return emb.fg
 
     @torch.no_grad()
-    def describe(self, crops: Tensor, oracle: OracleInputs | None, emb: Any, timings: dict[str, float]
-                 ) -> Descriptors:
+    def describe(self, crops: Tensor, views: Sequence[tuple[Detection, CropCamera]], emb: Any,
+                 timings: dict[str, float]) -> Descriptors:  # fmt: skip
         m = self.model
         dev = self.device
         sync = (lambda: _sync(dev)) if self.sync_timing else (lambda: None)
@@ -271,194 +264,6 @@ class ModelProvider:
         return desc
 
 
-# ---- oracle ---------------------------------------------------------------------------------------------------------
-def random_fourier_features(x: Tensor, dim: int, sigma: float, seed: int) -> Tensor:
-    """Unit-norm random Fourier features [..., dim] of 3-vectors [..., 3].
-
-    cos(W x + b) with W ~ N(0, 1 / sigma^2): the inner product of two feature vectors approximates the Gaussian
-    kernel exp(-|x - y|^2 / (2 sigma^2)), so cosine similarity is 1 at equal inputs and falls with distance.
-    """
-    g = torch.Generator().manual_seed(int(seed))
-    W = torch.randn(3, dim, generator=g, dtype=torch.float64) / float(sigma)
-    b = torch.rand(dim, generator=g, dtype=torch.float64) * (2 * np.pi)
-    f = torch.cos(x.double().cpu() @ W + b)
-    return torch.nn.functional.normalize(f, dim=-1).float().to(x.device)
-
-
-def _random_unit(shape: tuple[int, ...], seed: int) -> Tensor:
-    g = torch.Generator().manual_seed(int(seed))
-    return torch.nn.functional.normalize(torch.randn(*shape, generator=g), dim=-1)
-
-
-@dataclass
-class OracleInputs:
-    """Ground truth the oracle reads for a batch of test crops."""
-
-    nocs: Tensor  # [B, S, S, 3] NOCS of the crop pixels, NaN where there is no object
-    viewpoint: Tensor | None = None  # [B, 3] unit vector object centre -> camera centre (object frame), or None
-
-
-@dataclass
-class OracleTemplates:
-    coords: Tensor  # [N * Pt, 3] float32 NOCS of each template patch centre (0 where none)
-    fg: Tensor  # [N * Pt] bool, the patch centre has a surface point
-    viewpoint: Tensor  # [N, 3] unit vector object centre -> template camera centre (object frame)
-    n_templates: int
-    grid: tuple[int, int]
-    features: Tensor | None = None  # [1, L, N * Pt, D] template descriptors, filled on first use
-
-
-@dataclass(frozen=True)
-class OracleConfig:
-    """Oracle descriptor = normalise([RFF(patch NOCS; sigma), w * RFF(viewpoint; sigma_view)]).
-
-    The coordinate part makes cosine similarity peak at the same surface point. The viewpoint part stands in for
-    view-dependent appearance: it is CONSTANT over the patches of one image, so it cancels in both softmaxes of the
-    dual-softmax matching (which compares patches of one template) and acts only on voting (which compares
-    templates): among templates that see a point, the one whose viewpoint is closest to the test's wins.
-    """
-
-    dim: int = 128  # features per part (RFF noise ~ 1 / sqrt(dim) on similarities)
-    sigma: float = 0.04  # NOCS units (0.08 object radii)
-    view_weight: float = 1.5  # w
-    sigma_view: float = 0.3  # chord length on the unit sphere (~17 deg)
-    n_layers: int = 3
-    seed: int = 0
-
-
-def oracle_descriptors(
-    test_coords: Tensor,  # [B, P, 3] NOCS at the test patch centres
-    test_valid: Tensor,  # [B, P] bool
-    templates: OracleTemplates,
-    image_grid: tuple[int, int],
-    test_viewpoint: Tensor | None = None,  # [B, 3]
-    config: OracleConfig | None = None,
-) -> Descriptors:
-    """Descriptors that encode each patch's true object coordinate (one RFF draw per layer), see ``OracleConfig``.
-
-    Patches without a coordinate get random unit vectors (near-orthogonal to everything), so they neither vote
-    consistently nor survive the mutual-nearest-neighbour test. Without ``test_viewpoint`` the test side carries the
-    coordinate part only (similarities shrink by sqrt(1 + w^2); voting then ignores viewpoint).
-    """
-    cfg = config or OracleConfig()
-    B, P, _ = test_coords.shape
-    M = templates.coords.shape[0]
-    N = templates.n_templates
-    Pt = M // N
-    dev = test_coords.device
-    w = float(cfg.view_weight)
-    norm = (1.0 + w * w) ** 0.5
-    feats = templates.features
-    if feats is None or feats.shape != (1, cfg.n_layers, M, 2 * cfg.dim):
-        layers = []
-        for layer in range(cfg.n_layers):
-            s = cfg.seed * 1000 + layer
-            fc = random_fourier_features(templates.coords.to(dev), cfg.dim, cfg.sigma, s)
-            fc = torch.where(templates.fg.to(dev)[..., None], fc, _random_unit((M, cfg.dim), s + 104729).to(dev))
-            fv = random_fourier_features(templates.viewpoint.to(dev), cfg.dim, cfg.sigma_view, s + 500)
-            fv = fv.repeat_interleave(Pt, dim=0)  # [M, dim]: one viewpoint per template
-            layers.append(torch.cat([fc, w * fv], dim=-1) / norm)
-        feats = templates.features = torch.stack(layers)[None]
-    img = []
-    for layer in range(cfg.n_layers):
-        s = cfg.seed * 1000 + layer
-        fc = random_fourier_features(torch.nan_to_num(test_coords), cfg.dim, cfg.sigma, s)
-        # One code per patch position (not per batch element) so a crop's descriptors do not depend on its batch.
-        junk = _random_unit((P, cfg.dim), s + 7919 + P).to(dev)
-        fc = torch.where(test_valid[..., None], fc, junk.expand(B, P, cfg.dim))
-        if test_viewpoint is None:
-            img.append(torch.cat([fc, torch.zeros_like(fc)], dim=-1))
-        else:
-            fv = random_fourier_features(test_viewpoint.to(dev).float(), cfg.dim, cfg.sigma_view, s + 500)
-            img.append(torch.cat([fc, w * fv[:, None].expand(B, P, cfg.dim)], dim=-1) / norm)
-    return Descriptors(
-        image=torch.stack(img, dim=1),
-        templates=feats.to(dev).index_select(2, templates.fg.to(dev).nonzero().squeeze(1)),
-        template_fg=templates.fg.to(dev),
-        image_grid=tuple(image_grid),
-        template_grid=templates.grid,
-        n_templates=templates.n_templates,
-        layers=tuple(range(2, 2 + cfg.n_layers)),
-    )
-
-
-def viewpoint_of(T_cam_from_obj: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """Unit vector from the object centre to the camera centre, in the object frame. T [..., 4, 4] -> [..., 3]."""
-    T = np.asarray(T_cam_from_obj, dtype=np.float64)
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    C = -np.einsum("...ji,...j->...i", R, t)  # camera centre in the object frame
-    d = C - np.asarray(center, dtype=np.float64)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-class OracleProvider:
-    """Oracle descriptors from ground truth of the test crop and of the templates (see ``oracle_descriptors``).
-
-    Test side: ``Detection.nocs`` (the object's NOCS image) and optionally ``Detection.pose`` (GT T_cam_from_obj,
-    for the viewpoint part). Template side: the coordinate of the same patch-centre surface point that the pipeline
-    lifts from template depth, so a perfect match is an exact 2D-3D pair up to the patch-grid quantisation.
-    """
-
-    def __init__(self, config: OracleConfig | None = None, patch_size: int = 14, device: torch.device | str = "cpu",
-                 max_depth_jump: float = 0.1) -> None:  # fmt: skip
-        self.config = config or OracleConfig()
-        self.patch_size = int(patch_size)
-        self.device = torch.device(device)
-        self.max_depth_jump = float(max_depth_jump)
-
-    def fingerprint(self) -> str:
-        c = self.config
-        return (f"oracle-d{c.dim}-s{c.sigma:g}-w{c.view_weight:g}-sv{c.sigma_view:g}-l{c.n_layers}-seed{c.seed}"
-                f"-p{self.patch_size}")  # fmt: skip
-
-    def encode_templates(self, ts: TemplateSet) -> OracleTemplates:
-        H, W = ts.size
-        pts, valid = template_patch_points(ts.depth, ts.K, ts.poses, self.patch_size,
-                                           self.max_depth_jump * ts.frame.radius)  # fmt: skip
-        coords = ts.frame.to_nocs(pts).reshape(-1, 3)
-        coords[~valid.reshape(-1)] = 0.0
-        vp = viewpoint_of(ts.poses, ts.frame.center)
-        return OracleTemplates(torch.from_numpy(coords).float().to(self.device),
-                               torch.from_numpy(valid.reshape(-1)).to(self.device),
-                               torch.from_numpy(vp).float().to(self.device), len(ts),
-                               (H // self.patch_size, W // self.patch_size))  # fmt: skip
-
-    def embedding_to_tensors(self, emb: OracleTemplates) -> Mapping[str, Tensor]:
-        return {"coords": emb.coords, "fg": emb.fg, "viewpoint": emb.viewpoint,
-                "n_templates": torch.tensor(emb.n_templates), "grid": torch.tensor(emb.grid)}  # fmt: skip
-
-    def embedding_from_tensors(self, t: Mapping[str, Tensor]) -> OracleTemplates:
-        g = tuple(int(v) for v in t["grid"].tolist())
-        return OracleTemplates(t["coords"].float().to(self.device), t["fg"].bool().to(self.device),
-                               t["viewpoint"].float().to(self.device), int(t["n_templates"]), (g[0], g[1]))  # fmt: skip
-
-    def template_fg(self, emb: OracleTemplates) -> Tensor:
-        return emb.fg
-
-    def describe(self, crops: Tensor, oracle: OracleInputs | None, emb: OracleTemplates,
-                 timings: dict[str, float]) -> Descriptors:  # fmt: skip
-        if oracle is None:
-            raise ValueError("OracleProvider needs ground truth of the test crop: pass Detection(nocs=...) "
-                             "(and optionally pose=...) for every detection")  # fmt: skip
-        t0 = time.perf_counter()
-        crop_nocs = oracle.nocs
-        B, S = crop_nocs.shape[0], crop_nocs.shape[1]
-        p = self.patch_size
-        hp = S // p
-        c = (p - 1) / 2.0
-        lo, hi = int(np.floor(c)), int(np.ceil(c))
-        idx = torch.arange(hp, device=crop_nocs.device) * p
-        # The patch centre lies between pixels lo and hi of the patch: average them (bilinear at the centre).
-        samples = [crop_nocs[:, (idx + dv)[:, None], (idx + du)[None, :]] for dv in {lo, hi} for du in {lo, hi}]
-        stack = torch.stack(samples)  # [C, B, hp, hp, 3]
-        valid = torch.isfinite(stack).all(-1).all(0)  # [B, hp, hp]
-        coords = torch.nan_to_num(stack).mean(0)
-        desc = oracle_descriptors(coords.reshape(B, -1, 3), valid.reshape(B, -1), emb, (hp, hp), oracle.viewpoint,
-                                  self.config)  # fmt: skip
-        timings["descriptors"] = timings.get("descriptors", 0.0) + time.perf_counter() - t0
-        return desc
-
-
 # --------------------------------------------------------------------------------------------------------------------
 # estimator
 # --------------------------------------------------------------------------------------------------------------------
@@ -473,7 +278,6 @@ class _ObjectEntry:
     n_templates: int
     grid: tuple[int, int]
     fingerprint: str
-    center: np.ndarray  # [3] object frame centre (mm)
     error: str | None = None  # set when the templates cannot be used (no foreground): every instance fails with it
     fg_index: Tensor | None = None  # [M_fg] long = template_fg.nonzero(), kept so matching does not sync for it
 
@@ -489,7 +293,8 @@ class _Instance:
 class PoseEstimator:
     """OPFormer inference: ``add_templates`` once per object, then ``estimate`` per image.
 
-    Either ``model`` (an OPFormer) or ``provider`` (any DescriptorProvider, e.g. ``OracleProvider()``) must be given.
+    Either ``model`` (an OPFormer) or ``provider`` (any DescriptorProvider, e.g. the test oracle's
+    ``OracleProvider()``) must be given.
     """
 
     def __init__(self, model: torch.nn.Module | None = None, crop_size: int | None = None, *,
@@ -551,7 +356,7 @@ class PoseEstimator:
             log.warning("add_templates: %s", reason)
             entry = _ObjectEntry(ts.obj_id, None, np.zeros((n, grid[0] * grid[1], 3)), np.zeros((n, grid[0] * grid[1]), bool),
                                  nb, torch.zeros(n * grid[0] * grid[1], dtype=torch.bool, device=self.device), n, grid,
-                                 ts_fp, ts.frame.center, error=reason)  # fmt: skip
+                                 ts_fp, error=reason)  # fmt: skip
             self.objects[int(ts.obj_id)] = entry
             return entry
         p = self.provider
@@ -563,7 +368,7 @@ class PoseEstimator:
         error = None
         if not bool(fg.any()) or not valid.any():
             error = f"templates of object {ts.obj_id} have no foreground patch"
-        entry = _ObjectEntry(int(ts.obj_id), emb, pts, valid, nb, fg, n, grid, ts_fp, ts.frame.center, error,
+        entry = _ObjectEntry(int(ts.obj_id), emb, pts, valid, nb, fg, n, grid, ts_fp, error,
                              fg.nonzero().squeeze(1))  # fmt: skip
         self.objects[int(ts.obj_id)] = entry
         self.last_template_time = time.perf_counter() - t0
@@ -617,20 +422,6 @@ class PoseEstimator:
         if not inst.test_fg.any():
             return "detection mask covers no patch of the crop"
         return None
-
-    def _crop_nocs(self, inst: _Instance) -> np.ndarray | None:
-        if inst.det.nocs is None:
-            return None
-        import cv2
-
-        nocs = np.asarray(inst.det.nocs, dtype=np.float32)
-        ok = np.isfinite(nocs).all(-1) & (nocs.sum(-1) > 0) if nocs.ndim == 3 else None
-        if ok is None:
-            raise ValueError(f"detection {inst.index}: nocs must be [H, W, 3], got {nocs.shape}")
-        nc = warp_to_crop(np.where(ok[..., None], nocs, 0.0).astype(np.float32), inst.crop, cv2.INTER_LINEAR)
-        okc = warp_to_crop(ok.astype(np.float32), inst.crop, cv2.INTER_LINEAR)
-        # Valid only where every source pixel of the bilinear footprint was valid (no blend with the background).
-        return np.where((okc > 1.0 - 1e-4)[..., None], nc, np.nan).astype(np.float32)
 
     def estimate(self, image: np.ndarray, K: np.ndarray, detections: Iterable[Any]) -> list[PoseEstimate]:
         """Poses (original camera, mm) of the detections of one image, in input order (one per detection)."""
@@ -702,19 +493,11 @@ class PoseEstimator:
         else:
             crops = np.stack([warp_to_crop(image, inst.crop) for inst in insts])  # [B, S, S, 3] uint8
             x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
-        oracle = None
-        if all(inst.det.nocs is not None for inst in insts):
-            nocs = torch.from_numpy(np.stack([self._crop_nocs(inst) for inst in insts])).to(dev)
-            vp = None
-            if all(inst.det.pose is not None for inst in insts):
-                c = entry.center
-                vp = torch.from_numpy(np.stack([viewpoint_of(inst.det.pose, c) for inst in insts])).float().to(dev)
-            oracle = OracleInputs(nocs, vp)
         if image_t is not None and getattr(self.provider, "sync_timing", False):
             _sync(dev)  # the grid_sample is asynchronous: without this its time would land in the backbone's
         timings["crop"] += time.perf_counter() - t0
 
-        desc = self.provider.describe(x, oracle, entry.embedding, timings)
+        desc = self.provider.describe(x, [(inst.det, inst.crop) for inst in insts], entry.embedding, timings)
 
         # Detection masks -> test foreground patches on the host, while the device still runs the network (describe
         # only queues its work unless sync_timing). An instance whose mask covers no patch votes nothing and fails.

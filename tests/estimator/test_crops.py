@@ -114,9 +114,9 @@ class _Recorder:
         self.descriptors: list = []
         inner = est.provider.describe
 
-        def describe(crops, oracle, emb, timings):
+        def describe(crops, views, emb, timings):
             self.crops.append(crops.clone())
-            d = inner(crops, oracle, emb, timings)
+            d = inner(crops, views, emb, timings)
             self.descriptors.append(d)
             return d
 

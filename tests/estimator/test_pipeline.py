@@ -17,15 +17,8 @@ from scipy.spatial.transform import Rotation
 
 from opformer_mf.estimator.embedding_cache import CACHE_DIRNAME, EmbeddingCache, cache_file
 from opformer_mf.estimator.overlay import draw_pose_overlay
-from opformer_mf.estimator.pipeline import (
-    Detection,
-    EstimatorConfig,
-    OracleConfig,
-    OracleProvider,
-    PoseEstimator,
-    estimates_to_bop_rows,
-    viewpoint_of,
-)
+from opformer_mf.estimator.oracle import OracleConfig, OracleProvider, viewpoint_of
+from opformer_mf.estimator.pipeline import Detection, EstimatorConfig, PoseEstimator, estimates_to_bop_rows
 from opformer_mf.estimator.pnp import PnPConfig, PoseEstimate
 from opformer_mf.geometry import crop_camera, icosphere, make_K, pose_from_crop, pose_to_crop, rotation_angle_deg
 from opformer_mf.templates.cad import templates_from_mesh

@@ -14,7 +14,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from opformer_mf.estimator.pipeline import EstimatorConfig, OracleProvider, PoseEstimator
+from opformer_mf.estimator.oracle import OracleProvider
+from opformer_mf.estimator.pipeline import EstimatorConfig, PoseEstimator
 from opformer_mf.estimator.pnp import PnPConfig, refine_on_inliers, solve_pnp_ransac
 from opformer_mf.estimator.pnp_batched import (
     P3P_SAMPLE_SIZE,
