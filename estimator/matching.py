@@ -20,6 +20,14 @@ nearest neighbours). Decisions where the paper is silent:
   descriptors are trained so that a softmax of cosine similarity / 0.01 puts its mass on the true match, so the dual
   softmax at that temperature is calibrated) and ``threshold = 0.2`` (LoFTR's; two equally good neighbouring
   candidates on both sides still give 0.5 * 0.5 = 0.25).
+* Graceful degradation (``MatchConfig.min_matches``, 32): descriptors that are unsure (objects unlike the training
+  data) give flat dual softmaxes, and the threshold then leaves 0-3 pairs per template, too few for PnP. A kept
+  template with fewer than ``min_matches`` pairs is topped up to that number with its best remaining candidates:
+  mutual nearest neighbours under the threshold first, then one-way nearest neighbours (each test patch's best
+  template patch, at most one test patch per template patch and none on a template patch a mutual pair holds), each
+  tier by cosine similarity. RANSAC then sorts them out; the added pairs are flagged (``relaxed``). The default is
+  a measured trade-off (BENCHMARKS.md): more pairs raise the share of instances with a pose and the AR of a model
+  whose probabilities fall under the threshold, at a PnP cost that grows with the pairs.
 * Everything is computed in float32 (bf16 similarities would move tau = 0.01 logits by ~0.4). The one exception
   is the voting similarity on CUDA (``MatchConfig.vote_tf32``): TF32 tensor cores (10-bit mantissa inputs, float32
   accumulation, error ~1e-4 on a cosine) for the B x P x M_fg matmul, the largest of the estimator after the
@@ -61,8 +69,13 @@ class MatchConfig:
     max_sim_elements: int = 2**27  # cap on B * P * M similarities held at once during voting (512 MB in float32)
     vote_tf32: bool = True  # CUDA only: TF32 tensor cores for the voting matmul (see the module notes)
     softmax_3xtf32: bool = True  # CUDA only: the dual-softmax matmul as 3 split TF32 products (float32 accuracy)
+    # A kept template with fewer pairs than this after the threshold is topped up with its best other candidates
+    # (mutual NNs, then one-way NNs, by similarity: see the module notes); 0 = the strict filter only.
+    min_matches: int = 32
 
     def __post_init__(self) -> None:
+        if self.min_matches < 0:
+            raise ValueError(f"MatchConfig.min_matches must be >= 0, got {self.min_matches}")
         if not self.temperature > 0:
             raise ValueError(f"MatchConfig.temperature must be > 0, got {self.temperature}")
         if not 0 <= self.threshold < 1:
@@ -82,6 +95,7 @@ class Matches:
     top_template: int  # -1 when nothing voted
     kept_templates: list[int]  # top template first, then its neighbours
     num_fg_test_patches: int  # patches that voted
+    relaxed: Tensor | None = None  # [K] bool, added by the min_matches top-up (None: no top-up ran)
 
     def __len__(self) -> int:
         return int(self.test_patch.numel())
@@ -109,29 +123,34 @@ class BatchedMatches:
     top: Tensor  # [B] long, -1 when nothing voted
     kept: Tensor  # [B, Kk] long, top template then its neighbours, -1 padded (all -1 when nothing voted)
     num_fg: Tensor  # [B] long, test patches that voted
+    relaxed: Tensor | None = None  # [K] bool, the pair was added by the min_matches top-up (None: no top-up ran)
 
     def _host(self) -> dict[str, np.ndarray]:
         """The index tensors on the host, through one device -> host copy."""
         B, N = self.votes.shape
-        cols = torch.stack([self.instance, self.test_patch, self.template, self.template_patch]).reshape(-1)
-        flat = torch.cat([cols, self.votes.reshape(-1), self.top, self.kept.reshape(-1), self.num_fg]).cpu().numpy()
+        relaxed = self.relaxed if self.relaxed is not None else torch.zeros_like(self.instance, dtype=torch.bool)
+        cols = torch.stack([self.instance, self.test_patch, self.template, self.template_patch, relaxed.long()])
+        flat = torch.cat([cols.reshape(-1), self.votes.reshape(-1), self.top, self.kept.reshape(-1), self.num_fg])
+        flat = flat.cpu().numpy()
         K, Kk = self.instance.numel(), self.kept.shape[1]
-        o = 4 * K
-        cols = flat[:o].reshape(4, K)
+        o = 5 * K
+        cols = flat[:o].reshape(5, K)
         votes = flat[o : o + B * N].reshape(B, N)
         o += B * N
         top = flat[o : o + B]
         kept = flat[o + B : o + B + B * Kk].reshape(B, Kk)
         num_fg = flat[o + B + B * Kk :]
         return {"instance": cols[0], "test_patch": cols[1], "template": cols[2], "template_patch": cols[3],
-                "votes": votes, "top": top, "kept": kept, "num_fg": num_fg}  # fmt: skip
+                "relaxed": cols[4].astype(bool), "votes": votes, "top": top, "kept": kept, "num_fg": num_fg}  # fmt: skip
 
     def to_numpy(self) -> list[dict]:
-        """Per instance: test_patch, template, template_patch (int64 arrays), votes, top, kept (list), num_fg."""
+        """Per instance: test_patch, template, template_patch (int64 arrays), relaxed (bool array), votes, top, kept
+        (list), num_fg."""
         h = self._host()
         bounds = np.searchsorted(h["instance"], np.arange(len(h["top"]) + 1))
         return [{"test_patch": h["test_patch"][a:b], "template": h["template"][a:b],
-                 "template_patch": h["template_patch"][a:b], "votes": h["votes"][i], "top": int(h["top"][i]),
+                 "template_patch": h["template_patch"][a:b], "relaxed": h["relaxed"][a:b], "votes": h["votes"][i],
+                 "top": int(h["top"][i]),
                  "kept": [int(v) for v in h["kept"][i] if v >= 0], "num_fg": int(h["num_fg"][i])}
                 for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]  # fmt: skip
 
@@ -141,10 +160,11 @@ class BatchedMatches:
         counts = np.bincount(h["instance"], minlength=len(h["top"])).tolist()
         parts = [torch.split(x, counts) for x in (self.test_patch, self.template, self.template_patch, self.prob,
                                                   self.sim)]  # fmt: skip
+        relaxed = torch.split(self.relaxed, counts) if self.relaxed is not None else None
         return [Matches(test_patch=parts[0][i], template=parts[1][i], template_patch=parts[2][i], prob=parts[3][i],
                         sim=parts[4][i], votes=self.votes[i], top_template=int(h["top"][i]),
                         kept_templates=[int(v) for v in h["kept"][i] if v >= 0],
-                        num_fg_test_patches=int(h["num_fg"][i]))
+                        num_fg_test_patches=int(h["num_fg"][i]), relaxed=None if relaxed is None else relaxed[i])
                 for i in range(len(counts))]  # fmt: skip
 
 
@@ -347,15 +367,46 @@ def match_descriptors_batched(
         row_p, row_j = prob.max(dim=-1)  # [b, K, P]
         col_i = prob.argmax(dim=-2)  # [b, K, Pt]
         del prob
-        keep = (col_i.gather(-1, row_j) == ar_P) & (row_p > cfg.threshold) & tf[:, None, :] & kval[..., None]
-        keep &= valid.gather(-1, row_j[..., None])[..., 0]
+        mutual = col_i.gather(-1, row_j) == ar_P
+        cand = tf[:, None, :] & kval[..., None] & valid.gather(-1, row_j[..., None])[..., 0]
+        keep = mutual & (row_p > cfg.threshold) & cand
+        extra = torch.zeros_like(keep)
+        if cfg.min_matches > 0:
+            extra = _top_up(keep, mutual, cand, row_j, S.gather(-1, row_j[..., None])[..., 0], cfg.min_matches)
+            keep |= extra
         bi, ki, pi = keep.nonzero(as_tuple=True)  # row-major: ordered by instance (the chunk's one host sync)
         j = row_j[bi, ki, pi]
-        parts.append((bi + s, pi, kept[bi + s, ki], j, row_p[bi, ki, pi], S[bi, ki, pi, j]))
+        parts.append((bi + s, pi, kept[bi + s, ki], j, row_p[bi, ki, pi], S[bi, ki, pi, j], extra[bi, ki, pi]))
     if not parts:  # no instances
         empty = torch.zeros(0, dtype=torch.long, device=dev)
-        parts.append((empty, empty, empty, empty, empty.float(), empty.float()))
-    inst, test_patch, view, tpatch, prob_k, sim_k = (torch.cat(c) for c in zip(*parts))
+        parts.append((empty, empty, empty, empty, empty.float(), empty.float(), empty.bool()))
+    inst, test_patch, view, tpatch, prob_k, sim_k, relaxed = (torch.cat(c) for c in zip(*parts))
     return BatchedMatches(instance=inst, test_patch=test_patch, template=view, template_patch=tpatch, prob=prob_k,
                           sim=sim_k, votes=votes, top=torch.where(has_votes, top, -1), kept=kept,
-                          num_fg=test_fg.sum(1))  # fmt: skip
+                          num_fg=test_fg.sum(1), relaxed=relaxed if cfg.min_matches > 0 else None)  # fmt: skip
+
+
+def _top_up(keep: Tensor, mutual: Tensor, cand: Tensor, row_j: Tensor, row_s: Tensor, k_min: int) -> Tensor:
+    """The pairs that top each (instance, template) up to ``k_min`` kept pairs, as a [b, K, P] bool mask.
+
+    keep / mutual / cand [b, K, P] bool: kept by the threshold / mutual NN / a usable pair (foreground on both sides);
+    row_j [b, K, P] long: each test patch's best template patch (dual softmax); row_s [b, K, P]: its similarity.
+    Mutual pairs rank before one-way ones, each by similarity. A one-way pair is a candidate only when it is the most
+    similar test patch of its template patch and no mutual pair holds that template patch (one 3D point, one pair).
+    """
+    b, K, P = keep.shape
+    n_cols = int(row_j.max()) + 1 if row_j.numel() else 1
+    extra = cand & ~keep
+    one_way = extra & ~mutual
+    held = torch.zeros(b, K, n_cols, device=keep.device).scatter_reduce_(-1, row_j, (mutual & cand).float(), "amax")
+    neg = torch.full_like(row_s, -torch.inf)
+    best = torch.full((b, K, n_cols), -torch.inf, device=keep.device)
+    best = best.scatter_reduce_(-1, row_j, torch.where(one_way, row_s, neg), "amax")
+    one_way_ok = (row_s >= best.gather(-1, row_j)) & (held.gather(-1, row_j) == 0)
+    extra &= mutual | one_way_ok
+    key = torch.where(extra, row_s + 4.0 * mutual.float(), neg)  # similarities lie in [-1, 1]: mutual first
+    need = (k_min - keep.sum(-1)).clamp_min(0)  # [b, K]
+    k = min(int(k_min), P)
+    vals, idx = key.topk(k, dim=-1)
+    sel = (torch.arange(k, device=keep.device) < need[..., None]) & torch.isfinite(vals)
+    return torch.zeros_like(keep).scatter_(-1, idx, sel)

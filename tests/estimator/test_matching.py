@@ -57,10 +57,20 @@ def _naive(image, templates, fg, N, neighbours, test_fg, cfg):
         c = np.exp(s - s.max(0, keepdims=True))
         c /= c.sum(0, keepdims=True)
         prob = r * c
+        strict, mutual, one_way = [], [], []  # (similarity, ii, jj)
         for ii in range(len(rows)):
             jj = int(np.argmax(prob[ii]))
-            if int(np.argmax(prob[:, jj])) == ii and prob[ii, jj] > cfg.threshold:
-                out.add((int(rows[ii]), v, int(cols[jj] - v * Pt)))
+            sim = float(S[rows[ii], cols[jj]])
+            if int(np.argmax(prob[:, jj])) == ii:
+                (strict if prob[ii, jj] > cfg.threshold else mutual).append((sim, ii, jj))
+            else:
+                one_way.append((sim, ii, jj))
+        held = {jj for _, _, jj in strict + mutual}
+        one_way = [(sm, ii, jj) for sm, ii, jj in one_way
+                   if jj not in held and sm >= max(o[0] for o in one_way if o[2] == jj)]  # fmt: skip
+        fill = sorted(mutual, reverse=True) + sorted(one_way, reverse=True)
+        for _, ii, jj in strict + fill[: max(0, cfg.min_matches - len(strict))]:
+            out.add((int(rows[ii]), v, int(cols[jj] - v * Pt)))
     return votes, top, kept, out
 
 
@@ -91,7 +101,7 @@ def test_planted_matches_are_found_and_agree_with_naive_reference():
     image, templates, views, truth = _planted(B=3, N=N, Pt=Pt, P=P)
     nb = icosphere(0).neighbours  # 12 views, 5 neighbours each
     fg = torch.ones(N * Pt, dtype=torch.bool)
-    cfg = MatchConfig()
+    cfg = MatchConfig(min_matches=0)  # the paper's strict filter (the top-up is tested below)
     res = match_descriptors(image, templates, fg, N, nb, None, cfg)
     for b, m in enumerate(res):
         assert m.top_template == views[b]
@@ -188,13 +198,63 @@ def test_dual_softmax_threshold_drops_ambiguous_pairs():
     t[0, :, 1] = t[0, :, 0]
     image = t[:, :, [0, 2]].clone()  # test patch 0 -> template patch 0 (=1), test patch 1 -> template patch 2
     fg = torch.ones(N * Pt, dtype=torch.bool)
-    lo = match_descriptors(image, t, fg, N, icosphere(0).neighbours, None, MatchConfig(threshold=0.2))[0]
-    hi = match_descriptors(image, t, fg, N, icosphere(0).neighbours, None, MatchConfig(threshold=0.6))[0]
+    lo = match_descriptors(image, t, fg, N, icosphere(0).neighbours, None, MatchConfig(threshold=0.2, min_matches=0))[0]
+    hi = match_descriptors(image, t, fg, N, icosphere(0).neighbours, None, MatchConfig(threshold=0.6, min_matches=0))[0]
     lo_pairs = set(zip(lo.test_patch.tolist(), lo.template.tolist(), lo.template_patch.tolist()))
     hi_pairs = set(zip(hi.test_patch.tolist(), hi.template.tolist(), hi.template_patch.tolist()))
     assert (0, 0, 0) in lo_pairs and (1, 0, 2) in lo_pairs
     assert (0, 0, 0) not in hi_pairs and (1, 0, 2) in hi_pairs
     assert float(lo.prob[(lo.test_patch == 0) & (lo.template == 0)][0]) == pytest.approx(0.5, abs=1e-3)
+
+
+def test_top_up_keeps_the_best_few_pairs_when_descriptors_are_unsure():
+    """A flat dual softmax (noisy descriptors at a high temperature): the threshold then keeps nothing, the top-up
+    keeps min_matches per kept template, mutual pairs first, and equals the numpy reference of the rule."""
+    N, Pt, P = 12, 16, 24
+    image, templates, views, truth = _planted(B=2, N=N, Pt=Pt, P=P, seed=4, noise=1.0)
+    nb = icosphere(0).neighbours
+    fg = torch.ones(N * Pt, dtype=torch.bool)
+    strict = match_descriptors(image, templates, fg, N, nb, None, MatchConfig(temperature=0.5, min_matches=0))
+    mutual = match_descriptors(image, templates, fg, N, nb, None, MatchConfig(temperature=0.5, threshold=0.0,
+                                                                              min_matches=0))  # fmt: skip
+    cfg = MatchConfig(temperature=0.5, min_matches=12)
+    bm = match_descriptors_batched(image, templates, fg, N, nb, None, cfg)
+    # some template has fewer than 12 mutual pairs, so the one-way tier is exercised too
+    assert min(int((mu.template == v).sum()) for mu in mutual for v in mu.kept_templates) < 12
+    for b, (m, h, st) in enumerate(zip(bm.split(), bm.to_numpy(), strict)):
+        got = set(zip(m.test_patch.tolist(), m.template.tolist(), m.template_patch.tolist()))
+        _, _, kept, ref = _naive(image[b], templates[0], fg.numpy(), N, nb, np.ones(P, bool), cfg)
+        assert got == ref and m.kept_templates == kept
+        assert len(st) == 0  # starved without the top-up
+        for v in m.kept_templates:
+            pairs = m.template_patch[m.template == v]
+            assert len(pairs.unique()) == len(pairs)  # one test patch per template patch
+            # at least every mutual pair up to 12, at most 12 (one-way pairs fill in where template patches are free)
+            assert min(12, int((mutual[b].template == v).sum())) <= len(pairs) <= 12
+        assert m.relaxed is not None and int(m.relaxed.sum()) == len(m) - len(st)
+        np.testing.assert_array_equal(h["relaxed"], m.relaxed.numpy())
+        # the pairs the strict filter keeps are kept as they were, never flagged
+        strict_pairs = set(zip(st.test_patch.tolist(), st.template.tolist(), st.template_patch.tolist()))
+        assert strict_pairs <= got
+    with pytest.raises(ValueError, match="min_matches"):
+        MatchConfig(min_matches=-1)
+
+
+def test_top_up_leaves_confident_matches_alone():
+    """Clean planted matches: every planted pair passes the threshold; the top-up only touches the starved neighbour
+    templates (no planted pair there) and never the top template."""
+    N, Pt, P = 12, 16, 12
+    image, templates, views, truth = _planted(B=2, N=N, Pt=Pt, P=P, seed=5)
+    nb = icosphere(0).neighbours
+    fg = torch.ones(N * Pt, dtype=torch.bool)
+    strict = match_descriptors(image, templates, fg, N, nb, None, MatchConfig(min_matches=0))
+    loose = match_descriptors(image, templates, fg, N, nb, None, MatchConfig(min_matches=8))
+    for b, (st, lo) in enumerate(zip(strict, loose)):
+        top = int(views[b])
+        assert lo.top_template == st.top_template == top
+        torch.testing.assert_close(lo.for_template(top)[0], st.for_template(top)[0])
+        assert not lo.relaxed[lo.template == top].any()
+        assert len(lo) > len(st)  # neighbours got their best few
 
 
 def test_neighbour_table_and_kept_templates_at_degree_5_and_6():
