@@ -21,6 +21,7 @@ method x detections x templates) and writes ``{out}/eval_bop.json``; the BOP CSV
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -34,7 +35,8 @@ from opformer_mf.estimator.evaluation import (
     nerf_templates_for_dataset,
     summary_row,
 )
-from opformer_mf.estimator.pipeline import EstimatorConfig
+from opformer_mf.estimator.classic_matching import FEATURES, VIEW_MODES, ClassicConfig
+from opformer_mf.estimator.pipeline import MATCHERS, EstimatorConfig
 
 # Procedural object seeds of generated test sets: procedural_meshes(n, seed) uses seed * 1000 + i, so 3000 gives
 # 3,000,000 + i, disjoint from training (0..), validation (1e6..) and occluder (2e6..) objects of train_data.py.
@@ -53,7 +55,7 @@ def _both(v: str, choices: tuple[str, ...]) -> list[str]:
     return list(choices) if v == "both" else [v]
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (written by --make-synth)")
     ap.add_argument("--split", default="test")
@@ -82,15 +84,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--compile", action="store_true",
                     help="CUDA: EstimatorConfig.compile (torch.compile of the network layers; ~a minute once per run)")
+    ap.add_argument("--min-matches", type=int, default=None,
+                    help="MatchConfig.min_matches: per-template top-up of the learned matches (0 = strict filter; "
+                         "default: MatchConfig's)")  # fmt: skip
+    ap.add_argument("--matcher", choices=MATCHERS, default="learned",
+                    help="EstimatorConfig.matcher: learned descriptors, classic OpenCV features, or both")
+    ap.add_argument("--classic-feature", choices=FEATURES, default=None, help="ClassicConfig.feature (default sift)")
+    ap.add_argument("--classic-views", choices=VIEW_MODES, default=None,
+                    help="ClassicConfig.views: templates the classic matcher tries (default auto)")
     ap.add_argument("--seed", type=int, default=0, help="random-init seed of the 'random' baseline")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--progress", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods or any(m not in METHODS for m in methods):
         ap.error(f"--methods: choose from {METHODS}")
     t_start = time.perf_counter()
+    classic = ClassicConfig(**{k: v for k, v in (("feature", args.classic_feature), ("views", args.classic_views))
+                               if v is not None})  # fmt: skip
+    est_cfg = EstimatorConfig(compile=args.compile, matcher=args.matcher, classic=classic)
+    if args.min_matches is not None:
+        est_cfg = dataclasses.replace(est_cfg, match=dataclasses.replace(est_cfg.match, min_matches=args.min_matches))
 
     if args.make_synth is not None and (args.overwrite_synth or not args.dataset.exists()):
         from opformer_mf.templates.bop_synth import make_bop_synth, procedural_meshes
@@ -133,13 +153,16 @@ def main(argv: list[str] | None = None) -> int:
 
     def write_report(rows: list[dict], full: dict, done: bool) -> str:
         ar_note = " (AR = mean of MSSD, MSPD: VSD skipped)" if args.no_vsd else ""
-        lines = [f"BOP19 on {args.dataset} ({args.split}), weights {args.weights}{ar_note}",
+        lines = [f"BOP19 on {args.dataset} ({args.split}), weights {args.weights}{ar_note}; "
+                 f"matcher {est_cfg.matcher}, min_matches {est_cfg.match.min_matches}"
+                 + (f", classic {classic.feature} views {classic.views}" if est_cfg.matcher != "learned" else ""),
                  f"{'method':<10} {'dets':<8} {'tmpl':<5} {'AR':>6} {'VSD':>6} {'MSSD':>6} {'MSPD':>6} {'est':>5} "
-                 f"{'tgt':>5} {'s/img':>6}"]  # fmt: skip
+                 f"{'tgt':>5} {'posed':>7} {'s/img':>6}"]  # fmt: skip
         for r in rows:
+            posed = f"{r['n_poses']}/{r['n_detections']}" if r.get("n_detections") is not None else "-"
             lines.append(f"{r['method']:<10} {r['detections']:<8} {r['templates']:<5} {f(r['AR'])} {f(r['AR_VSD'])} "
                          f"{f(r['AR_MSSD'])} {f(r['AR_MSPD'])} {r['n_estimates']:>5} {r['n_targets']:>5} "
-                         f"{r['time_per_image_s']:>6.3f}")  # fmt: skip
+                         f"{posed:>7} {r['time_per_image_s']:>6.3f}")  # fmt: skip
         table = "\n".join(lines)
         out = {"dataset": str(args.dataset), "split": args.split, "weights": str(args.weights), "model_config": cfg,
                "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
@@ -154,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     wstat = args.weights.stat()
     key = {"weights": str(args.weights.resolve()), "weights_size": wstat.st_size, "weights_mtime": wstat.st_mtime,
            "methods": methods, "split": args.split, "vsd": not args.no_vsd, "crop_size": args.crop_size,
-           "seed": args.seed, "max_images": args.max_images, "level": args.level, "template_size": tsize}  # fmt: skip
+           "seed": args.seed, "max_images": args.max_images, "level": args.level, "template_size": tsize,
+           "estimator_config": repr(est_cfg)}  # fmt: skip
     rows, full = [], {}
     for kind, tdirs in tsets.items():
         for det in _both(args.detections, ("gt", "default")):
@@ -173,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                                        out_dir=pass_dir, split=args.split, use_vsd=not args.no_vsd,
                                        device=args.device, crop_size=args.crop_size, seed=args.seed,
                                        max_images=args.max_images, progress=args.progress,
-                                       estimator_config=EstimatorConfig(compile=True) if args.compile else None)  # fmt: skip
+                                       estimator_config=est_cfg)  # fmt: skip
                 atomic_write_json(cached, {"key": {**key, "templates": kind}, "scores": res})
                 how = ""
             else:
@@ -183,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = res[m]
                 row = {"method": m, "detections": det, "templates": kind, **summary_row(r),
                        "n_targets": r["n_targets"], "n_estimates": r["n_estimates_in_file"],
+                       "n_detections": r.get("n_detections"), "n_poses": r.get("n_poses"),
                        "time_per_image_s": r["bop19_average_time_per_image"], "result_csv": r["result_csv"]}  # fmt: skip
                 rows.append(row)
                 full[f"{kind}/{det}/{m}"] = r

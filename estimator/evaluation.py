@@ -294,10 +294,11 @@ def build_estimator(model_or_path: Any, random_init: bool = False, device: str =
 def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods: Sequence[str] = METHODS,
                 detections: str = "gt", out_dir: str | Path = ".", split: str = "test", device: str = "auto",
                 crop_size: int | None = None, seed: int = 0, max_images: int | None = None,
-                estimator_config=None, progress: bool = False) -> dict[str, Path]:
+                estimator_config=None, progress: bool = False, stats: dict | None = None) -> dict[str, Path]:
     """Run ``methods`` on the target images of ``split``; writes one BOP CSV per method. Returns {method: csv}.
 
-    "model" and "retrieval" share one pass of the trained network; "random" runs its own.
+    "model" and "retrieval" share one pass of the trained network; "random" runs its own. ``stats``, when given, gets
+    {method: {"n_detections", "n_poses"}} (detections run, and those that got a pose).
     """
     from tqdm.auto import tqdm
 
@@ -334,6 +335,7 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
         for ts, d in sets:
             est.add_templates(ts, template_dir=d)
         rows: dict[str, list[dict]] = {m: [] for m in ms}
+        n_dets = 0
         for scene_id, im_id in tqdm(images, desc=f"eval {'/'.join(ms)}", unit="img", disable=not progress):
             rec = ds.scene(split, scene_id).image(im_id)
             image = rec.load_rgb()
@@ -342,6 +344,7 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
             t0 = time.perf_counter()
             poses = est.estimate(image, K, dets) if dets else []
             t_est = time.perf_counter() - t0
+            n_dets += len(dets)
             for p in poses:
                 if "random" in rows or "model" in rows:
                     if p.success:
@@ -357,6 +360,8 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
             path = out_dir / result_filename(METHOD_NAMES[m], name, split)
             write_pose_csv(path, r)
             paths[m] = path
+            if stats is not None:
+                stats[m] = {"n_detections": n_dets, "n_poses": len(r)}
     return paths
 
 
@@ -374,7 +379,9 @@ def evaluate_methods(dataset_dir: str | Path, templates, model_or_path: Any, met
     VSD renders with :class:`opformer_mf.templates.bop_depth.DatasetDepthRenderer` unless ``depth_renderer`` is given.
     Each scores dict gets ``"result_csv"`` and ``"detections"`` added.
     """
-    paths = run_methods(dataset_dir, templates, model_or_path, methods, detections, out_dir, split, **run_kw)
+    stats: dict[str, dict] = {}
+    paths = run_methods(dataset_dir, templates, model_or_path, methods, detections, out_dir, split, stats=stats,
+                        **run_kw)  # fmt: skip
     from opformer_mf.bop.evaluate import evaluate
 
     if use_vsd and depth_renderer is None:
@@ -387,6 +394,7 @@ def evaluate_methods(dataset_dir: str | Path, templates, model_or_path: Any, met
                        out_json=p.with_suffix(".scores.json"))  # fmt: skip
         res["result_csv"] = str(p)
         res["detections"] = detections
+        res.update(stats.get(m, {}))  # n_detections, n_poses
         res["network"] = (f"random-init (seed {run_kw.get('seed', 0)})" if m == "random" else
                           str(model_or_path) if isinstance(model_or_path, (str, Path)) else "given OPFormer")  # fmt: skip
         out[m] = res

@@ -141,7 +141,8 @@ class BatchedMatches:
         kept = flat[o + B : o + B + B * Kk].reshape(B, Kk)
         num_fg = flat[o + B + B * Kk :]
         return {"instance": cols[0], "test_patch": cols[1], "template": cols[2], "template_patch": cols[3],
-                "relaxed": cols[4].astype(bool), "votes": votes, "top": top, "kept": kept, "num_fg": num_fg}  # fmt: skip
+                "relaxed": cols[4].astype(bool), "votes": votes, "top": top, "kept": kept,
+                "num_fg": num_fg}  # fmt: skip
 
     def to_numpy(self) -> list[dict]:
         """Per instance: test_patch, template, template_patch (int64 arrays), relaxed (bool array), votes, top, kept
@@ -340,7 +341,6 @@ def match_descriptors_batched(
     fg_all = template_fg.reshape(N, Pt)
     if m_fg == 0:
         t = t.new_zeros(t.shape[0], 1, D)
-    ar_P = torch.arange(P, device=dev)
     parts: list[tuple[Tensor, ...]] = []
     step = max(1, cfg.max_sim_elements // max(1, Kk * P * Pt))
     for s in range(0, B, step):
@@ -359,21 +359,7 @@ def match_descriptors_batched(
         else:
             S = torch.bmm(a[s:e], tkf.transpose(1, 2))
         S = S.unflatten(2, (Kk, Pt)).transpose(1, 2)
-        valid = tf[:, None, :, None] & fg_k[:, :, None, :]
-        logits = torch.where(valid, S / cfg.temperature, torch.full_like(S, -1e9))
-        prob = torch.softmax(logits, dim=-1) * torch.softmax(logits, dim=-2)
-        del logits
-        prob = torch.where(valid, prob, torch.zeros_like(prob))
-        row_p, row_j = prob.max(dim=-1)  # [b, K, P]
-        col_i = prob.argmax(dim=-2)  # [b, K, Pt]
-        del prob
-        mutual = col_i.gather(-1, row_j) == ar_P
-        cand = tf[:, None, :] & kval[..., None] & valid.gather(-1, row_j[..., None])[..., 0]
-        keep = mutual & (row_p > cfg.threshold) & cand
-        extra = torch.zeros_like(keep)
-        if cfg.min_matches > 0:
-            extra = _top_up(keep, mutual, cand, row_j, S.gather(-1, row_j[..., None])[..., 0], cfg.min_matches)
-            keep |= extra
+        keep, extra, row_p, row_j = _dual_softmax_pairs(S, tf, fg_k, kval, cfg)
         bi, ki, pi = keep.nonzero(as_tuple=True)  # row-major: ordered by instance (the chunk's one host sync)
         j = row_j[bi, ki, pi]
         parts.append((bi + s, pi, kept[bi + s, ki], j, row_p[bi, ki, pi], S[bi, ki, pi, j], extra[bi, ki, pi]))
@@ -384,6 +370,32 @@ def match_descriptors_batched(
     return BatchedMatches(instance=inst, test_patch=test_patch, template=view, template_patch=tpatch, prob=prob_k,
                           sim=sim_k, votes=votes, top=torch.where(has_votes, top, -1), kept=kept,
                           num_fg=test_fg.sum(1), relaxed=relaxed if cfg.min_matches > 0 else None)  # fmt: skip
+
+
+def _dual_softmax_pairs(S: Tensor, test_fg: Tensor, fg_k: Tensor, kept_valid: Tensor, cfg: MatchConfig
+                        ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """Kept pairs of the similarities S [b, K, P, Pt] of b instances x K kept templates.
+
+    test_fg [b, P], fg_k [b, K, Pt] (foreground template patches of valid kept templates), kept_valid [b, K] bool.
+    Returns (keep [b, K, P] bool: the test patch's pair is kept, extra [b, K, P]: kept by the min_matches top-up,
+    row_p [b, K, P] dual-softmax probability and row_j [b, K, P] long template patch of each test patch's pair).
+    """
+    valid = test_fg[:, None, :, None] & fg_k[:, :, None, :]
+    logits = torch.where(valid, S / cfg.temperature, torch.full_like(S, -1e9))
+    prob = torch.softmax(logits, dim=-1) * torch.softmax(logits, dim=-2)
+    del logits
+    prob = torch.where(valid, prob, torch.zeros_like(prob))
+    row_p, row_j = prob.max(dim=-1)  # [b, K, P]
+    col_i = prob.argmax(dim=-2)  # [b, K, Pt]
+    del prob
+    mutual = col_i.gather(-1, row_j) == torch.arange(S.shape[2], device=S.device)
+    cand = test_fg[:, None, :] & kept_valid[..., None] & valid.gather(-1, row_j[..., None])[..., 0]
+    keep = mutual & (row_p > cfg.threshold) & cand
+    extra = torch.zeros_like(keep)
+    if cfg.min_matches > 0:
+        extra = _top_up(keep, mutual, cand, row_j, S.gather(-1, row_j[..., None])[..., 0], cfg.min_matches)
+        keep |= extra
+    return keep, extra, row_p, row_j
 
 
 def _top_up(keep: Tensor, mutual: Tensor, cand: Tensor, row_j: Tensor, row_s: Tensor, k_min: int) -> Tensor:

@@ -17,7 +17,8 @@ Decisions:
 
 * Test crops (``EstimatorConfig.crop_backend``): on CUDA ("auto") the image is uploaded once per call and the crops
   of a chunk are one bilinear ``grid_sample`` on the device (:mod:`.crops`, same crop camera and border as
-  ``warp_to_crop``); on the CPU one ``cv2.warpPerspective`` per detection. Masks are warped with OpenCV either way (the foreground patches decide on the host which instances go on).
+  ``warp_to_crop``); on the CPU one ``cv2.warpPerspective`` per detection. Masks are warped with OpenCV either way
+  (the foreground patches decide on the host which instances go on).
 * Test patches that vote/match: every patch whose centre maps inside the original image (patches of the black border
   carry nothing), intersected, when a detection mask is given, with the patches whose fraction of mask pixels is at
   least ``mask_patch_fraction`` (0.5). The mask warps run on the host after the chunk's network work is queued, so
@@ -35,9 +36,14 @@ Decisions:
   (``refit_all``) a Levenberg-Marquardt polish on the inliers among ALL kept templates' correspondences: with oracle
   descriptors this halves the quantisation-limited pose error (benchmarks/bench_estimator.py --oracle-accuracy).
   ``score`` = fraction of the foreground test patches that the pose explains (distinct inlier test patches).
+* Matchers (``EstimatorConfig.matcher``): "learned" (above), "classic" (OpenCV local features between the crop and
+  the templates, :mod:`.classic_matching`, lifted through template depth by the same rule, then the same PnP at a
+  keypoint's tighter threshold; it runs without a network too) or "both": each gives its own pose; the one that
+  explains the larger share of both match sets wins and is refitted on their union (``_choose``), so an instance
+  gets a pose when either matcher finds one. ``PoseEstimate.matcher`` says which.
 * Timings (seconds) of the last call are in ``last_timings``: crop, backbone, adapter, decoder (network parts, CUDA
   synchronised at each boundary when ``sync_timing``), matching and pnp (each ends with a device -> host copy, so
-  they are synchronised anyway), total.
+  they are synchronised anyway), classic (features and matching, inside pnp), total.
 """
 
 from __future__ import annotations
@@ -56,9 +62,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, warp_to_crop
+from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
+from .classic_matching import ClassicConfig, ClassicTemplates, crop_features, describe_templates, match_views, retrieve
 from .crops import image_to_tensor, resolve_crop_backend, warp_to_crops
 from .embedding_cache import EmbeddingCache
 from .matching import MatchConfig, match_descriptors_batched, neighbour_table
@@ -84,6 +91,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+MATCHERS = ("learned", "classic", "both")
+_CLASSIC_PATCH = 14  # without a network: the patch grid of the foreground bookkeeping and the pose score
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -146,6 +156,15 @@ class EstimatorConfig:
     crop_backend: str = "auto"
     match: MatchConfig = field(default_factory=MatchConfig)
     pnp: PnPConfig = field(default_factory=PnPConfig)
+    # Correspondences: "learned" (the network's descriptors), "classic" (OpenCV local features, .classic_matching;
+    # the network, when there is one, still picks the templates by its votes) or "both" (each its own PnP; the pose
+    # that explains more of both sets of matches wins and is refitted on their union, see PoseEstimator._choose).
+    matcher: str = "learned"
+    classic: ClassicConfig = field(default_factory=ClassicConfig)
+
+    def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"EstimatorConfig.matcher must be one of {MATCHERS}, got {self.matcher!r}")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -280,6 +299,7 @@ class _ObjectEntry:
     fingerprint: str
     error: str | None = None  # set when the templates cannot be used (no foreground): every instance fails with it
     fg_index: Tensor | None = None  # [M_fg] long = template_fg.nonzero(), kept so matching does not sync for it
+    classic: ClassicTemplates | None = None  # OpenCV features of the templates (matcher "classic" / "both")
 
 
 @dataclass
@@ -288,6 +308,8 @@ class _Instance:
     det: Detection
     crop: CropCamera
     test_fg: np.ndarray  # [P] bool
+    image_hw: tuple[int, int] = (0, 0)
+    crop_mask: np.ndarray | None = None  # [S, S] bool, the detection mask in the crop (when there is one)
 
 
 class PoseEstimator:
@@ -303,23 +325,27 @@ class PoseEstimator:
         cfg = config or EstimatorConfig()
         if crop_size is not None:
             cfg = dataclasses.replace(cfg, crop_size=int(crop_size))
-        if (model is None) == (provider is None):
-            raise ValueError("PoseEstimator: pass exactly one of model= or provider=")
-        if provider is None:
+        if (model is not None and provider is not None) or (model is None and provider is None
+                                                             and cfg.matcher != "classic"):  # fmt: skip
+            raise ValueError("PoseEstimator: pass exactly one of model= or provider= (neither only with "
+                             "EstimatorConfig(matcher='classic'))")  # fmt: skip
+        self._device = torch.device(device if device is not None else "cpu")
+        if model is not None:
             provider = ModelProvider(model, device=device, autocast=cfg.autocast, sync_timing=cfg.sync_timing,
                                      template_chunk=cfg.template_chunk, compile=cfg.compile,
                                      backbone_dtype=cfg.backbone_dtype, decoder_dtype=cfg.decoder_dtype)  # fmt: skip
         self.provider = provider
         self.config = cfg
-        self.patch = int(provider.patch_size)
+        self.patch = int(provider.patch_size) if provider is not None else _CLASSIC_PATCH
         if cfg.crop_size % self.patch or cfg.crop_size <= 0:
             raise ValueError(f"crop_size {cfg.crop_size} is not a positive multiple of the patch size {self.patch}")
         self.cache = cache if cache is not None else EmbeddingCache()
         self.objects: dict[int, _ObjectEntry] = {}
         self._pool = None  # ThreadPoolExecutor for PnP, created on first use
-        self.pnp_backend = resolve_backend(cfg.pnp.backend, provider.device)
-        log.info("PnP backend: %s (config %r, device %s)", self.pnp_backend, cfg.pnp.backend, provider.device)
-        self.crop_backend = resolve_crop_backend(cfg.crop_backend, provider.device)
+        self.pnp_backend = resolve_backend(cfg.pnp.backend, self.device)
+        log.info("PnP backend: %s (config %r, device %s)", self.pnp_backend, cfg.pnp.backend, self.device)
+        # without a network the crops are only read by OpenCV, on the host
+        self.crop_backend = resolve_crop_backend(cfg.crop_backend, self.device) if provider is not None else "opencv"
         self.last_timings: dict[str, float] = {}
         self.debug = False  # when True, estimate() keeps each instance's crop camera and correspondences
         self.last_debug: dict[int, dict[str, Any]] = {}  # det_index -> {"crop", "points2d", "points3d", ...}
@@ -327,7 +353,7 @@ class PoseEstimator:
 
     @property
     def device(self) -> torch.device:
-        return self.provider.device
+        return self.provider.device if self.provider is not None else self._device
 
     # ---------------------------------------------------------------------------------------------- templates
     def add_templates(self, ts: TemplateSet, template_dir: str | Path | None = None) -> _ObjectEntry:
@@ -360,16 +386,20 @@ class PoseEstimator:
             self.objects[int(ts.obj_id)] = entry
             return entry
         p = self.provider
-        emb = self.cache.get_or_compute(ts_fp, p.fingerprint(), lambda: p.encode_templates(ts), p.embedding_to_tensors,
-                                        p.embedding_from_tensors, template_dir)  # fmt: skip
-        pts, valid = template_patch_points(ts.depth, ts.K, ts.poses, self.patch,
-                                           self.config.max_depth_jump * ts.frame.radius)  # fmt: skip
-        fg = p.template_fg(emb).to(self.device).bool()
+        jump = self.config.max_depth_jump * ts.frame.radius
+        pts, valid = template_patch_points(ts.depth, ts.K, ts.poses, self.patch, jump)
+        if p is not None:
+            emb = self.cache.get_or_compute(ts_fp, p.fingerprint(), lambda: p.encode_templates(ts),
+                                            p.embedding_to_tensors, p.embedding_from_tensors, template_dir)  # fmt: skip
+            fg = p.template_fg(emb).to(self.device).bool()
+        else:  # classic matching only: no embedding
+            emb, fg = None, torch.from_numpy(valid.reshape(-1)).to(self.device)
         error = None
         if not bool(fg.any()) or not valid.any():
             error = f"templates of object {ts.obj_id} have no foreground patch"
+        classic = describe_templates(ts, self.config.classic, jump) if self.config.matcher != "learned" else None
         entry = _ObjectEntry(int(ts.obj_id), emb, pts, valid, nb, fg, n, grid, ts_fp, error,
-                             fg.nonzero().squeeze(1))  # fmt: skip
+                             fg.nonzero().squeeze(1), classic)  # fmt: skip
         self.objects[int(ts.obj_id)] = entry
         self.last_template_time = time.perf_counter() - t0
         return entry
@@ -401,7 +431,7 @@ class PoseEstimator:
         inside = (orig[:, 0] >= -0.5) & (orig[:, 0] <= Wimg - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= Himg - 0.5)
         if not inside.any():
             return "no test patch inside the image"
-        return _Instance(i, det, crop, inside)
+        return _Instance(i, det, crop, inside, (Himg, Wimg))
 
     def _mask_patches(self, inst: _Instance) -> str | None:
         """Restrict ``inst.test_fg`` to the patches the detection mask covers (>= ``mask_patch_fraction``); the reason
@@ -415,6 +445,7 @@ class PoseEstimator:
         m = np.asarray(det.mask)
         m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else m.astype(np.uint8)  # no copy
         mc = warp_to_crop(m8, inst.crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
+        inst.crop_mask = mc.astype(bool)
         n = S // p  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
         counts = mc.reshape(n, p, S).sum(axis=1, dtype=np.int32).reshape(n, n, p).sum(axis=2)
         frac = (counts / float(p * p)).reshape(-1)
@@ -486,18 +517,63 @@ class PoseEstimator:
 
         image_t: the image on the device ([1, 3, H, W] float in [0, 1]) for torch crops; None = OpenCV crops.
         """
+        out, matches_np, crops = self._describe_and_match(image, entry, insts, timings, image_t)
+        matcher = self.config.matcher
+        t0 = time.perf_counter()
+        centres = patch_centres((self.config.crop_size // self.patch,) * 2, self.patch)
+        states: list[dict[str, dict]] = [{} for _ in insts]  # per instance: matcher name -> its PnP state
+        fails: list[dict[str, PoseEstimate]] = [{} for _ in insts]
+        for k, inst in enumerate(insts):
+            if out[k] is not None:  # failed on its mask
+                continue
+            steps = []
+            if matcher in ("learned", "both"):
+                steps.append(("learned", lambda: self._pnp_tasks(inst, entry, matches_np[k], centres)))
+            if matcher in ("classic", "both"):
+                crop = crops[k] if crops is not None else warp_to_crop(image, inst.crop)
+                steps.append(("classic", lambda: self._classic_tasks(inst, entry, crop, matches_np[k], timings)))
+            for name, step in steps:
+                try:
+                    r = step()
+                except Exception as e:  # one instance must never stop the image
+                    log.exception("%s pose of detection %d failed", name, inst.index)
+                    r = PoseEstimate.failure(entry.obj_id, f"{name} PnP stage raised {type(e).__name__}: {e}",
+                                             det_index=inst.index, det_score=float(inst.det.score))  # fmt: skip
+                if isinstance(r, PoseEstimate):
+                    fails[k][name] = r
+                else:
+                    states[k][name] = r
+        timings["pnp"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        finished = self._solve_states(insts, entry, states)
+        for k, inst in enumerate(insts):
+            if out[k] is None:
+                out[k] = self._choose(inst, entry, states[k], {**fails[k], **finished.get(k, {})})
+        timings["pnp"] += time.perf_counter() - t0
+        return [e for e in out if e is not None]
+
+    def _describe_and_match(self, image: np.ndarray, entry: _ObjectEntry, insts: list[_Instance],
+                            timings: dict[str, float], image_t: Tensor | None
+                            ) -> tuple[list[PoseEstimate | None], list[dict | None], np.ndarray | None]:  # fmt: skip
+        """Crops -> descriptors -> learned matches of a chunk, and the detection masks -> test foreground patches.
+
+        Returns (per instance: a failure or None, its learned matches (``BatchedMatches.to_numpy``, None without a
+        descriptor provider), the host crops [B, S, S, 3] uint8 when they were made on the host).
+        """
         dev = self.device
         t0 = time.perf_counter()
-        if image_t is not None:
-            x = warp_to_crops(image_t, [inst.crop for inst in insts])  # [B, 3, S, S] float in [0, 1]
-        else:
-            crops = np.stack([warp_to_crop(image, inst.crop) for inst in insts])  # [B, S, S, 3] uint8
-            x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
-        if image_t is not None and getattr(self.provider, "sync_timing", False):
-            _sync(dev)  # the grid_sample is asynchronous: without this its time would land in the backbone's
-        timings["crop"] += time.perf_counter() - t0
-
-        desc = self.provider.describe(x, [(inst.det, inst.crop) for inst in insts], entry.embedding, timings)
+        crops = None
+        desc = None
+        if self.provider is not None:
+            if image_t is not None:
+                x = warp_to_crops(image_t, [inst.crop for inst in insts])  # [B, 3, S, S] float in [0, 1]
+            else:
+                crops = np.stack([warp_to_crop(image, inst.crop) for inst in insts])  # [B, S, S, 3] uint8
+                x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
+            if image_t is not None and getattr(self.provider, "sync_timing", False):
+                _sync(dev)  # the grid_sample is asynchronous: without this its time would land in the backbone's
+            timings["crop"] += time.perf_counter() - t0
+            desc = self.provider.describe(x, [(inst.det, inst.crop) for inst in insts], entry.embedding, timings)
 
         # Detection masks -> test foreground patches on the host, while the device still runs the network (describe
         # only queues its work unless sync_timing). An instance whose mask covers no patch votes nothing and fails.
@@ -508,6 +584,9 @@ class PoseEstimator:
             if reason is not None:
                 out[k] = PoseEstimate.failure(entry.obj_id, reason, det_index=inst.index,
                                               det_score=float(inst.det.score))  # fmt: skip
+        if desc is None:
+            timings["crop"] += time.perf_counter() - t0
+            return out, [None] * len(insts), crops
         test_fg = torch.from_numpy(np.stack([inst.test_fg for inst in insts]))
         if dev.type == "cuda":  # a pageable copy may wait for the queued network; a pinned one does not
             test_fg = test_fg.pin_memory()
@@ -520,46 +599,41 @@ class PoseEstimator:
                                             template_fg_index=entry.fg_index)  # fmt: skip
         matches_np = matches.to_numpy()  # one device -> host copy for the chunk
         timings["matching"] += time.perf_counter() - t0
+        return out, matches_np, crops
 
-        t0 = time.perf_counter()
-        centres = patch_centres(desc.image_grid, self.patch)
-        states: list[dict | None] = [None] * len(insts)
-        tasks = []  # (instance position, view, X, x, K): every RANSAC of the chunk, run in one thread pool
-        for k, (inst, m) in enumerate(zip(insts, matches_np)):
-            if out[k] is not None:  # failed on its mask
+    def _solve_states(self, insts: list[_Instance], entry: _ObjectEntry, states: list[dict[str, dict]]
+                      ) -> dict[int, dict[str, PoseEstimate]]:  # fmt: skip
+        """Every RANSAC of the chunk (one thread pool, or one device batch per matcher), then each state's pose."""
+        dev = self.device
+        per: dict[tuple[int, str], list[tuple[int, PnPResult]]] = {}
+        refits: dict[tuple[int, str], tuple] = {}
+        for name in ("learned", "classic"):
+            todo = [k for k in range(len(insts)) if name in states[k]]
+            if not todo:
                 continue
-            try:
-                r = self._pnp_tasks(inst, entry, m, centres)
-            except Exception as e:  # one instance must never stop the image
-                log.exception("pose of detection %d failed", inst.index)
-                r = PoseEstimate.failure(entry.obj_id, f"PnP stage raised {type(e).__name__}: {e}",
-                                         det_index=inst.index, det_score=float(inst.det.score))  # fmt: skip
-            if isinstance(r, PoseEstimate):
-                out[k] = r
+            cfg = states[todo[0]][name]["cfg"]
+            tasks = [(k, view, states[k][name]["X"][sel], states[k][name]["x"][sel], insts[k].crop.K)
+                     for k in todo for view, sel in states[k][name]["groups"]]  # fmt: skip
+            if self.pnp_backend == "torch":
+                rs = _safe_pnp_batched([(tk[2], tk[3], tk[4]) for tk in tasks], cfg, dev)
+                results = [(tk[0], tk[1], r) for tk, r in zip(tasks, rs)]
             else:
-                states[k] = r
-                tasks += [(k, view, r["X"][sel], r["x"][sel], inst.crop.K) for view, sel in r["groups"]]
-        cfg = self.config.pnp
-        if self.pnp_backend == "torch":
-            rs = _safe_pnp_batched([(tk[2], tk[3], tk[4]) for tk in tasks], cfg, dev)
-            results = [(tk[0], tk[1], r) for tk, r in zip(tasks, rs)]
-        else:
-            results = self._map(lambda task: (task[0], task[1], _safe_pnp(task[2], task[3], task[4], cfg)), tasks)
-        per_inst: dict[int, list[tuple[int, PnPResult]]] = {}
-        for k, view, r in results:
-            per_inst.setdefault(k, []).append((view, r))
-        todo = [k for k in range(len(insts)) if states[k] is not None]
-        refits: dict[int, tuple] = {}
-        if self.pnp_backend == "torch" and cfg.per_template and cfg.refit_all:
-            # the final fit on all kept templates' matches, for every instance in one device call (not one OpenCV LM
-            # per instance on the host after the batched RANSAC)
-            refits = self._refit_batched(insts, states, per_inst, todo, cfg, dev)
-        finished = self._map(lambda k: self._pnp_finish(insts[k], entry, states[k], per_inst.get(k, []),
-                                                        refits.get(k)), todo)  # fmt: skip
-        for k, est in zip(todo, finished):
-            out[k] = est
-        timings["pnp"] += time.perf_counter() - t0
-        return [e for e in out if e is not None]
+                results = self._map(lambda tk: (tk[0], tk[1], _safe_pnp(tk[2], tk[3], tk[4], cfg)), tasks)
+            for k, view, r in results:
+                per.setdefault((k, name), []).append((view, r))
+            if self.pnp_backend == "torch" and cfg.per_template and cfg.refit_all:
+                # the final fit on all kept templates' matches, for every instance in one device call (not one
+                # OpenCV LM per instance on the host after the batched RANSAC)
+                st = {k: states[k][name] for k in todo}
+                got = self._refit_batched(insts, st, {k: per.get((k, name), []) for k in todo}, todo, cfg, dev)
+                refits.update({(k, name): r for k, r in got.items()})
+        keys = [(k, name) for k in range(len(insts)) for name in states[k]]
+        done = self._map(lambda kn: self._pnp_finish(insts[kn[0]], entry, states[kn[0]][kn[1]], per.get(kn, []),
+                                                     refits.get(kn)), keys)  # fmt: skip
+        finished: dict[int, dict[str, PoseEstimate]] = {}
+        for (k, name), est in zip(keys, done):
+            finished.setdefault(k, {})[name] = est
+        return finished
 
     def _map(self, fn, items: list) -> list:
         """``fn`` over ``items`` in a thread pool (OpenCV releases the GIL), in order; serial for one worker/item."""
@@ -575,7 +649,7 @@ class PoseEstimator:
     def _pnp_tasks(self, inst: _Instance, entry: _ObjectEntry, m: dict, centres: np.ndarray) -> PoseEstimate | dict:
         """2D-3D correspondences of one instance and its RANSAC problems, or a failure when there are too few."""
         info = {"det_index": inst.index, "det_score": float(inst.det.score), "num_fg_patches": m["num_fg"],
-                "top_template": m["top"], "kept_templates": m["kept"]}  # fmt: skip
+                "top_template": m["top"], "kept_templates": m["kept"], "matcher": "learned"}  # fmt: skip
         ok3d = entry.valid[m["template"], m["template_patch"]]
         tmpl = m["template"][ok3d]
         X = entry.points[tmpl, m["template_patch"][ok3d]]  # [k, 3] object mm
@@ -598,7 +672,111 @@ class PoseEstimator:
             else:
                 groups.append((view, sel))
         return {"info": info, "X": X, "x": x, "tmpl": tmpl, "test_patch": m["test_patch"][ok3d], "groups": groups,
-                "reasons": reasons, "num_fg": m["num_fg"], "kept": m["kept"]}  # fmt: skip
+                "reasons": reasons, "num_fg": m["num_fg"], "kept": m["kept"], "cfg": cfg,
+                "name": "learned"}  # fmt: skip
+
+    def _classic_mask(self, inst: _Instance) -> np.ndarray:
+        """[S, S] bool where the classic test keypoints may lie: the warped detection mask, else the part of the crop
+        inside the image, eroded by ``ClassicConfig.border_px`` (the black border's edge is no object feature)."""
+        if inst.crop_mask is not None:
+            return inst.crop_mask
+        import cv2
+
+        S = self.config.crop_size
+        H, W = inst.image_hw
+        inside = warp_to_crop(np.ones((H, W), np.uint8), inst.crop, interpolation=cv2.INTER_NEAREST)
+        b = int(self.config.classic.border_px)
+        if b > 0:
+            inside = cv2.erode(inside, np.ones((2 * b + 1, 2 * b + 1), np.uint8), borderValue=0)
+        return inside.reshape(S, S).astype(bool)
+
+    def _classic_tasks(self, inst: _Instance, entry: _ObjectEntry, crop: np.ndarray, m: dict | None,
+                       timings: dict[str, float]) -> PoseEstimate | dict:  # fmt: skip
+        """Classic (OpenCV feature) correspondences of one instance and its RANSAC problems, or a failure.
+
+        crop [S, S, 3] uint8: the test crop; m: the instance's learned matches, whose kept templates are matched when
+        the network voted, else classic retrieval picks them (:func:`.classic_matching.retrieve`).
+        """
+        t0 = time.perf_counter()
+        cc = self.config.classic
+        info = {"det_index": inst.index, "det_score": float(inst.det.score), "matcher": "classic",
+                "num_fg_patches": int(inst.test_fg.sum())}  # fmt: skip
+        tmpl = entry.classic
+        if tmpl is None or len(tmpl.desc) == 0:
+            return PoseEstimate.failure(entry.obj_id, f"templates of object {entry.obj_id} have no {cc.feature} "
+                                        "keypoints with a 3D point (textureless?)", **info)  # fmt: skip
+        feats = crop_features(crop, self._classic_mask(inst), cc)
+        votes = list(m["kept"]) if m is not None else []
+        mode = ("votes" if votes else "retrieval") if cc.views == "auto" else cc.views
+        views = votes if mode in ("votes", "union") else []
+        if mode in ("retrieval", "union") or not views:
+            views = views + [v for v in retrieve(feats, tmpl, cc)[0] if v not in views]
+        cm = match_views(feats, tmpl, views, cc)
+        timings["classic"] = timings.get("classic", 0.0) + time.perf_counter() - t0
+        info.update(top_template=views[0] if views else -1, kept_templates=views, num_correspondences=len(cm.X))
+        if self.debug:
+            self.last_debug.setdefault(inst.index, {})["classic"] = {
+                "crop": inst.crop, "points2d": cm.x, "points3d": cm.X, "template": cm.template, "keypoints": feats.uv}
+        if len(cm.X) < cc.min_matches:
+            return PoseEstimate.failure(entry.obj_id, f"only {len(cm.X)} {cc.feature} matches (need {cc.min_matches}; "
+                                        f"{len(feats)} keypoints in the crop)", **info)  # fmt: skip
+        base = self.config.pnp
+        cfg = dataclasses.replace(base, reprojection_error=cc.reprojection_error, per_template=not cc.pool_templates,
+                                  min_inliers=max(base.min_inliers, cc.min_inliers))  # fmt: skip
+        need = max(4, cfg.min_correspondences, cfg.min_inliers)
+        groups, reasons = [], []
+        for view, sel in ([(v, cm.template == v) for v in views] if cfg.per_template
+                          else [(-1, np.ones(len(cm.X), bool))]):  # fmt: skip
+            if sel.sum() < need:
+                reasons.append(f"view {view}: {int(sel.sum())} {cc.feature} matches (need {need})")
+            else:
+                groups.append((view, sel))
+        p, n = self.patch, self.config.crop_size // self.patch
+        cells = np.clip(np.floor((cm.x + 0.5) / p).astype(np.int64), 0, n - 1)  # the patch holding each keypoint
+        return {"info": info, "X": cm.X, "x": cm.x, "tmpl": cm.template, "test_patch": cells[:, 1] * n + cells[:, 0],
+                "groups": groups, "reasons": reasons, "num_fg": info["num_fg_patches"], "kept": views, "cfg": cfg,
+                "name": "classic"}  # fmt: skip
+
+    def _choose(self, inst: _Instance, entry: _ObjectEntry, states: dict[str, dict], results: dict[str, PoseEstimate]
+                ) -> PoseEstimate:  # fmt: skip
+        """One matcher's result; for "both", the union of the two match sets decides and fits the pose.
+
+        Each successful pose is scored on ALL correspondences: the fraction of the learned matches it explains (at
+        the learned threshold) plus the fraction of the classic ones (at the classic threshold), so each matcher's
+        evidence counts the same however many matches it made (patch matches outnumber keypoints ten to one, and
+        a lost network's many wrong matches must not outvote the keypoints). The best pose is then polished by
+        Levenberg-Marquardt on its union inliers (``_refit_union``), where the precise keypoints and the dense
+        patches both constrain it.
+        """
+        if len(results) == 1:
+            return next(iter(results.values()))
+        ok = [e for e in results.values() if e.success]
+        if not ok:
+            first = results.get("learned") or next(iter(results.values()))
+            reason = "; ".join(f"{n}: {e.reason}" for n, e in results.items())
+            return dataclasses.replace(first, reason=reason, matcher="both")
+        if len(ok) == 1:  # the other matcher's matches gave no pose of their own: not trusted in a joint fit either
+            return ok[0]
+        sets = [(st["X"], st["x"], st["cfg"].reprojection_error, st["test_patch"]) for st in states.values()]
+        K = inst.crop.K
+        cands = []
+        for e in ok:
+            Tc = pose_to_crop(e.T, inst.crop)
+            frac = sum(float(m.mean()) if len(m) else 0.0 for m in _union_inliers(sets, K, Tc[:3, :3], Tc[:3, 3]))
+            cands.append((frac, e.inliers, e, Tc))
+        _, _, best, Tc = max(cands, key=lambda c: c[:2])
+        fit = _refit_union(sets, K, Tc[:3, :3], Tc[:3, 3], self.config.pnp.min_inliers)
+        if fit is None:
+            return best
+        R, t, masks, err = fit
+        T_crop = np.eye(4)
+        T_crop[:3, :3], T_crop[:3, 3] = R, t
+        T = pose_from_crop(T_crop, inst.crop)
+        explained = len(np.unique(np.concatenate([st[3][m] for st, m in zip(sets, masks)])))
+        return dataclasses.replace(best, R=T[:3, :3].copy(), t=T[:3, 3].copy(),
+                                   score=explained / max(1, best.num_fg_patches),
+                                   inliers=int(sum(int(m.sum()) for m in masks)), mean_error_px=err,
+                                   num_correspondences=sum(len(st[0]) for st in sets), matcher="both")  # fmt: skip
 
     @staticmethod
     def _best_view(results: list[tuple[int, PnPResult]]) -> tuple[PnPResult, int] | None:
@@ -636,7 +814,7 @@ class PoseEstimator:
         """Best hypothesis by inliers (ties: lower error), optional refit on all templates' inliers, original camera.
 
         refit: that refit already done (``_refit_batched``); None = done here when the config asks for it."""
-        cfg = self.config.pnp
+        cfg = st["cfg"]
         info, X, x = st["info"], st["X"], st["x"]
         reasons = list(st["reasons"]) + [f"view {v}: {r.reason}" for v, r in results if not r.success]
         best = self._best_view(results)
@@ -662,6 +840,58 @@ class PoseEstimator:
             inliers=int(len(inl)), template_index=int(view), success=True, reason=None,
             mean_error_px=float(err_px), **info,
         )  # fmt: skip
+
+
+def _union_inliers(sets: list[tuple], K: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[np.ndarray]:
+    """Per correspondence set (X [n, 3], x [n, 2], threshold px, ...): the matches the crop pose (R, t) reprojects
+    within that set's threshold (and in front of the camera), as bool masks."""
+    out = []
+    for X, x, thr, *_ in sets:
+        cam = X @ R.T + t
+        z = cam[:, 2]
+        uv = (cam @ K.T)[:, :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[:, None]
+        out.append((z > 0) & (np.linalg.norm(uv - x, axis=1) < thr))
+    return out
+
+
+def _refit_union(sets: list[tuple], K: np.ndarray, R: np.ndarray, t: np.ndarray, min_inliers: int = 4,
+                 rounds: int = 2) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], float] | None:
+    """Levenberg-Marquardt on the union of the sets' inliers (each at its own threshold), inliers recomputed
+    between rounds. Returns (R, t, inlier masks per set, mean inlier error px), or None when too few agree or LM
+    fails (the caller keeps its pose).
+
+    The sets are weighted by inverse variance, taking each set's noise to scale with its threshold: a match of a set
+    with a threshold k times tighter counts round(k^2) times (OpenCV's LM has no weights, so it is repeated).
+    """
+    import cv2
+
+    top = max(s[2] for s in sets)
+    reps = [max(1, int(round((top / s[2]) ** 2))) for s in sets]
+    masks = _union_inliers(sets, K, R, t)
+    for _ in range(rounds):
+        if sum(int(m.sum()) for m in masks) < max(4, min_inliers):
+            return None
+        X = np.concatenate([np.repeat(s[0][m], n, axis=0) for s, m, n in zip(sets, masks, reps)])
+        x = np.concatenate([np.repeat(s[1][m], n, axis=0) for s, m, n in zip(sets, masks, reps)])
+        try:
+            rv, tv = cv2.solvePnPRefineLM(X, x, K, None, cv2.Rodrigues(R)[0], t.reshape(3, 1).copy())
+        except cv2.error:
+            return None
+        R2, t2 = cv2.Rodrigues(rv)[0], tv.reshape(3)
+        if not (np.isfinite(R2).all() and np.isfinite(t2).all()) or t2[2] <= 0:
+            return None
+        R, t = R2, t2
+        new = _union_inliers(sets, K, R, t)
+        if all(np.array_equal(a, b) for a, b in zip(new, masks)):
+            break
+        masks = new
+    if sum(int(m.sum()) for m in masks) < max(4, min_inliers):
+        return None
+    errs = []
+    for (X, x, *_), m in zip(sets, masks):
+        cam = X[m] @ R.T + t
+        errs.append(np.linalg.norm((cam @ K.T)[:, :2] / cam[:, 2:3] - x[m], axis=1))
+    return R, t, masks, float(np.concatenate(errs).mean())
 
 
 def _safe_pnp(X: np.ndarray, x: np.ndarray, K: np.ndarray, cfg: PnPConfig) -> PnPResult:

@@ -292,6 +292,7 @@ class PoseEstimate:
     top_template: int = -1  # top-voted view
     kept_templates: list[int] = field(default_factory=list)
     mean_error_px: float = float("nan")  # mean inlier reprojection error (crop px)
+    matcher: str = ""  # whose correspondences gave it: "learned" or "classic" ("both": both failed)
 
     @property
     def T(self) -> np.ndarray:
