@@ -26,7 +26,7 @@ from opformer_mf.estimator.pnp import patch_centres, template_patch_points
 from opformer_mf.geometry import icosphere, make_K, rotation_angle_deg
 from opformer_mf.templates.cad import templates_from_mesh
 from opformer_mf.templates.mesh import Mesh
-from opformer_mf.templates.procedural import make_textured_object
+from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.templates.renderer import Renderer
 
 SIZE = 224
