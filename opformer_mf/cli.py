@@ -51,6 +51,10 @@ class _Choices:
 
 
 NERF_PRESETS = _Choices("opformer_mf.nerf.config", "PRESETS")
+MATCHERS = ("learned", "classic", "both")
+MATCHER_HELP = ("2D-3D matches from the network's descriptors (learned), OpenCV SIFT keypoints between the crop and "
+                "the templates (classic: no training, good on textured objects at enough pixels), or the better pose "
+                "of the two refitted on both (both). Default learned")
 DEVICE_HELP = f"{devices.DEVICE_HELP} (default auto: CUDA when available)"
 
 
@@ -263,6 +267,7 @@ def _add_estimate(sub) -> None:
                         "~/.cache/opformer-mf/embeddings)")  # fmt: skip
     p.add_argument("--allow-failures", action="store_true",
                    help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
+    p.add_argument("--matcher", choices=MATCHERS, default="learned", help=MATCHER_HELP)
     r = p.add_argument_group("refinement (after the coarse pose)")
     r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
                    help="rgb: render the object at the pose and match the image to the render; depth: ICP of the "
@@ -286,7 +291,7 @@ def _cmd_estimate(args) -> int:
     res = run_estimate(args.templates, args.image, args.K, args.out, bbox=args.bbox, obj_id=args.obj_id,
                        detections=args.detections, scene_id=args.scene_id, im_id=args.im_id, weights=args.weights,
                        random_init=args.random_init, device=args.device, cache_dir=args.cache_dir,
-                       refinement=refinement)  # fmt: skip
+                       refinement=refinement, matcher=args.matcher)  # fmt: skip
     n = len(res["poses"])
     ok = sum(p["success"] for p in res["poses"])
     print(f"{ok}/{n} poses estimated in {res['seconds_total']:.2f} s ({res['seconds']:.2f} s estimating, the rest "
@@ -427,6 +432,7 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--det-threshold", type=float, default=0.1, help="detection task: minimum detection score")
     r.add_argument("--no-vsd", action="store_true", help="score BOP19 without VSD (no rendering)")
     r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
+    r.add_argument("--matcher", choices=MATCHERS, default="learned", help=MATCHER_HELP)
     r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
                    help="pose refinement after PnP (as estimate's --refine; depth uses the test images' depth)")
     r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="refinement updates at most (default 3)")
@@ -450,7 +456,8 @@ def _cmd_bop_run(args) -> int:
                        template_size=args.size, weights=args.weights, random_init=args.random_init,
                        max_images=args.max_images,
                        device=args.device, det_score_threshold=args.det_threshold, use_vsd=not args.no_vsd,
-                       retry_failed=args.retry_failed, refine=args.refine, refine_iters=args.refine_iters)  # fmt: skip
+                       retry_failed=args.retry_failed, refine=args.refine, refine_iters=args.refine_iters,
+                       matcher=args.matcher)  # fmt: skip
     s = run_bop(cfg)
     if "csv" not in s:  # a rank other than 0: rank 0 reports
         return 0

@@ -18,6 +18,7 @@ from opformer_mf.estimator.refine import RefineConfig
 from opformer_mf.files import DataError, atomic_write_json, read_image, read_json, write_png
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
+from opformer_mf.estimator.pipeline import EstimatorConfig
 from opformer_mf.geometry import check_K, make_K
 from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
@@ -137,7 +138,8 @@ def _refine(image: np.ndarray, K: np.ndarray, detections: list[dict], poses: lis
 
 def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, detections: list[dict], out: Path,
                    weights: Path | None = None, random_init: bool = False, device: str = "auto",
-                   cache_dir: Path | None = None, refinement: RefineRequest | None = None) -> dict:
+                   cache_dir: Path | None = None, refinement: RefineRequest | None = None,
+                   matcher: str = "learned") -> dict:
     """Run the estimator (and the refinement asked for) on one image; writes ``out`` (poses JSON), ``out``'s stem
     + ``_overlay.png`` and, when refined, + ``_refine_overlay.png``. A refinement input that cannot be used (depth
     of another size, NaN depth, an object file that is no NeRF or mesh) raises after the coarse poses are written."""
@@ -146,6 +148,7 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     t_start = time.perf_counter()
     image = read_image(image_path)
     est, meta = build_estimator(weights, random_init=random_init, device=device,
+                                config=EstimatorConfig(matcher=matcher),
                                 cache=EmbeddingCache(cache_dir or default_cache_dir()))
     sets = {}
     for d in template_dirs:
@@ -172,13 +175,13 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     for i, p in enumerate(poses):
         rec = {"obj_id": p.obj_id, "success": p.success, "score": p.score, "inliers": p.inliers}
         if p.success:
-            rec.update({"R": p.R.tolist(), "t": p.t.tolist()})
+            rec.update({"R": p.R.tolist(), "t": p.t.tolist(), "matcher": p.matcher})
         else:
             rec["reason"] = p.reason
         if res is not None:
             rec["refine"] = res.instances[i].record()
         records.append(rec)
-    result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"],
+    result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"], "matcher": matcher,
               "seconds": seconds, "seconds_total": seconds_total, "timings": est.last_timings,
               "refine": refine_info, "poses": records}  # fmt: skip
     atomic_write_json(out, result)
@@ -194,8 +197,8 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
 def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path, bbox: str | None = None,
                  obj_id: int | None = None, detections: Path | None = None, scene_id: int | None = None,
                  im_id: int | None = None, weights: Path | None = None, random_init: bool = False,
-                 device: str = "auto", cache_dir: Path | None = None, refinement: RefineRequest | None = None
-                 ) -> dict:
+                 device: str = "auto", cache_dir: Path | None = None, refinement: RefineRequest | None = None,
+                 matcher: str = "learned") -> dict:
     """``opformer-mf estimate``: every input checked first (see the module doc), then :func:`estimate_image`.
 
     ``K``: the --K string (fx,fy,cx,cy or a camera JSON / BOP scene_camera.json with ``im_id``). Either ``bbox``
@@ -235,7 +238,7 @@ def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path,
         raise FileNotFoundError(f"--weights {weights}: model file not found")
     _check_refinement(refinement)
     return estimate_image(template_dirs, image_path, K_, dets, out, weights=weights, random_init=random_init,
-                          device=device, cache_dir=cache_dir, refinement=refinement)  # fmt: skip
+                          device=device, cache_dir=cache_dir, refinement=refinement, matcher=matcher)  # fmt: skip
 
 
 def _check_refinement(req: RefineRequest | None) -> None:

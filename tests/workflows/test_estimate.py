@@ -148,3 +148,17 @@ def test_estimate_refines_with_depth_and_reports_bad_depth(scene, tmp_path, caps
     assert "small.png: is 10x10 but the image is 320x240" in capsys.readouterr().err
     res = json.loads(bad.read_text())  # the coarse poses are written all the same
     assert len(res["poses"]) == 1 and "10x10" in res["refine"]["error"]
+
+
+def test_estimate_matcher_is_passed_and_recorded(scene, tmp_path):
+    d, K, box = scene
+    out = tmp_path / "poses.json"
+    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", "300,300,159.5,119.5",
+            "--bbox", ",".join(str(float(v)) for v in box), "--weights", str(d / "tiny.safetensors"),
+            "--device", "cpu", "--allow-failures", "--out", str(out), "--matcher", "classic"]  # fmt: skip
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    assert res["matcher"] == "classic"
+    assert all(p["matcher"] == "classic" for p in res["poses"] if p["success"])
+    with pytest.raises(SystemExit):
+        main(argv[:-1] + ["banana"])

@@ -22,13 +22,15 @@ class BopRunError(DataError):
 
 
 REFINE_MODES = ("none", "rgb", "depth", "auto")
+MATCHERS = ("learned", "classic", "both")
 
 
 @dataclass
 class BopRunConfig:
     """One BOP run: dataset + split + task -> ``out/METHOD_DATASET-SPLIT.csv``, scores, summary and overlays.
 
-    Estimator options are one field each here (``refine``, ``refine_iters``), passed on by ``estimation``.
+    Estimator options are one field each here (``matcher``, ``refine``, ``refine_iters``), passed on by
+    ``estimation``.
     """
 
     dataset: Path  # BOP dataset root (models[_eval]/, SPLIT/, test_targets_bop19/24.json, default_detections/)
@@ -51,6 +53,7 @@ class BopRunConfig:
     det_score_threshold: float = 0.1  # detection task: detections scoring below are dropped
     max_dets_per_image: int = 100  # detection task: BOP24 evaluates at most 100 estimates per image
     score: str = "product"  # CSV row score, see SCORES
+    matcher: str = "learned"  # learned | classic | both (EstimatorConfig.matcher)
     refine: str = "none"  # none | rgb | depth | auto (depth: the test images' depth; estimator.refine)
     refine_iters: int = 3
     use_vsd: bool = True  # BOP19 scoring with VSD (renders the models_eval meshes)
@@ -72,7 +75,7 @@ class BopRunConfig:
             self.objects = tuple(int(o) for o in self.objects)
         for name, val, ok in (("task", self.task, TASKS), ("onboarding", self.onboarding, ONBOARDING),
                               ("score", self.score, SCORES), ("preset", self.preset, NERF_PRESETS),
-                              ("refine", self.refine, REFINE_MODES)):
+                              ("refine", self.refine, REFINE_MODES), ("matcher", self.matcher, MATCHERS)):
             if val not in ok:
                 raise BopRunError(f"{name} {val!r}: choose one of {', '.join(ok)}")
         if not self.method or any(c in self.method for c in "_-./\\ "):

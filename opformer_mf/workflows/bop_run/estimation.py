@@ -35,9 +35,11 @@ def build_run_estimator(cfg: BopRunConfig, device: str):
     """The run's PoseEstimator (the place where estimator options of BopRunConfig are passed on)."""
     from opformer_mf.estimator.build import build_estimator
     from opformer_mf.estimator.embedding_cache import EmbeddingCache
+    from opformer_mf.estimator.pipeline import EstimatorConfig
 
     # The run's own embedding cache: ranks read from it what the others embedded.
     return build_estimator(cfg.weights, random_init=cfg.random_init, device=device,
+                           config=EstimatorConfig(matcher=cfg.matcher),
                            cache=EmbeddingCache(cfg.out / "embeddings"))  # fmt: skip
 
 
