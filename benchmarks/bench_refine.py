@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from opformer_mf.estimator.pipeline import Detection, OracleProvider
+from opformer_mf.bop.results import Detection
+from opformer_mf.estimator.oracle import OracleProvider
 from opformer_mf.estimator.refine import RefineConfig, refine
 from opformer_mf.geometry import rotation_angle_deg
 

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from opformer_mf.bop.results import pose_row
+from opformer_mf.bop.results import Detection, pose_row
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -99,33 +99,6 @@ _CLASSIC_PATCH = 14  # without a network: the patch grid of the foreground bookk
 # --------------------------------------------------------------------------------------------------------------------
 # inputs and config
 # --------------------------------------------------------------------------------------------------------------------
-@dataclass
-class Detection:
-    """A 2D detection. ``nocs`` (the object's NOCS image [H, W, 3], 0 or NaN off the object) and ``pose`` are ground
-    truth for the test oracle's descriptors (:mod:`.oracle`); real runs leave them None."""
-
-    obj_id: int
-    bbox: np.ndarray  # [4] x, y, w, h in pixels (BOP convention: pixel x covers [x, x + 1))
-    score: float = 1.0
-    mask: np.ndarray | None = None  # [H, W] bool
-    nocs: np.ndarray | None = None  # [H, W, 3] float32
-    pose: np.ndarray | None = None  # [4, 4] GT T_cam_from_obj, for the oracle's viewpoint term only
-
-    @classmethod
-    def coerce(cls, d: Any) -> Detection:
-        """Accept a Detection, a dict (obj_id, bbox, score, mask, nocs) or a tuple (obj_id, bbox[, score[, mask]])."""
-        if isinstance(d, Detection):
-            return d
-        if isinstance(d, Mapping):
-            return cls(int(d["obj_id"]), np.asarray(d["bbox"], dtype=np.float64).reshape(-1),
-                       float(d.get("score", 1.0)), d.get("mask"), d.get("nocs"), d.get("pose"))  # fmt: skip
-        d = tuple(d)
-        if not 2 <= len(d) <= 5:
-            raise ValueError(f"a detection is (obj_id, bbox xywh[, score[, mask[, nocs]]]), got {len(d)} items")
-        return cls(int(d[0]), np.asarray(d[1], dtype=np.float64).reshape(-1), float(d[2]) if len(d) > 2 else 1.0,
-                   d[3] if len(d) > 3 else None, d[4] if len(d) > 4 else None)  # fmt: skip
-
-
 @dataclass(frozen=True)
 class EstimatorConfig:
     crop_size: int = 420  # test crop side (px), a multiple of the patch size

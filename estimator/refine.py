@@ -46,6 +46,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from opformer_mf.bop.results import Detection
 from opformer_mf.files import DataError, read_png16
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.renderable import RenderBatch
@@ -315,8 +316,6 @@ def refine(image: np.ndarray, K: np.ndarray, detections: Sequence[Any], coarse_p
     obj: a Renderable, or {obj_id: Renderable}; depth [H, W] mm (float; integer needs ``depth_scale``) or None;
     provider: the estimator's DescriptorProvider (``PoseEstimator.provider``), needed by the rgb mode.
     """
-    from .pipeline import Detection
-
     t_start = time.perf_counter()
     cfg = config or RefineConfig()
     image = np.asarray(image)
@@ -564,15 +563,20 @@ class _RgbObserver:
             x = torch.from_numpy(np.stack([v.pixels for v in views])).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
         if cfg.subpatch:
             x = torch.cat([x, torch.from_numpy(rb.rgb).to(dev).permute(0, 3, 1, 2).float().div_(255.0)])
-        oracle = None
-        if all(v.nocs is not None for v in views):  # ground truth for oracle descriptors (tests)
-            from .pipeline import OracleInputs
-
-            nocs = [v.nocs for v in views]
-            if cfg.subpatch:
-                nocs += list(np.where(rb.mask[..., None], rb.nocs(frame), np.nan))
-            oracle = OracleInputs(torch.from_numpy(np.stack(nocs).astype(np.float32)).to(dev))
-        return self.provider.describe(x, oracle, emb, {})
+        # What a provider may read besides the pixels: each row's detection and crop camera. The rows are crops
+        # already, so each gets the identity crop of itself, and its ground-truth NOCS (oracle descriptors, tests)
+        # in crop pixels where known.
+        S = cfg.crop_size
+        nocs: list = [v.nocs for v in views]
+        crops = [CropCamera(v.crop.K, np.eye(3), v.crop.K, S) for v in views]
+        if cfg.subpatch:
+            nocs += list(np.where(rb.mask[..., None], rb.nocs(frame), np.nan))
+            crops += crops
+        if any(n is None for n in nocs):
+            nocs = [None] * len(nocs)
+        obj_id = int(self.dets[0].obj_id)
+        rows = [(Detection(obj_id, np.zeros(4), nocs=n), c) for n, c in zip(nocs, crops)]
+        return self.provider.describe(x, rows, emb, {})
 
     def _compare(self, js: list[int], views: list[_View], Tc: np.ndarray, rb: RenderBatch, score: np.ndarray,
                  cand: list, why: list) -> None:  # fmt: skip

@@ -10,9 +10,10 @@ from __future__ import annotations
 import logging
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -362,26 +363,57 @@ def counts_to_rle_string(counts: Sequence[int]) -> str:
 
 @dataclass
 class Detection:
-    scene_id: int
-    im_id: int
-    obj_id: int
-    score: float
-    bbox: tuple[float, float, float, float]  # x, y, w, h (pixels)
-    time: float = -1.0
-    segmentation: dict | None = None  # RLE as stored in the file
-    extra: dict = field(default_factory=dict)
+    """A 2D detection of one object in one image: an entry of a BOP detections file and the estimator's input.
 
-    def mask(self) -> np.ndarray:  # bool [H, W]
-        if self.segmentation is None:
-            raise ValueError(f"detection (scene {self.scene_id}, image {self.im_id}, obj {self.obj_id}) has no mask")
-        return rle_decode(self.segmentation, f"detection scene {self.scene_id} image {self.im_id}")
+    ``mask`` is the decoded bool mask [H, W] (``None`` when there is none, or until `with_mask` decodes
+    ``segmentation``, the RLE as a file stores it). ``nocs`` [H, W, 3] and ``pose`` [4, 4] (T_cam_from_obj, mm) are
+    ground truth for the test oracle (estimator.oracle); real runs leave them None.
+    """
+
+    obj_id: int
+    bbox: np.ndarray  # [4] x, y, w, h in pixels (BOP convention: pixel x covers [x, x + 1))
+    score: float = 1.0
+    mask: np.ndarray | None = None  # [H, W] bool
+    nocs: np.ndarray | None = None  # [H, W, 3] float32
+    pose: np.ndarray | None = None  # [4, 4]
+    scene_id: int = -1
+    im_id: int = -1
+    time: float = -1.0  # detector seconds for the whole image, as the file reports (-1: unknown)
+    segmentation: dict | None = None  # RLE as stored in a detections file
+    extra: dict = field(default_factory=dict)  # the file's other keys, kept for writing it back
+
+    def __post_init__(self) -> None:
+        self.bbox = np.asarray(self.bbox, dtype=np.float64).reshape(-1)
+
+    def with_mask(self) -> Detection:
+        """This detection with ``mask`` decoded from ``segmentation`` (itself when there is nothing to decode)."""
+        if self.mask is not None or self.segmentation is None:
+            return self
+        return replace(self, mask=rle_decode(self.segmentation, f"detection scene {self.scene_id} image {self.im_id}"))
+
+    @classmethod
+    def coerce(cls, d: Any) -> Detection:
+        """A Detection (mask decoded), a dict (obj_id, bbox, score, mask, nocs, pose) or a tuple
+        (obj_id, bbox[, score[, mask[, nocs]]])."""
+        if isinstance(d, Detection):
+            return d.with_mask()
+        if isinstance(d, Mapping):
+            return cls(int(d["obj_id"]), d["bbox"], float(d.get("score", 1.0)), d.get("mask"), d.get("nocs"),
+                       d.get("pose"))  # fmt: skip
+        d = tuple(d)
+        if not 2 <= len(d) <= 5:
+            raise ValueError(f"a detection is (obj_id, bbox xywh[, score[, mask[, nocs]]]), got {len(d)} items")
+        return cls(int(d[0]), d[1], float(d[2]) if len(d) > 2 else 1.0, d[3] if len(d) > 3 else None,
+                   d[4] if len(d) > 4 else None)  # fmt: skip
 
     def to_json(self) -> dict:
+        """The entry of a BOP detections file (the mask RLE-encoded when only the decoded one is held)."""
         d: dict[str, Any] = dict(self.extra)
         d.update(scene_id=int(self.scene_id), image_id=int(self.im_id), category_id=int(self.obj_id),
                  score=float(self.score), bbox=[float(v) for v in self.bbox], time=float(self.time))
-        if self.segmentation is not None:
-            d["segmentation"] = self.segmentation
+        seg = self.segmentation if self.segmentation is not None or self.mask is None else rle_encode(self.mask)
+        if seg is not None:
+            d["segmentation"] = seg
         return d
 
 
@@ -425,8 +457,8 @@ def read_detections_json(path: str | Path, decode_check: bool = True, check_time
             seg = None
         elif decode_check:
             rle_decode(seg, f"{path}: entry {i} segmentation")
-        dets.append(Detection(scene, im, obj, float(score), tuple(float(v) for v in bbox), float(tm), seg,
-                              {k: v for k, v in d.items() if k not in known}))
+        dets.append(Detection(obj, bbox, float(score), scene_id=scene, im_id=im, time=float(tm), segmentation=seg,
+                              extra={k: v for k, v in d.items() if k not in known}))
     if check_times and dets:
         ok, msg, _, _ = check_consistent_timings(np.array([x.scene_id for x in dets]), np.array([x.im_id for x in dets]),
                                                  np.array([x.time for x in dets]))
@@ -451,8 +483,9 @@ def make_detection(scene_id: int, im_id: int, obj_id: int, score: float, mask: n
     if mask is None and bbox is None:
         raise ValueError("give a mask or a bbox")
     seg = rle_encode(mask) if mask is not None else None
-    bb = tuple(float(v) for v in (bbox if bbox is not None else mask_bbox(mask)))
-    return Detection(int(scene_id), int(im_id), int(obj_id), float(score), bb, float(time), seg)  # type: ignore[arg-type]
+    bb = bbox if bbox is not None else mask_bbox(mask)
+    return Detection(int(obj_id), bb, float(score), scene_id=int(scene_id), im_id=int(im_id), time=float(time),
+                     segmentation=seg)
 
 
 def write_detections_json(path: str | Path, dets: Iterable[Detection]) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from opformer_mf.estimator.refine import RefineConfig
 from opformer_mf.files import DataError, atomic_write_json, read_image, read_json, write_png
+from opformer_mf.bop.results import Detection, read_detections_json
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
 from opformer_mf.estimator.pipeline import EstimatorConfig
@@ -87,28 +88,25 @@ def check_box_in_image(box, width: int, height: int, what: str = "--bbox") -> No
 
 
 def load_detections(path: Path, scene_id: int | None = None, im_id: int | None = None,
-                    min_score: float = 0.0) -> list[dict]:
+                    min_score: float = 0.0) -> list[Detection]:
     """A BOP default-detections JSON (filtered to one image when ids are given) or a list of {obj_id, bbox[, score]}."""
     raw = read_json(path)
     if not isinstance(raw, list):
         raise ValueError(f"{path}: detections must be a JSON list")
     if raw and "category_id" in raw[0]:
-        from opformer_mf.bop.results import read_detections_json
-
         out = []
         for d in read_detections_json(path):
             if (scene_id is not None and d.scene_id != scene_id) or (im_id is not None and d.im_id != im_id):
                 continue
             if d.score < min_score:
                 continue
-            out.append({"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
-                        "mask": d.mask() if d.segmentation is not None else None})  # fmt: skip
+            out.append(d)
         return out
     out = []
     for i, d in enumerate(raw):
         if not isinstance(d, dict) or "obj_id" not in d or "bbox" not in d:
             raise ValueError(f"{path}: entry {i} needs obj_id and bbox [x, y, w, h]")
-        out.append({"obj_id": int(d["obj_id"]), "bbox": [float(v) for v in d["bbox"]], "score": float(d.get("score", 1))})
+        out.append(Detection(int(d["obj_id"]), [float(v) for v in d["bbox"]], float(d.get("score", 1))))
     return out
 
 
@@ -155,7 +153,8 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
         ts = TemplateSet.load(d)
         est.add_templates(ts)
         sets[ts.obj_id] = ts
-    unknown = sorted({int(d["obj_id"]) for d in detections} - set(sets))
+    detections = [Detection.coerce(d) for d in detections]
+    unknown = sorted({d.obj_id for d in detections} - set(sets))
     if unknown:
         log.warning("no templates for objects %s: their detections are reported as failures", unknown)
     t0 = time.perf_counter()

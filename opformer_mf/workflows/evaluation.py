@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
-from opformer_mf.bop.results import pose_row, read_detections_json, result_filename, write_pose_csv
+from opformer_mf.bop.results import Detection, pose_row, read_detections_json, result_filename, write_pose_csv
 from opformer_mf.devices import resolve_device
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.files import read_json
@@ -98,8 +98,8 @@ def _target_images(ds: BopDataset) -> list[tuple[int, int]]:
 
 
 def image_detections(rec: ImageRecord, source: str, default_dets: Mapping[tuple[int, int], list] | None = None
-                     ) -> list[dict]:
-    """Detections of one image as PoseEstimator inputs ({obj_id, bbox, score, mask})."""
+                     ) -> list[Detection]:
+    """Detections of one image as PoseEstimator inputs (masks decoded)."""
     if source == "gt":
         if rec.gt_infos is None:
             raise FileNotFoundError(f"{rec.scene_dir}: GT detections need scene_gt_info.json")
@@ -107,13 +107,12 @@ def image_detections(rec: ImageRecord, source: str, default_dets: Mapping[tuple[
         for k, (gt, info) in enumerate(zip(rec.gts, rec.gt_infos)):
             if info.px_count_visib <= 0 or info.bbox_visib[2] <= 0:
                 continue
-            out.append({"obj_id": gt.obj_id, "bbox": [float(v) for v in info.bbox_visib],
-                        "score": float(info.visib_fract), "mask": rec.load_mask(k, visib=True)})  # fmt: skip
+            out.append(Detection(gt.obj_id, [float(v) for v in info.bbox_visib], float(info.visib_fract),
+                                 rec.load_mask(k, visib=True)))  # fmt: skip
         return out
     if source == "default":
         dets = (default_dets or {}).get((rec.scene_id, rec.im_id), [])
-        return [{"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
-                 "mask": d.mask() if d.segmentation is not None else None} for d in dets]  # fmt: skip
+        return [d.with_mask() for d in dets]
     raise ValueError(f"detections must be one of {DETECTIONS}, got {source!r}")
 
 
@@ -327,9 +326,9 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
                                                                                p.R, p.t, t_est))  # fmt: skip
                 if "retrieval" in rows and p.top_template >= 0 and p.obj_id in by_obj:
                     det = dets[p.det_index]
-                    T = retrieval_pose(by_obj[p.obj_id], int(p.top_template), K, det["bbox"], est.config.crop_size,
+                    T = retrieval_pose(by_obj[p.obj_id], int(p.top_template), K, det.bbox, est.config.crop_size,
                                        est.config.crop_pad)  # fmt: skip
-                    rows["retrieval"].append(pose_row(scene_id, im_id, p.obj_id, float(det["score"]), T[:3, :3], T[:3, 3],
+                    rows["retrieval"].append(pose_row(scene_id, im_id, p.obj_id, float(det.score), T[:3, :3], T[:3, 3],
                                                   t_est))  # fmt: skip
         for m, r in rows.items():
             path = out_dir / result_filename(METHOD_NAMES[m], name, split)

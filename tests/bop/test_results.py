@@ -165,9 +165,9 @@ def test_detections_json_round_trip(tmp_path, rng):
     assert [(d.scene_id, d.im_id, d.obj_id, d.score, d.time) for d in back] == \
         [(d.scene_id, d.im_id, d.obj_id, d.score, d.time) for d in dets]
     for d, m in zip(back[:3], masks):
-        assert np.array_equal(d.mask(), m)
+        assert np.array_equal(d.with_mask().mask, m)
     ys, xs = np.nonzero(masks[0])
-    assert back[0].bbox == (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+    assert tuple(back[0].bbox) == (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
     gz = tmp_path / "cnos_ycbv-test.json.gz"
     gz.write_bytes(gzip.compress(p.read_bytes()))
     assert len(read_detections_json(gz)) == 4

@@ -8,7 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from opformer_mf.estimator.icp import ICPConfig, icp_point_to_plane, surface_points
 from opformer_mf.estimator.overlay import COARSE_COLOUR, REFINED_COLOUR, draw_refinement_overlay
-from opformer_mf.estimator.pipeline import Detection, OracleProvider
+from opformer_mf.bop.results import Detection
+from opformer_mf.estimator.oracle import OracleProvider
 from opformer_mf.estimator.pnp import PoseEstimate
 from opformer_mf.estimator.refine import (
     RefineConfig,

@@ -193,7 +193,7 @@ def test_default_detections(synth):
     n_tp = 0
     for d in dets:
         im = by_im[d.im_id]
-        m = d.mask()
+        m = d.with_mask().mask
         assert d.scene_id == 0 and m.shape == (H, W) and m.any()
         assert tuple(d.bbox) == mask_bbox(m)  # COCO box of the segmentation
         k, kind = d.extra["synth_gt_id"], d.extra["synth_kind"]

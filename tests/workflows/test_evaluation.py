@@ -147,7 +147,7 @@ def test_gt_and_default_detections(setup):
     dets = image_detections(rec, "gt")
     assert len(dets) == sum(i.px_count_visib > 0 for i in rec.gt_infos)
     for d in dets:
-        assert d["mask"].shape == (H, W) and d["mask"].any() and len(d["bbox"]) == 4
+        assert d.mask.shape == (H, W) and d.mask.any() and len(d.bbox) == 4
     with pytest.raises(ValueError, match="detections"):
         image_detections(rec, "oracle")
 

@@ -86,8 +86,7 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey,
     t0 = time.perf_counter()
     rec = plan.ds.scene(cfg.split, scene_id).image(im_id)
     image = rec.load_rgb()
-    inputs = [{"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
-               "mask": d.mask() if d.segmentation is not None else None} for d in dets]  # fmt: skip
+    inputs = [d.with_mask() for d in dets]
     poses = est.estimate(image, rec.camera.K, inputs) if inputs else []
     refined = None
     if inputs and cfg.refine != "none":
