@@ -415,7 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
   python -m opformer_mf.estimator.training.loop --data data/tiny --out runs/tiny --model-preset tiny --steps 50 --device cpu
 
   # a run longer than one GPU job: 4 minutes per job, 12 in all, compact state to carry to the next machine
-  python -m opformer_mf.estimator.training.loop --data d224 --out runs/c --max-minutes 12 --job-minutes 4 \
+  python -m opformer_mf.estimator.training.loop --data d224 --out runs/c --max-minutes 12 --job-minutes 4 \\
       --time-schedule --state-precision compact --resume-from carried/state
 
 run folder: state/ (resumable state), model.safetensors (load with
