@@ -65,15 +65,6 @@ class NerfConfig:
     hull_tolerance: float = 0.05  # a cell survives if outside the (dilated) mask in at most this fraction of views
     hull_pad: float = 1.1  # work-frame radius = hull bounding-sphere radius * pad
 
-    # background field of box-mode training (train_nerf(box=...), views without masks; see background.py)
-    bg_n_levels: int = 8
-    bg_log2_hashmap_size: int = 17
-    bg_max_resolution: float = 1024.0  # finest cells over the contracted [-2, 2]^3
-    bg_hidden_dim: int = 32
-    bg_inner: float = 4.0  # radius (work-frame units) of the uncontracted region around the box
-    bg_samples: int = 32  # per ray, after the box exit
-    bg_far_rel: float = 50.0  # far bound = this times the camera's distance from the box centre
-
     # rays per batch: adapted so that a batch holds about target_samples samples (Instant-NGP)
     target_samples: int = 2**18
     init_rays: int = 4096
@@ -150,7 +141,9 @@ class NerfConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "NerfConfig":
+        """The config of a checkpoint or nerf.pt; fields of removed features (``RETIRED_FIELDS``) are dropped."""
         known = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k not in RETIRED_FIELDS}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"NerfConfig: unknown fields {sorted(unknown)}")
@@ -171,10 +164,14 @@ PRESETS: dict[str, dict] = {
         max_resolution=128.0, occ_resolution=64, render_steps=128,
         target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096, occ_warmup_steps=64, lr=2e-2,
         lr_warmup_steps=20, lr_final_factor=0.3, distortion_loss_weight=0.1, log_every=25, checkpoint_every=0,
-        render_chunk_rays=2**13, frame_resolution=64, bg_n_levels=6, bg_log2_hashmap_size=15,
-        bg_max_resolution=256.0, bg_samples=24,
+        render_chunk_rays=2**13, frame_resolution=64,
     ),
 }
+
+# Fields of removed features that older checkpoints and nerf.pt files still carry (the unmasked prototype's
+# background field): ignored when loading.
+RETIRED_FIELDS = frozenset({"bg_n_levels", "bg_log2_hashmap_size", "bg_max_resolution", "bg_hidden_dim", "bg_inner",
+                            "bg_samples", "bg_far_rel"})
 
 # Fields that define the network and frame: a checkpoint can only be resumed with the same values.
 ARCH_FIELDS = (

@@ -17,8 +17,8 @@ inside the box can only be explained by the object voxels: a view's mask is its 
 the caller). Every training batch mixes rays through the box with rays from anywhere in the frame: the far table and
 the room are pinned by the pixels around the object, and the object cannot be painted onto them.
 
-Why this and not a hash-grid NeRF of the scene: the earlier prototype (``background.py``, whose docstring lists
-why) reached mask IoU 0.10-0.14, and a whole-ray contracted hash-grid background (sampled in front of and behind the
+Why this and not a hash-grid NeRF of the scene: an earlier prototype (a hash-grid background behind the object
+box, since removed) reached mask IoU 0.10-0.14, and a whole-ray contracted hash-grid background (sampled in front of and behind the
 box, all pixels) did no better within a CPU budget: on two cores a hash grid + MLP costs ~5-7 us a sample (forward
 + backward), the background's coarse levels fit a blurred copy of every image within tens of steps, and the object
 field's opacity collapsed (0.3 -> 0.006 in 20 steps, even against a pre-trained, frozen background). Explicit grids

@@ -17,7 +17,7 @@ images (except where an RGBA background's alpha is 0: nothing behind is known th
 and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and grad scaling on
 CUDA. The batch adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). On CUDA, everything after marching
 (field, rendering, losses, backward) replays as a CUDA graph per padded batch size (``step_graph.py``,
-``config.cuda_graphs``): the same math as the eager step, which the CPU and box mode run. The hot path has no ``.item()``: the loss/PSNR are read every
+``config.cuda_graphs``): the same math as the eager step, which the CPU runs. The hot path has no ``.item()``: the loss/PSNR are read every
 ``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the
 occupied region's bounds, and one at each eval callback and at the time budget's end).
 
@@ -55,12 +55,10 @@ from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews, PosedViewsError
 from opformer_mf.posed_views import _as_list as _posed_as_list
 
-from .background import BackgroundField, segment_start
 from .config import ARCH_FIELDS, PRESETS, NerfConfig
 from .model import MODEL_FORMAT, NerfModel, resolve_device
 from .rays import Cameras, PixelPool
 from .rendering import distortion_loss
-from .sampling import ray_aabb
 from .step_graph import StepBatch, StepGraphs
 from .visual_hull import work_frame_and_hull
 
@@ -220,35 +218,11 @@ def box_frame_and_hull(box: np.ndarray, resolution: int, device: torch.device) -
     return ObjectFrame(center=c, radius=r), torch.from_numpy(hull).to(device)
 
 
-@torch.no_grad()
-def _box_silhouettes(images: list[np.ndarray], cams: Cameras, lo: Tensor, hi: Tensor) -> list[np.ndarray]:
-    """Per view bool [H, W]: the pixel's ray passes through the box (where the object field can contribute)."""
-    out = []
-    for i, img in enumerate(images):
-        H, W = img.shape[:2]
-        vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=lo.device),
-                                torch.arange(W, dtype=torch.float32, device=lo.device), indexing="ij")  # fmt: skip
-        view = torch.full((H * W,), i, dtype=torch.int64, device=lo.device)
-        o, d, _ = cams.rays(view, uu.reshape(-1), vv.reshape(-1))
-        t_near, t_far = ray_aabb(o, d, lo, hi)
-        out.append((t_far > t_near.clamp(min=0.0)).view(H, W).cpu().numpy())
-    return out
-
-
 def _all_true_masks(views) -> bool:
     try:
         return all(np.asarray(m).dtype == np.bool_ and np.asarray(m).all() for m in _as_list(views.masks, "masks"))
     except (AttributeError, ValueError):
         return False  # validate_views names the problem
-
-
-def _background_field(config: NerfConfig) -> BackgroundField:
-    c = config
-    return BackgroundField(
-        n_levels=c.bg_n_levels, log2_hashmap_size=c.bg_log2_hashmap_size, max_resolution=c.bg_max_resolution,
-        hidden_dim=c.bg_hidden_dim, inner=c.bg_inner, n_samples=c.bg_samples, far_rel=c.bg_far_rel,
-        backend=c.hashgrid_backend,
-    )  # fmt: skip
 
 
 def train_nerf(
@@ -258,7 +232,6 @@ def train_nerf(
     resume: bool = True,
     progress: bool = True,
     box: np.ndarray | None = None,
-    experimental_unmasked: bool = False,
     eval_at: Sequence[float] = (),
     on_eval: Callable[[NerfModel, dict], object] | None = None,
 ) -> NerfModel:
@@ -275,21 +248,16 @@ def train_nerf(
 
     Views *without* masks (every mask all True) are refused with NotImplementedError: derive masks first with
     ``opformer_mf.nerf.object_masks`` (the layered mask field; ``opformer-mf capture`` does), then train on them.
-    ``experimental_unmasked=True`` runs the superseded prototype: every pixel's real colour is supervised, what lies
-    behind the box is explained by a background field (``background.py``, whose docstring says why it fails), no
-    opacity/mask loss; its opacity masks reached only IoU ~0.1-0.2 against the true masks. Anything inside the box
-    counts as object: its bottom face must lie above the supporting table.
     """
     config = config or NerfConfig()
     box = None if box is None else check_box(box)
-    unmasked = box is not None and _all_true_masks(views)
-    if unmasked and not experimental_unmasked:
+    if box is not None and _all_true_masks(views):
         raise NotImplementedError(
             "train_nerf: the views have no masks (all True). Derive them first with "
             "opformer_mf.nerf.object_masks.train_mask_field (as opformer-mf capture does without --masks) or give "
-            "real masks; experimental_unmasked=True runs the superseded prototype (mask IoU ~0.1)"
+            "real masks"
         )
-    validate_views(views, check_masks=not unmasked)
+    validate_views(views)
     images, masks, K, T, names = _view_arrays(views)
     backgrounds = getattr(views, "backgrounds", None)
     if backgrounds is not None:
@@ -301,8 +269,6 @@ def train_nerf(
                              f"{backgrounds[0].shape if backgrounds else None}")  # fmt: skip
     dev = resolve_device(config.device)
     t0 = time.perf_counter()
-    if unmasked:  # masks carry no information: leave them out of the fingerprint
-        masks = [np.ones(img.shape[:2], bool) for img in images]
     fp = views_fingerprint(images, masks, K, T, box, backgrounds)
     out = Path(out_dir) if out_dir is not None else None
 
@@ -330,14 +296,6 @@ def train_nerf(
             model = NerfModel(config, frame, hull.cpu(), box=box)
         model = model.to(dev)
     start = int(ckpt["step"]) if ckpt is not None else 0
-    bgf: BackgroundField | None = None
-    if unmasked:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(config.seed + 1)
-            bgf = _background_field(config)
-        if ckpt is not None:
-            bgf.load_state_dict(ckpt["background"])
-        bgf = bgf.to(dev)
 
     use_amp = dev.type == "cuda" and config.amp
     field = model.field
@@ -346,11 +304,6 @@ def train_nerf(
         {"params": enc_params, "weight_decay": 0.0},
         {"params": field.mlp_parameters(), "weight_decay": config.mlp_weight_decay},
     ]
-    if bgf is not None:
-        groups += [
-            {"params": [bgf.encoding.params], "weight_decay": 0.0},
-            {"params": bgf.mlp_parameters(), "weight_decay": config.mlp_weight_decay},
-        ]
     opt = torch.optim.Adam(
         groups,
         lr=config.lr, betas=config.betas, eps=config.eps, fused=dev.type == "cuda",
@@ -396,8 +349,6 @@ def train_nerf(
             trainer={"n_rays": n_rays, "samples_per_ray": -1.0 if spr is None else spr, "device": dev.type,
                      "elapsed_s": seconds},
         )  # fmt: skip
-        if bgf is not None:
-            payload["background"] = bgf.state_dict()
         path = _save_checkpoint(out, step, payload, config.keep_checkpoints)
         paused[0] += _clock() - t_ck  # checkpoints are not training time
         log.debug("checkpoint %s", path)
@@ -417,12 +368,8 @@ def train_nerf(
         return model
 
     cams = Cameras.create(K, T, model.frame, dev)
-    if bgf is not None:
-        box_lo, box_hi = model.field.bound_lo.clone(), model.field.bound_hi.clone()
-        # "fg" = pixels whose ray crosses the box; the band around that silhouette trains the background only.
-        masks = _box_silhouettes(images, cams, box_lo, box_hi)
     pool = PixelPool.build(images, masks, dev, band_rel=config.band_rel, band_min_px=config.band_min_px,
-                           backgrounds=backgrounds if bgf is None else None, edge_px=config.edge_band_px)
+                           backgrounds=backgrounds, edge_px=config.edge_band_px)
     renderer = model.renderer()
     renderer.resolved_sampler()
     field.encoding.resolved_backend(dev)
@@ -435,9 +382,9 @@ def train_nerf(
         log.info("NeRF: distortion loss off (edge band of %.3g px on derived masks)", config.edge_band_px)
         loss_cfg = dataclasses.replace(config, distortion_loss_weight=0.0)
     # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
-    # sampler's compositing, no background field (its rays are resampled inside).
+    # sampler's compositing.
     graphs = None
-    if config.cuda_graphs and dev.type == "cuda" and bgf is None and renderer.resolved_sampler() == "torch":
+    if config.cuda_graphs and dev.type == "cuda" and renderer.resolved_sampler() == "torch":
         graphs = StepGraphs(lambda b: _batch_loss(renderer, loss_cfg, b)[:2], [p for g in groups for p in g["params"]],
                             scaler, autocast=model.autocast)  # fmt: skip
     log.info(
@@ -468,21 +415,15 @@ def train_nerf(
             jit = torch.rand(2, n_rays, device=dev, generator=gen) - 0.5
             u, v = u + jit[0], v + jit[1]
         o, d, _ = cams.rays(pool.view[idx], u, v)
-        if bgf is None:
-            bg = torch.rand(n_rays, 3, device=dev, generator=gen)
-            supervised = is_fg  # pixels whose target is their real colour
-            bce_w = torch.ones(n_rays, device=dev)
-            if pool.edge is not None:  # near a mask edge: the real colour over the known background
-                edge = pool.edge[idx]
-                bg = torch.where(edge[:, None], pool.bg_rgb[idx].float() * (1.0 / 255.0), bg)
-                supervised = is_fg | edge
-                bce_w = (~edge).float()  # the mask is not trusted near its edges
-            target = torch.where(supervised[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
-        else:  # box mode: every pixel's real colour; behind the box, the background field
-            target = pool.rgb[idx].float() * (1.0 / 255.0)
-            bce_w = torch.zeros(n_rays, device=dev)  # no mask: no opacity target
-            with model.autocast():
-                bg = bgf.render(o, d, segment_start(o, d, box_lo, box_hi)[0], stratified=True, generator=gen).float()
+        bg = torch.rand(n_rays, 3, device=dev, generator=gen)
+        supervised = is_fg  # pixels whose target is their real colour
+        bce_w = torch.ones(n_rays, device=dev)
+        if pool.edge is not None:  # near a mask edge: the real colour over the known background
+            edge = pool.edge[idx]
+            bg = torch.where(edge[:, None], pool.bg_rgb[idx].float() * (1.0 / 255.0), bg)
+            supervised = is_fg | edge
+            bce_w = (~edge).float()  # the mask is not trusted near its edges
+        target = torch.where(supervised[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
         with model.autocast():
             samples = renderer.sample(o, d, stratified=True, generator=gen)
         batch = StepBatch(o, d, samples, target, bg, is_fg.float(), bce_w,

@@ -1,4 +1,4 @@
-"""train_nerf(box=...): frame and hull from a box, empty outside it; unmasked views refused unless experimental."""
+"""train_nerf(box=...): frame and hull from a box, empty outside it; unmasked views refused."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import torch
 
 from nerf_synthetic import CENTER, RADII, make_views
 from opformer_mf.nerf import NerfConfig, ViewsError, train_nerf, validate_views
-from opformer_mf.nerf.background import BackgroundField, segment_start
 from opformer_mf.nerf.model import NerfModel
 from opformer_mf.nerf.trainer import box_frame_and_hull
 from opformer_mf.posed_views import PosedViews, PosedViewsError
@@ -27,8 +26,7 @@ def micro_config(**kw) -> NerfConfig:
         steps=8, n_levels=4, log2_hashmap_size=10, base_resolution=4, max_resolution=32.0, hidden_dim=16,
         occ_resolution=16, render_steps=64, target_samples=2048, init_rays=256, min_rays=64, max_rays=512,
         occ_update_every=2, occ_warmup_steps=4, lr_warmup_steps=0, lr_final_factor=1.0, checkpoint_every=4,
-        log_every=2, frame_resolution=16, device="cpu", bg_n_levels=4, bg_log2_hashmap_size=10,
-        bg_max_resolution=32.0, bg_samples=8,
+        log_every=2, frame_resolution=16, device="cpu",
     )  # fmt: skip
     base.update(kw)
     return NerfConfig.preset("tiny", **base)
@@ -94,24 +92,9 @@ def test_unmasked_views_are_refused_before_work(views, tmp_path):
         train_nerf(views, micro_config(), progress=False, box=np.zeros((2, 3)))
 
 
-def test_experimental_unmasked_prototype_runs(views, tmp_path):
-    model = train_nerf(_unmasked(views), micro_config(), out_dir=tmp_path / "run", progress=False, box=BOX,
-                       experimental_unmasked=True)  # fmt: skip
-    r = model.render(views.K[0], views.T_cam_from_obj[0], 32, 32)
-    assert r["opacity"].shape == (32, 32)
-    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "step_0000008.pt", weights_only=True)
-    assert "background" in ckpt  # the background field resumes too
-
-
-def test_background_segment_starts_behind_the_box():
-    o = torch.tensor([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0]])
-    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
-    lo, hi = torch.full((3,), -1.0), torch.full((3,), 1.0)
-    t0, hit = segment_start(o, d, lo, hi)
-    assert hit.tolist() == [True, False]
-    assert t0[0].item() == pytest.approx(6.0)  # the box exit
-    bg = BackgroundField(n_levels=2, log2_hashmap_size=8, max_resolution=16.0, n_samples=8, backend="torch")
-    rgb = bg.render(o, d, t0)
-    assert rgb.shape == (2, 3) and torch.isfinite(rgb).all()
-    c = bg.contract(torch.tensor([[0.0, 0.0, 1e6]]))
-    assert 0.0 <= c.min() and c.max() <= 1.0
+def test_old_configs_with_the_removed_background_fields_load():
+    d = micro_config().to_dict()
+    d.update(bg_n_levels=4, bg_samples=8)  # what checkpoints of the removed unmasked prototype carry
+    assert NerfConfig.from_dict(d).steps == 8
+    with pytest.raises(ValueError, match="unknown fields"):
+        NerfConfig.from_dict({**d, "no_such_field": 1})
