@@ -4,7 +4,9 @@ triton, which is not installed on CPU machines.
 One program handles BLOCK points of one level (grid = [cdiv(N, BLOCK), L]) as tcnn does, so only one level's table
 is hot in L2 at a time. Index arithmetic is uint32 exactly as tcnn's (wrapping multiply by the primes); hash levels
 always have a power-of-two size (T), so their modulo is a mask. Backward scatters w * dL/dy with atomic adds into an
-fp32 buffer (also for an fp16 table: half-precision atomics lose too much), cast to the table dtype at the end.
+fp32 buffer (also for an fp16 table: half-precision atomics lose too much), cast to the table dtype at the end; when
+the positions need a gradient (camera refinement), it also writes dL/dx per level (sum_c <dL/dy, v_c> dw_c/dx, as the
+torch reference differentiates it) into an [L, N, 3] buffer that is summed over the levels (no atomics).
 """
 
 from __future__ import annotations
@@ -78,8 +80,8 @@ def _hash_grid_fwd(
 
 @triton.jit
 def _hash_grid_bwd(
-    x_ptr, gout_ptr, gtable_ptr, scale_ptr, res_ptr, size_ptr, off_ptr, dense_ptr, N,
-    L: tl.constexpr, F: tl.constexpr, BLOCK: tl.constexpr,
+    x_ptr, gout_ptr, gtable_ptr, table_ptr, gx_ptr, scale_ptr, res_ptr, size_ptr, off_ptr, dense_ptr, N,
+    L: tl.constexpr, F: tl.constexpr, BLOCK: tl.constexpr, NEED_TABLE: tl.constexpr, NEED_X: tl.constexpr,
 ):  # fmt: skip
     pid = tl.program_id(0)
     lvl = tl.program_id(1)
@@ -108,13 +110,30 @@ def _hash_grid_bwd(
     feat = tl.arange(0, F)
     g = tl.load(gout_ptr + rows[:, None] * (L * F) + lvl * F + feat[None, :], mask=m[:, None], other=0.0)
     g = g.to(tl.float32)
+    dx = tl.zeros([BLOCK], dtype=tl.float32)
+    dy = tl.zeros([BLOCK], dtype=tl.float32)
+    dz = tl.zeros([BLOCK], dtype=tl.float32)
     for c in tl.static_range(8):
         bx = c & 1
         by = (c >> 1) & 1
         bz = (c >> 2) & 1
-        w = (wx * bx + (1.0 - wx) * (1 - bx)) * (wy * by + (1.0 - wy) * (1 - by)) * (wz * bz + (1.0 - wz) * (1 - bz))
+        ux = wx * bx + (1.0 - wx) * (1 - bx)
+        uy = wy * by + (1.0 - wy) * (1 - by)
+        uz = wz * bz + (1.0 - wz) * (1 - bz)
         e = _corner_entry(gx + bx, gy + by, gz + bz, res, size, dense)
-        tl.atomic_add(gtable_ptr + ((off + e) * F)[:, None] + feat[None, :], w[:, None] * g, mask=m[:, None])
+        ptrs = ((off + e) * F)[:, None] + feat[None, :]
+        if NEED_TABLE:
+            tl.atomic_add(gtable_ptr + ptrs, (ux * uy * uz)[:, None] * g, mask=m[:, None])
+        if NEED_X:
+            gv = tl.sum(g * tl.load(table_ptr + ptrs, mask=m[:, None], other=0.0).to(tl.float32), axis=1)  # [BLOCK]
+            dx += gv * (2 * bx - 1) * uy * uz
+            dy += gv * (2 * by - 1) * ux * uz
+            dz += gv * (2 * bz - 1) * ux * uy
+    if NEED_X:  # d frac / d x = scale
+        base = gx_ptr + lvl * N * 3 + rows * 3
+        tl.store(base + 0, dx * scale, mask=m)
+        tl.store(base + 1, dy * scale, mask=m)
+        tl.store(base + 2, dz * scale, mask=m)
 
 
 class _HashGridTriton(torch.autograd.Function):
@@ -127,7 +146,7 @@ class _HashGridTriton(torch.autograd.Function):
         if N > 0:
             grid = (triton.cdiv(N, _BLOCK_FWD), L)
             _hash_grid_fwd[grid](x, table, out, *meta, N, L=L, F=F, BLOCK=_BLOCK_FWD, num_warps=4)
-        ctx.save_for_backward(x)
+        ctx.save_for_backward(x, table)
         ctx.meta = meta
         ctx.table_shape = table.shape
         ctx.table_dtype = table.dtype
@@ -135,16 +154,22 @@ class _HashGridTriton(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gout: Tensor):
-        (x,) = ctx.saved_tensors
+        x, table = ctx.saved_tensors
         meta = ctx.meta
         N = x.shape[0]
         L = meta[0].numel()
         F = ctx.table_shape[1]
-        gtable = torch.zeros(ctx.table_shape, device=x.device, dtype=torch.float32)
-        if N > 0 and ctx.needs_input_grad[1]:
+        need_x, need_table = bool(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
+        gtable = torch.zeros(ctx.table_shape, device=x.device, dtype=torch.float32) if need_table else None
+        gx = torch.zeros(L, N, 3, device=x.device, dtype=torch.float32) if need_x else None
+        if N > 0 and (need_x or need_table):
             grid = (triton.cdiv(N, _BLOCK_BWD), L)
-            _hash_grid_bwd[grid](x, gout.contiguous(), gtable, *meta, N, L=L, F=F, BLOCK=_BLOCK_BWD, num_warps=4)
-        return None, gtable.to(ctx.table_dtype), None, None
+            dummy = x  # an unused pointer argument (the constexpr flag compiles its use out)
+            _hash_grid_bwd[grid](x, gout.contiguous(), gtable if need_table else dummy, table,
+                                 gx if need_x else dummy, *meta, N, L=L, F=F, BLOCK=_BLOCK_BWD,
+                                 NEED_TABLE=need_table, NEED_X=need_x, num_warps=4)  # fmt: skip
+        return (None if gx is None else gx.sum(0), None if gtable is None else gtable.to(ctx.table_dtype), None,
+                None)  # fmt: skip
 
 
 def hash_grid_triton(x: Tensor, table: Tensor, meta: tuple[Tensor, ...], out_dtype: torch.dtype) -> Tensor:

@@ -27,6 +27,9 @@ class NerfConfig:
     preset_name: str = "default"  # which preset this config started from (informational)
     steps: int = 5000
     max_seconds: float | None = None  # training wall-clock budget (loop time over resumes; None: off), see train_nerf
+    # a budget never stops a run before this many steps (train_nerf fails before training when it cannot hold them):
+    # fewer leave the occupancy grid and the object frame unsettled
+    min_steps: int = 500
     seed: int = 0
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
 
@@ -94,6 +97,14 @@ class NerfConfig:
     amp: bool = True  # fp16 autocast + grad scaling on CUDA (ignored on CPU)
     cuda_graphs: bool = True  # CUDA: replay the field + loss + backward half of a step as CUDA graphs (step_graph.py)
 
+    # camera refinement (camera_opt.py): per-view SE(3) + shared principal point / focal corrections, trained with
+    # the field. "auto": on when the views' poses are estimated (PosedViews.poses_estimated: phone capture, COLMAP,
+    # transforms.json), off for given poses (BOP onboarding); "on" / "off" force it.
+    camera_opt: str = "auto"
+    camera_opt_lr: float = 5e-3  # Adam step, px of image motion (every correction is parametrised in px)
+    camera_opt_reg: float = 1e-4  # L2 on the corrections (px^2), next to the per-ray colour MSE
+    camera_opt_intrinsics: bool = True  # also the shared principal point and focal length
+
     # logging / checkpoints
     log_every: int = 100
     checkpoint_every: int = 2000  # 0: only the final one (only with out_dir)
@@ -111,6 +122,8 @@ class NerfConfig:
                      "march_first_round", "render_first_round"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"NerfConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.min_steps < 0:
+            raise ValueError(f"NerfConfig.min_steps must be >= 0, got {self.min_steps}")
         if self.max_seconds is not None and not (math.isfinite(self.max_seconds) and self.max_seconds > 0):
             raise ValueError(f"NerfConfig.max_seconds must be positive (or None), got {self.max_seconds}")
         if not 0.0 <= self.lr_decay_start < 1.0:
@@ -121,6 +134,8 @@ class NerfConfig:
             raise ValueError(f"NerfConfig.sampler must be auto|torch|nerfacc, got {self.sampler!r}")
         if self.march_kernel not in ("auto", "torch", "triton"):
             raise ValueError(f"NerfConfig.march_kernel must be auto|torch|triton, got {self.march_kernel!r}")
+        if self.camera_opt not in ("auto", "on", "off"):
+            raise ValueError(f"NerfConfig.camera_opt must be auto|on|off, got {self.camera_opt!r}")
         if self.hashgrid_backend not in ("auto", "torch", "triton", "tcnn"):
             raise ValueError(f"NerfConfig.hashgrid_backend must be auto|torch|triton|tcnn, got {self.hashgrid_backend!r}")
 
@@ -164,6 +179,7 @@ PRESETS: dict[str, dict] = {
         max_resolution=128.0, occ_resolution=64, render_steps=128,
         target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096, occ_warmup_steps=64, lr=2e-2,
         lr_warmup_steps=20, lr_final_factor=0.3, distortion_loss_weight=0.1, log_every=25, checkpoint_every=0,
+        camera_opt_lr=1e-2, min_steps=100,
         render_chunk_rays=2**13, frame_resolution=64,
     ),
 }

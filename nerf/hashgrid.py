@@ -13,7 +13,7 @@ checkpoints are interchangeable between backends. Output: [N, L * F], level-majo
 Backends (never silent: the choice is logged; forcing an unavailable one raises ``BackendUnavailableError``):
     "torch"  - pure torch reference (CPU and CUDA); gradients w.r.t. the table and the positions.
     "triton" - Triton kernels on CUDA for forward and backward (atomic adds into an fp32 gradient buffer);
-               gradients w.r.t. the table only (NeRF training never needs d/dx). Table fp32 or fp16.
+               gradients w.r.t. the table and, when asked (camera refinement), the positions. Table fp32 or fp16.
     "tcnn"   - tinycudann's fused CUDA grid when ``import tinycudann`` works; gradients w.r.t. table and positions.
     "auto"   - tcnn > triton (CUDA tensors) > torch, resolved per device type on first use.
 """

@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from opformer_mf.files import atomic_write_bytes
 from opformer_mf.nocs import ObjectFrame
 
+from .camera_opt import CameraRefinement
 from .config import NerfConfig
 from .field import NerfField
 from .occupancy import OccupancyGrid
@@ -61,6 +62,9 @@ class NerfModel(nn.Module):
             c, r = np.asarray(frame.center, dtype=np.float64), float(frame.radius)
             self.field.set_bounds((self.box[0] - c) / r, (self.box[1] - c) / r)
         self._renderer: RayRenderer | None = None
+        # what camera refinement found during training (camera_opt.CameraRefinement), None without it
+        self.camera_refinement: CameraRefinement | None = None
+        self.train_stats: dict = {}
 
     @property
     def device(self) -> torch.device:
@@ -237,6 +241,7 @@ class NerfModel(nn.Module):
             "format": MODEL_FORMAT, "version": MODEL_VERSION, "config": self.config.to_dict(),
             "frame": self.frame.to_dict(), "field": self.field.state_dict(), "grid": self.grid.state_dict(),
             "box": None if self.box is None else self.box.tolist(),
+            "camera_refinement": None if self.camera_refinement is None else self.camera_refinement.to_payload(),
         }  # fmt: skip
 
     def save(self, path: str | os.PathLike) -> None:
@@ -256,6 +261,8 @@ class NerfModel(nn.Module):
         model = cls(cfg, ObjectFrame.from_dict(d["frame"]), box=None if box is None else np.asarray(box, np.float64))
         model.field.load_state_dict(d["field"])
         model.grid.load_state_dict(d["grid"])
+        if d.get("camera_refinement") is not None:
+            model.camera_refinement = CameraRefinement.from_payload(d["camera_refinement"])
         return model
 
     @classmethod

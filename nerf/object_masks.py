@@ -18,12 +18,12 @@ the caller). Every training batch mixes rays through the box with rays from anyw
 the room are pinned by the pixels around the object, and the object cannot be painted onto them.
 
 Why this and not a hash-grid NeRF of the scene: an earlier prototype (a hash-grid background behind the object
-box, since removed) reached mask IoU 0.10-0.14, and a whole-ray contracted hash-grid background (sampled in front of and behind the
-box, all pixels) did no better within a CPU budget: on two cores a hash grid + MLP costs ~5-7 us a sample (forward
-+ backward), the background's coarse levels fit a blurred copy of every image within tens of steps, and the object
-field's opacity collapsed (0.3 -> 0.006 in 20 steps, even against a pre-trained, frozen background). Explicit grids
-(DVGO / Plenoxels) converge per voxel in a few hundred steps at a fraction of that cost, and the table plane, which
-the capture has already fitted, is one texture lookup a ray instead of dozens of samples.
+box, since removed) reached mask IoU 0.10-0.14, and a whole-ray contracted hash-grid background (sampled in front of
+and behind the box, all pixels) did no better within a CPU budget: on two cores a hash grid + MLP costs ~5-7 us a
+sample (forward + backward), the background's coarse levels fit a blurred copy of every image within tens of steps,
+and the object field's opacity collapsed (0.3 -> 0.006 in 20 steps, even against a pre-trained, frozen background).
+Explicit grids (DVGO / Plenoxels) converge per voxel in a few hundred steps at a fraction of that cost, and the table
+plane, which the capture has already fitted, is one texture lookup a ray instead of dozens of samples.
 
 What can go wrong, and the knobs (measured on 36-frame 320x240 orbits, tiny preset, masks against the truth):
 

@@ -9,13 +9,16 @@ the sample and ray counts are rounded up (``padded_size``: 8 sizes per power of 
 
 Padding changes nothing: a padded sample has t_start = t_end (zero length: zero weight, no transmittance change, no
 gradient) and belongs to the last ray; a padded ray has zero target and background and zero BCE weight, and the
-losses divide by the real ray count. ``pad_batch`` is that rule on its own (tested on the CPU against the unpadded
+losses divide by the real ray count. With camera refinement the batch also holds each ray's view and pixel, from
+which the loss recomputes the rays through the corrected cameras inside the graph (a padded ray: view 0, pixel (0, 0),
+no samples, so no gradient). ``pad_batch`` is that rule on its own (tested on the CPU against the unpadded
 batch); ``StepGraphs`` adds the capture (CUDA only).
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable
@@ -43,6 +46,10 @@ class StepBatch:
     fg: Tensor  # [R] float32 opacity target (1: mask pixel)
     bce_weight: Tensor  # [R] float32 per-ray weight of the opacity BCE (0: not trusted, or padding)
     inv_rays: Tensor  # [] float32, 1 / (real ray count): the losses' normaliser
+    # camera refinement: the rays' view [R] int64 and pixel u, v [R] float32 (None without it)
+    view: Tensor | None = None
+    u: Tensor | None = None
+    v: Tensor | None = None
 
 
 LossFn = Callable[[StepBatch], tuple[Tensor, Tensor]]  # batch -> (loss, mse), both 0-d tensors
@@ -56,14 +63,15 @@ def pad_batch(b: StepBatch, rays: int, samples: int) -> StepBatch:
         raise ValueError(f"pad_batch: cannot pad {R} rays / {S} samples to {rays} / {samples}")
     s = b.samples
 
-    def empty(x: Tensor, n: int) -> Tensor:
-        return x.new_empty((n, *x.shape[1:]))
+    def empty(x: Tensor | None, n: int) -> Tensor | None:
+        return None if x is None else x.new_empty((n, *x.shape[1:]))
 
     out = StepBatch(
         origins=empty(b.origins, rays), dirs=empty(b.dirs, rays),
         samples=RaySamples(empty(s.ray_indices, samples), empty(s.t_starts, samples), empty(s.t_ends, samples), rays),
         target=empty(b.target, rays), background=empty(b.background, rays), fg=empty(b.fg, rays),
-        bce_weight=empty(b.bce_weight, rays), inv_rays=torch.empty_like(b.inv_rays),
+        bce_weight=empty(b.bce_weight, rays), inv_rays=torch.empty_like(b.inv_rays), view=empty(b.view, rays),
+        u=empty(b.u, rays), v=empty(b.v, rays),
     )  # fmt: skip
     _copy_batch(out, b)
     return out
@@ -97,6 +105,7 @@ class StepGraphs:
         self.failed: str | None = None
         self.captures = 0
         self.replays = 0
+        self.capture_seconds = 0.0  # host time of the captures (not of the eager warm-up step before each)
 
     def _forward_backward(self, batch: StepBatch) -> tuple[Tensor, Tensor]:
         ctx = self.autocast() if self.autocast is not None else torch.autocast("cuda", enabled=False)
@@ -128,6 +137,7 @@ class StepGraphs:
             p.grad = None
         loss, mse = self._forward_backward(static)
         warm = [p.grad for p in self.params]
+        t0 = time.perf_counter()
         try:
             for p in self.params:
                 p.grad = None
@@ -144,6 +154,7 @@ class StepGraphs:
             self.failed = f"{type(e).__name__}: {e}"
             log.warning("training step CUDA graph capture failed (%s); training eagerly", self.failed)
             self.graphs.clear()
+        self.capture_seconds += time.perf_counter() - t0
         for p, gr in zip(self.params, warm):
             p.grad = gr
         return loss, mse
@@ -153,8 +164,12 @@ def _copy_batch(dst: StepBatch, src: StepBatch) -> None:
     """Write ``src`` into the (larger) buffers ``dst`` with the padding rule of the module notes: zeros after the
     real rays and samples, padded samples on the last ray."""
     R, S = src.origins.shape[0], src.samples.n_samples
-    for name in ("origins", "dirs", "target", "background", "fg", "bce_weight"):
+    for name in ("origins", "dirs", "target", "background", "fg", "bce_weight", "view", "u", "v"):
         d, s = getattr(dst, name), getattr(src, name)
+        if (d is None) != (s is None):
+            raise ValueError(f"StepBatch.{name}: the graph's buffers and the batch disagree on camera refinement")
+        if d is None:
+            continue
         d[:R].copy_(s)
         d[R:].zero_()
     dst.inv_rays.copy_(src.inv_rays)

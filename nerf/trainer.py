@@ -7,29 +7,37 @@ before any work starts (it is ``PosedViews.validate``; duck-typed views are wrap
 ``box`` ([2, 3] mm) replaces the visual hull as work frame and occupancy hull (see ``train_nerf``).
 
 One training step: occupancy update (every ``occ_update_every`` steps), a batch of random rays over all views (about
-``fg_fraction`` from mask pixels, the rest from a background band around the masks), marching with empty-space skipping
-and early termination, the field on the packed samples, volume rendering, and the loss
+``fg_fraction`` from mask pixels, the rest from a background band around the masks), marching with empty-space
+skipping and early termination, the field on the packed samples, volume rendering, and the loss
     MSE(rgb + (1 - opacity) * bg, mask ? pixel : bg) + w * BCE(opacity, mask) [+ w_d * distortion]
-with a random background colour bg per ray (so empty space must be transparent). Views with ``backgrounds`` (the scene
-behind the object, e.g. a capture's layered mask field) change that within ``edge_band_px`` of each mask boundary: there
-the target is the real pixel, bg that background, and no BCE, so a derived mask's uncertain edge is settled by the
-images (except where an RGBA background's alpha is 0: nothing behind is known there, e.g. the table under the object,
-and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and grad scaling on
-CUDA. The batch adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). On CUDA, everything after marching
-(field, rendering, losses, backward) replays as a CUDA graph per padded batch size (``step_graph.py``,
-``config.cuda_graphs``): the same math as the eager step, which the CPU runs. The hot path has no ``.item()``: the loss/PSNR are read every
+with a random background colour bg per ray (so empty space must be transparent). Views with ``backgrounds`` (the
+scene behind the object, e.g. a capture's layered mask field) change that within ``edge_band_px`` of each mask
+boundary: there the target is the real pixel, bg that background, and no BCE, so a derived mask's uncertain edge is
+settled by the images (except where an RGBA background's alpha is 0: nothing behind is known there, e.g. the table
+under the object, and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and
+grad scaling on CUDA. The batch adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). With
+camera refinement (``camera_opt.py``) the rays come from the corrected cameras and the corrections train with the
+field (their own lr, an L2 regulariser). On CUDA, everything after marching (field, rendering, losses, the corrected
+rays, backward) replays as a CUDA graph per padded batch size (``step_graph.py``, ``config.cuda_graphs``): the same
+math as the eager step, which the CPU runs. The hot path has no ``.item()``: the loss/PSNR are read every
 ``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the
 occupied region's bounds, and one at each eval callback and at the time budget's end).
 
 Checkpoints (``out_dir/checkpoints/step_XXXXXXX.pt``, every ``checkpoint_every`` steps and at the end, written
-atomically, loaded with ``weights_only=True``) hold the model, optimiser, scheduler, scaler, RNG and batch-size
-state, so a resumed run continues exactly. The final model is ``out_dir/nerf.pt`` (``NerfModel.load``).
+atomically, loaded with ``weights_only=True``) hold the model, optimiser, scheduler, scaler, RNG, batch-size and
+camera-correction state, so a resumed run continues exactly. The final model is ``out_dir/nerf.pt``
+(``NerfModel.load``).
 
-Time budget: with ``config.max_seconds`` training stops after that much loop time (set-up, checkpoints and eval
-callbacks excluded; summed over resumes through the checkpoint), writing the checkpoint of the step it reached; the
-lr schedule (constant until ``lr_decay_start``, then exponential decay) then follows whichever of the step and time
-fractions is further, so a stopped run still ends at ``lr * lr_final_factor``. ``eval_at`` / ``on_eval`` call back at given training times (the clock is paused, and
-synchronised with the GPU, around each call). The returned model carries ``train_stats`` (steps, seconds, samples).
+Time budget: with ``config.max_seconds`` training stops after that much loop time (set-up, compilation, checkpoints,
+CUDA-graph captures and eval callbacks excluded; summed over resumes through the checkpoint), but never before
+``config.min_steps``, writing the checkpoint of the step it reached. Compilation happens before the clock starts: on
+CUDA a warm-up batch (forward and backward, no optimiser step, its own random stream) compiles the Triton kernels and
+captures the first graph, and its timed repeat estimates the seconds per step, so a budget that cannot hold
+``min_steps`` fails with ``BudgetError`` before training. The lr schedule (constant until ``lr_decay_start``, then
+exponential decay) follows whichever of the step and time fractions is further, so a stopped run still ends at
+``lr * lr_final_factor``. ``eval_at`` / ``on_eval`` call back at given training times (the clock is paused, and
+synchronised with the GPU, around each call). The returned model carries ``train_stats`` (steps, seconds, samples,
+``stage_seconds``, the camera report) and ``camera_refinement``.
 """
 
 from __future__ import annotations
@@ -55,6 +63,7 @@ from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews, PosedViewsError
 from opformer_mf.posed_views import _as_list as _posed_as_list
 
+from .camera_opt import CameraCorrection
 from .config import ARCH_FIELDS, PRESETS, NerfConfig
 from .model import MODEL_FORMAT, NerfModel, resolve_device
 from .rays import Cameras, PixelPool
@@ -62,7 +71,8 @@ from .rendering import distortion_loss
 from .step_graph import StepBatch, StepGraphs
 from .visual_hull import work_frame_and_hull
 
-__all__ = ["NerfConfig", "PRESETS", "train_nerf", "validate_views", "ViewsError", "latest_checkpoint", "as_posed_views"]
+__all__ = ["NerfConfig", "PRESETS", "train_nerf", "validate_views", "ViewsError", "BudgetError", "latest_checkpoint",
+           "as_posed_views", "camera_opt_enabled"]
 
 log = logging.getLogger("opformer_mf.nerf")
 
@@ -95,7 +105,7 @@ def as_posed_views(views) -> PosedViews:
     return PosedViews(
         images=views.images, masks=views.masks, K=views.K, T_cam_from_obj=views.T_cam_from_obj,
         names=[str(n) for n in (getattr(views, "names", None) or [])], obj_id=int(getattr(views, "obj_id", 1)),
-        source=str(getattr(views, "source", "") or ""),
+        source=str(getattr(views, "source", "") or ""), poses_estimated=bool(getattr(views, "poses_estimated", False)),
     )  # fmt: skip
 
 
@@ -225,6 +235,10 @@ def _all_true_masks(views) -> bool:
         return False  # validate_views names the problem
 
 
+class BudgetError(ValueError):
+    """The time budget (``max_seconds``) cannot hold the config's ``min_steps``; raised before training starts."""
+
+
 def train_nerf(
     views,
     config: NerfConfig | None = None,
@@ -248,173 +262,228 @@ def train_nerf(
 
     Views *without* masks (every mask all True) are refused with NotImplementedError: derive masks first with
     ``opformer_mf.nerf.object_masks`` (the layered mask field; ``opformer-mf capture`` does), then train on them.
-    """
-    config = config or NerfConfig()
-    box = None if box is None else check_box(box)
-    if box is not None and _all_true_masks(views):
-        raise NotImplementedError(
-            "train_nerf: the views have no masks (all True). Derive them first with "
-            "opformer_mf.nerf.object_masks.train_mask_field (as opformer-mf capture does without --masks) or give "
-            "real masks"
-        )
-    validate_views(views)
-    images, masks, K, T, names = _view_arrays(views)
-    backgrounds = getattr(views, "backgrounds", None)
-    if backgrounds is not None:
-        backgrounds = _as_list(backgrounds, "backgrounds")
-        if len(backgrounds) != len(images) or any(b.shape[:2] != im.shape[:2] or b.shape[2:] not in ((3,), (4,))
-                                                  for b, im in zip(backgrounds, images)):  # fmt: skip
-            raise ViewsError(f"{getattr(views, 'source', '') or 'views'}: backgrounds must match the images "
-                             f"({len(images)} of {images[0].shape}, RGB or RGBA), got {len(backgrounds)} of "
-                             f"{backgrounds[0].shape if backgrounds else None}")  # fmt: skip
-    dev = resolve_device(config.device)
-    t0 = time.perf_counter()
-    fp = views_fingerprint(images, masks, K, T, box, backgrounds)
-    out = Path(out_dir) if out_dir is not None else None
 
-    ckpt, ckpt_path = None, latest_checkpoint(out) if (out is not None and resume) else None
-    if ckpt_path is not None:
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        _check_resumable(ckpt, ckpt_path, config, fp)
-        model = NerfModel.from_payload(ckpt, str(ckpt_path))
-        if (model.box is None) != (box is None):
-            raise ValueError(f"{ckpt_path}: checkpoint was trained {'with' if model.box is not None else 'without'} "
-                             "a box; use another out_dir or resume=False")  # fmt: skip
-        model.config = config
-        model = model.to(dev)
-        log.info("resuming from %s (step %d)", ckpt_path, ckpt["step"])
-    else:
+    With camera refinement (``config.camera_opt``; "auto" follows ``views.poses_estimated``) the cameras are trained
+    too (``camera_opt.py``): the model's ``camera_refinement`` holds the corrected cameras and the report (also in
+    ``train_stats["cameras"]``); the field, and so the object frame and templates rendered from it, lives in the
+    frame of the corrected cameras. ``train_stats["stage_seconds"]`` splits the call's wall time into set-up,
+    compile (kernel warm-up and CUDA-graph captures, outside ``max_seconds``), train and checkpoints.
+    Raises ``BudgetError`` before training when ``max_seconds`` cannot hold ``min_steps``.
+    """
+    t_call = time.perf_counter()
+    run = _Run(views, config or NerfConfig(), out_dir, resume, box)
+    if run.nothing_to_train():
+        return run.model
+    run.prepare()
+    run.stages["setup"] = time.perf_counter() - t_call
+    s_per_step = run.warm_up()
+    run.check_budget(s_per_step)
+    run.loop(progress, eval_at, on_eval)
+    return run.finish(t_call)
+
+
+def camera_opt_enabled(config: NerfConfig, views) -> bool:
+    """Whether ``train_nerf`` refines the cameras: ``config.camera_opt`` "on" / "off", or "auto": when the views say
+    their poses were estimated (``PosedViews.poses_estimated``)."""
+    if config.camera_opt == "auto":
+        return bool(getattr(views, "poses_estimated", False))
+    return config.camera_opt == "on"
+
+
+class _Run:
+    """One ``train_nerf`` call: its inputs, model, optimiser and loop state, set up in the order the call needs."""
+
+    def __init__(self, views, config: NerfConfig, out_dir, resume: bool, box) -> None:
+        box = None if box is None else check_box(box)
+        if box is not None and _all_true_masks(views):
+            raise NotImplementedError(
+                "train_nerf: the views have no masks (all True). Derive them first with "
+                "opformer_mf.nerf.object_masks.train_mask_field (as opformer-mf capture does without --masks) or give "
+                "real masks"
+            )
+        validate_views(views)
+        self.config, c = config, config
+        self.images, self.masks, self.K, self.T, self.names = _view_arrays(views)
+        self.backgrounds = _checked_backgrounds(views, self.images)
+        self.dev = dev = resolve_device(c.device)
+        self.fp = views_fingerprint(self.images, self.masks, self.K, self.T, box, self.backgrounds)
+        self.out = Path(out_dir) if out_dir is not None else None
+        self.stages: dict[str, float] = {}
+        ckpt = self._model(resume, box)
+        self.start = int(ckpt["step"]) if ckpt is not None else 0
+        self.cams = Cameras.create(self.K, self.T, self.model.frame, dev)
+        self.corr = self._camera_correction(views, ckpt)
+        self.use_amp = dev.type == "cuda" and c.amp
+        field = self.model.field
+        groups = [
+            {"params": [field.encoding.params], "weight_decay": 0.0, "lr": c.lr},
+            {"params": field.mlp_parameters(), "weight_decay": c.mlp_weight_decay, "lr": c.lr},
+        ]
+        if self.corr is not None:
+            groups.append({"params": self.corr.trainable(), "weight_decay": 0.0, "lr": c.camera_opt_lr})
+        self.params = [p for g in groups for p in g["params"]]
+        base_lrs = [g["lr"] for g in groups]
+        self.opt = torch.optim.Adam(groups, lr=c.lr, betas=c.betas, eps=c.eps, fused=dev.type == "cuda")
+        self.clock = {"frac": 0.0}  # elapsed fraction of config.max_seconds (0 without a budget)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(c, self.clock))
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp, init_scale=2.0**10)
+        self.gen = torch.Generator(device=dev)
+        self.gen.manual_seed(c.seed)
+        self.n_rays = c.init_rays
+        self.spr: float | None = None  # EMA of samples per ray
+        self.prior_elapsed = 0.0  # training seconds of earlier runs of this out_dir
+        self.paused = 0.0  # seconds of checkpoints, callbacks and graph captures inside the loop
+        self.t_loop = _clock()
+        self.done, self.n_samples, self.stopped_by = self.start, 0, "steps"
+        self.compile_s, self.capture_s, self.checkpoint_s = 0.0, 0.0, 0.0
+        if ckpt is not None:
+            self._restore(ckpt, base_lrs)
+
+    # ---------------------------------------------------------------------------------------------------------------
+    def _model(self, resume: bool, box) -> dict | None:
+        """Load the latest checkpoint of out_dir into ``self.model`` (returned), or build a new model (None)."""
+        c, dev, out = self.config, self.dev, self.out
+        ckpt, ckpt_path = None, latest_checkpoint(out) if (out is not None and resume) else None
+        if ckpt_path is not None:
+            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+            _check_resumable(ckpt, ckpt_path, c, self.fp)
+            model = NerfModel.from_payload(ckpt, str(ckpt_path))
+            if (model.box is None) != (box is None):
+                had = "with" if model.box is not None else "without"
+                raise ValueError(f"{ckpt_path}: checkpoint was trained {had} a box; use another out_dir or "
+                                 "resume=False")
+            model.config = c
+            self.model = model.to(dev)
+            self.ckpt_path = ckpt_path
+            log.info("resuming from %s (step %d)", ckpt_path, ckpt["step"])
+            return ckpt
         if box is not None:
-            frame, hull = box_frame_and_hull(box, config.occ_resolution, dev)
+            frame, hull = box_frame_and_hull(box, c.occ_resolution, dev)
         else:
             frame, hull = work_frame_and_hull(
-                masks, K, T, names, config.occ_resolution, dev, dilate_px=config.hull_dilate_px,
-                tolerance=config.hull_tolerance, pad=config.hull_pad,
+                self.masks, self.K, self.T, self.names, c.occ_resolution, dev, dilate_px=c.hull_dilate_px,
+                tolerance=c.hull_tolerance, pad=c.hull_pad,
             )  # fmt: skip
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the caller's global RNG
-            torch.manual_seed(config.seed)
-            model = NerfModel(config, frame, hull.cpu(), box=box)
-        model = model.to(dev)
-    start = int(ckpt["step"]) if ckpt is not None else 0
+            torch.manual_seed(c.seed)
+            self.model = NerfModel(c, frame, hull.cpu(), box=box).to(dev)
+        return None
 
-    use_amp = dev.type == "cuda" and config.amp
-    field = model.field
-    enc_params = [field.encoding.params]
-    groups = [
-        {"params": enc_params, "weight_decay": 0.0},
-        {"params": field.mlp_parameters(), "weight_decay": config.mlp_weight_decay},
-    ]
-    opt = torch.optim.Adam(
-        groups,
-        lr=config.lr, betas=config.betas, eps=config.eps, fused=dev.type == "cuda",
-    )  # fmt: skip
-    clock = {"frac": 0.0}  # elapsed fraction of config.max_seconds (0 without a budget)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, clock))
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp, init_scale=2.0**10)
-    gen = torch.Generator(device=dev)
-    gen.manual_seed(config.seed)
-    n_rays = config.init_rays
-    spr: float | None = None  # EMA of samples per ray
-    prior_elapsed = 0.0  # training seconds of earlier runs of this out_dir
-    budget = config.max_seconds
-    if ckpt is not None:
-        prior_elapsed = float(ckpt["trainer"].get("elapsed_s", 0.0))
-        clock["frac"] = prior_elapsed / budget if budget else 0.0
-        opt.load_state_dict(ckpt["optimizer"])
-        for g in opt.param_groups:
+    def _camera_correction(self, views, ckpt: dict | None) -> CameraCorrection | None:
+        on = camera_opt_enabled(self.config, views)
+        if ckpt is not None and ("camera_opt" in ckpt) != on:
+            raise ValueError(f"{self.ckpt_path}: checkpoint was trained {'with' if not on else 'without'} camera "
+                             "refinement; use another out_dir, resume=False, or the same camera_opt")  # fmt: skip
+        if not on:
+            return None
+        corr = CameraCorrection(self.cams, self.K, intrinsics=self.config.camera_opt_intrinsics)
+        if ckpt is not None:
+            corr.load_state_dict(ckpt["camera_opt"])
+        return corr.to(self.dev)
+
+    def _restore(self, ckpt: dict, base_lrs: list[float]) -> None:
+        """Optimiser, schedule, scaler, RNG and batch-size state of a checkpoint (an exact continuation)."""
+        c, dev, budget = self.config, self.dev, self.config.max_seconds
+        tr = ckpt["trainer"]
+        self.prior_elapsed = float(tr.get("elapsed_s", 0.0))
+        self.clock["frac"] = self.prior_elapsed / budget if budget else 0.0
+        self.opt.load_state_dict(ckpt["optimizer"])
+        lam = _lr_lambda(c, self.clock)
+        for g, base in zip(self.opt.param_groups, base_lrs):
             g["fused"] = dev.type == "cuda"
-            g["lr"] = config.lr * _lr_lambda(config, clock)(start)
-        sched.load_state_dict(ckpt["scheduler"])
-        sched.lr_lambdas = [_lr_lambda(config, clock)] * len(opt.param_groups)
-        sched.base_lrs = [config.lr] * len(opt.param_groups)
-        if use_amp and ckpt.get("scaler"):
-            scaler.load_state_dict(ckpt["scaler"])
-        if ckpt["trainer"].get("device", dev.type) == dev.type:
-            gen.set_state(ckpt["rng"])
+            g["lr"] = base * lam(self.start)
+        self.sched.load_state_dict(ckpt["scheduler"])
+        self.sched.lr_lambdas = [lam] * len(self.opt.param_groups)
+        self.sched.base_lrs = list(base_lrs)
+        if self.use_amp and ckpt.get("scaler"):
+            self.scaler.load_state_dict(ckpt["scaler"])
+        if tr.get("device", dev.type) == dev.type:
+            self.gen.set_state(ckpt["rng"])
         else:  # generator states are per device type: the continuation is then not bit-exact
-            log.warning("checkpoint RNG is from a %s run; reseeding the %s generator", ckpt["trainer"]["device"], dev.type)
-            gen.manual_seed(config.seed + start)
-        n_rays = int(ckpt["trainer"]["n_rays"])
-        spr = ckpt["trainer"]["samples_per_ray"]
-        spr = None if spr is None or spr < 0 else float(spr)
+            log.warning("checkpoint RNG is from a %s run; reseeding the %s generator", tr["device"], dev.type)
+            self.gen.manual_seed(c.seed + self.start)
+        self.n_rays = int(tr["n_rays"])
+        spr = tr["samples_per_ray"]
+        self.spr = None if spr is None or spr < 0 else float(spr)
 
-    def checkpoint(step: int) -> None:
-        if out is None:
+    def elapsed(self) -> float:
+        """Training seconds over every run of this out_dir."""
+        return self.prior_elapsed + (_clock() - self.t_loop) - self.paused
+
+    def checkpoint(self, step: int) -> None:
+        if self.out is None:
             return
-        t_ck, seconds = _clock(), elapsed()
-        payload = model.payload()
+        t_ck, t_wall, seconds = _clock(), time.perf_counter(), self.elapsed()
+        payload = self.model.payload()
         payload.update(
-            format=CKPT_FORMAT, step=step, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-            scaler=scaler.state_dict(), rng=gen.get_state(), views_fingerprint=fp,
-            trainer={"n_rays": n_rays, "samples_per_ray": -1.0 if spr is None else spr, "device": dev.type,
-                     "elapsed_s": seconds},
+            format=CKPT_FORMAT, step=step, optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
+            scaler=self.scaler.state_dict(), rng=self.gen.get_state(), views_fingerprint=self.fp,
+            trainer={"n_rays": self.n_rays, "samples_per_ray": -1.0 if self.spr is None else self.spr,
+                     "device": self.dev.type, "elapsed_s": seconds},
         )  # fmt: skip
-        path = _save_checkpoint(out, step, payload, config.keep_checkpoints)
-        paused[0] += _clock() - t_ck  # checkpoints are not training time
+        if self.corr is not None:
+            payload["camera_opt"] = self.corr.state_dict()
+        path = _save_checkpoint(self.out, step, payload, self.config.keep_checkpoints)
+        self.paused += _clock() - t_ck  # checkpoints are not training time
+        self.checkpoint_s += time.perf_counter() - t_wall
         log.debug("checkpoint %s", path)
 
-    paused = [0.0]  # seconds of checkpoints and callbacks inside the loop
-    t_loop = _clock()  # reset when the loop starts
+    def nothing_to_train(self) -> bool:
+        """True (and the model finished as it is) when the checkpoint already holds the steps or the time."""
+        c, budget = self.config, self.config.max_seconds
+        self.model.train_stats = {"steps": self.start, "seconds": self.prior_elapsed, "samples": 0,
+                                  "stopped_by": "steps"}  # fmt: skip
+        time_spent = budget is not None and self.prior_elapsed >= budget and self.start >= min(c.min_steps, c.steps)
+        if not (self.start >= c.steps or time_spent):
+            return False
+        log.info("checkpoint is at step %d (%.1f s): nothing to train (%d steps, budget %s s)", self.start,
+                 self.prior_elapsed, c.steps, budget)  # fmt: skip
+        self.model.train_stats["stopped_by"] = "steps" if self.start >= c.steps else "time"
+        self._refined_cameras()
+        self.model.eval()
+        return True
 
-    def elapsed() -> float:  # training seconds over every run of this out_dir
-        return prior_elapsed + (_clock() - t_loop) - paused[0]
+    # ---------------------------------------------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """Training pixels, renderer, the loss's config and (CUDA) the step's graphs."""
+        c, dev = self.config, self.dev
+        self.pool = PixelPool.build(self.images, self.masks, dev, band_rel=c.band_rel, band_min_px=c.band_min_px,
+                                    backgrounds=self.backgrounds, edge_px=c.edge_band_px)  # fmt: skip
+        self.renderer = self.model.renderer()
+        self.renderer.resolved_sampler()
+        self.model.field.encoding.resolved_backend(dev)
+        self.loss_cfg = c
+        if self.pool.edge is not None and c.distortion_loss_weight > 0:
+            # Derived masks with known backgrounds (a capture): the distortion loss works against the edge band's
+            # colour-over-background targets (BENCHMARKS.md: 1-2 dB held-out on the CPU orbit).
+            log.info("NeRF: distortion loss off (edge band of %.3g px on derived masks)", c.edge_band_px)
+            self.loss_cfg = dataclasses.replace(c, distortion_loss_weight=0.0)
+        self.cameras = None if self.corr is None else (self.corr, self.cams)
+        # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
+        # sampler's compositing.
+        self.graphs = None
+        if c.cuda_graphs and dev.type == "cuda" and self.renderer.resolved_sampler() == "torch":
+            self.graphs = StepGraphs(lambda b: _batch_loss(self.renderer, self.loss_cfg, b, self.cameras)[:2],
+                                     self.params, self.scaler, autocast=self.model.autocast)  # fmt: skip
+        log.info(
+            "NeRF onboarding: %d views, %d fg + %d band pixels, %s, preset %s, %d steps, camera refinement %s",
+            len(self.images), self.pool.n_fg, self.pool.n_bg, dev, c.preset_name, c.steps,
+            "on" if self.corr is not None else "off",
+        )  # fmt: skip
 
-    model.train_stats = {"steps": start, "seconds": prior_elapsed, "samples": 0, "stopped_by": "steps"}
-    if start >= config.steps or (budget is not None and prior_elapsed >= budget):
-        log.info("checkpoint is at step %d (%.1f s): nothing to train (%d steps, budget %s s)", start, prior_elapsed,
-                 config.steps, budget)  # fmt: skip
-        model.train_stats["stopped_by"] = "steps" if start >= config.steps else "time"
-        model.eval()
-        return model
-
-    cams = Cameras.create(K, T, model.frame, dev)
-    pool = PixelPool.build(images, masks, dev, band_rel=config.band_rel, band_min_px=config.band_min_px,
-                           backgrounds=backgrounds, edge_px=config.edge_band_px)
-    renderer = model.renderer()
-    renderer.resolved_sampler()
-    field.encoding.resolved_backend(dev)
-    loss_cfg = config
-    if pool.edge is not None and config.distortion_loss_weight > 0:
-        # Derived masks with known backgrounds (a capture): the distortion loss works against the edge band's
-        # colour-over-background targets. CPU orbit (bench_capture.py, tiny, 400 steps), held-out PSNR with the 6 px
-        # band, distortion 0.1 -> 0: box 18.1 -> 19.4, box seed 1 19.1 -> 21.1, cylinder 18.1 -> 19.2 dB (without
-        # the band, distortion was neutral: 19.0 vs 18.7 dB).
-        log.info("NeRF: distortion loss off (edge band of %.3g px on derived masks)", config.edge_band_px)
-        loss_cfg = dataclasses.replace(config, distortion_loss_weight=0.0)
-    # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
-    # sampler's compositing.
-    graphs = None
-    if config.cuda_graphs and dev.type == "cuda" and renderer.resolved_sampler() == "torch":
-        graphs = StepGraphs(lambda b: _batch_loss(renderer, loss_cfg, b)[:2], [p for g in groups for p in g["params"]],
-                            scaler, autocast=model.autocast)  # fmt: skip
-    log.info(
-        "NeRF onboarding: %d views, %d fg + %d band pixels, %s, preset %s, %d steps, setup %.2f s",
-        len(images), pool.n_fg, pool.n_bg, dev, config.preset_name, config.steps, time.perf_counter() - t0,
-    )  # fmt: skip
-
-    model.train()
-    step_size = config.step_size
-    sum_mse = torch.zeros((), device=dev)
-    n_log = 0
-    pending = sorted(float(t) for t in eval_at if float(t) > prior_elapsed) if on_eval is not None else []
-    n_samples_total = 0
-    stopped_by = "steps"
-    done = start
-    bar = tqdm(total=config.steps, initial=start, disable=not progress, desc="nerf", dynamic_ncols=True, leave=False)
-    t_loop = _clock()  # set-up above is not training time
-    for step in range(start, config.steps):
-        if step % config.occ_update_every == 0:
-            with model.autocast():
-                model.grid.update(
-                    step, field.density, step_size, threshold=config.occ_threshold, decay=config.occ_decay,
-                    warmup_steps=config.occ_warmup_steps, generator=gen,
-                )  # fmt: skip
-        idx, is_fg = pool.sample(n_rays, config.fg_fraction, gen)
-        u, v = pool.u[idx], pool.v[idx]
-        if config.pixel_jitter:
+    def batch(self, n_rays: int, gen: torch.Generator) -> StepBatch:
+        """A batch of ``n_rays`` random training rays, their targets and marched samples."""
+        c, dev, pool = self.config, self.dev, self.pool
+        idx, is_fg = pool.sample(n_rays, c.fg_fraction, gen)
+        u, v, view = pool.u[idx], pool.v[idx], pool.view[idx]
+        if c.pixel_jitter:
             jit = torch.rand(2, n_rays, device=dev, generator=gen) - 0.5
             u, v = u + jit[0], v + jit[1]
-        o, d, _ = cams.rays(pool.view[idx], u, v)
+        if self.corr is None:
+            o, d, _ = self.cams.rays(view, u, v)
+        else:
+            with torch.no_grad():
+                o, d, _ = self.corr.rays(self.cams, view, u, v)
         bg = torch.rand(n_rays, 3, device=dev, generator=gen)
         supervised = is_fg  # pixels whose target is their real colour
         bce_w = torch.ones(n_rays, device=dev)
@@ -424,82 +493,215 @@ def train_nerf(
             supervised = is_fg | edge
             bce_w = (~edge).float()  # the mask is not trusted near its edges
         target = torch.where(supervised[:, None], pool.rgb[idx].float() * (1.0 / 255.0), bg)
-        with model.autocast():
-            samples = renderer.sample(o, d, stratified=True, generator=gen)
-        batch = StepBatch(o, d, samples, target, bg, is_fg.float(), bce_w,
-                          torch.full((), 1.0 / n_rays, device=dev))  # fmt: skip
-        opt.zero_grad(set_to_none=True)
-        if graphs is not None:
-            loss, mse = graphs(batch)
-        else:
+        with self.model.autocast():
+            samples = self.renderer.sample(o, d, stratified=True, generator=gen)
+        extra = {} if self.corr is None else {"view": view, "u": u, "v": v}
+        return StepBatch(o, d, samples, target, bg, is_fg.float(), bce_w, torch.full((), 1.0 / n_rays, device=dev),
+                         **extra)  # fmt: skip
+
+    def forward_backward(self, b: StepBatch) -> tuple[Tensor, Tensor]:
+        """(loss, mse) of a batch, its (scaled) gradients left in the parameters: the CUDA graphs or eager."""
+        if self.graphs is not None:
+            t_cap = self.graphs.capture_seconds
+            loss, mse = self.graphs(b)
+            dt = self.graphs.capture_seconds - t_cap  # captures are compilation, not training
+            self.paused += dt
+            self.capture_s += dt
+            return loss, mse
+        with self.model.autocast():
+            loss, mse, _ = _batch_loss(self.renderer, self.loss_cfg, b, self.cameras)
+        self.scaler.scale(loss).backward()
+        return loss, mse
+
+    def warm_up(self) -> float | None:
+        """Compile before the clock starts; returns an estimate of seconds per step (None when not measured).
+
+        On CUDA: the field's no-grad density (occupancy updates, rendering) and one batch's marching, forward and
+        backward (Triton's JIT, the first CUDA-graph capture), then the same batch again, timed. On the CPU only when
+        a budget must be checked against ``min_steps``: one timed batch. Nothing trains: the gradients are dropped,
+        and the batch comes from its own generator, so the training run is the one it would be without."""
+        c, dev = self.config, self.dev
+        probe = c.max_seconds is not None and min(c.min_steps, c.steps) > self.start
+        if dev.type != "cuda" and not probe:
+            return None
+        t0 = time.perf_counter()
+        gen = torch.Generator(device=dev)
+        gen.manual_seed(c.seed + 104729)
+        if dev.type == "cuda":
+            with torch.no_grad(), self.model.autocast():
+                self.model.field.density(torch.rand(4096, 3, device=dev, generator=gen) * 2.0 - 1.0)
+        b = self.batch(self.n_rays, gen)
+        if dev.type == "cuda":  # compile the marching, field and loss kernels and capture the first graph
+            self.forward_backward(b)
+            _sync(dev)
+        t = _clock()  # the budget's clock
+        b2 = self.batch(self.n_rays, gen)  # marching, timed
+        _sync(dev)
+        t_march = _clock() - t
+        t = _clock()
+        self.forward_backward(b)  # the same sizes again: a graph replay on CUDA
+        _sync(dev)
+        took = t_march + _clock() - t
+        self.opt.zero_grad(set_to_none=True)
+        self.capture_s = 0.0  # the warm-up's capture is in compile_s already
+        self.compile_s += time.perf_counter() - t0
+        # a step's batch holds about target_samples samples once the batch size has adapted
+        s = took * c.target_samples / max(0.5 * (b.samples.n_samples + b2.samples.n_samples), 1.0)
+        log.info("NeRF warm-up %.2f s (compilation); ~%.1f ms a step", time.perf_counter() - t0, 1e3 * s)
+        return s
+
+    def check_budget(self, s_per_step: float | None) -> None:
+        c = self.config
+        need = min(c.min_steps, c.steps) - self.start
+        if c.max_seconds is None or need <= 0 or s_per_step is None:
+            return
+        left = c.max_seconds - self.prior_elapsed
+        if need * s_per_step > left:
+            total = self.prior_elapsed + 1.25 * need * s_per_step
+            raise BudgetError(f"train_nerf: max_seconds={c.max_seconds:g} cannot hold the preset's min_steps="
+                              f"{c.min_steps} at ~{1e3 * s_per_step:.0f} ms a step on {self.dev}: give at least "
+                              f"{math.ceil(total)} s (or fewer min_steps)")  # fmt: skip
+
+    # ---------------------------------------------------------------------------------------------------------------
+    def step(self, step: int) -> tuple[Tensor, int]:
+        """One optimisation step: (mse [] tensor, samples in the batch)."""
+        c, model = self.config, self.model
+        if step % c.occ_update_every == 0:
             with model.autocast():
-                loss, mse, _ = _batch_loss(renderer, loss_cfg, batch)
-            scaler.scale(loss).backward()
-        scaler.step(opt)
-        scaler.update()
-        if budget is not None:  # host clock, no sync: the step's nonzero calls keep the host within a step of the GPU
-            clock["frac"] = elapsed() / budget
-        sched.step()
-
+                model.grid.update(
+                    step, model.field.density, c.step_size, threshold=c.occ_threshold, decay=c.occ_decay,
+                    warmup_steps=c.occ_warmup_steps, generator=self.gen,
+                )  # fmt: skip
+        b = self.batch(self.n_rays, self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        _, mse = self.forward_backward(b)
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        if c.max_seconds is not None:  # host clock, no sync: the step's nonzero calls keep the host near the GPU
+            self.clock["frac"] = self.elapsed() / c.max_seconds
+        self.sched.step()
         # Batch size for ~target_samples samples; n_samples is a host int (the packed tensor's length).
-        n_samples_total += samples.n_samples
-        s = max(samples.n_samples, 1) / n_rays
-        spr = s if spr is None else 0.8 * spr + 0.2 * s
-        n_rays = int(min(config.max_rays, max(config.min_rays, config.target_samples / spr)) // 64 * 64)
-        n_rays = max(n_rays, 64)
+        n = b.samples.n_samples
+        s = max(n, 1) / self.n_rays
+        self.spr = s if self.spr is None else 0.8 * self.spr + 0.2 * s
+        self.n_rays = max(int(min(c.max_rays, max(c.min_rays, c.target_samples / self.spr)) // 64 * 64), 64)
+        return mse, n
 
-        sum_mse += mse.detach()
-        n_log += 1
-        done = step + 1
-        if done % config.log_every == 0 or done == config.steps:
-            m = float(sum_mse) / n_log
-            psnr = -10.0 * math.log10(max(m, 1e-10))
-            occ = float(model.grid.occupied_fraction())
-            bar.set_postfix(loss=f"{m:.4f}", psnr=f"{psnr:.2f}", rays=n_rays, spr=f"{spr:.1f}", occ=f"{occ:.3f}")
-            log.debug("step %d mse %.5f psnr %.2f rays %d spr %.1f occ %.3f", done, m, psnr, n_rays, spr, occ)
-            sum_mse.zero_()
-            n_log = 0
-        bar.update(1)
-        if budget is not None or pending:
-            now = elapsed()
-            if (budget is not None and now >= budget) or (pending and now >= pending[0]):
-                _sync(dev)  # the host runs ahead of the GPU: count the queued work before deciding
-                now = elapsed()
-            if pending and now >= pending[0]:
-                due = [t for t in pending if t <= now]
-                pending = pending[len(due):]
-                t_cb = _clock()
-                model.eval()
-                on_eval(model, {"step": done, "seconds": now, "target_s": due, "samples": n_samples_total})
-                model.train()
-                _sync(dev)
-                paused[0] += _clock() - t_cb
-            if budget is not None and now >= budget:
-                stopped_by = "time"
-                break
-        if out is not None and config.checkpoint_every > 0 and done % config.checkpoint_every == 0 and done < config.steps:
-            checkpoint(done)
-    bar.close()
-    _sync(dev)
-    model.train_stats = {"steps": done, "seconds": elapsed(), "samples": n_samples_total, "stopped_by": stopped_by}
-    if graphs is not None:
-        model.train_stats.update(graph_captures=graphs.captures, graph_replays=graphs.replays,
-                                 graph_failed=graphs.failed)  # fmt: skip
-    model.eval()
-    t_save = time.perf_counter()
-    if out is not None:
-        checkpoint(done)
-        model.save(out / "nerf.pt")
-    log.info("NeRF onboarding done in %.1f s (%d steps, %.1f s training, stopped by %s; final checkpoint + nerf.pt "
-             "%.2f s)", time.perf_counter() - t0, done, model.train_stats["seconds"], stopped_by,
-             time.perf_counter() - t_save)  # fmt: skip
-    return model
+    def loop(self, progress: bool, eval_at: Sequence[float], on_eval) -> None:
+        """Steps until ``steps``, or until the budget is spent once ``min_steps`` are done."""
+        c, dev, model = self.config, self.dev, self.model
+        budget, min_steps = c.max_seconds, min(c.min_steps, c.steps)
+        model.train()
+        sum_mse, n_log = torch.zeros((), device=dev), 0
+        pending = sorted(float(t) for t in eval_at if float(t) > self.prior_elapsed) if on_eval is not None else []
+        bar = tqdm(total=c.steps, initial=self.start, disable=not progress, desc="nerf", dynamic_ncols=True,
+                   leave=False)  # fmt: skip
+        self.paused, self.t_loop = 0.0, _clock()  # set-up and warm-up are not training time
+        t_wall = time.perf_counter()
+        for step in range(self.start, c.steps):
+            mse, n = self.step(step)
+            self.n_samples += n
+            sum_mse += mse.detach()
+            n_log += 1
+            self.done = done = step + 1
+            if done % c.log_every == 0 or done == c.steps:
+                m = float(sum_mse) / n_log
+                psnr = -10.0 * math.log10(max(m, 1e-10))
+                occ = float(model.grid.occupied_fraction())
+                bar.set_postfix(loss=f"{m:.4f}", psnr=f"{psnr:.2f}", rays=self.n_rays, spr=f"{self.spr:.1f}",
+                                occ=f"{occ:.3f}")  # fmt: skip
+                log.debug("step %d mse %.5f psnr %.2f rays %d spr %.1f occ %.3f", done, m, psnr, self.n_rays,
+                          self.spr, occ)  # fmt: skip
+                sum_mse.zero_()
+                n_log = 0
+            bar.update(1)
+            if budget is not None or pending:
+                now = self.elapsed()
+                if (budget is not None and now >= budget) or (pending and now >= pending[0]):
+                    _sync(dev)  # the host runs ahead of the GPU: count the queued work before deciding
+                    now = self.elapsed()
+                if pending and now >= pending[0]:
+                    due = [t for t in pending if t <= now]
+                    pending = pending[len(due):]
+                    t_cb = _clock()
+                    model.eval()
+                    on_eval(model, {"step": done, "seconds": now, "target_s": due, "samples": self.n_samples})
+                    model.train()
+                    _sync(dev)
+                    self.paused += _clock() - t_cb
+                if budget is not None and now >= budget and done >= min_steps:
+                    self.stopped_by = "time"
+                    break
+            if self.out is not None and c.checkpoint_every > 0 and done % c.checkpoint_every == 0 and done < c.steps:
+                self.checkpoint(done)
+        bar.close()
+        _sync(dev)
+        self.train_wall_s = time.perf_counter() - t_wall
+
+    def _refined_cameras(self) -> None:
+        """``model.camera_refinement`` from the corrections (None without refinement), logged with warnings."""
+        if self.corr is None:
+            self.model.camera_refinement = None
+            return
+        ref = self.corr.refined(self.K, self.T, self.model.frame)
+        self.model.camera_refinement = ref
+        self.model.train_stats["cameras"] = ref.report
+        r = ref.report
+        log.info("camera refinement: principal point %+.2f, %+.2f px, focal %+.3f%%, rotation median %.3f / max %.3f "
+                 "deg, translation median %.2f / max %.2f mm", *r["principal_point_shift_px"], r["focal_change_pct"],
+                 r["rotation_deg"]["median"], r["rotation_deg"]["max"], r["translation_mm"]["median"],
+                 r["translation_mm"]["max"])  # fmt: skip
+        for w in r["warnings"]:
+            log.warning("camera refinement: %s", w)
+
+    def finish(self, t_call: float) -> NerfModel:
+        model = self.model
+        model.train_stats = {"steps": self.done, "seconds": self.elapsed(), "samples": self.n_samples,
+                             "stopped_by": self.stopped_by}  # fmt: skip
+        if self.graphs is not None:
+            model.train_stats.update(graph_captures=self.graphs.captures, graph_replays=self.graphs.replays,
+                                     graph_failed=self.graphs.failed)  # fmt: skip
+        self._refined_cameras()
+        model.eval()
+        if self.out is not None:
+            self.checkpoint(self.done)
+            t = time.perf_counter()
+            model.save(self.out / "nerf.pt")
+            self.checkpoint_s += time.perf_counter() - t
+        loop_other = self.capture_s + self.checkpoint_s
+        self.stages.update(compile=self.compile_s + self.capture_s, checkpoints=self.checkpoint_s,
+                           train=max(self.train_wall_s - loop_other, 0.0))  # fmt: skip
+        self.stages["total"] = time.perf_counter() - t_call
+        model.train_stats["stage_seconds"] = dict(self.stages)
+        log.info("NeRF onboarding done in %.1f s (%d steps, %.1f s training, stopped by %s; set-up %.1f s, compile "
+                 "%.1f s, checkpoints + nerf.pt %.2f s)", self.stages["total"], self.done, model.train_stats["seconds"],
+                 self.stopped_by, self.stages["setup"], self.stages["compile"], self.checkpoint_s)  # fmt: skip
+        return model
 
 
-def _batch_loss(renderer, config: NerfConfig, b: StepBatch) -> tuple[Tensor, Tensor, dict]:
+def _checked_backgrounds(views, images: list[np.ndarray]) -> list[np.ndarray] | None:
+    backgrounds = getattr(views, "backgrounds", None)
+    if backgrounds is None:
+        return None
+    backgrounds = _as_list(backgrounds, "backgrounds")
+    if len(backgrounds) != len(images) or any(b.shape[:2] != im.shape[:2] or b.shape[2:] not in ((3,), (4,))
+                                              for b, im in zip(backgrounds, images)):  # fmt: skip
+        raise ViewsError(f"{getattr(views, 'source', '') or 'views'}: backgrounds must match the images "
+                         f"({len(images)} of {images[0].shape}, RGB or RGBA), got {len(backgrounds)} of "
+                         f"{backgrounds[0].shape if backgrounds else None}")  # fmt: skip
+    return backgrounds
+
+
+def _batch_loss(renderer, config: NerfConfig, b: StepBatch,
+                cameras: tuple[CameraCorrection, Cameras] | None = None) -> tuple[Tensor, Tensor, dict]:
     """(loss, mse, render outputs) of one batch: colour MSE over the composited background plus the weighted opacity
-    BCE, both normalised by the real ray count (``b.inv_rays``), so padded rays and samples change nothing."""
-    r = renderer.render_samples(b.origins, b.dirs, b.samples)
+    BCE, both normalised by the real ray count (``b.inv_rays``), so padded rays and samples change nothing. With
+    ``cameras`` (camera refinement) the rays are recomputed from the batch's pixels through the corrected cameras, so
+    the loss reaches the corrections, and their regulariser is added."""
+    o, d = b.origins, b.dirs
+    if cameras is not None:
+        o, d, _ = cameras[0].rays(cameras[1], b.view, b.u, b.v)
+    r = renderer.render_samples(o, d, b.samples)
     opacity = r["opacity"]
     pred = r["rgb"] + (1.0 - opacity)[:, None] * b.background
     mse = (pred - b.target).square().sum() * (b.inv_rays / 3.0)
@@ -513,6 +715,8 @@ def _batch_loss(renderer, config: NerfConfig, b: StepBatch) -> tuple[Tensor, Ten
     if config.distortion_loss_weight > 0:  # its mean over the batch's rays, padded ones (zero weights) not counted
         dist = distortion_loss(r["samples"], r["weights"]) * b.samples.n_rays
         loss = loss + config.distortion_loss_weight * dist * b.inv_rays
+    if cameras is not None:
+        loss = loss + cameras[0].regulariser(config.camera_opt_reg)
     return loss, mse, r
 
 

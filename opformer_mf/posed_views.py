@@ -33,6 +33,9 @@ class PosedViews:
     # masks come with the layered scene's table and room; alpha 0 where no view sees it); NeRF training then trusts
     # the image over the mask near its edges
     backgrounds: np.ndarray | None = None
+    # True when the poses (and K) were estimated rather than measured (SfM, a phone capture, transforms.json): NeRF
+    # onboarding then refines the cameras by default (NerfConfig.camera_opt)
+    poses_estimated: bool = False
 
     def __len__(self) -> int:
         return len(self.images)
@@ -46,6 +49,7 @@ class PosedViews:
             images=self.images[idx], masks=self.masks[idx], K=self.K[idx], T_cam_from_obj=self.T_cam_from_obj[idx],
             names=[self.name(int(i)) for i in idx], obj_id=self.obj_id, source=self.source,
             backgrounds=None if self.backgrounds is None else self.backgrounds[idx],
+            poses_estimated=self.poses_estimated,
         )  # fmt: skip
 
     @property

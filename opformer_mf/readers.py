@@ -13,6 +13,9 @@ Pixel centres. Our K follows OpenCV (pixel (u, v) is the ray ``K^-1 [u, v, 1]``)
 Instant-NGP and nerfstudio put the centre of pixel (u, v) at (u + 0.5, v + 0.5) (COLMAP: "the centre of the upper-left
 pixel is (0.5, 0.5)"; Instant-NGP and nerfstudio add 0.5 before un-projecting), so their ``cx, cy`` are shifted by
 -0.5 on reading and +0.5 on writing. The same rule resizes images: for scale ``s``, ``u' = s (u + 0.5) - 0.5``.
+Each reader takes ``pixel_center`` ("opencv" | "corner") to state the file's convention when it is known (a BOP capture
+rendered by BlenderProc, or a transforms.json written with OpenCV's centres); its default is the format's own. Half a
+pixel read the wrong way costs several dB of NeRF quality (camera refinement, ``NerfConfig.camera_opt``, finds it).
 
 Units. Poses are millimetres. SfM / NeRF worlds have no scale of their own, so the transforms.json and COLMAP readers
 take ``scale_mm_per_unit`` (1000 for a world in metres) and refuse to guess; cameras a median < 20 units or > 50 m
@@ -56,6 +59,17 @@ _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 
 class MaskNotFoundError(DataError, FileNotFoundError):
     """A view has no mask; the message names the file that was looked for and how to get masks."""
+
+
+PIXEL_CENTERS = ("opencv", "corner")
+
+
+def _center_shift(pixel_center: str) -> float:
+    """What to add to a file's cx, cy for OpenCV pixel centres: 0 for "opencv" (pixel (u, v) centred at (u, v)),
+    -0.5 for "corner" (centred at (u + 0.5, v + 0.5): COLMAP, Instant-NGP, nerfstudio, BlenderProc)."""
+    if pixel_center not in PIXEL_CENTERS:
+        raise ValueError(f"pixel_center must be 'opencv' or 'corner', got {pixel_center!r}")
+    return 0.0 if pixel_center == "opencv" else -0.5
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -104,7 +118,7 @@ def _read_rgb_alpha(path: Path, want_alpha: bool) -> tuple[np.ndarray, np.ndarra
 
 
 def _load_frames(frames: list[_Frame], image_scale: float, source: str, obj_id: int,
-                 mask_hint: str = "") -> PosedViews:
+                 mask_hint: str = "", poses_estimated: bool = False) -> PosedViews:
     """Decode the images and masks of ``frames`` (optionally resized) into a validated PosedViews."""
     if not frames:
         raise PosedViewsError(f"{source}: no views")
@@ -139,7 +153,7 @@ def _load_frames(frames: list[_Frame], image_scale: float, source: str, obj_id: 
         Ks.append(K)
         names.append(str(fr.image))
     views = PosedViews(images=images, masks=masks, K=np.stack(Ks), T_cam_from_obj=np.stack([f.T for f in frames]),
-                       names=names, obj_id=obj_id, source=source)  # fmt: skip
+                       names=names, obj_id=obj_id, source=source, poses_estimated=poses_estimated)  # fmt: skip
     _check_distance(views)
     views.validate()
     return views
@@ -303,8 +317,8 @@ def _onboarding_base(path: Path, which: str) -> Path:
 
 
 def read_bop_onboarding(dataset_or_onboarding_dir: str | os.PathLike, obj_id: int, which: str = "static",
-                        derive_masks: bool = False, max_views: int | None = None, image_scale: float = 1.0
-                        ) -> PosedViews:
+                        derive_masks: bool = False, max_views: int | None = None, image_scale: float = 1.0,
+                        pixel_center: str = "opencv") -> PosedViews:
     """BOP model-free onboarding views of one object as PosedViews (mm, OpenCV, T_cam_from_obj).
 
     ``dataset_or_onboarding_dir``: the dataset root (holding ``onboarding_static/``), the ``onboarding_static`` folder
@@ -316,7 +330,11 @@ def read_bop_onboarding(dataset_or_onboarding_dir: str | os.PathLike, obj_id: in
     ``derive_masks``: when ``mask_visib`` is missing, use the amodal ``mask/`` of the frame (identical for unoccluded
     onboarding views); there is no RGB-only segmentation, so a frame with neither is an error that says how to get
     masks. ``max_views``: evenly spread subset. ``image_scale``: resize images, with K following exactly.
+    ``pixel_center``: the convention of ``cam_K``; "opencv" by default (BOP's), "corner" for captures whose renderer
+    centres pixels at (u + 0.5, v + 0.5) (BlenderProc): cx, cy - 0.5 on reading. The poses are given (measured or
+    rendered), so ``poses_estimated`` is False.
     """
+    shift = _center_shift(pixel_center)
     if which not in ("static", "dynamic"):
         raise ValueError(f"which must be 'static' or 'dynamic', got {which!r}")
     root = Path(dataset_or_onboarding_dir)
@@ -346,6 +364,8 @@ def read_bop_onboarding(dataset_or_onboarding_dir: str | os.PathLike, obj_id: in
         else:
             frames += _scan_bop_scene(scene, obj_id, derive_masks)
     frames = [frames[i] for i in _subsample(len(frames), max_views)]
+    for fr in frames:
+        fr.K = fr.K + np.array([[0.0, 0.0, shift], [0.0, 0.0, shift], [0.0, 0.0, 0.0]])
     source = "bop-onboarding:" + ",".join(str(s) for s in scenes)
     return _load_frames(frames, image_scale, source, obj_id)
 
@@ -403,8 +423,9 @@ def write_bop_onboarding(views: PosedViews, out_dir: str | os.PathLike, obj_id: 
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
-def _transforms_K(top: dict, frame: dict, W: int, H: int, where: str) -> np.ndarray:
-    """OpenCV-centred K from Instant-NGP / nerfstudio intrinsics (per-frame keys override top-level ones)."""
+def _transforms_K(top: dict, frame: dict, W: int, H: int, where: str, shift: float = -0.5) -> np.ndarray:
+    """OpenCV-centred K from Instant-NGP / nerfstudio intrinsics (per-frame keys override top-level ones); ``shift``
+    is added to cx, cy (``_center_shift``)."""
 
     def focal(level: dict, fl_key: str, angle_key: str, extent: int) -> float | None:
         if level.get(fl_key) is not None:
@@ -430,7 +451,7 @@ def _transforms_K(top: dict, frame: dict, W: int, H: int, where: str) -> np.ndar
                         "are supported: undistort the images first (e.g. colmap image_undistorter, or "
                         "ns-process-data which writes undistorted images)")  # fmt: skip
     try:
-        return check_K(make_K(fx, fy, cx - 0.5, cy - 0.5), where)  # pixel centre (u + 0.5) -> OpenCV's u
+        return check_K(make_K(fx, fy, cx + shift, cy + shift), where)
     except ValueError as e:
         raise DataError(str(e)) from None
 
@@ -461,7 +482,8 @@ def _mask_in_dir(masks_dir: Path, rel: str, where: str, flat: bool = False) -> P
 
 def read_transforms_json(path: str | os.PathLike, scale_mm_per_unit: float, masks_dir: str | os.PathLike | None = None,
                          mask_from_alpha: bool = True, obj_id: int = 1, root: str | os.PathLike | None = None,
-                         max_views: int | None = None, image_scale: float = 1.0) -> PosedViews:
+                         max_views: int | None = None, image_scale: float = 1.0, pixel_center: str = "corner"
+                         ) -> PosedViews:
     """Instant-NGP / nerfstudio ``transforms.json`` as PosedViews (mm, OpenCV, T_cam_from_obj).
 
     ``transform_matrix`` is an OpenGL camera-to-world matrix (camera x right, y up, z backward); it becomes
@@ -472,12 +494,15 @@ def read_transforms_json(path: str | os.PathLike, scale_mm_per_unit: float, mask
     which a model-free object frame does not care about.
 
     Intrinsics: ``fl_x/fl_y/cx/cy/w/h`` or ``camera_angle_x`` (``camera_angle_y``), top level or per frame; the
-    principal point is shifted by -0.5 px to OpenCV pixel centres; nonzero distortion is refused.
+    principal point is shifted by -0.5 px to OpenCV pixel centres (``pixel_center="corner"``, the format's
+    convention and the default; "opencv" for a file written with OpenCV's centres); nonzero distortion is refused.
+    The poses come from SfM or a tracker, so ``poses_estimated`` is True (NeRF onboarding refines them).
     Masks, first that applies: ``masks_dir`` (``{image name}.png`` or ``{stem}.png``), the frame's ``mask_path``
     (nerfstudio), the image's alpha channel (``mask_from_alpha``). Image paths must stay inside ``root`` (default the
     JSON's folder).
     """
     path = Path(path)
+    shift = _center_shift(pixel_center)
     scale = _positive_scale(scale_mm_per_unit, str(path))
     meta = read_json(path)
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
@@ -520,11 +545,11 @@ def read_transforms_json(path: str | os.PathLike, scale_mm_per_unit: float, mask
         size = None if W is None or H is None else (int(W), int(H))
         if size is None:  # intrinsics defaults (cx = w / 2, camera_angle_x) need the size: read the header only
             size = _image_size(image)
-        K = _transforms_K(meta, fr, size[0], size[1], where)
+        K = _transforms_K(meta, fr, size[0], size[1], where, shift)
         frames.append(_Frame(image=image, mask=mask, K=K, T=invert_pose(c2w_cv), size=size))
     frames = [frames[i] for i in _subsample(len(frames), max_views)]
     hint = "; give masks_dir, a 'mask_path' per frame, or RGBA images" if masks_dir is None else ""
-    return _load_frames(frames, image_scale, f"transforms.json:{path}", obj_id, mask_hint=hint)
+    return _load_frames(frames, image_scale, f"transforms.json:{path}", obj_id, mask_hint=hint, poses_estimated=True)
 
 
 def write_transforms_json(views: PosedViews, path: str | os.PathLike, scale_mm_per_unit: float,
@@ -609,7 +634,7 @@ def _colmap_model_dir(sparse_dir: Path) -> Path:
     raise FileNotFoundError(f"{sparse_dir}: no COLMAP model (cameras.bin / cameras.txt) found")
 
 
-def _colmap_K(cam, where: str) -> np.ndarray:
+def _colmap_K(cam, where: str, shift: float = -0.5) -> np.ndarray:
     model = cam.model_name
     extra = [float(cam.params[j]) for j in cam.extra_params_idxs()]
     if model not in _PINHOLE_FAMILY or any(v != 0.0 for v in extra):
@@ -618,8 +643,8 @@ def _colmap_K(cam, where: str) -> np.ndarray:
             "`colmap image_undistorter --image_path IMAGES --input_path SPARSE --output_path OUT --output_type COLMAP` "
             "and read OUT/sparse with OUT/images"
         )
-    # COLMAP's pixel (u, v) has its centre at (u + 0.5, v + 0.5); OpenCV's at (u, v).
-    K = make_K(cam.focal_length_x, cam.focal_length_y, cam.principal_point_x - 0.5, cam.principal_point_y - 0.5)
+    # COLMAP's pixel (u, v) has its centre at (u + 0.5, v + 0.5); OpenCV's at (u, v): shift -0.5 by default.
+    K = make_K(cam.focal_length_x, cam.focal_length_y, cam.principal_point_x + shift, cam.principal_point_y + shift)
     try:
         return check_K(K, where)
     except ValueError as e:
@@ -628,7 +653,7 @@ def _colmap_K(cam, where: str) -> np.ndarray:
 
 def read_colmap(sparse_dir: str | os.PathLike, images_dir: str | os.PathLike, masks_dir: str | os.PathLike | None,
                 scale_mm_per_unit: float, obj_id: int = 1, max_views: int | None = None,
-                image_scale: float = 1.0) -> PosedViews:
+                image_scale: float = 1.0, pixel_center: str = "corner") -> PosedViews:
     """A COLMAP sparse model (binary or text; via pycolmap) and its images as PosedViews (mm, OpenCV).
 
     COLMAP is already OpenCV-convention world-to-camera; the world frame is the object frame and translations are
@@ -636,8 +661,10 @@ def read_colmap(sparse_dir: str | os.PathLike, images_dir: str | os.PathLike, ma
     order); image names are paths relative to ``images_dir``. Masks: ``masks_dir/{name}.png`` (COLMAP's own naming)
     or ``masks_dir/{stem}.png``; ``masks_dir=None`` takes the images' alpha channel. Cameras must be undistorted
     pinholes (distortion-model cameras with all-zero distortion are accepted); the principal point is shifted by
-    -0.5 px to OpenCV pixel centres.
+    -0.5 px to OpenCV pixel centres (``pixel_center="corner"``, COLMAP's convention and the default; "opencv" for a
+    model whose intrinsics were written with OpenCV's centres). The poses are SfM's, so ``poses_estimated`` is True.
     """
+    shift = _center_shift(pixel_center)
     pycolmap = _import_pycolmap()
     scale = _positive_scale(scale_mm_per_unit, str(sparse_dir))
     model_dir = _colmap_model_dir(Path(sparse_dir))
@@ -663,7 +690,7 @@ def read_colmap(sparse_dir: str | os.PathLike, images_dir: str | os.PathLike, ma
         where = f"{model_dir} image {image.image_id} ({image.name})"
         cam = rec.cameras[image.camera_id]
         if image.camera_id not in Ks:
-            Ks[image.camera_id] = _colmap_K(cam, f"{model_dir} camera {image.camera_id}")
+            Ks[image.camera_id] = _colmap_K(cam, f"{model_dir} camera {image.camera_id}", shift)
         cfw = image.cam_from_world
         cfw = cfw() if callable(cfw) else cfw  # a method in pycolmap >= 3.12 / 4.x, a property before
         M = cfw.matrix()
@@ -677,7 +704,7 @@ def read_colmap(sparse_dir: str | os.PathLike, images_dir: str | os.PathLike, ma
         frames.append(_Frame(image=path, mask=mask, K=Ks[image.camera_id], T=T, size=(int(cam.width), int(cam.height))))
     frames = [frames[i] for i in _subsample(len(frames), max_views)]
     hint = "; give masks_dir" if masks_dir is None else ""
-    return _load_frames(frames, image_scale, f"colmap:{model_dir}", obj_id, mask_hint=hint)
+    return _load_frames(frames, image_scale, f"colmap:{model_dir}", obj_id, mask_hint=hint, poses_estimated=True)
 
 
 def write_colmap(views: PosedViews, out_dir: str | os.PathLike, scale_mm_per_unit: float = 1.0, text: bool = False,

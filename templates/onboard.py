@@ -65,10 +65,13 @@ class OnboardResult:
 
 
 def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
-    """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics)."""
+    """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics).
+    With camera refinement the held-out K gets the shared intrinsics correction it found (same camera)."""
     v = held.views
     H, W = v.images.shape[1:3]
-    r = render_views(model, v.K, v.T_cam_from_obj, W, H)
+    ref = getattr(model, "camera_refinement", None)
+    K = v.K if ref is None else ref.correct_K(v.K)
+    r = render_views(model, K, v.T_cam_from_obj, W, H)
     gt_xyz = held.frame.from_nocs(held.nocs)
     per = []
     for i in range(len(v)):

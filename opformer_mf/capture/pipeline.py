@@ -138,7 +138,7 @@ class CaptureResult:
             raise ValueError("this capture has no masks (poses_only); PosedViews need masks")
         return PosedViews(images=self.images, masks=self.masks, K=self.K, T_cam_from_obj=self.T_cam_from_obj,
                           names=list(self.names), obj_id=obj_id, source=f"capture:{self.frames.source}",
-                          backgrounds=self.backgrounds)  # fmt: skip
+                          backgrounds=self.backgrounds, poses_estimated=True)  # fmt: skip
 
     def summary(self) -> str:
         s = self.box_size

@@ -26,7 +26,7 @@ def micro_config(**kw) -> NerfConfig:
         steps=8, n_levels=4, log2_hashmap_size=10, base_resolution=4, max_resolution=32.0, hidden_dim=16,
         occ_resolution=16, render_steps=64, target_samples=2048, init_rays=256, min_rays=64, max_rays=512,
         occ_update_every=2, occ_warmup_steps=4, lr_warmup_steps=0, lr_final_factor=1.0, checkpoint_every=4,
-        log_every=2, frame_resolution=16, device="cpu",
+        log_every=2, frame_resolution=16, device="cpu", min_steps=0,
     )  # fmt: skip
     base.update(kw)
     return NerfConfig.preset("tiny", **base)

@@ -193,6 +193,14 @@ for cfg in (dict(), dict(n_levels=6, log2_hashmap_size=10, base_resolution=4, ma
     (y_ref * g).sum().backward()
     assert (y - y_ref).abs().max() < 5e-5, (y - y_ref).abs().max()
     assert (table.grad - ref.params.grad.view_as(table)).abs().max() < 1e-4
+    # the positions' gradient (camera refinement), away from cell faces where the trilinear weights kink
+    xg = (torch.rand(300, 3) * 0.9 + 0.05).requires_grad_(True)
+    xr = xg.detach().clone().requires_grad_(True)
+    g = torch.randn(300, ref.n_output_dims)
+    (th.hash_grid_triton(xg, table.detach(), ref.triton_meta, torch.float32) * g).sum().backward()
+    (ref(xr) * g).sum().backward()
+    err = (xg.grad - xr.grad).abs().max() / xr.grad.abs().max()
+    assert err < 1e-4 and xr.grad.abs().max() > 0, err
 print("TRITON-INTERPRETER-OK")
 """
 
