@@ -1,14 +1,17 @@
-"""``NerfConfig``: every knob of NeRF onboarding, with presets.
+"""``NerfConfig``: every knob of NeRF onboarding, with presets, and ``resolve_preset`` for the machine at hand.
 
-Presets (``NerfConfig.preset(name, **overrides)``):
-    fast     - GPU onboarding in seconds: 2000 steps, 512 marching steps across the box diagonal, the lr held for the
-               first half of the run (steps or ``max_seconds``), 2^18-ray render chunks, distortion loss 0.1 (H100:
-               depth MAE 0.72% of the diameter without it, 0.55% at 0.05 after 11 s; 0.53% at 0.1 after 13 s), our
-               sampler (Triton kernels, CUDA-graph steps) rather than nerfacc's.
-    default  - 5000 steps, 1024 marching steps (Instant-NGP's step for a unit box).
-    quality  - 20000 steps, 1024 marching steps, 2^19 samples per batch.
-    tiny     - CPU (tests, debugging, 64 px views): 400 steps, 6 levels, 2^14 table, N_max 128, 64^3 occupancy,
-               128 marching steps, 4096 samples per batch, distortion loss; ~20 s for 32 views on 2 cores.
+Presets (``NerfConfig.preset(name, **overrides)``). The GPU presets share one recipe (the dataclass defaults): 512
+marching steps across the box diagonal, the lr held for the first half of the run (steps or ``max_seconds``), then
+decayed, distortion loss 0.1, our sampler (Triton kernels, CUDA-graph steps), 2^18-ray render chunks; they differ in
+their budget only, so a longer preset is never worse than a shorter one at its own budget (BENCHMARKS.md has a curve
+per preset):
+    fast     - 2000 steps (seconds on a GPU).
+    default  - 5000 steps.
+    quality  - 20000 steps of 2^19 samples.
+CPU presets (small grid and batches: a GPU preset's step takes seconds on a CPU):
+    cpu      - what onboarding picks on a machine without CUDA: tiny's network, 1000 steps.
+    tiny     - tests and debugging (64 px views): 400 steps, 6 levels, 2^14 table, N_max 128, 64^3 occupancy, 128
+               marching steps, 4096 samples per batch.
 Geometry is in the normalised frame (object inside the unit sphere, grid over [-1, 1]^3), so no knob depends on
 the object's size in mm.
 """
@@ -18,8 +21,17 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-__all__ = ["NerfConfig", "PRESETS", "ARCH_FIELDS"]
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["NerfConfig", "PRESETS", "ARCH_FIELDS", "CPU_PRESET", "GPU_PRESETS", "resolve_preset",
+           "seconds_per_step"]
+
+CPU_PRESET = "cpu"  # the preset a machine without CUDA gets when none is named
+GPU_PRESET = "fast"  # and one with CUDA
+GPU_PRESETS = ("fast", "default", "quality")
 
 
 @dataclass
@@ -45,11 +57,12 @@ class NerfConfig:
     hashgrid_backend: str = "auto"  # auto | torch | triton | tcnn
 
     # marching / rendering
-    render_steps: int = 1024  # steps across the box diagonal: step size = 2 sqrt(3) / render_steps
+    render_steps: int = 512  # steps across the box diagonal: step size = 2 sqrt(3) / render_steps
     cone_angle: float = 0.0
     early_stop_eps: float = 1e-4
     alpha_thre: float = 0.0
-    sampler: str = "auto"  # auto (nerfacc on CUDA when usable) | torch | nerfacc
+    sampler: str = "torch"  # torch (ours: Triton kernels and CUDA-graph steps on CUDA) | nerfacc | auto (nerfacc
+    # on CUDA when usable); ours is the default, nerfacc's marching runs eagerly and converged lower (BENCHMARKS.md)
     # Our sampler's early termination: occupied samples per ray in its first round, when training and when rendering.
     # A round costs host time (a sync and its launches) more than density evaluations on a GPU, so a training batch
     # (~40k rays) is best done in one round (H200, march: 5.9 ms at 32, 4.6 ms at 128), while a 420 px render (176k
@@ -84,13 +97,13 @@ class NerfConfig:
 
     # loss + optimiser
     opacity_loss_weight: float = 0.1  # BCE(opacity, mask)
-    distortion_loss_weight: float = 0.0  # mip-NeRF 360 distortion (t in the normalised frame)
+    distortion_loss_weight: float = 0.1  # mip-NeRF 360 distortion (t in the normalised frame): no fog or floaters
     lr: float = 1e-2
     lr_warmup_steps: int = 100
     lr_final_factor: float = 0.05  # exponential decay from lr to lr * factor over the run ...
     # ... starting at this fraction of it (steps or time budget): a hash grid under-fits at a low lr, so a short
     # budget must not spend its first half decaying (H100, 10 s budget: decay from 0 -> 25.0 dB held-out)
-    lr_decay_start: float = 0.0
+    lr_decay_start: float = 0.5
     betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-15
     mlp_weight_decay: float = 1e-6
@@ -111,7 +124,7 @@ class NerfConfig:
     keep_checkpoints: int = 2
 
     # inference
-    render_chunk_rays: int = 2**16
+    render_chunk_rays: int = 2**18
     frame_resolution: int = 128  # density grid of estimate_object_frame
 
     extra: dict = field(default_factory=dict)  # free-form notes carried into checkpoints
@@ -165,23 +178,19 @@ class NerfConfig:
         return cls(**d)
 
 
+_TINY = dict(
+    steps=400, march_first_round=16, render_first_round=16, n_levels=6, log2_hashmap_size=14, max_resolution=128.0,
+    occ_resolution=64, render_steps=128, target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096,
+    occ_warmup_steps=64, lr=2e-2, lr_warmup_steps=20, lr_final_factor=0.3, lr_decay_start=0.0, log_every=25,
+    checkpoint_every=0, camera_opt_lr=1e-2, min_steps=100, render_chunk_rays=2**13, frame_resolution=64,
+)  # fmt: skip
+
 PRESETS: dict[str, dict] = {
-    # fast holds the lr for half the run (measured on an H100, 12 s budget: 26.2 -> 30.5 dB held-out), renders in
-    # 2^18-ray chunks (162 templates at 420 px: 10.1 -> 6.0 s) and marches with our sampler: with its Triton kernels
-    # and the CUDA-graph steps (nerfacc's sampler runs eagerly) an H100 trains at 80 steps/s, 32 dB in 9.6 s
-    # (nerfacc's, session 3: 62.9 steps/s, 32 dB in 19.6 s)
-    "fast": dict(steps=2000, render_steps=512, lr_decay_start=0.5, render_chunk_rays=2**18, distortion_loss_weight=0.1,
-                 sampler="torch"),
+    "fast": dict(steps=2000),
     "default": dict(),
-    "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17),
-    "tiny": dict(
-        steps=400, march_first_round=16, render_first_round=16, n_levels=6, log2_hashmap_size=14,
-        max_resolution=128.0, occ_resolution=64, render_steps=128,
-        target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096, occ_warmup_steps=64, lr=2e-2,
-        lr_warmup_steps=20, lr_final_factor=0.3, distortion_loss_weight=0.1, log_every=25, checkpoint_every=0,
-        camera_opt_lr=1e-2, min_steps=100,
-        render_chunk_rays=2**13, frame_resolution=64,
-    ),
+    "quality": dict(steps=20000, target_samples=2**19, max_rays=2**17, min_steps=1000),
+    "cpu": dict(_TINY, steps=1000, min_steps=200, checkpoint_every=250),
+    "tiny": _TINY,
 }
 
 # Fields of removed features that older checkpoints and nerf.pt files still carry (the unmasked prototype's
@@ -194,3 +203,70 @@ ARCH_FIELDS = (
     "n_levels", "n_features_per_level", "log2_hashmap_size", "base_resolution", "max_resolution", "hidden_dim",
     "geo_feat_dim", "sh_degree", "occ_resolution", "hull_dilate_px", "hull_tolerance", "hull_pad",
 )  # fmt: skip
+
+
+def seconds_per_step(config: NerfConfig, device: str | torch.device = "cpu", points: int = 4096) -> float:
+    """Measured estimate of one training step of ``config`` on ``device``: the field's forward + backward on
+    ``points`` random points, timed once after a warm-up and scaled to ``target_samples``; the step's other work
+    (marching, compositing, the optimiser) is about as much again on a CPU, hence the factor 2. Costs well under a
+    second for the GPU presets on a CPU."""
+    import time  # noqa: PLC0415
+
+    import torch  # noqa: PLC0415
+
+    from .field import NerfField  # noqa: PLC0415  (config is imported by the field's users; no cycle at import)
+
+    dev = torch.device(device)
+    c = config
+    backend = "torch" if dev.type == "cpu" else c.hashgrid_backend
+    f = NerfField(c.n_levels, c.n_features_per_level, c.log2_hashmap_size, c.base_resolution, c.max_resolution,
+                  c.hidden_dim, c.geo_feat_dim, c.sh_degree, backend=backend).to(dev)  # fmt: skip
+    n = min(points, c.target_samples)
+    g = torch.Generator(device=dev).manual_seed(0)
+    x = torch.rand(n, 3, device=dev, generator=g) * 2.0 - 1.0
+    d = torch.nn.functional.normalize(torch.randn(n, 3, device=dev, generator=g), dim=-1)
+    took = 0.0
+    for _ in range(2):  # the first call allocates (and on CUDA compiles)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t = time.perf_counter()
+        sigma, rgb = f(x, d)
+        (sigma.sum() + rgb.sum()).backward()
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        took = time.perf_counter() - t
+    return 2.0 * took * c.target_samples / n
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def resolve_preset(name: str | None, device: str | torch.device = "auto", **overrides) -> tuple[NerfConfig, str]:
+    """The preset to train with on ``device`` ("auto": CUDA when available) and a one-line message for the user.
+
+    ``name=None``: ``CPU_PRESET`` without CUDA, ``GPU_PRESET`` with it; the message says which and, on a CPU, what
+    it expects to take (steps x a measured seconds-per-step estimate). A GPU preset named on a CPU is returned as
+    asked, with a message that starts "GPU preset" and gives the expected time, so that a caller can refuse unless
+    the user insists (e.g. "use --preset fast explicitly"). ``overrides`` go to ``NerfConfig.preset``."""
+    import torch  # noqa: PLC0415
+
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    chosen = name if name is not None else (GPU_PRESET if dev.type == "cuda" else CPU_PRESET)
+    config = NerfConfig.preset(chosen, **{"device": str(dev), **overrides})
+    if dev.type == "cuda":
+        return config, f"NeRF preset {chosen!r} on {dev}" + (" (none given)" if name is None else "")
+    s = seconds_per_step(config, dev)
+    eta = f"{config.steps} steps x ~{s:.2g} s a step = ~{_duration(config.steps * s)}"
+    if chosen in GPU_PRESETS:
+        cpu = NerfConfig.preset(CPU_PRESET)
+        cpu_eta = _duration(cpu.steps * seconds_per_step(cpu, dev))
+        return config, f"GPU preset {chosen!r} on a CPU: expected {eta} (preset {CPU_PRESET!r}: ~{cpu_eta})"
+    how = "no CUDA on this machine" if name is None else "as asked"
+    return config, f"NeRF preset {chosen!r} on the CPU ({how}): expected {eta}"

@@ -104,14 +104,16 @@ def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
                   heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True) -> OnboardResult:
     """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report."""
-    from opformer_mf.nerf.config import NerfConfig
+    from opformer_mf.nerf.config import resolve_preset
     from opformer_mf.nerf.trainer import train_nerf
 
     out = Path(out_dir)
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
     views.validate()
-    config = config or NerfConfig.preset("default")
+    if config is None:
+        config, msg = resolve_preset(None)
+        log.info("%s", msg)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress)

@@ -169,7 +169,7 @@ def test_cuda_training_smoke(views, backend, sampler):
 
 
 def test_config_presets_and_round_trip():
-    for name in ("fast", "default", "quality", "tiny"):
+    for name in ("fast", "default", "quality", "tiny", "cpu"):
         cfg = NerfConfig.preset(name)
         assert cfg.preset_name == name
         assert NerfConfig.from_dict(cfg.to_dict()) == cfg
@@ -194,7 +194,7 @@ def test_lr_schedule_holds_then_decays():
     assert f(1000) == pytest.approx(0.01) and f(5000) == pytest.approx(0.01)
     clock = {"frac": 0.8}  # a time budget 80% spent at step 100
     assert _lr_lambda(cfg, clock)(100) == pytest.approx(0.1)
-    old = _lr_lambda(NerfConfig(steps=1000, lr_warmup_steps=0, lr_final_factor=0.01), None)
+    old = _lr_lambda(NerfConfig(steps=1000, lr_warmup_steps=0, lr_final_factor=0.01, lr_decay_start=0.0), None)
     assert old(500) == pytest.approx(0.1)  # lr_decay_start = 0: decay over the whole run
     with pytest.raises(ValueError, match="lr_decay_start"):
         NerfConfig(lr_decay_start=1.0)
@@ -314,3 +314,59 @@ def test_backgrounds_may_carry_alpha_and_must_match_the_images(views):
         with pytest.raises(DataError, match="backgrounds must match the images"):
             train_nerf(SimpleNamespace(**{k: getattr(views, k) for k in fields}, backgrounds=bad), cfg,
                        progress=False)  # fmt: skip
+
+
+def test_gpu_presets_share_one_recipe_and_differ_in_budget():
+    """default and quality are fast's recipe with a larger budget (a longer run of it is never worse), not another
+    one (the old default: no distortion loss, 1024 marching steps, lr decayed from the first step)."""
+    from opformer_mf.nerf.config import GPU_PRESETS
+
+    budget = {"steps", "min_steps", "target_samples", "max_rays", "preset_name"}
+    fast = NerfConfig.preset("fast").to_dict()
+    for name in GPU_PRESETS:
+        d = NerfConfig.preset(name).to_dict()
+        assert {k for k in d if d[k] != fast[k]} <= budget, name
+    assert NerfConfig.preset("default").steps > NerfConfig.preset("fast").steps
+
+
+def test_resolve_preset_picks_the_cpu_preset_and_prices_a_gpu_one(monkeypatch):
+    from opformer_mf.nerf import config as nc
+
+    cfg, msg = nc.resolve_preset(None, "cpu")
+    assert cfg.preset_name == nc.CPU_PRESET == "cpu" and cfg.device == "cpu"
+    assert "no CUDA" in msg and "expected" in msg and f"{cfg.steps} steps" in msg
+    assert nc.seconds_per_step(NerfConfig.preset("tiny"), "cpu") > 0
+    monkeypatch.setattr(nc, "seconds_per_step", lambda c, dev="cpu", points=4096: 13.0 if c.n_levels == 16 else 0.1)
+    cfg, msg = nc.resolve_preset("default", "cpu", steps=100)
+    assert cfg.preset_name == "default" and cfg.steps == 100
+    assert msg.startswith("GPU preset 'default' on a CPU") and "100 steps x ~13 s a step = ~22 min" in msg
+    assert "'cpu': ~2 min" in msg  # 1000 steps x 0.1 s
+    _, msg = nc.resolve_preset("tiny", "cpu")
+    assert "as asked" in msg and not msg.startswith("GPU preset")
+
+
+def test_a_budget_never_ends_a_run_before_min_steps(views, monkeypatch):
+    import opformer_mf.nerf.trainer as trainer
+
+    monkeypatch.setattr(trainer, "_clock", FakeClock(0.1))
+    monkeypatch.setattr(trainer._Run, "warm_up", lambda self: None)  # no estimate: only the loop's rule acts
+    model = train_nerf(views, micro_config(steps=1000, max_seconds=0.5, min_steps=20), progress=False)
+    st = model.train_stats
+    assert st["steps"] == 20 and st["stopped_by"] == "time" and st["seconds"] > 0.5
+    assert set(st["stage_seconds"]) >= {"setup", "compile", "train", "checkpoints", "total"}
+
+
+def test_a_budget_that_cannot_hold_min_steps_fails_before_training(views, tmp_path, monkeypatch, caplog):
+    import opformer_mf.nerf.trainer as trainer
+
+    monkeypatch.setattr(trainer._Run, "warm_up", lambda self: 0.5)  # the warm-up measured 0.5 s a step
+    out = tmp_path / "run"
+    with pytest.raises(trainer.BudgetError, match=r"max_seconds=10 cannot hold the preset's min_steps=100 .*"
+                                                  r"give at least 63 s"):  # fmt: skip
+        train_nerf(views, micro_config(steps=1000, max_seconds=10.0, min_steps=100), out_dir=out, progress=False)
+    assert not out.exists()
+    monkeypatch.undo()
+    # the real warm-up on the CPU: one timed batch, when a budget has a minimum to check
+    with caplog.at_level("INFO", logger="opformer_mf.nerf"):
+        model = train_nerf(views, micro_config(steps=6, max_seconds=1e4, min_steps=3), progress=False)
+    assert model.train_stats["steps"] == 6 and "NeRF warm-up" in caplog.text
