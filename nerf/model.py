@@ -220,7 +220,9 @@ class NerfModel(nn.Module):
         h_n = 2.0 / R
         solid = (1.0 - np.exp(-sigma * h_n)) > alpha_threshold
         if not solid.any():
-            raise RuntimeError("estimate_object_frame: no solid cell in the density grid (is the NeRF trained?)")
+            steps = self.train_stats.get("steps")
+            raise RuntimeError("estimate_object_frame: no solid cell in the density grid (is the NeRF trained? "
+                               f"{'trained ' + str(steps) + ' steps' if steps is not None else 'no training stats'})")
         labels, n = ndimage.label(solid, structure=np.ones((3, 3, 3), dtype=bool))
         if n > 1:
             sizes = np.bincount(labels.ravel())[1:]
@@ -234,6 +236,24 @@ class NerfModel(nn.Module):
         center = (lo + hi) / 2
         radius = float(np.linalg.norm(np.clip(pts, lo, hi) - center, axis=1).max() + h * math.sqrt(3) / 2)
         return ObjectFrame(center=center, radius=radius)
+
+    def check_object_frame(self, frame: ObjectFrame, min_steps: int = 200, radius_range: tuple[float, float] = (0.6, 1.15)
+                           ) -> list[str]:  # fmt: skip
+        """Warnings when an object frame estimated from this NeRF looks wrong: it trained fewer than ``min_steps``
+        steps, or the frame's radius is outside ``radius_range`` times the visual hull's (the work frame's radius
+        over ``hull_pad``; the hull is carved from the masks alone and holds the object, so it is a little larger).
+        Not checked against a given box (box mode)."""
+        out = []
+        steps = self.train_stats.get("steps")
+        if steps is not None and steps < min_steps:
+            out.append(f"the NeRF trained only {steps} steps: its object frame (and so the templates' NOCS) may be off")
+        if self.box is None:
+            hull = self.frame.radius / self.config.hull_pad
+            ratio = frame.radius / hull
+            if not radius_range[0] <= ratio <= radius_range[1]:
+                out.append(f"object frame radius {frame.radius:.1f} mm is {ratio:.2f} x the visual hull's ({hull:.1f} "
+                           "mm): the density may hold floaters or miss parts of the object")  # fmt: skip
+        return out
 
     # ----------------------------------------------------------------------------------------------------------------
     def payload(self) -> dict:

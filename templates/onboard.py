@@ -62,6 +62,7 @@ class OnboardResult:
     quality: dict = field(default_factory=dict)
     seconds_train: float = 0.0
     seconds_templates: float = 0.0
+    stage_seconds: dict = field(default_factory=dict)  # wall time per stage (see onboard_views)
 
 
 def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
@@ -102,8 +103,13 @@ def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
 
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
-                  heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True) -> OnboardResult:
-    """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report."""
+                  heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True,
+                  stage_seconds: dict | None = None) -> OnboardResult:
+    """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report.
+
+    ``stage_seconds``: stages the caller timed before (e.g. ``{"read": s}``); the result's and quality.json's
+    ``stage_seconds`` add the NeRF's (setup, compile, train, checkpoints), templates, heldout and write. The camera
+    refinement's and the object frame check's warnings are logged and listed under ``warnings``."""
     from opformer_mf.nerf.config import resolve_preset
     from opformer_mf.nerf.trainer import train_nerf
 
@@ -115,22 +121,34 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
         config, msg = resolve_preset(None)
         log.info("%s", msg)
     out.mkdir(parents=True, exist_ok=True)
+    stages = dict(stage_seconds or {})
     t0 = time.perf_counter()
     model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress)
     t1 = time.perf_counter()
+    stages.update({k: v for k, v in model.train_stats.get("stage_seconds", {}).items() if k != "total"})
     ts = templates_from_nerf(model, obj_id=views.obj_id, level=level, size=size, source=views.source,
                              progress=progress)  # fmt: skip
     t2 = time.perf_counter()
+    stages["templates"] = t2 - t1
+    frame_warnings = model.check_object_frame(ts.frame)
+    for w in frame_warnings:
+        log.warning("onboarding: %s", w)
+    warnings = list(model.train_stats.get("cameras", {}).get("warnings", [])) + frame_warnings  # cameras: logged
     ts.save(out / "templates", overwrite=overwrite)
     save_contact_sheet(ts, out / "contact_sheet.png")
     quality: dict = {"seconds_train": t1 - t0, "seconds_templates": t2 - t1, "templates": len(ts), "size": size,
                      "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict(),
-                     "train": dict(getattr(model, "train_stats", {}))}  # fmt: skip
+                     "train": dict(getattr(model, "train_stats", {})), "warnings": warnings,
+                     "stage_seconds": stages}  # fmt: skip
     if heldout is not None:
+        t_h = time.perf_counter()
         q = quality_report(model, heldout, out / "heldout.png")
+        stages["heldout"] = time.perf_counter() - t_h
         quality.update(q)
         # The NeRF's own frame against the CAD one: how well NOCS normalisation is recovered without a model.
         quality["frame_center_error_mm"] = float(np.linalg.norm(ts.frame.center - heldout.frame.center))
         quality["frame_radius_error_pct"] = float(100 * abs(ts.frame.radius - heldout.frame.radius) / heldout.frame.radius)
+    stages["write"] = time.perf_counter() - t2 - stages.get("heldout", 0.0)
     atomic_write_json(out / "quality.json", quality)
-    return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1)
+    return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1,
+                         stage_seconds=stages)  # fmt: skip

@@ -129,3 +129,17 @@ def test_templates_from_nerf_match_per_view_renders():
         want = np.clip(frame.to_nocs(r["xyz"]), 0, 1) * m[..., None]
         np.testing.assert_allclose(ts.nocs[i], want, atol=1e-6)
         assert ts.nocs[i][~m].max() == 0 and 0.0 < ts.nocs[i][m].min() and ts.nocs[i][m].max() < 1.0
+
+
+def test_object_frame_check_warns_on_few_steps_and_a_radius_far_from_the_hull():
+    from opformer_mf.nerf import NerfConfig, NerfModel
+    from opformer_mf.nocs import ObjectFrame
+
+    cfg = NerfConfig.preset("tiny", device="cpu")
+    model = NerfModel(cfg, ObjectFrame(center=np.zeros(3), radius=55.0))  # hull radius 55 / 1.1 = 50 mm
+    model.train_stats = {"steps": 1000}
+    assert model.check_object_frame(ObjectFrame(center=np.zeros(3), radius=46.0)) == []
+    w = model.check_object_frame(ObjectFrame(center=np.zeros(3), radius=20.0))
+    assert len(w) == 1 and "0.40 x the visual hull's" in w[0]
+    model.train_stats = {"steps": 90}
+    assert any("only 90 steps" in x for x in model.check_object_frame(ObjectFrame(center=np.zeros(3), radius=46.0)))

@@ -370,3 +370,22 @@ def test_a_budget_that_cannot_hold_min_steps_fails_before_training(views, tmp_pa
     with caplog.at_level("INFO", logger="opformer_mf.nerf"):
         model = train_nerf(views, micro_config(steps=6, max_seconds=1e4, min_steps=3), progress=False)
     assert model.train_stats["steps"] == 6 and "NeRF warm-up" in caplog.text
+
+
+def test_onboarding_reports_its_stages_and_warns_on_a_short_run(views, tmp_path, caplog):
+    import json
+
+    from opformer_mf.posed_views import PosedViews
+    from opformer_mf.templates.onboard import onboard_views
+
+    pv = PosedViews(images=views.images, masks=views.masks, K=views.K, T_cam_from_obj=views.T_cam_from_obj,
+                    names=list(views.names))  # fmt: skip
+    with caplog.at_level("WARNING"):
+        res = onboard_views(pv, tmp_path / "onb", micro_config(steps=30), level=0, size=32, progress=False,
+                            stage_seconds={"read": 1.5})  # fmt: skip
+    st = res.stage_seconds
+    assert st["read"] == 1.5 and {"setup", "compile", "train", "checkpoints", "templates", "write"} <= set(st)
+    assert all(v >= 0 for v in st.values()) and st["train"] > 0 and st["templates"] > 0
+    q = json.loads((tmp_path / "onb" / "quality.json").read_text())
+    assert q["stage_seconds"] == pytest.approx(st) and any("only 30 steps" in w for w in q["warnings"])
+    assert "only 30 steps" in caplog.text
