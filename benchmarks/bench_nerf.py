@@ -145,10 +145,15 @@ def env_info(dev: torch.device) -> dict:
 def settings(args) -> dict:
     """Sizes of the run: the issue's (GPU) or tiny ones (--smoke, CPU)."""
     if args.smoke:
-        return dict(size=64, n_up=8, n_down=8, n_heldout=2, faces=3000, level=0, tsize=64, hash_points=2**12,
-                    hash_repeats=2, warmup_steps=5, repeats=2, profile_steps=2, template_renders=1)  # fmt: skip
-    return dict(size=512, n_up=50, n_down=50, n_heldout=8, faces=None, level=2, tsize=420, hash_points=2**18,
-                hash_repeats=20, warmup_steps=30, repeats=10, profile_steps=5, template_renders=3)  # fmt: skip
+        s = dict(size=64, n_up=8, n_down=8, n_heldout=2, faces=3000, level=0, tsize=64, hash_points=2**12,
+                 hash_repeats=2, warmup_steps=5, repeats=2, profile_steps=2, template_renders=1)  # fmt: skip
+    else:
+        s = dict(size=512, n_up=50, n_down=50, n_heldout=8, faces=None, level=2, tsize=420, hash_points=2**18,
+                 hash_repeats=20, warmup_steps=30, repeats=10, profile_steps=5, template_renders=3)  # fmt: skip
+    if args.views:
+        s.update(n_up=(args.views + 1) // 2, n_down=args.views // 2)
+    s["outside"] = bool(args.outside)
+    return s
 
 
 def nerf_config(preset: str, dev: torch.device, **kw):
@@ -164,7 +169,34 @@ def nerf_config(preset: str, dev: torch.device, **kw):
 # ----------------------------------------------------------------------------------------------------------------------
 # sections
 # ----------------------------------------------------------------------------------------------------------------------
+def headlight_renderer(width: int, height: int):
+    """The project's renderer with a headlight (the light at the camera, whatever light the caller asks for), as a
+    renderer made for viewing rather than for the project's captures lights a scene: the object's shading changes
+    with the view, which no view-independent colour explains."""
+    from opformer_mf.templates.renderer import Light, Renderer
+
+    class HeadlightRenderer(Renderer):
+        def render(self, mesh, K, poses, light=None, background=None):
+            return super().render(mesh, K, poses, light=Light(np.array([0.0, 0.0, -1.0]), ambient=0.3, diffuse=0.7),
+                                  background=background)  # fmt: skip
+
+    return HeadlightRenderer(width, height)
+
+
+def state_corner_convention(root: Path) -> None:
+    """Restate every ``cam_K`` of a capture for pixel centres at (u + 0.5, v + 0.5) (BlenderProc's, COLMAP's): cx, cy
+    + 0.5. The images stay as rendered, so a reader that takes the file for OpenCV's centres is half a pixel off."""
+    for cam_file in root.rglob("scene_camera.json"):
+        cams = json.loads(cam_file.read_text())
+        for c in cams.values():
+            c["cam_K"][2] += 0.5
+            c["cam_K"][5] += 0.5
+        cam_file.write_text(json.dumps(cams))
+
+
 def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
+    """The project's own capture, or with ``s["outside"]`` one it did not make: headlight shading and K stated in
+    the other pixel-centre convention (read as OpenCV's, as the CLI does for BOP folders)."""
     from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.templates.onboard import HeldOut
     from opformer_mf.templates.procedural import make_textured_object
@@ -172,15 +204,24 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
 
     t0 = time.perf_counter()
     mesh = make_textured_object(seed=1, faces_target=s["faces"])
-    cap = make_synthetic_capture(mesh, root, obj_id=1, n_up=s["n_up"], n_down=s["n_down"], width=s["size"],
-                                 height=s["size"], n_heldout=s["n_heldout"], seed=0, overwrite=True)  # fmt: skip
+    renderer = headlight_renderer(s["size"], s["size"]) if s.get("outside") else None
+    try:
+        cap = make_synthetic_capture(mesh, root, obj_id=1, n_up=s["n_up"], n_down=s["n_down"], width=s["size"],
+                                     height=s["size"], n_heldout=s["n_heldout"], seed=0, overwrite=True,
+                                     renderer=renderer)  # fmt: skip
+    finally:
+        if renderer is not None:
+            renderer.close()
+    if s.get("outside"):
+        state_corner_convention(root)
     t1 = time.perf_counter()
     views = read_bop_onboarding(root / "onboarding_static", 1)
     held = HeldOut.from_synthetic_capture(root)
     t2 = time.perf_counter()
     info = {"views": len(views), "size": s["size"], "heldout": len(held.views), "diameter_mm": cap.diameter,
             "mesh_faces": int(len(mesh.faces)), "generate_s": t1 - t0, "read_s": t2 - t1,
-            "fg_fraction": float(np.mean([m.mean() for m in views.masks]))}  # fmt: skip
+            "fg_fraction": float(np.mean([m.mean() for m in views.masks])), "outside": bool(s.get("outside")),
+            "root": str(root)}  # fmt: skip
     return views, held, info
 
 
@@ -309,6 +350,69 @@ def expected_depth_mae(model, held) -> dict:
         r = model.render(v.K[i], v.T_cam_from_obj[i], W, H, surface="expected")
         errs.append(depth_errors(r["depth"], held.depth[i], held.diameter))
     return {"expected_" + k: float(np.nanmean([e[k] for e in errs])) for k in errs[0]}
+
+
+def parse_curve_spec(text: str) -> tuple[str, str, float]:
+    """``"fast:on@60"`` -> ("fast", "on", 60.0): a preset trained for its own steps with camera refinement on / off
+    (default off), stopped at the cap in seconds (default 120) if it has not finished by then."""
+    body, _, cap = text.partition("@")
+    preset, _, cam = body.partition(":")
+    cam = cam or "off"
+    if cam not in ("on", "off"):
+        raise SystemExit(f"--curve-specs: camera refinement must be on or off, got {text!r}")
+    return preset, cam, float(cap) if cap else 120.0
+
+
+def run_own_budget_curve(views, held, spec: str, dev: torch.device, eval_at: list[float]) -> tuple:
+    """A preset at its own budget (its steps, the lr schedule on steps), evaluated at ``eval_at`` seconds and at
+    the end; the cap only guards the device time."""
+    from opformer_mf.nerf.config import NerfConfig
+
+    preset, cam, cap = parse_curve_spec(spec)
+    steps = NerfConfig.preset(preset).steps
+    res, model = run_curve(views, held, preset, dev, cap, [t for t in eval_at if t < cap], steps=steps,
+                           camera_opt=cam)  # fmt: skip
+    res["spec"] = spec
+    res["cameras"] = model.train_stats.get("cameras")
+    return res, model
+
+
+def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict, restate_opencv: bool) -> dict:
+    """``opformer-mf onboard`` as a user runs it, timed from the shell to its exit (every file written): read the
+    capture, set up, compile, train, templates, write. ``restate_opencv``: on a copy whose K is restated for
+    OpenCV's centres (what ``--pixel-center corner`` does)."""
+    src = root
+    if restate_opencv:
+        src = work / "capture_opencv"
+        shutil.rmtree(src, ignore_errors=True)
+        shutil.copytree(root, src)
+        for cam_file in src.rglob("scene_camera.json"):
+            cams = json.loads(cam_file.read_text())
+            for c in cams.values():
+                c["cam_K"][2] -= 0.5
+                c["cam_K"][5] -= 0.5
+            cam_file.write_text(json.dumps(cams))
+    out = work / f"cli_onboard_{preset}_{seconds:g}{'_opencv' if restate_opencv else ''}"
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "opformer_mf.cli", "onboard", "--bop-onboarding", str(src), "--obj-id", "1",
+           "--out", str(out), "--preset", preset, "--max-seconds", f"{seconds:g}", "--level", str(s["level"]),
+           "--size", str(s["tsize"])]  # fmt: skip
+    # a cold start as on a fresh machine: an empty Triton cache, so the CLI compiles every kernel itself
+    env = {**os.environ, "TRITON_CACHE_DIR": tempfile.mkdtemp(prefix="triton_cold_")}
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    wall = time.perf_counter() - t0
+    res = {"cmd": " ".join(cmd[1:]), "rc": r.returncode, "wall_s": wall, "stdout_tail": r.stdout[-1500:],
+           "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty"}  # fmt: skip
+    q_path = out / "quality.json"
+    if q_path.is_file():
+        q = json.loads(q_path.read_text())
+        res.update({k: q.get(k) for k in ("psnr", "ssim", "mask_iou", "depth_mae_pct_diameter", "stage_seconds",
+                                          "warnings", "templates")})  # fmt: skip
+        res["train_steps"] = q.get("train", {}).get("steps")
+    say(f"CLI onboard {preset} {seconds:g} s{' (K restated)' if restate_opencv else ''}: rc {r.returncode}, shell to "
+        f"last file {wall:.1f} s; PSNR {res.get('psnr')}, stages {res.get('stage_seconds')}")  # fmt: skip
+    return res
 
 
 def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_at: list[float], **overrides) -> tuple:
@@ -760,6 +864,17 @@ def main() -> int:
                     help="skip the hash-grid, curve and profile sections (for --variants sweeps)")
     ap.add_argument("--nerfacc", action="store_true", help="also nerfacc's sampler (CUDA; its JIT build takes ~1 min)")
     ap.add_argument("--no-profile", action="store_true", help="skip the step / marching / render profile")
+    ap.add_argument("--outside", action="store_true",
+                    help="a capture the project's generator does not make as such: headlight shading and K stated "
+                         "with pixel centres at (u + 0.5, v + 0.5), read as OpenCV's")  # fmt: skip
+    ap.add_argument("--views", type=int, default=None, help="onboarding views (half up, half down; default 100)")
+    ap.add_argument("--curve-specs", nargs="+", default=None, metavar="PRESET[:on|off][@CAP]",
+                    help="curves of presets at their own budget (steps), camera refinement on / off, e.g. fast:on "
+                         "fast:off default:on@90; instead of --presets' time-budget curves")  # fmt: skip
+    ap.add_argument("--cli-onboard", nargs="*", default=None, metavar="PRESET@SECONDS",
+                    help="time `opformer-mf onboard` from the shell to its last file, e.g. fast@20; a spec ending "
+                         "in '+opencv' runs on a copy with K restated for OpenCV's centres")  # fmt: skip
+    ap.add_argument("--no-hashgrid", action="store_true", help="skip the hash-grid throughput section")
     ap.add_argument("--deadline-s", type=float, default=400.0,
                     help="skip optional work (extra budget, nerfacc, profile) once the run has taken this long")
     args = ap.parse_args()
@@ -809,19 +924,41 @@ def main() -> int:
     views, held, results["capture"] = cap
     say(f"capture: {len(views)} views + {len(held.views)} held-out at {s['size']} px in "
         f"{results['capture']['generate_s']:.1f} s (+ {results['capture']['read_s']:.1f} s reading back)")
-    if not args.only_onboarding:
+    if not args.only_onboarding and not args.no_hashgrid:
         results["hashgrid"] = section("hashgrid", lambda: bench_hashgrid(dev, s))
     results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
 
     curves: dict = {}
     models: dict = {}
     results["curves"] = curves
-    for p in [] if args.only_onboarding else presets:
+    for p in [] if args.only_onboarding or args.curve_specs else presets:
         r = section(f"curve_{p}", lambda p=p: run_curve(views, held, p, dev, curve_s, eval_at))
         if r is not None:
             curves[p], models[p] = r
             save()
         r = None  # the models live in `models` only (freed before the onboarding runs' memory peaks)
+    own_eval = args.eval_at or ([1.0, 2.0] if args.smoke else [5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0])
+    for i, spec in enumerate(args.curve_specs or []):
+        cap = parse_curve_spec(spec)[2]
+        if i > 0 and not deadline.allows(min(cap, 90.0) + 20, f"curve {spec}", results):
+            continue
+        r = section(f"curve_{spec}", lambda spec=spec: run_own_budget_curve(views, held, spec, dev, own_eval))
+        if r is not None:
+            curves[spec] = r[0]
+            save()
+        r = None
+    cli_runs: list[dict] = []
+    results["cli_onboard"] = cli_runs
+    for i, spec in enumerate(args.cli_onboard or []):
+        restate = spec.endswith("+opencv")
+        preset, _, sec = spec.removesuffix("+opencv").partition("@")
+        sec_f = float(sec or 20.0)
+        if i > 0 and not deadline.allows(sec_f + 35, f"CLI onboard {spec}", results):
+            continue
+        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate: run_cli_onboard(
+            Path(results["capture"]["root"]), work, p, t, s, rs))  # fmt: skip
+        if r is not None:
+            cli_runs.append(r)
 
     nerfacc_ok = False
     if args.nerfacc:
@@ -919,7 +1056,8 @@ def summarise(curves: dict, onboard: list[dict], results: dict) -> dict:
             "Msamples_per_s": c["samples_per_s"] / 1e6, "final_psnr": c["final"]["psnr"],
             "final_depth_mae_pct": c["final"]["depth_mae_pct_diameter"],
             "final_expected_depth_mae_pct": c["final"].get("expected_depth_mae_pct_diameter"),
-            "peak_gb": None if mem is None else mem["allocated_gb"],
+            "peak_gb": None if mem is None else mem["allocated_gb"], "steps": c["train_stats"]["steps"],
+            "train_s": c["train_stats"]["seconds"], "cameras": c.get("cameras"),
         }  # fmt: skip
     if best is not None:
         q = best["quality"]
@@ -966,6 +1104,14 @@ def print_summary(summ: dict, results: dict) -> None:
         print(f"  budget {r['budget_s']:5.1f} s: onboarding {r['onboarding_s']:5.1f} s, PSNR "
               f"{r['quality']['psnr']:.2f} dB, depth MAE {r['quality']['depth_mae_pct_diameter']:.2f}%, "
               f"{r['train_stats']['steps']} steps, templates {r['templates_s']:.1f} s{_fmt_overrides(r['overrides'])}")
+    for name, c in summ["curves"].items():
+        cam = c.get("cameras")
+        if cam:
+            print(f"  {name}: camera refinement found principal point {cam['principal_point_shift_px']} px, focal "
+                  f"{cam['focal_change_pct']:+.3f}%, rotation {cam['rotation_deg']}, translation {cam['translation_mm']}")
+    for r in results.get("cli_onboard", []):
+        print(f"CLI onboard: {r['cmd']}\n  rc {r['rc']}, shell to last file {r['wall_s']:.1f} s, PSNR {r.get('psnr')}, "
+              f"steps {r.get('train_steps')}, stages {r.get('stage_seconds')}")
     if results.get("skipped"):
         print(f"skipped: {results['skipped']}")
     if results["errors"]:

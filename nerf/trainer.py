@@ -547,7 +547,8 @@ class _Run:
         self.compile_s += time.perf_counter() - t0
         # a step's batch holds about target_samples samples once the batch size has adapted
         s = took * c.target_samples / max(0.5 * (b.samples.n_samples + b2.samples.n_samples), 1.0)
-        log.info("NeRF warm-up %.2f s (compilation); ~%.1f ms a step", time.perf_counter() - t0, 1e3 * s)
+        log.info("NeRF warm-up %.2f s (kernel compilation on CUDA, a timed batch); ~%.1f ms a step",
+                 time.perf_counter() - t0, 1e3 * s)  # fmt: skip
         return s
 
     def check_budget(self, s_per_step: float | None) -> None:
@@ -624,6 +625,7 @@ class _Run:
                     due = [t for t in pending if t <= now]
                     pending = pending[len(due):]
                     t_cb = _clock()
+                    self._refined_cameras(quiet=True)  # the callback sees the cameras as refined so far
                     model.eval()
                     on_eval(model, {"step": done, "seconds": now, "target_s": due, "samples": self.n_samples})
                     model.train()
@@ -638,13 +640,16 @@ class _Run:
         _sync(dev)
         self.train_wall_s = time.perf_counter() - t_wall
 
-    def _refined_cameras(self) -> None:
-        """``model.camera_refinement`` from the corrections (None without refinement), logged with warnings."""
+    def _refined_cameras(self, quiet: bool = False) -> None:
+        """``model.camera_refinement`` from the corrections (None without refinement), logged with warnings unless
+        ``quiet``."""
         if self.corr is None:
             self.model.camera_refinement = None
             return
         ref = self.corr.refined(self.K, self.T, self.model.frame)
         self.model.camera_refinement = ref
+        if quiet:
+            return
         self.model.train_stats["cameras"] = ref.report
         r = ref.report
         log.info("camera refinement: principal point %+.2f, %+.2f px, focal %+.3f%%, rotation median %.3f / max %.3f "

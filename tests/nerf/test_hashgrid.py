@@ -154,6 +154,14 @@ def _compare_backend(backend: str, table_dtype=torch.float32, atol=5e-5):
     (y_ref * g).sum().backward()
     (y.float() * g).sum().backward()
     torch.testing.assert_close(acc.params.grad.float(), ref.params.grad, atol=atol * 10, rtol=1e-3)
+    if backend == "triton":  # the positions' gradient (camera refinement), away from cell faces
+        xg = (torch.rand(20_000, 3, device="cuda") * 0.9 + 0.05).requires_grad_(True)
+        xr = xg.detach().clone().requires_grad_(True)
+        g = torch.randn(20_000, ref.n_output_dims, device="cuda")
+        (acc(xg).float() * g).sum().backward()
+        (ref(xr) * g).sum().backward()
+        err = (xg.grad - xr.grad).norm() / xr.grad.norm()
+        assert err < (2e-2 if table_dtype == torch.float16 else 1e-3), err
 
 
 @cuda

@@ -81,3 +81,49 @@ def test_step_graphs_replay_the_eager_step():
             assert (p.grad - g).norm() <= 1e-2 * g.norm() + 1e-8, (i, (p.grad - g).norm(), g.norm())
     assert graphs.failed is None, graphs.failed
     assert graphs.captures >= 2 and graphs.replays >= 3, (graphs.captures, graphs.replays)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_step_graphs_replay_the_eager_step_with_camera_refinement():
+    """The corrected rays are recomputed inside the graph from the batch's pixels: the corrections' gradients of a
+    replay match the eager step's."""
+    from nerf_synthetic import make_views
+
+    from opformer_mf.nerf.camera_opt import CameraCorrection
+    from opformer_mf.nerf.rays import Cameras
+
+    model = _model("cuda")
+    v = make_views(6, 32, distance=120.0)
+    cams = Cameras.create(v.K, v.T_cam_from_obj, FRAME, "cuda")
+    corr = CameraCorrection(cams, v.K).cuda()
+    with torch.no_grad():
+        corr.pose.normal_(0, 1.0)
+        corr.intrinsics.copy_(torch.tensor([0.3, -0.2, 0.5]))
+    params = list(model.field.parameters()) + corr.trainable()
+    scaler = torch.amp.GradScaler("cuda", enabled=False)
+    graphs = StepGraphs(lambda b: _batch_loss(model.renderer(), model.config, b, (corr, cams))[:2], params, scaler,
+                        autocast=model.autocast)  # fmt: skip
+    for i, n in enumerate([3000, 3000, 5000, 3000]):
+        g = torch.Generator(device="cuda").manual_seed(20 + i)
+        view = torch.randint(6, (n,), device="cuda", generator=g)
+        u, w = torch.rand(n, device="cuda", generator=g) * 31, torch.rand(n, device="cuda", generator=g) * 31
+        with torch.no_grad():
+            o, d, _ = corr.rays(cams, view, u, w)
+        with model.autocast():
+            s = model.renderer().sample(o, d, stratified=True, generator=g)
+        b = StepBatch(o, d, s, torch.rand(n, 3, device="cuda", generator=g), torch.rand(n, 3, device="cuda", generator=g),
+                      torch.ones(n, device="cuda"), torch.ones(n, device="cuda"), torch.full((), 1.0 / n, device="cuda"),
+                      view=view, u=u, v=w)  # fmt: skip
+        for p in params:
+            p.grad = None
+        with model.autocast():
+            loss = _batch_loss(model.renderer(), model.config, b, (corr, cams))[0]
+        loss.backward()
+        eager = [p.grad.clone() for p in corr.trainable()]
+        for p in params:
+            p.grad = None
+        g_loss, _ = graphs(b)
+        torch.testing.assert_close(g_loss, loss.detach(), rtol=1e-4, atol=1e-6)
+        for e, p in zip(eager, corr.trainable()):
+            assert e.abs().max() > 0 and (p.grad - e).norm() <= 2e-2 * e.norm() + 1e-8, (i, p.grad, e)
+    assert graphs.failed is None and graphs.replays >= 2, (graphs.failed, graphs.replays)

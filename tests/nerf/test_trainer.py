@@ -168,6 +168,20 @@ def test_cuda_training_smoke(views, backend, sampler):
     assert all(torch.isfinite(p).all() for p in model.parameters())
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_training_with_camera_refinement_and_a_budget(views):
+    """The CUDA-graph step with the corrected rays inside, the warm-up before the clock, min_steps under a budget."""
+    cfg = micro_config(steps=10**6, device="cuda", n_levels=8, log2_hashmap_size=14, max_resolution=128.0,
+                       occ_resolution=32, camera_opt="on", max_seconds=1.0, min_steps=40)  # fmt: skip
+    model = train_nerf(views, cfg, progress=False)
+    st = model.train_stats
+    assert st["graph_failed"] is None and st["graph_replays"] > 0 and st["steps"] >= 40
+    assert st["stage_seconds"]["compile"] > 0 and st["seconds"] < 3.0
+    ref = model.camera_refinement
+    assert ref is not None and np.isfinite(ref.T_cam_from_obj).all() and ref.report["views"] == len(views.K)
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
 def test_config_presets_and_round_trip():
     for name in ("fast", "default", "quality", "tiny", "cpu"):
         cfg = NerfConfig.preset(name)
