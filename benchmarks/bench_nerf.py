@@ -15,7 +15,7 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
 3. warmup: the field's Triton kernels in every specialisation training and rendering use, then a 30-step training
    run and one render: compile and CUDA start-up costs land here, never in the timed runs below.
 4. curves: per ``--presets``, training with ``max_seconds = --curve-seconds`` (the lr decay follows the clock) and the
-   held-out quality (``templates.onboard.quality_report``: masked PSNR / SSIM, depth MAE mm and % of the diameter,
+   held-out quality (``workflows.onboard.quality_report``: masked PSNR / SSIM, depth MAE mm and % of the diameter,
    NOCS error) at ``--eval-at`` seconds of training; the training clock is paused and synchronised while evaluating.
 5. profile: on a copy of the last curve's model: marching time against the early-termination first round (and
    Phase A over the occupied region against the whole box), one training step split into CUDA-synchronised phases,
@@ -198,9 +198,9 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     """The project's own capture, or with ``s["outside"]`` one it did not make: headlight shading and K stated in
     the other pixel-centre convention (read as OpenCV's, as the CLI does for BOP folders)."""
     from opformer_mf.readers import read_bop_onboarding
-    from opformer_mf.templates.onboard import HeldOut
-    from opformer_mf.templates.procedural import make_textured_object
-    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+    from opformer_mf.workflows.onboard import HeldOut
+    from opformer_mf.synthetic.procedural import make_textured_object
+    from opformer_mf.synthetic.capture import make_synthetic_capture
 
     t0 = time.perf_counter()
     mesh = make_textured_object(seed=1, faces_target=s["faces"])
@@ -330,7 +330,7 @@ def warm_up(views, held, preset: str, dev: torch.device, s: dict) -> dict:
 
 
 def evaluate(model, held) -> dict:
-    from opformer_mf.templates.onboard import quality_report
+    from opformer_mf.workflows.onboard import quality_report
 
     t0 = time.perf_counter()
     q = quality_report(model, held)
@@ -738,7 +738,7 @@ def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s
                    png: Path | None, **overrides) -> dict:
     from opformer_mf.nerf.trainer import train_nerf
     from opformer_mf.templates.from_nerf import templates_from_nerf
-    from opformer_mf.templates.onboard import quality_report
+    from opformer_mf.workflows.onboard import quality_report
 
     cfg = nerf_config(preset, dev, max_seconds=budget, **overrides)
     run_dir = work / f"onboard_{preset}_{budget:g}s"

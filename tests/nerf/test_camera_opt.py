@@ -143,9 +143,9 @@ def _config(**kw) -> NerfConfig:
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
-    from opformer_mf.templates.onboard import HeldOut
-    from opformer_mf.templates.procedural import make_textured_object
-    from opformer_mf.templates.synthetic_capture import make_synthetic_capture
+    from opformer_mf.workflows.onboard import HeldOut
+    from opformer_mf.synthetic.procedural import make_textured_object
+    from opformer_mf.synthetic.capture import make_synthetic_capture
 
     root = tmp_path_factory.mktemp("camopt") / "capture"
     try:
@@ -157,7 +157,7 @@ def capture(tmp_path_factory):
 
 
 def _psnr(model, held) -> float:
-    from opformer_mf.templates.onboard import quality_report
+    from opformer_mf.workflows.onboard import quality_report
 
     return quality_report(model, held)["psnr"]
 

@@ -390,7 +390,7 @@ def test_onboarding_reports_its_stages_and_warns_on_a_short_run(views, tmp_path,
     import json
 
     from opformer_mf.posed_views import PosedViews
-    from opformer_mf.templates.onboard import onboard_views
+    from opformer_mf.workflows.onboard import onboard_views
 
     pv = PosedViews(images=views.images, masks=views.masks, K=views.K, T_cam_from_obj=views.T_cam_from_obj,
                     names=list(views.names))  # fmt: skip
