@@ -145,7 +145,7 @@ def env_info(dev: torch.device) -> dict:
 def settings(args) -> dict:
     """Sizes of the run: the issue's (GPU) or tiny ones (--smoke, CPU)."""
     if args.smoke:
-        s = dict(size=64, n_up=8, n_down=8, n_heldout=2, faces=3000, level=0, tsize=64, hash_points=2**12,
+        s = dict(size=64, n_up=8, n_down=8, n_heldout=2, faces=3000, level=0, tsize=56, hash_points=2**12,
                  hash_repeats=2, warmup_steps=5, repeats=2, profile_steps=2, template_renders=1)  # fmt: skip
     else:
         s = dict(size=512, n_up=50, n_down=50, n_heldout=8, faces=None, level=2, tsize=420, hash_points=2**18,
