@@ -237,8 +237,8 @@ class NerfModel(nn.Module):
         radius = float(np.linalg.norm(np.clip(pts, lo, hi) - center, axis=1).max() + h * math.sqrt(3) / 2)
         return ObjectFrame(center=center, radius=radius)
 
-    def check_object_frame(self, frame: ObjectFrame, min_steps: int = 200, radius_range: tuple[float, float] = (0.6, 1.15)
-                           ) -> list[str]:  # fmt: skip
+    def check_object_frame(self, frame: ObjectFrame, min_steps: int = 200,
+                           radius_range: tuple[float, float] = (0.6, 1.15)) -> list[str]:
         """Warnings when an object frame estimated from this NeRF looks wrong: it trained fewer than ``min_steps``
         steps, or the frame's radius is outside ``radius_range`` times the visual hull's (the work frame's radius
         over ``hull_pad``; the hull is carved from the masks alone and holds the object, so it is a little larger).
