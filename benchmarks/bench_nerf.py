@@ -26,6 +26,11 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
 7. nerfacc (``--nerfacc``, CUDA): the extension's build time (before the profile, which then times nerfacc's
    sampler on the same rays as ours) and, last, a curve with it.
 
+Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
+for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--curve-specs fast:on fast:off
+default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
+``opformer-mf onboard`` from the shell to its last file on an empty Triton cache (``+opencv``: K restated first).
+
 Writes four files to OUT: bench_nerf.json, psnr_vs_time.png (held-out PSNR against training seconds, a line per
 curve, stars for the onboarding runs), heldout.png (the best onboarding run's held-out GT | NeRF | depths | error)
 and torch_profile.txt (CUDA); scratch (capture, checkpoints) goes to --work. Prints a summary, the last line as JSON.
@@ -400,7 +405,8 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
     # a cold start as on a fresh machine: an empty Triton cache, so the CLI compiles every kernel itself
     env = {**os.environ, "TRITON_CACHE_DIR": tempfile.mkdtemp(prefix="triton_cold_")}
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    # cwd: not the checkout, whose opformer_mf/ (without the nerf/ link device_setup.sh makes) would shadow PYTHONPATH
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=str(work))
     wall = time.perf_counter() - t0
     res = {"cmd": " ".join(cmd[1:]), "rc": r.returncode, "wall_s": wall, "stdout_tail": r.stdout[-1500:],
            "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty"}  # fmt: skip
