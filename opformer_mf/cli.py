@@ -51,10 +51,10 @@ class _Choices:
 
 
 NERF_PRESETS = _Choices("opformer_mf.nerf.config", "PRESETS")
-MATCHERS = ("learned", "classic", "both")
+MATCHERS = _Choices("opformer_mf.estimator.pipeline", "MATCHERS")
 MATCHER_HELP = ("2D-3D matches from the network's descriptors (learned), OpenCV SIFT keypoints between the crop and "
                 "the templates (classic: no training, good on textured objects at enough pixels), or the better pose "
-                "of the two refitted on both (both). Default learned")
+                "of the two refitted on both (both): learned, classic or both. Default learned")
 DEVICE_HELP = f"{devices.DEVICE_HELP} (default auto: CUDA when available)"
 
 
@@ -267,7 +267,7 @@ def _add_estimate(sub) -> None:
                         "~/.cache/opformer-mf/embeddings)")  # fmt: skip
     p.add_argument("--allow-failures", action="store_true",
                    help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
-    p.add_argument("--matcher", choices=MATCHERS, default="learned", help=MATCHER_HELP)
+    p.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
     r = p.add_argument_group("refinement (after the coarse pose)")
     r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
                    help="rgb: render the object at the pose and match the image to the render; depth: ICP of the "
@@ -419,7 +419,7 @@ def _add_bop_run(sub) -> None:
                    help="static: NeRF from onboarding_static (model-free); models: CAD templates from models/")
     r.add_argument("--objects", default=None, help="comma-separated object ids (default: all of models_info.json)")
     r.add_argument("--method", default="opformer", help="method name in the CSV name (no '_' or '-')")
-    r.add_argument("--preset", choices=["tiny", "fast", "default", "quality"], default="fast",
+    r.add_argument("--preset", choices=NERF_PRESETS, metavar="NAME", default="fast",
                    help="NeRF preset of the model-free track (default fast)")
     r.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")
     r.add_argument("--max-views", type=int, default=None, help="onboarding views per object (evenly spread)")
@@ -432,7 +432,7 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--det-threshold", type=float, default=0.1, help="detection task: minimum detection score")
     r.add_argument("--no-vsd", action="store_true", help="score BOP19 without VSD (no rendering)")
     r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
-    r.add_argument("--matcher", choices=MATCHERS, default="learned", help=MATCHER_HELP)
+    r.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
     r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
                    help="pose refinement after PnP (as estimate's --refine; depth uses the test images' depth)")
     r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="refinement updates at most (default 3)")

@@ -14,7 +14,6 @@ __all__ = ["BopRunConfig", "BopRunError", "TASKS", "ONBOARDING", "SCORES", "RESU
 TASKS = ("localization", "detection")  # BOP19 6D localization, BOP24 6D detection
 ONBOARDING = ("static", "models")  # model-free track (onboarding_static) / model-based track (models/)
 SCORES = ("product", "detection", "pose")  # score of a CSV row: detection score x pose score, or either alone
-NERF_PRESETS = ("tiny", "fast", "default", "quality")
 
 
 class BopRunError(DataError):
@@ -22,7 +21,6 @@ class BopRunError(DataError):
 
 
 REFINE_MODES = ("none", "rgb", "depth", "auto")
-MATCHERS = ("learned", "classic", "both")
 
 
 @dataclass
@@ -73,8 +71,11 @@ class BopRunConfig:
             self.weights = Path(self.weights)
         if self.objects is not None:
             self.objects = tuple(int(o) for o in self.objects)
+        from opformer_mf.estimator.pipeline import MATCHERS
+        from opformer_mf.nerf.config import PRESETS
+
         for name, val, ok in (("task", self.task, TASKS), ("onboarding", self.onboarding, ONBOARDING),
-                              ("score", self.score, SCORES), ("preset", self.preset, NERF_PRESETS),
+                              ("score", self.score, SCORES), ("preset", self.preset, sorted(PRESETS)),
                               ("refine", self.refine, REFINE_MODES), ("matcher", self.matcher, MATCHERS)):
             if val not in ok:
                 raise BopRunError(f"{name} {val!r}: choose one of {', '.join(ok)}")
