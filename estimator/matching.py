@@ -36,7 +36,7 @@ nearest neighbours). Decisions where the paper is silent:
   dual softmax (the tau-sensitive part) keeps float32 accuracy; on CUDA (``MatchConfig.softmax_3xtf32``) its matmul
   runs as three TF32 products of a high / low split of each operand (hi = the operand truncated to TF32's 10
   mantissa bits, lo = the exact rest: a b ~ ah bh + ah bl + al bh, error ~1e-6 of |a||b|), ~2.5x faster than a
-  float32 GEMM without tensor cores (H100: 4.1 ms for 10 instances x 7 kept templates at 420 px).
+  float32 GEMM without tensor cores (BENCHMARKS.md, estimator latency).
 * Output: one :class:`BatchedMatches` for all instances (flat index tensors + per-instance votes / kept templates),
   read back to the host in one copy (``to_numpy``) or split into per-instance :class:`Matches` (``split``); no
   per-instance host syncs.

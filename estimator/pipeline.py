@@ -26,8 +26,8 @@ Decisions:
   per object, the test-patch flags go up from pinned memory).
 * ``EstimatorConfig.compile`` (off by default): the backbone's blocks and the decoder's layers each run through one
   ``torch.compile``'d function (every block / layer shares its graph). The first images of a process pay the compile
-  (14 s for 10 crops on an H200, a recompile for a new batch size); then ViT-L + decoder on 10 crops take 34.7
-  instead of 41.0 ms (H200), while one crop is slower (dynamic-shape kernels). For dataset runs (eval_bop.py --compile).
+  (seconds, and again for a new batch size); later batches are faster, a single crop slower (dynamic-shape kernels).
+  For dataset runs (eval_bop.py --compile; BENCHMARKS.md has the timings).
 * Per-instance problems never stop an image: unknown object, box that is not finite / has a side under
   ``min_box_px`` / lies entirely outside the image, templates without foreground, an empty mask, too few matches or a
   PnP failure each give ``PoseEstimate(success=False, reason=...)``. Whole-image input errors (image not uint8
@@ -113,7 +113,7 @@ class EstimatorConfig:
     max_depth_jump: float = 0.1  # template lifting: max depth spread (object radii) of a patch centre's 4 pixels
     autocast: bool = True  # bf16 autocast on CUDA
     # CUDA: the frozen backbone's weights are cast to this dtype ("bfloat16" or "float32") and it runs in it without
-    # autocast (VisionTransformer.forward_layers): 5 ms less per image of 10 on an H100. The cast is in place, on the
+    # autocast (VisionTransformer.forward_layers), which is faster (BENCHMARKS.md). The cast is in place, on the
     # model given to the estimator. Ignored on the CPU.
     backbone_dtype: str = "bfloat16"
     # CUDA: the decoder likewise ("float32": float32 weights under autocast, as trained). Ignored on the CPU.
