@@ -27,17 +27,9 @@ from opformer_mf.geometry import icosphere, make_K, rotation_angle_deg
 from opformer_mf.templates.cad import templates_from_mesh
 from opformer_mf.templates.mesh import Mesh
 from opformer_mf.synthetic.procedural import make_textured_object
-from opformer_mf.templates.renderer import Renderer
 
 SIZE = 224
 K_IMG = make_K(600.0, 600.0, 319.5, 239.5)
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    r = Renderer(640, 480)
-    yield r
-    r.close()
 
 
 @pytest.fixture(scope="module")

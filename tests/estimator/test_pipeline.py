@@ -23,18 +23,10 @@ from opformer_mf.estimator.pnp import PnPConfig, PoseEstimate
 from opformer_mf.geometry import crop_camera, icosphere, make_K, pose_from_crop, pose_to_crop, rotation_angle_deg
 from opformer_mf.templates.cad import templates_from_mesh
 from opformer_mf.synthetic.procedural import make_textured_object
-from opformer_mf.templates.renderer import Renderer
 
 SIZE = 224  # crop and template size (16 x 16 patches): a multiple of 14, fast on CPU
 K_IMG = make_K(600.0, 600.0, 319.5, 239.5)
 SEEDS = (1, 2)
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    r = Renderer(640, 480)
-    yield r
-    r.close()
 
 
 @pytest.fixture(scope="module")
