@@ -11,16 +11,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .dataset import (
-    CameraInfo,
-    ContinuousSymmetry,
-    GTInfo,
-    GTPose,
-    ModelInfo,
-    TargetBop19,
-    TargetBop24,
-)
 from opformer_mf.files import atomic_write_bytes, atomic_write_json, write_png, write_png16
+
+from .dataset import CameraInfo, ContinuousSymmetry, GTInfo, GTPose, ModelInfo, TargetBop19, TargetBop24
 
 
 def _json(x: Any) -> Any:
