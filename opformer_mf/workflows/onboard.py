@@ -79,6 +79,7 @@ class OnboardResult:
     seconds_train: float = 0.0
     seconds_templates: float = 0.0
     n_views: int = 0  # posed views the NeRF trained on
+    stage_seconds: dict = field(default_factory=dict)  # wall time per stage (see onboard_views)
 
 
 @dataclass
@@ -179,10 +180,12 @@ def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, 
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
     with output_dir(out, keep_partial=True):
+        t0 = time.perf_counter()
         views = source.read()
         held_root = Path(heldout) if heldout is not None else source.heldout_root()
         held = HeldOut.from_synthetic_capture(held_root) if held_root is not None else None
-        return onboard_views(views, out, config=config, level=level, size=size, heldout=held, overwrite=overwrite)
+        return onboard_views(views, out, config=config, level=level, size=size, heldout=held, overwrite=overwrite,
+                             stage_seconds={"read": time.perf_counter() - t0})  # fmt: skip
 
 
 def onboard_summary(res: OnboardResult) -> str:
@@ -200,10 +203,13 @@ def onboard_summary(res: OnboardResult) -> str:
 
 
 def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
-    """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics)."""
+    """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics).
+    With camera refinement the held-out K gets the shared intrinsics correction it found (same camera)."""
     v = held.views
     H, W = v.images.shape[1:3]
-    r = render_views(model, v.K, v.T_cam_from_obj, W, H)
+    ref = getattr(model, "camera_refinement", None)
+    K = v.K if ref is None else ref.correct_K(v.K)
+    r = render_views(model, K, v.T_cam_from_obj, W, H)
     gt_xyz = held.frame.from_nocs(held.nocs)
     per = []
     for i in range(len(v)):
@@ -269,34 +275,52 @@ def _nice_ceil(x: float) -> float:
 
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
-                  heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True) -> OnboardResult:
-    """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report."""
-    from opformer_mf.nerf.config import NerfConfig
+                  heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True,
+                  stage_seconds: dict | None = None) -> OnboardResult:
+    """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report.
+
+    ``stage_seconds``: stages the caller timed before (e.g. ``{"read": s}``); the result's and quality.json's
+    ``stage_seconds`` add the NeRF's (setup, compile, train, checkpoints), templates, heldout and write. The camera
+    refinement's and the object frame check's warnings are logged and listed under ``warnings``."""
+    from opformer_mf.nerf.config import resolve_preset
     from opformer_mf.nerf.trainer import train_nerf
 
     out = Path(out_dir)
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
     views.validate()
-    config = config or NerfConfig.preset("default")
+    if config is None:
+        config, msg = resolve_preset(None)
+        log.info("%s", msg)
     out.mkdir(parents=True, exist_ok=True)
+    stages = dict(stage_seconds or {})
     t0 = time.perf_counter()
     model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress)
     t1 = time.perf_counter()
+    stages.update({k: v for k, v in model.train_stats.get("stage_seconds", {}).items() if k != "total"})
     ts = templates_from_nerf(model, obj_id=views.obj_id, level=level, size=size, source=views.source,
                              progress=progress)  # fmt: skip
     t2 = time.perf_counter()
+    stages["templates"] = t2 - t1
+    frame_warnings = model.check_object_frame(ts.frame)
+    for w in frame_warnings:
+        log.warning("onboarding: %s", w)
+    warnings = list(model.train_stats.get("cameras", {}).get("warnings", [])) + frame_warnings  # cameras: logged
     ts.save(out / "templates", overwrite=overwrite)
     save_contact_sheet(ts, out / "contact_sheet.png")
     quality: dict = {"seconds_train": t1 - t0, "seconds_templates": t2 - t1, "templates": len(ts), "size": size,
                      "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict(),
-                     "train": dict(getattr(model, "train_stats", {}))}  # fmt: skip
+                     "train": dict(getattr(model, "train_stats", {})), "warnings": warnings,
+                     "stage_seconds": stages}  # fmt: skip
     if heldout is not None:
+        t_h = time.perf_counter()
         q = quality_report(model, heldout, out / "heldout.png")
+        stages["heldout"] = time.perf_counter() - t_h
         quality.update(q)
         # The NeRF's own frame against the CAD one: how well NOCS normalisation is recovered without a model.
         quality["frame_center_error_mm"] = float(np.linalg.norm(ts.frame.center - heldout.frame.center))
         quality["frame_radius_error_pct"] = float(100 * abs(ts.frame.radius - heldout.frame.radius) / heldout.frame.radius)
+    stages["write"] = time.perf_counter() - t2 - stages.get("heldout", 0.0)
     atomic_write_json(out / "quality.json", quality)
     return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1,
-                         n_views=len(views))
+                         n_views=len(views), stage_seconds=stages)  # fmt: skip
