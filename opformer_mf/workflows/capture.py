@@ -30,12 +30,14 @@ class CaptureRun:
         return "\n".join(lines)
 
 
-def mask_preset_for(nerf_preset: str) -> str:
-    """The mask field's preset that goes with a NeRF preset: the one of the same name if the mask field has it
-    (``tiny``: the CPU one), else its ``default`` (GPU)."""
+def mask_preset_for(nerf_preset: str, device: str = "cuda") -> str:
+    """The mask field's preset that goes with a NeRF preset: the one of the same name if the mask field has it,
+    else its CPU one (``tiny``) on a CPU and its ``default`` on a GPU."""
     from opformer_mf.nerf.object_masks import MASK_PRESETS
 
-    return nerf_preset if nerf_preset in MASK_PRESETS else "default"
+    if nerf_preset in MASK_PRESETS:
+        return nerf_preset
+    return "tiny" if str(device).startswith("cpu") else "default"
 
 
 def capture_and_onboard(input: str | Path, out_dir: str | Path, scale_mm: float | None = None,
@@ -56,7 +58,8 @@ def capture_and_onboard(input: str | Path, out_dir: str | Path, scale_mm: float 
         # No masks: they come from the object opacity of a layered radiance field fitted to the unmasked frames.
         from opformer_mf.nerf.object_masks import MaskFieldConfig, capture_mask_trainer
 
-        train = capture_mask_trainer(MaskFieldConfig.preset(mask_preset_for(config.preset_name), device=config.device))
+        mask_preset = mask_preset_for(config.preset_name, config.device)
+        train = capture_mask_trainer(MaskFieldConfig.preset(mask_preset, device=config.device))
     res = run_capture(input, out_dir, scale_mm=scale_mm, object_size_mm=object_size_mm, masks_dir=masks_dir,
                       obj_id=obj_id, poses_only=poses_only, train_nerf=train, overwrite=overwrite)  # fmt: skip
     run = CaptureRun(capture=res, out_dir=Path(out_dir))

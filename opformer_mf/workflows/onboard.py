@@ -138,26 +138,28 @@ def find_heldout(bop_onboarding: str | Path) -> Path | None:
     return None
 
 
-DEFAULT_PRESET = "default"
-
-
 def nerf_config(preset: str | None = None, steps: int | None = None, max_seconds: float | None = None,
                 device: str = "auto"):
-    """The NerfConfig of a named preset with the command-line overrides (``device`` is resolved first, so a bad
-    one fails here). ``preset=None`` (no --preset given) is where a machine-aware choice belongs; it is
-    ``DEFAULT_PRESET`` for now."""
+    """The NerfConfig of a preset with the command-line overrides, for this machine: without ``preset`` the GPU
+    preset on CUDA and the CPU preset elsewhere (nerf.config.resolve_preset). The choice and, on a CPU, the time it
+    expects are logged; a GPU preset named on a CPU is a warning with that time. ``device`` is resolved first, so a
+    bad one fails here."""
     from opformer_mf.devices import resolve_device
-    from opformer_mf.nerf.config import NerfConfig
+    from opformer_mf.nerf.config import CPU_PRESET, resolve_preset
 
-    preset = DEFAULT_PRESET if preset is None else preset
-    overrides: dict = {"device": str(resolve_device(device))}
+    overrides: dict = {}
     if max_seconds is not None:
         overrides["max_seconds"] = max_seconds
     if steps is not None:
         if steps <= 0:
             raise ValueError(f"--steps {steps}: must be positive")
         overrides["steps"] = steps
-    return NerfConfig.preset(preset, **overrides)
+    config, msg = resolve_preset(preset, resolve_device(device), **overrides)
+    if msg.startswith("GPU preset"):
+        log.warning("%s; --preset %s trains for the CPU", msg, CPU_PRESET)
+    else:
+        log.info("%s", msg)
+    return config
 
 
 def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, steps: int | None = None,

@@ -13,11 +13,32 @@ from opformer_mf.nerf.object_masks import MASK_PRESETS
 from opformer_mf.workflows.capture import mask_preset_for
 
 
-def test_mask_preset_follows_the_nerf_preset():
+def test_mask_preset_follows_the_nerf_preset_and_the_machine():
     assert mask_preset_for("tiny") == "tiny"  # the CPU one
     for name in PRESETS:
         assert mask_preset_for(name) in MASK_PRESETS
         assert mask_preset_for(name) == (name if name in MASK_PRESETS else "default")
+        assert mask_preset_for(name, "cpu") == (name if name in MASK_PRESETS else "tiny")
+
+
+def test_no_preset_on_a_cpu_is_the_cpu_preset_with_its_expected_time(caplog):
+    """onboard / capture without --preset on a machine without CUDA train the CPU preset and say how long it takes;
+    a GPU preset named there is a warning with its time."""
+    import logging
+
+    from opformer_mf.nerf.config import CPU_PRESET
+    from opformer_mf.workflows.onboard import nerf_config
+
+    with caplog.at_level(logging.INFO):
+        cfg = nerf_config(None, device="cpu")
+    assert cfg.preset_name == CPU_PRESET and cfg.device == "cpu"
+    assert any("expected" in r.getMessage() and CPU_PRESET in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        cfg = nerf_config("fast", steps=50, device="cpu")
+    assert cfg.preset_name == "fast" and cfg.steps == 50
+    warn = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert warn and "GPU preset 'fast' on a CPU" in warn[0].getMessage() and "--preset cpu" in warn[0].getMessage()
 
 
 def test_capture_warnings_are_logged_once(tmp_path, monkeypatch, caplog, capsys):
