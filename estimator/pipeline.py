@@ -26,8 +26,8 @@ Decisions:
   per object, the test-patch flags go up from pinned memory).
 * ``EstimatorConfig.compile`` (off by default): the backbone's blocks and the decoder's layers each run through one
   ``torch.compile``'d function (every block / layer shares its graph). The first images of a process pay the compile
-  (14 s for 10 crops on an H200, a recompile for a new batch size); then ViT-L + decoder on 10 crops take 34.7
-  instead of 41.0 ms (H200), while one crop is slower (dynamic-shape kernels). For dataset runs (eval_bop.py --compile).
+  (seconds, and again for a new batch size); later batches are faster, a single crop slower (dynamic-shape kernels).
+  For dataset runs (eval_bop.py --compile; BENCHMARKS.md has the timings).
 * Per-instance problems never stop an image: unknown object, box that is not finite / has a side under
   ``min_box_px`` / lies entirely outside the image, templates without foreground, an empty mask, too few matches or a
   PnP failure each give ``PoseEstimate(success=False, reason=...)``. Whole-image input errors (image not uint8
@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from opformer_mf.bop.results import pose_row
+from opformer_mf.bop.results import Detection, pose_row
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -99,33 +99,6 @@ _CLASSIC_PATCH = 14  # without a network: the patch grid of the foreground bookk
 # --------------------------------------------------------------------------------------------------------------------
 # inputs and config
 # --------------------------------------------------------------------------------------------------------------------
-@dataclass
-class Detection:
-    """A 2D detection. ``nocs`` (the object's NOCS image [H, W, 3], 0 or NaN off the object) and ``pose`` are ground
-    truth for the test oracle's descriptors (:mod:`.oracle`); real runs leave them None."""
-
-    obj_id: int
-    bbox: np.ndarray  # [4] x, y, w, h in pixels (BOP convention: pixel x covers [x, x + 1))
-    score: float = 1.0
-    mask: np.ndarray | None = None  # [H, W] bool
-    nocs: np.ndarray | None = None  # [H, W, 3] float32
-    pose: np.ndarray | None = None  # [4, 4] GT T_cam_from_obj, for the oracle's viewpoint term only
-
-    @classmethod
-    def coerce(cls, d: Any) -> Detection:
-        """Accept a Detection, a dict (obj_id, bbox, score, mask, nocs) or a tuple (obj_id, bbox[, score[, mask]])."""
-        if isinstance(d, Detection):
-            return d
-        if isinstance(d, Mapping):
-            return cls(int(d["obj_id"]), np.asarray(d["bbox"], dtype=np.float64).reshape(-1),
-                       float(d.get("score", 1.0)), d.get("mask"), d.get("nocs"), d.get("pose"))  # fmt: skip
-        d = tuple(d)
-        if not 2 <= len(d) <= 5:
-            raise ValueError(f"a detection is (obj_id, bbox xywh[, score[, mask[, nocs]]]), got {len(d)} items")
-        return cls(int(d[0]), np.asarray(d[1], dtype=np.float64).reshape(-1), float(d[2]) if len(d) > 2 else 1.0,
-                   d[3] if len(d) > 3 else None, d[4] if len(d) > 4 else None)  # fmt: skip
-
-
 @dataclass(frozen=True)
 class EstimatorConfig:
     crop_size: int = 420  # test crop side (px), a multiple of the patch size
@@ -140,7 +113,7 @@ class EstimatorConfig:
     max_depth_jump: float = 0.1  # template lifting: max depth spread (object radii) of a patch centre's 4 pixels
     autocast: bool = True  # bf16 autocast on CUDA
     # CUDA: the frozen backbone's weights are cast to this dtype ("bfloat16" or "float32") and it runs in it without
-    # autocast (VisionTransformer.forward_layers): 5 ms less per image of 10 on an H100. The cast is in place, on the
+    # autocast (VisionTransformer.forward_layers), which is faster (BENCHMARKS.md). The cast is in place, on the
     # model given to the estimator. Ignored on the CPU.
     backbone_dtype: str = "bfloat16"
     # CUDA: the decoder likewise ("float32": float32 weights under autocast, as trained). Ignored on the CPU.

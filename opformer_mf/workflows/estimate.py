@@ -16,8 +16,10 @@ import numpy as np
 
 from opformer_mf.estimator.refine import RefineConfig
 from opformer_mf.files import DataError, atomic_write_json, read_image, read_json, write_png
+from opformer_mf.bop.results import Detection, read_detections_json
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
+from opformer_mf.estimator.pipeline import EstimatorConfig
 from opformer_mf.geometry import check_K, make_K
 from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
@@ -86,28 +88,25 @@ def check_box_in_image(box, width: int, height: int, what: str = "--bbox") -> No
 
 
 def load_detections(path: Path, scene_id: int | None = None, im_id: int | None = None,
-                    min_score: float = 0.0) -> list[dict]:
+                    min_score: float = 0.0) -> list[Detection]:
     """A BOP default-detections JSON (filtered to one image when ids are given) or a list of {obj_id, bbox[, score]}."""
     raw = read_json(path)
     if not isinstance(raw, list):
         raise ValueError(f"{path}: detections must be a JSON list")
     if raw and "category_id" in raw[0]:
-        from opformer_mf.bop.results import read_detections_json
-
         out = []
         for d in read_detections_json(path):
             if (scene_id is not None and d.scene_id != scene_id) or (im_id is not None and d.im_id != im_id):
                 continue
             if d.score < min_score:
                 continue
-            out.append({"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
-                        "mask": d.mask() if d.segmentation is not None else None})  # fmt: skip
+            out.append(d)
         return out
     out = []
     for i, d in enumerate(raw):
         if not isinstance(d, dict) or "obj_id" not in d or "bbox" not in d:
             raise ValueError(f"{path}: entry {i} needs obj_id and bbox [x, y, w, h]")
-        out.append({"obj_id": int(d["obj_id"]), "bbox": [float(v) for v in d["bbox"]], "score": float(d.get("score", 1))})
+        out.append(Detection(int(d["obj_id"]), [float(v) for v in d["bbox"]], float(d.get("score", 1))))
     return out
 
 
@@ -137,7 +136,8 @@ def _refine(image: np.ndarray, K: np.ndarray, detections: list[dict], poses: lis
 
 def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, detections: list[dict], out: Path,
                    weights: Path | None = None, random_init: bool = False, device: str = "auto",
-                   cache_dir: Path | None = None, refinement: RefineRequest | None = None) -> dict:
+                   cache_dir: Path | None = None, refinement: RefineRequest | None = None,
+                   matcher: str = "learned") -> dict:
     """Run the estimator (and the refinement asked for) on one image; writes ``out`` (poses JSON), ``out``'s stem
     + ``_overlay.png`` and, when refined, + ``_refine_overlay.png``. A refinement input that cannot be used (depth
     of another size, NaN depth, an object file that is no NeRF or mesh) raises after the coarse poses are written."""
@@ -146,13 +146,15 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     t_start = time.perf_counter()
     image = read_image(image_path)
     est, meta = build_estimator(weights, random_init=random_init, device=device,
+                                config=EstimatorConfig(matcher=matcher),
                                 cache=EmbeddingCache(cache_dir or default_cache_dir()))
     sets = {}
     for d in template_dirs:
         ts = TemplateSet.load(d)
         est.add_templates(ts)
         sets[ts.obj_id] = ts
-    unknown = sorted({int(d["obj_id"]) for d in detections} - set(sets))
+    detections = [Detection.coerce(d) for d in detections]
+    unknown = sorted({d.obj_id for d in detections} - set(sets))
     if unknown:
         log.warning("no templates for objects %s: their detections are reported as failures", unknown)
     t0 = time.perf_counter()
@@ -172,13 +174,13 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
     for i, p in enumerate(poses):
         rec = {"obj_id": p.obj_id, "success": p.success, "score": p.score, "inliers": p.inliers}
         if p.success:
-            rec.update({"R": p.R.tolist(), "t": p.t.tolist()})
+            rec.update({"R": p.R.tolist(), "t": p.t.tolist(), "matcher": p.matcher})
         else:
             rec["reason"] = p.reason
         if res is not None:
             rec["refine"] = res.instances[i].record()
         records.append(rec)
-    result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"],
+    result = {"image": str(image_path), "K": K.tolist(), "weights": meta["weights"], "matcher": matcher,
               "seconds": seconds, "seconds_total": seconds_total, "timings": est.last_timings,
               "refine": refine_info, "poses": records}  # fmt: skip
     atomic_write_json(out, result)
@@ -194,8 +196,8 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
 def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path, bbox: str | None = None,
                  obj_id: int | None = None, detections: Path | None = None, scene_id: int | None = None,
                  im_id: int | None = None, weights: Path | None = None, random_init: bool = False,
-                 device: str = "auto", cache_dir: Path | None = None, refinement: RefineRequest | None = None
-                 ) -> dict:
+                 device: str = "auto", cache_dir: Path | None = None, refinement: RefineRequest | None = None,
+                 matcher: str = "learned") -> dict:
     """``opformer-mf estimate``: every input checked first (see the module doc), then :func:`estimate_image`.
 
     ``K``: the --K string (fx,fy,cx,cy or a camera JSON / BOP scene_camera.json with ``im_id``). Either ``bbox``
@@ -235,7 +237,7 @@ def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path,
         raise FileNotFoundError(f"--weights {weights}: model file not found")
     _check_refinement(refinement)
     return estimate_image(template_dirs, image_path, K_, dets, out, weights=weights, random_init=random_init,
-                          device=device, cache_dir=cache_dir, refinement=refinement)  # fmt: skip
+                          device=device, cache_dir=cache_dir, refinement=refinement, matcher=matcher)  # fmt: skip
 
 
 def _check_refinement(req: RefineRequest | None) -> None:

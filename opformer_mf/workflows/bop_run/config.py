@@ -14,7 +14,6 @@ __all__ = ["BopRunConfig", "BopRunError", "TASKS", "ONBOARDING", "SCORES", "RESU
 TASKS = ("localization", "detection")  # BOP19 6D localization, BOP24 6D detection
 ONBOARDING = ("static", "models")  # model-free track (onboarding_static) / model-based track (models/)
 SCORES = ("product", "detection", "pose")  # score of a CSV row: detection score x pose score, or either alone
-NERF_PRESETS = ("tiny", "fast", "default", "quality")
 
 
 class BopRunError(DataError):
@@ -28,7 +27,8 @@ REFINE_MODES = ("none", "rgb", "depth", "auto")
 class BopRunConfig:
     """One BOP run: dataset + split + task -> ``out/METHOD_DATASET-SPLIT.csv``, scores, summary and overlays.
 
-    Estimator options are one field each here (``refine``, ``refine_iters``), passed on by ``estimation``.
+    Estimator options are one field each here (``matcher``, ``refine``, ``refine_iters``), passed on by
+    ``estimation``.
     """
 
     dataset: Path  # BOP dataset root (models[_eval]/, SPLIT/, test_targets_bop19/24.json, default_detections/)
@@ -51,6 +51,7 @@ class BopRunConfig:
     det_score_threshold: float = 0.1  # detection task: detections scoring below are dropped
     max_dets_per_image: int = 100  # detection task: BOP24 evaluates at most 100 estimates per image
     score: str = "product"  # CSV row score, see SCORES
+    matcher: str = "learned"  # learned | classic | both (EstimatorConfig.matcher)
     refine: str = "none"  # none | rgb | depth | auto (depth: the test images' depth; estimator.refine)
     refine_iters: int = 3
     use_vsd: bool = True  # BOP19 scoring with VSD (renders the models_eval meshes)
@@ -70,9 +71,12 @@ class BopRunConfig:
             self.weights = Path(self.weights)
         if self.objects is not None:
             self.objects = tuple(int(o) for o in self.objects)
+        from opformer_mf.estimator.pipeline import MATCHERS
+        from opformer_mf.nerf.config import PRESETS
+
         for name, val, ok in (("task", self.task, TASKS), ("onboarding", self.onboarding, ONBOARDING),
-                              ("score", self.score, SCORES), ("preset", self.preset, NERF_PRESETS),
-                              ("refine", self.refine, REFINE_MODES)):
+                              ("score", self.score, SCORES), ("preset", self.preset, sorted(PRESETS)),
+                              ("refine", self.refine, REFINE_MODES), ("matcher", self.matcher, MATCHERS)):
             if val not in ok:
                 raise BopRunError(f"{name} {val!r}: choose one of {', '.join(ok)}")
         if not self.method or any(c in self.method for c in "_-./\\ "):

@@ -35,9 +35,11 @@ def build_run_estimator(cfg: BopRunConfig, device: str):
     """The run's PoseEstimator (the place where estimator options of BopRunConfig are passed on)."""
     from opformer_mf.estimator.build import build_estimator
     from opformer_mf.estimator.embedding_cache import EmbeddingCache
+    from opformer_mf.estimator.pipeline import EstimatorConfig
 
     # The run's own embedding cache: ranks read from it what the others embedded.
     return build_estimator(cfg.weights, random_init=cfg.random_init, device=device,
+                           config=EstimatorConfig(matcher=cfg.matcher),
                            cache=EmbeddingCache(cfg.out / "embeddings"))  # fmt: skip
 
 
@@ -84,8 +86,7 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey,
     t0 = time.perf_counter()
     rec = plan.ds.scene(cfg.split, scene_id).image(im_id)
     image = rec.load_rgb()
-    inputs = [{"obj_id": d.obj_id, "bbox": list(d.bbox), "score": d.score,
-               "mask": d.mask() if d.segmentation is not None else None} for d in dets]  # fmt: skip
+    inputs = [d.with_mask() for d in dets]
     poses = est.estimate(image, rec.camera.K, inputs) if inputs else []
     refined = None
     if inputs and cfg.refine != "none":
