@@ -156,8 +156,17 @@ def _add_onboard(sub) -> None:
                    help="millimetres per unit of transforms.json / COLMAP poses (1000 for metres); required there")
     p.add_argument("--out", type=Path, required=True, help="output folder (NeRF checkpoints, templates, report)")
     p.add_argument("--preset", choices=NERF_PRESETS, default=None, metavar="NAME",
-                   help="NeRF preset, one of %(choices)s (default: default): tiny is the CPU one (minutes), the "
-                        "others are for a GPU")  # fmt: skip
+                   help="NeRF preset, one of %(choices)s (default: fast with CUDA, cpu without; the log gives the "
+                        "expected time): fast, default and quality are for a GPU")  # fmt: skip
+    p.add_argument("--pixel-center", choices=("opencv", "corner"), default=None,
+                   help="where the source's K puts pixel centres: opencv (u, v) or corner (u + 0.5, v + 0.5: "
+                        "BlenderProc, COLMAP, nerfstudio); default: BOP opencv, transforms.json and COLMAP corner")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--camera-opt", dest="camera_opt", action="store_const", const="on", default=None,
+                     help="refine the cameras (per-view pose, shared principal point and focal) while training "
+                          "(default: on for estimated poses, i.e. transforms.json and COLMAP)")
+    cam.add_argument("--no-camera-opt", dest="camera_opt", action="store_const", const="off",
+                     help="keep the cameras as given")
     p.add_argument("--steps", type=int, default=None, help="training steps (overrides the preset)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
                    help="training time budget: stop after S seconds of training (whichever of --steps and this comes "
@@ -180,10 +189,11 @@ def _cmd_onboard(args) -> int:
 
     source = ViewSource(bop_onboarding=args.bop_onboarding, transforms=args.transforms, colmap=args.colmap,
                         images=args.images, masks=args.masks, scale_mm=args.scale_mm, obj_id=args.obj_id,
-                        max_views=args.max_views, image_scale=args.image_scale)  # fmt: skip
+                        max_views=args.max_views, image_scale=args.image_scale,
+                        pixel_center=args.pixel_center)  # fmt: skip
     res = onboard(source, args.out, preset=args.preset, steps=args.steps, max_seconds=args.max_seconds,
                   device=args.device, level=args.level, size=args.size, heldout=args.heldout,
-                  overwrite=args.overwrite)  # fmt: skip
+                  overwrite=args.overwrite, camera_opt=args.camera_opt)  # fmt: skip
     print(onboard_summary(res))
     return 0
 

@@ -96,6 +96,7 @@ class ViewSource:
     obj_id: int = 1
     max_views: int | None = None
     image_scale: float = 1.0
+    pixel_center: str | None = None  # "opencv" | "corner" (centres at u + 0.5); None: the reader's default
 
     def check(self) -> None:
         """The argument combinations, checked before anything is read."""
@@ -117,6 +118,8 @@ class ViewSource:
 
         self.check()
         kw = {"max_views": self.max_views, "image_scale": self.image_scale}
+        if self.pixel_center is not None:
+            kw["pixel_center"] = self.pixel_center
         if self.bop_onboarding is not None:
             return readers.read_bop_onboarding(self.bop_onboarding, self.obj_id, **kw)
         if self.transforms is not None:
@@ -139,7 +142,7 @@ def find_heldout(bop_onboarding: str | Path) -> Path | None:
 
 
 def nerf_config(preset: str | None = None, steps: int | None = None, max_seconds: float | None = None,
-                device: str = "auto"):
+                device: str = "auto", camera_opt: str | None = None):
     """The NerfConfig of a preset with the command-line overrides, for this machine: without ``preset`` the GPU
     preset on CUDA and the CPU preset elsewhere (nerf.config.resolve_preset). The choice and, on a CPU, the time it
     expects are logged; a GPU preset named on a CPU is a warning with that time. ``device`` is resolved first, so a
@@ -148,6 +151,8 @@ def nerf_config(preset: str | None = None, steps: int | None = None, max_seconds
     from opformer_mf.nerf.config import CPU_PRESET, resolve_preset
 
     overrides: dict = {}
+    if camera_opt is not None:
+        overrides["camera_opt"] = camera_opt
     if max_seconds is not None:
         overrides["max_seconds"] = max_seconds
     if steps is not None:
@@ -164,7 +169,8 @@ def nerf_config(preset: str | None = None, steps: int | None = None, max_seconds
 
 def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, steps: int | None = None,
             max_seconds: float | None = None, device: str = "auto", level: int = 1, size: int = 420,
-            heldout: str | Path | None = None, overwrite: bool = False) -> OnboardResult:
+            heldout: str | Path | None = None, overwrite: bool = False, camera_opt: str | None = None
+            ) -> OnboardResult:
     """``opformer-mf onboard``: read the views, train the NeRF into ``out_dir``, write its templates and report.
 
     Every argument is checked before the views are read. ``heldout``: a synthetic capture root for the quality
@@ -177,7 +183,7 @@ def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, 
     source.check()
     check_obj_id(source.obj_id)
     check_template_size(size)
-    config = nerf_config(preset, steps, max_seconds, device)
+    config = nerf_config(preset, steps, max_seconds, device, camera_opt)
     out = check_output_dir(out_dir, overwrite, resumable=True)
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
@@ -200,6 +206,11 @@ def onboard_summary(res: OnboardResult) -> str:
     st = q.get("train", {})
     if st:
         extra = f"; {st['steps']} steps, {st['seconds']:.1f} s training (stopped by {st['stopped_by']})" + extra
+    stages = res.stage_seconds
+    if stages:
+        extra += "; wall s: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+    for w in q.get("warnings", []):
+        extra += f"\nwarning: {w}"
     return (f"onboarded obj {res.templates.obj_id} from {res.n_views} views: NeRF {res.seconds_train:.1f} s, "
             f"{len(res.templates)} templates {res.seconds_templates:.1f} s -> {res.out_dir}{extra}")
 

@@ -65,3 +65,19 @@ def test_onboard_cli_time_budget(capture, tmp_path, capsys, monkeypatch):
     assert q["train"]["stopped_by"] == "time" and 50 < q["train"]["steps"] < 1000 and q["train"]["seconds"] >= 2.0
     assert q["nerf_config"]["max_seconds"] == 2.0
     assert (out / "nerf" / "checkpoints" / f"step_{q['train']['steps']:07d}.pt").is_file()
+
+
+def test_pixel_center_and_camera_opt_reach_the_reader_and_the_config(tmp_path):
+    """onboard's --pixel-center restates K for the reader (corner: centres at u + 0.5, so cx, cy - 0.5), and
+    --camera-opt / --no-camera-opt set the NeRF's camera refinement."""
+    from opformer_mf.workflows.onboard import ViewSource, nerf_config
+
+    cap = make_synthetic_capture(make_textured_object(seed=4, faces_target=400, texture_size=32), tmp_path / "cap",
+                                 n_up=2, n_down=2, width=32, height=32, n_heldout=0)  # fmt: skip
+    K_cv = ViewSource(bop_onboarding=cap.root, pixel_center="opencv").read().K
+    K_corner = ViewSource(bop_onboarding=cap.root, pixel_center="corner").read().K
+    np.testing.assert_allclose(K_corner[:, :2, 2], K_cv[:, :2, 2] - 0.5)
+    np.testing.assert_allclose(K_corner[:, :2, :2], K_cv[:, :2, :2])
+    assert nerf_config("tiny", device="cpu", camera_opt="off").camera_opt == "off"
+    assert nerf_config("tiny", device="cpu", camera_opt="on").camera_opt == "on"
+    assert nerf_config("tiny", device="cpu").camera_opt == "auto"
