@@ -65,8 +65,8 @@ class NerfConfig:
     # on CUDA when usable); ours is the default, nerfacc's marching runs eagerly and converged lower (BENCHMARKS.md)
     # Our sampler's early termination: occupied samples per ray in its first round, when training and when rendering.
     # A round costs host time (a sync and its launches) more than density evaluations on a GPU, so a training batch
-    # (~40k rays) is best done in one round (H200, march: 5.9 ms at 32, 4.6 ms at 128), while a 420 px render (176k
-    # rays, more points per round) is fastest at 32 (17.4 ms vs 19.5 at 128). The kept samples do not depend on either.
+    # (~40k rays) is best done in one round, while a 420 px render (more points per round) is fastest with a small
+    # first round (BENCHMARKS.md). The kept samples do not depend on either.
     march_first_round: int = 128
     render_first_round: int = 32
     march_kernel: str = "auto"  # our sampler's kernels: auto (Triton for CUDA tensors when installed) | torch | triton
@@ -92,7 +92,7 @@ class NerfConfig:
     # Views with known backgrounds (a capture's derived masks come with the layered scene's table and room): within
     # this many px of a mask's boundary, either side, the target is the pixel's real colour over that background
     # instead of "object" or "empty", so the silhouette comes from the images where a derived mask is least sure.
-    edge_band_px: float = 1.0  # H200 orbit, snapped masks (IoU 0.99), 0 / 1 / 2 / 3 px: 27.6 / 28.5 / 27.9 / 27.5 dB
+    edge_band_px: float = 1.0  # best of 0-3 px on snapped derived masks (BENCHMARKS.md, phone capture)
     pixel_jitter: bool = True
 
     # loss + optimiser
@@ -102,7 +102,7 @@ class NerfConfig:
     lr_warmup_steps: int = 100
     lr_final_factor: float = 0.05  # exponential decay from lr to lr * factor over the run ...
     # ... starting at this fraction of it (steps or time budget): a hash grid under-fits at a low lr, so a short
-    # budget must not spend its first half decaying (H100, 10 s budget: decay from 0 -> 25.0 dB held-out)
+    # budget must not spend its first half decaying (BENCHMARKS.md, NeRF onboarding)
     lr_decay_start: float = 0.5
     betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-15

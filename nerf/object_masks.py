@@ -17,38 +17,26 @@ inside the box can only be explained by the object voxels: a view's mask is its 
 the caller). Every training batch mixes rays through the box with rays from anywhere in the frame: the far table and
 the room are pinned by the pixels around the object, and the object cannot be painted onto them.
 
-Why this and not a hash-grid NeRF of the scene: an earlier prototype (a hash-grid background behind the object
-box, since removed) reached mask IoU 0.10-0.14, and a whole-ray contracted hash-grid background (sampled in front of
-and behind the box, all pixels) did no better within a CPU budget: on two cores a hash grid + MLP costs ~5-7 us a
-sample (forward + backward), the background's coarse levels fit a blurred copy of every image within tens of steps,
-and the object field's opacity collapsed (0.3 -> 0.006 in 20 steps, even against a pre-trained, frozen background).
-Explicit grids (DVGO / Plenoxels) converge per voxel in a few hundred steps at a fraction of that cost, and the table
-plane, which the capture has already fitted, is one texture lookup a ray instead of dozens of samples.
+Why explicit grids and not a hash-grid NeRF of the scene: on a CPU budget a hash-grid background fits a blurred
+copy of every image within tens of steps and the object field's opacity collapses, while explicit grids (DVGO /
+Plenoxels) converge per voxel in a few hundred steps at a fraction of the cost, and the table plane, which the
+capture has already fitted, is one texture lookup a ray.
 
-What can go wrong, and the knobs (measured on 36-frame 320x240 orbits, tiny preset, masks against the truth):
+The knobs and what each guards against:
 
 * the table texture must not be much finer than the rays can pin down: a texel few rays see can memorise each
-  view's object as a backdrop (the default preset's table on the CPU proxy: 2048 texels / 6 levels IoU 0.70,
-  512 / 4 levels 0.94);
+  view's object as a backdrop;
 * where the table seen *through* the object (a torus hole, a handle) is as well explained by voxels just above
-  it, the voxels win: a lower initial density (``density_init``) or an opacity penalty favour the table (torus
-  0.85 -> 0.92), at some cost on boxes (0.92 -> 0.89 with ``opacity_penalty=0.002`` from half-way); off by default;
-* the object box from sparse points can be ~10% short of the object: the capture grows it by 20% (composite
-  object 0.89 -> 0.94); when it is shorter still (few points on a part, e.g. a torus ring), the voxels fill the box
-  up to a face and stop there: ``LayeredScene.cut_faces`` names such faces and the capture moves them out and fits
-  again (``CaptureConfig.mask_box_grow`` / ``mask_box_rounds``; 36-frame CPU orbit: composite 0.55 -> 0.94, a torus
-  seed 0.61 -> 0.95);
-* the table under the object, which no camera sees, is free to paint the object's lower sides once the voxels there
-  carve away (blobs along the base): an L2 on the table's finer levels (``table_detail_penalty``) keeps texels that
-  few rays see near the coarse table colour. Tiny preset, 0 -> 0.01: box 0.935 -> 0.960 (seed 1: 0.935 -> 0.952),
-  cylinder 0.940 -> 0.946 (0.945 -> 0.946), torus 0.951 -> 0.953, blob 0.974 -> 0.976; 0.1 fills the torus hole
-  (0.927). On in the tiny preset; the GPU preset's finer table is not measured with it yet, so it stays off there.
+  it, the voxels win: a lower initial density (``density_init``) or an opacity penalty (``opacity_penalty``, off by
+  default) favour the table;
+* the object box from sparse points can be short of the object: the capture grows it, and when the voxels fill the
+  box up to a face and stop there, ``LayeredScene.cut_faces`` names such faces and the capture moves them out and
+  fits again (``CaptureConfig.mask_box_grow`` / ``mask_box_rounds``);
+* the table under the object, which no camera sees, is free to paint the object's lower sides: an L2 on the table's
+  finer levels (``table_detail_penalty``, on in the tiny preset) keeps texels that few rays see near the coarse
+  table colour.
 
-Measured at commit 5a035f9, tiny preset (CPU, 300 steps of 2048 rays at 160x120, masks at 320x240, SfM poses and
-box): mean IoU box 0.92-0.94, cylinder 0.94, blob 0.975, composite 0.94 / 0.89, torus 0.92; ~12-20 s on two idle
-cores. The default (GPU) preset on the same 320x240 box orbit, shortened to 300 steps of 4096 rays: 0.93. On the
-bench's 36-frame orbit of session 5 (``bench_capture.py --frames 36 --width 320 --height 240 --radius 300``) the
-composite object is found as a box too small (from 18 sparse points): 0.55 at that radius, 0.82 at 400 mm.
+Measurements behind these choices: BENCHMARKS.md, "Phone capture without masks" and the figures formerly here.
 
 Units: the public API is in millimetres with OpenCV cameras (``render(K, T_cam_from_obj, width, height)``); inside,
 the work frame is the box's (centre, radius = half its longest side), as ``NerfModel``'s.
