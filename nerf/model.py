@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from opformer_mf.files import atomic_write_bytes
 from opformer_mf.nocs import ObjectFrame
 
+from .camera_opt import CameraRefinement
 from .config import NerfConfig
 from .field import NerfField
 from .occupancy import OccupancyGrid
@@ -61,6 +62,9 @@ class NerfModel(nn.Module):
             c, r = np.asarray(frame.center, dtype=np.float64), float(frame.radius)
             self.field.set_bounds((self.box[0] - c) / r, (self.box[1] - c) / r)
         self._renderer: RayRenderer | None = None
+        # what camera refinement found during training (camera_opt.CameraRefinement), None without it
+        self.camera_refinement: CameraRefinement | None = None
+        self.train_stats: dict = {}
 
     @property
     def device(self) -> torch.device:
@@ -216,7 +220,9 @@ class NerfModel(nn.Module):
         h_n = 2.0 / R
         solid = (1.0 - np.exp(-sigma * h_n)) > alpha_threshold
         if not solid.any():
-            raise RuntimeError("estimate_object_frame: no solid cell in the density grid (is the NeRF trained?)")
+            steps = self.train_stats.get("steps")
+            raise RuntimeError("estimate_object_frame: no solid cell in the density grid (is the NeRF trained? "
+                               f"{'trained ' + str(steps) + ' steps' if steps is not None else 'no training stats'})")
         labels, n = ndimage.label(solid, structure=np.ones((3, 3, 3), dtype=bool))
         if n > 1:
             sizes = np.bincount(labels.ravel())[1:]
@@ -231,12 +237,31 @@ class NerfModel(nn.Module):
         radius = float(np.linalg.norm(np.clip(pts, lo, hi) - center, axis=1).max() + h * math.sqrt(3) / 2)
         return ObjectFrame(center=center, radius=radius)
 
+    def check_object_frame(self, frame: ObjectFrame, min_steps: int = 200,
+                           radius_range: tuple[float, float] = (0.6, 1.15)) -> list[str]:
+        """Warnings when an object frame estimated from this NeRF looks wrong: it trained fewer than ``min_steps``
+        steps, or the frame's radius is outside ``radius_range`` times the visual hull's (the work frame's radius
+        over ``hull_pad``; the hull is carved from the masks alone and holds the object, so it is a little larger).
+        Not checked against a given box (box mode)."""
+        out = []
+        steps = self.train_stats.get("steps")
+        if steps is not None and steps < min_steps:
+            out.append(f"the NeRF trained only {steps} steps: its object frame (and so the templates' NOCS) may be off")
+        if self.box is None:
+            hull = self.frame.radius / self.config.hull_pad
+            ratio = frame.radius / hull
+            if not radius_range[0] <= ratio <= radius_range[1]:
+                out.append(f"object frame radius {frame.radius:.1f} mm is {ratio:.2f} x the visual hull's ({hull:.1f} "
+                           "mm): the density may hold floaters or miss parts of the object")  # fmt: skip
+        return out
+
     # ----------------------------------------------------------------------------------------------------------------
     def payload(self) -> dict:
         return {
             "format": MODEL_FORMAT, "version": MODEL_VERSION, "config": self.config.to_dict(),
             "frame": self.frame.to_dict(), "field": self.field.state_dict(), "grid": self.grid.state_dict(),
             "box": None if self.box is None else self.box.tolist(),
+            "camera_refinement": None if self.camera_refinement is None else self.camera_refinement.to_payload(),
         }  # fmt: skip
 
     def save(self, path: str | os.PathLike) -> None:
@@ -256,6 +281,8 @@ class NerfModel(nn.Module):
         model = cls(cfg, ObjectFrame.from_dict(d["frame"]), box=None if box is None else np.asarray(box, np.float64))
         model.field.load_state_dict(d["field"])
         model.grid.load_state_dict(d["grid"])
+        if d.get("camera_refinement") is not None:
+            model.camera_refinement = CameraRefinement.from_payload(d["camera_refinement"])
         return model
 
     @classmethod

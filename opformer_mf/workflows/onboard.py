@@ -79,6 +79,7 @@ class OnboardResult:
     seconds_train: float = 0.0
     seconds_templates: float = 0.0
     n_views: int = 0  # posed views the NeRF trained on
+    stage_seconds: dict = field(default_factory=dict)  # wall time per stage (see onboard_views)
 
 
 @dataclass
@@ -95,6 +96,7 @@ class ViewSource:
     obj_id: int = 1
     max_views: int | None = None
     image_scale: float = 1.0
+    pixel_center: str | None = None  # "opencv" | "corner" (centres at u + 0.5); None: the reader's default
 
     def check(self) -> None:
         """The argument combinations, checked before anything is read."""
@@ -116,6 +118,8 @@ class ViewSource:
 
         self.check()
         kw = {"max_views": self.max_views, "image_scale": self.image_scale}
+        if self.pixel_center is not None:
+            kw["pixel_center"] = self.pixel_center
         if self.bop_onboarding is not None:
             return readers.read_bop_onboarding(self.bop_onboarding, self.obj_id, **kw)
         if self.transforms is not None:
@@ -137,31 +141,36 @@ def find_heldout(bop_onboarding: str | Path) -> Path | None:
     return None
 
 
-DEFAULT_PRESET = "default"
-
-
 def nerf_config(preset: str | None = None, steps: int | None = None, max_seconds: float | None = None,
-                device: str = "auto"):
-    """The NerfConfig of a named preset with the command-line overrides (``device`` is resolved first, so a bad
-    one fails here). ``preset=None`` (no --preset given) is where a machine-aware choice belongs; it is
-    ``DEFAULT_PRESET`` for now."""
+                device: str = "auto", camera_opt: str | None = None):
+    """The NerfConfig of a preset with the command-line overrides, for this machine: without ``preset`` the GPU
+    preset on CUDA and the CPU preset elsewhere (nerf.config.resolve_preset). The choice and, on a CPU, the time it
+    expects are logged; a GPU preset named on a CPU is a warning with that time. ``device`` is resolved first, so a
+    bad one fails here."""
     from opformer_mf.devices import resolve_device
-    from opformer_mf.nerf.config import NerfConfig
+    from opformer_mf.nerf.config import CPU_PRESET, resolve_preset
 
-    preset = DEFAULT_PRESET if preset is None else preset
-    overrides: dict = {"device": str(resolve_device(device))}
+    overrides: dict = {}
+    if camera_opt is not None:
+        overrides["camera_opt"] = camera_opt
     if max_seconds is not None:
         overrides["max_seconds"] = max_seconds
     if steps is not None:
         if steps <= 0:
             raise ValueError(f"--steps {steps}: must be positive")
         overrides["steps"] = steps
-    return NerfConfig.preset(preset, **overrides)
+    config, msg = resolve_preset(preset, resolve_device(device), **overrides)
+    if msg.startswith("GPU preset"):
+        log.warning("%s; --preset %s trains for the CPU", msg, CPU_PRESET)
+    else:
+        log.info("%s", msg)
+    return config
 
 
 def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, steps: int | None = None,
             max_seconds: float | None = None, device: str = "auto", level: int = 1, size: int = 420,
-            heldout: str | Path | None = None, overwrite: bool = False) -> OnboardResult:
+            heldout: str | Path | None = None, overwrite: bool = False, camera_opt: str | None = None
+            ) -> OnboardResult:
     """``opformer-mf onboard``: read the views, train the NeRF into ``out_dir``, write its templates and report.
 
     Every argument is checked before the views are read. ``heldout``: a synthetic capture root for the quality
@@ -174,15 +183,17 @@ def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, 
     source.check()
     check_obj_id(source.obj_id)
     check_template_size(size)
-    config = nerf_config(preset, steps, max_seconds, device)
+    config = nerf_config(preset, steps, max_seconds, device, camera_opt)
     out = check_output_dir(out_dir, overwrite, resumable=True)
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
     with output_dir(out, keep_partial=True):
+        t0 = time.perf_counter()
         views = source.read()
         held_root = Path(heldout) if heldout is not None else source.heldout_root()
         held = HeldOut.from_synthetic_capture(held_root) if held_root is not None else None
-        return onboard_views(views, out, config=config, level=level, size=size, heldout=held, overwrite=overwrite)
+        return onboard_views(views, out, config=config, level=level, size=size, heldout=held, overwrite=overwrite,
+                             stage_seconds={"read": time.perf_counter() - t0})  # fmt: skip
 
 
 def onboard_summary(res: OnboardResult) -> str:
@@ -195,15 +206,23 @@ def onboard_summary(res: OnboardResult) -> str:
     st = q.get("train", {})
     if st:
         extra = f"; {st['steps']} steps, {st['seconds']:.1f} s training (stopped by {st['stopped_by']})" + extra
+    stages = res.stage_seconds
+    if stages:
+        extra += "; wall s: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+    for w in q.get("warnings", []):
+        extra += f"\nwarning: {w}"
     return (f"onboarded obj {res.templates.obj_id} from {res.n_views} views: NeRF {res.seconds_train:.1f} s, "
             f"{len(res.templates)} templates {res.seconds_templates:.1f} s -> {res.out_dir}{extra}")
 
 
 def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
-    """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics)."""
+    """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics).
+    With camera refinement the held-out K gets the shared intrinsics correction it found (same camera)."""
     v = held.views
     H, W = v.images.shape[1:3]
-    r = render_views(model, v.K, v.T_cam_from_obj, W, H)
+    ref = getattr(model, "camera_refinement", None)
+    K = v.K if ref is None else ref.correct_K(v.K)
+    r = render_views(model, K, v.T_cam_from_obj, W, H)
     gt_xyz = held.frame.from_nocs(held.nocs)
     per = []
     for i in range(len(v)):
@@ -269,34 +288,52 @@ def _nice_ceil(x: float) -> float:
 
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
-                  heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True) -> OnboardResult:
-    """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report."""
-    from opformer_mf.nerf.config import NerfConfig
+                  heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True,
+                  stage_seconds: dict | None = None) -> OnboardResult:
+    """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report.
+
+    ``stage_seconds``: stages the caller timed before (e.g. ``{"read": s}``); the result's and quality.json's
+    ``stage_seconds`` add the NeRF's (setup, compile, train, checkpoints), templates, heldout and write. The camera
+    refinement's and the object frame check's warnings are logged and listed under ``warnings``."""
+    from opformer_mf.nerf.config import resolve_preset
     from opformer_mf.nerf.trainer import train_nerf
 
     out = Path(out_dir)
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
     views.validate()
-    config = config or NerfConfig.preset("default")
+    if config is None:
+        config, msg = resolve_preset(None)
+        log.info("%s", msg)
     out.mkdir(parents=True, exist_ok=True)
+    stages = dict(stage_seconds or {})
     t0 = time.perf_counter()
     model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress)
     t1 = time.perf_counter()
+    stages.update({k: v for k, v in model.train_stats.get("stage_seconds", {}).items() if k != "total"})
     ts = templates_from_nerf(model, obj_id=views.obj_id, level=level, size=size, source=views.source,
                              progress=progress)  # fmt: skip
     t2 = time.perf_counter()
+    stages["templates"] = t2 - t1
+    frame_warnings = model.check_object_frame(ts.frame)
+    for w in frame_warnings:
+        log.warning("onboarding: %s", w)
+    warnings = list(model.train_stats.get("cameras", {}).get("warnings", [])) + frame_warnings  # cameras: logged
     ts.save(out / "templates", overwrite=overwrite)
     save_contact_sheet(ts, out / "contact_sheet.png")
     quality: dict = {"seconds_train": t1 - t0, "seconds_templates": t2 - t1, "templates": len(ts), "size": size,
                      "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict(),
-                     "train": dict(getattr(model, "train_stats", {}))}  # fmt: skip
+                     "train": dict(getattr(model, "train_stats", {})), "warnings": warnings,
+                     "stage_seconds": stages}  # fmt: skip
     if heldout is not None:
+        t_h = time.perf_counter()
         q = quality_report(model, heldout, out / "heldout.png")
+        stages["heldout"] = time.perf_counter() - t_h
         quality.update(q)
         # The NeRF's own frame against the CAD one: how well NOCS normalisation is recovered without a model.
         quality["frame_center_error_mm"] = float(np.linalg.norm(ts.frame.center - heldout.frame.center))
         quality["frame_radius_error_pct"] = float(100 * abs(ts.frame.radius - heldout.frame.radius) / heldout.frame.radius)
+    stages["write"] = time.perf_counter() - t2 - stages.get("heldout", 0.0)
     atomic_write_json(out / "quality.json", quality)
     return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1,
-                         n_views=len(views))
+                         n_views=len(views), stage_seconds=stages)  # fmt: skip
