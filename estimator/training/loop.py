@@ -516,8 +516,8 @@ def _validation_args(p: argparse.ArgumentParser, d: TrainConfig) -> None:
     g.add_argument("--resume-from", default=None, help="a state folder from another job / machine, used when "
                    "<out>/state does not exist yet")  # fmt: skip
     g.add_argument("--state-precision", choices=("full", "compact"), default=d.state_precision,
-                   help="full: float32 (exact resume); compact: float16 weights + bfloat16 moments, files <= 15 MiB "
-                   "(small preset: ~33 MiB), to carry between machines (default full)")  # fmt: skip
+                   help="full: float32 (exact resume); compact: float16 weight matrices + bfloat16 moments, half the "
+                   "size, to carry between machines; files <= 15 MiB either way (default full)")  # fmt: skip
     g.add_argument("--export-dtype", choices=("float16", "bfloat16", "float32"), default=d.export_dtype,
                    help=f"float type of model.safetensors (default {d.export_dtype})")  # fmt: skip
     g.add_argument("--write-rank-hashes", action="store_true", help="each rank writes rank_hash_<r>.txt, the "

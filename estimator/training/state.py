@@ -11,9 +11,9 @@ A state is a folder (``<run>/state/``, replaced atomically as a whole) small eno
     rng.safetensors            torch (and CUDA) generator states per rank
 
 Tensors are grouped into files of at most ``shard_mib`` MiB (a single larger tensor gets a file of its own). With
-``"full"`` a resumed run continues bit for bit; with ``"compact"`` the small preset's state is ~33 MiB in four
-files, and a resumed run follows the uninterrupted one up to the float16 rounding of the weights (far below one
-step's update for a typical weight). Nothing is unpickled when reading (safetensors + JSON).
+``"full"`` a resumed run continues bit for bit; ``"compact"`` halves the state (sizes in BENCHMARKS.md), and a
+resumed run follows the uninterrupted one up to the float16 rounding of the weight matrices (below one step's
+update for a typical weight). Nothing is unpickled when reading (safetensors + JSON).
 """
 
 from __future__ import annotations
