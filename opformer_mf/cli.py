@@ -483,6 +483,29 @@ def _cmd_bop_run(args) -> int:
 
 
 # ----------------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------------------------------------------
+# train, train-data (the estimator's own parsers: their --help documents every option)
+# ----------------------------------------------------------------------------------------------------------------------
+TRAINING = {
+    "train-data": ("opformer_mf.estimator.training.data",
+                   "render a synthetic training set (procedural objects, templates, scenes, crops) into shards"),
+    "train": ("opformer_mf.estimator.training.loop",
+              "train OPFormer on a training set (resumable; torchrun for several GPUs)"),
+}
+
+
+def _add_training(sub) -> None:
+    """Listed here for --help; `main` hands their arguments to the training modules' own parsers."""
+    for name, (_, what) in TRAINING.items():
+        sub.add_parser(name, help=what, add_help=False)
+
+
+def _run_training(name: str, argv: list[str]) -> int:
+    import importlib
+
+    return int(importlib.import_module(TRAINING[name][0]).main(argv) or 0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="opformer-mf",
@@ -499,12 +522,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_estimate(sub)
     _add_bop(sub)
     _add_capture(sub)
+    _add_training(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from opformer_mf.workflows.outputs import Terminated, sigterm_as_interrupt
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in TRAINING:
+        return _run_training(argv[0], argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")

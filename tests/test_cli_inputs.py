@@ -258,3 +258,16 @@ def test_parser_reads_presets_lazily():
     act = next(a for a in build_parser()._subparsers._group_actions[0].choices["onboard"]._actions
                if a.dest == "preset")
     assert sorted(act.choices) == sorted(PRESETS) and "banana" not in act.choices
+
+
+def test_train_commands_hand_their_arguments_to_the_training_parsers(capsys):
+    """`opformer-mf train` / `train-data` are the training modules' own CLIs (same options as `python -m`)."""
+    for cmd, opt in (("train", "--data"), ("train-data", "--objects")):
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        assert e.value.code == 0
+        out = capsys.readouterr().out
+        assert f"opformer-mf {cmd}" in out and opt in out
+    with pytest.raises(SystemExit) as e:
+        main(["train-data", "--out", "x"])
+    assert e.value.code == 2 and "--objects" in capsys.readouterr().err

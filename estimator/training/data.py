@@ -239,7 +239,7 @@ def parse_families(spec: str) -> tuple[str, ...] | None:
 def build_parser() -> argparse.ArgumentParser:
     d = DataConfig()
     p = argparse.ArgumentParser(
-        prog="python -m opformer_mf.estimator.training.data",
+        prog="opformer-mf train-data",
         description="Generate OPFormer training data: objects (procedural or a mesh folder) -> 162 cached templates "
         "each -> multi-object scenes -> crops with exact NOCS + visibility, in safetensors shards. Rerunning with the "
         "same --out completes a partial folder.",

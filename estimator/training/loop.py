@@ -395,9 +395,9 @@ class _Run:
 def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     p = argparse.ArgumentParser(
-        prog="python -m opformer_mf.estimator.training.loop",
+        prog="opformer-mf train",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Train the OPFormer estimator on data made by `python -m opformer_mf.estimator.training.data`.\n\n"
+        description="Train the OPFormer estimator on data made by `opformer-mf train-data`.\n\n"
         "Each sample is one synthetic crop, K templates of its object (the nearest views plus random others)\n"
         "and the patch correspondences between them (estimator/supervision.py); the loss is the paper's two\n"
         "focal contrastive terms (estimator/loss.py). AdamW, linear warm-up + cosine, bf16 autocast on CUDA,\n"
