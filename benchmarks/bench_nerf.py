@@ -888,7 +888,7 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stdout)
     logging.getLogger("opformer_mf.nerf").setLevel(logging.INFO)
     from opformer_mf.files import atomic_write_bytes
-    from opformer_mf.nerf.model import resolve_device
+    from opformer_mf.devices import resolve_device
 
     dev = resolve_device(args.device)
     s = settings(args)

@@ -47,6 +47,7 @@ import torch
 from torch import Tensor
 
 from opformer_mf.bop.results import Detection
+from opformer_mf.devices import resolve_device
 from opformer_mf.files import DataError, read_png16
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.renderable import RenderBatch
@@ -236,12 +237,6 @@ def _pose_of(p: Any) -> np.ndarray | None:
     return T
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
@@ -353,7 +348,7 @@ def refine(image: np.ndarray, K: np.ndarray, detections: Sequence[Any], coarse_p
         if mode == "rgb":
             observe = _RgbObserver(image, K, sub, rend, provider, cfg, timings)
         else:
-            observe = _DepthObserver(depth_mm, K, sub, rend, cfg, timings, _device(cfg.device))
+            observe = _DepthObserver(depth_mm, K, sub, rend, cfg, timings, resolve_device(cfg.device))
         T, s0, sb, kept, steps, reasons = _iterate(observe, T0, cfg, float(rend.frame.radius))
         for n, k in enumerate(ks):
             out[k] = replace(out[k], T=T[n] if kept[n] else out[k].T_coarse, mode=mode, score_coarse=float(s0[n]),

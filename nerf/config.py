@@ -253,11 +253,9 @@ def resolve_preset(name: str | None, device: str | torch.device = "auto", **over
     it expects to take (steps x a measured seconds-per-step estimate). A GPU preset named on a CPU is returned as
     asked, with a message that starts "GPU preset" and gives the expected time, so that a caller can refuse unless
     the user insists (e.g. "use --preset fast explicitly"). ``overrides`` go to ``NerfConfig.preset``."""
-    import torch  # noqa: PLC0415
+    from opformer_mf.devices import resolve_device
 
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
+    dev = resolve_device(device)
     chosen = name if name is not None else (GPU_PRESET if dev.type == "cuda" else CPU_PRESET)
     config = NerfConfig.preset(chosen, **{"device": str(dev), **overrides})
     if dev.type == "cuda":

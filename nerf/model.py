@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from opformer_mf.devices import resolve_device
 from opformer_mf.files import atomic_write_bytes
 from opformer_mf.nocs import ObjectFrame
 
@@ -29,15 +30,6 @@ log = logging.getLogger("opformer_mf.nerf")
 
 MODEL_FORMAT = "opformer-mf-nerf"
 MODEL_VERSION = 1
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {name!r} requested but CUDA is not available")
-    return dev
 
 
 class NerfModel(nn.Module):

@@ -57,12 +57,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from opformer_mf.devices import resolve_device
 from opformer_mf.files import atomic_write_bytes
 from opformer_mf.geometry import rescale_K
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews
 
-from .model import resolve_device
 from .rays import Cameras
 from .sampling import ray_aabb
 from .trainer import check_box

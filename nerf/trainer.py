@@ -58,6 +58,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from opformer_mf.devices import resolve_device
 from opformer_mf.files import atomic_write_bytes
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews, PosedViewsError
@@ -65,7 +66,7 @@ from opformer_mf.posed_views import _as_list as _posed_as_list
 
 from .camera_opt import CameraCorrection
 from .config import ARCH_FIELDS, PRESETS, NerfConfig
-from .model import MODEL_FORMAT, NerfModel, resolve_device
+from .model import MODEL_FORMAT, NerfModel
 from .rays import Cameras, PixelPool
 from .rendering import distortion_loss
 from .step_graph import StepBatch, StepGraphs

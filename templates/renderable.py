@@ -178,7 +178,8 @@ def load_renderable(path: str | os.PathLike, device: str = "auto", frame: Object
         raise _not_renderable(path)
     import torch
 
-    from opformer_mf.nerf.model import NerfModel, resolve_device
+    from opformer_mf.devices import resolve_device
+    from opformer_mf.nerf.model import NerfModel
 
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)

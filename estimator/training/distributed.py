@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+
+from opformer_mf.devices import resolve_device
 import torch.distributed as dist
 
 __all__ = ["DistInfo", "all_gather_objects", "setup_distributed"]
@@ -29,13 +31,9 @@ def setup_distributed(device_arg: str) -> tuple[DistInfo, torch.device]:
     info = DistInfo()
     if "RANK" in env and "WORLD_SIZE" in env:
         info = DistInfo(int(env["RANK"]), int(env["WORLD_SIZE"]), int(env.get("LOCAL_RANK", 0)), True)
-    want = device_arg
-    if want == "auto":
-        want = "cuda" if torch.cuda.is_available() else "cpu"
-    if want.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise RuntimeError(f"--device {device_arg}: CUDA is not available")
-        device = torch.device("cuda", info.local_rank if info.enabled else (torch.device(want).index or 0))
+    want = resolve_device(device_arg)
+    if want.type == "cuda":
+        device = torch.device("cuda", info.local_rank if info.enabled else (want.index or 0))
         torch.cuda.set_device(device)
     else:
         device = torch.device("cpu")

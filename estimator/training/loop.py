@@ -399,23 +399,23 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train the OPFormer estimator on data made by `opformer-mf train-data`.\n\n"
         "Each sample is one synthetic crop, K templates of its object (the nearest views plus random others)\n"
-        "and the patch correspondences between them (estimator/supervision.py); the loss is the paper's two\n"
-        "focal contrastive terms (estimator/loss.py). AdamW, linear warm-up + cosine, bf16 autocast on CUDA,\n"
+        "and the patch correspondences between them (estimator/training/supervision.py); the loss is the paper's two\n"
+        "focal contrastive terms (estimator/training/loss.py). AdamW, linear warm-up + cosine, bf16 autocast on CUDA,\n"
         "gradient clipping, resumable checkpoints, validation on unseen objects. The same command runs on the\n"
         "CPU, one GPU, or several under torchrun (DistributedDataParallel: NCCL on CUDA, gloo on CPU).",
         epilog="""examples:
   # data: 200 procedural objects x 162 templates, 4000 scenes at 224 px (GPU: EGL NVIDIA; CPU: llvmpipe)
-  python -m opformer_mf.estimator.training.data --out data/train224 --objects 200 --images 4000 --size 224 --workers 16
+  opformer-mf train-data --out data/train224 --objects 200 --images 4000 --size 224 --workers 16
   # train the small preset (ViT from scratch, < 15 MB as float16) on one GPU for 10 minutes at most
-  python -m opformer_mf.estimator.training.loop --data data/train224 --out runs/small --model-preset small --batch 32 \\
+  opformer-mf train --data data/train224 --out runs/small --model-preset small --batch 32 \\
       --lr 5e-4 --warmup 300 --steps 100000 --max-minutes 10 --time-schedule --workers 12
   # the same on 4 GPUs
-  torchrun --nproc-per-node=4 -m opformer_mf.estimator.training.loop --data data/train224 --out runs/small4 --batch 16
+  torchrun --nproc-per-node=4 -m opformer_mf.estimator.train --data data/train224 --out runs/small4 --batch 16
   # CPU smoke run
-  python -m opformer_mf.estimator.training.loop --data data/tiny --out runs/tiny --model-preset tiny --steps 50 --device cpu
+  opformer-mf train --data data/tiny --out runs/tiny --model-preset tiny --steps 50 --device cpu
 
   # a run longer than one GPU job: 4 minutes per job, 12 in all, compact state to carry to the next machine
-  python -m opformer_mf.estimator.training.loop --data d224 --out runs/c --max-minutes 12 --job-minutes 4 \\
+  opformer-mf train --data d224 --out runs/c --max-minutes 12 --job-minutes 4 \\
       --time-schedule --state-precision compact --resume-from carried/state
 
 run folder: state/ (resumable state), model.safetensors (load with
