@@ -1,4 +1,4 @@
-"""Throughput of the synthetic BOP test-set generator (templates/bop_synth.py).
+"""Throughput of the synthetic BOP test-set generator (opformer_mf/synthetic/bop_synth.py).
 
     python benchmarks/make_bop_synth.py --images 1000 --objects 5            # 640x480, 10 procedural objects
     python benchmarks/make_bop_synth.py --images 100 --profile               # where the time goes (cProfile)

@@ -1,8 +1,8 @@
 """Triton kernels of the batched RANSAC PnP (:mod:`.pnp_batched`). Imported lazily: importing it imports triton.
 
 Why: on a GPU the torch RANSAC is ~2,000 small kernels a call (P3P ~730 ops, the LO refits ~830 plus their tensor-op
-Cholesky); even replayed as a CUDA graph they cost ~13 ms for ~7 ms of kernel time on an H100 (BENCHMARKS.md). Here
-the two big parts are one kernel each:
+Cholesky); even replayed as a CUDA graph their launches cost more than their kernel time (BENCHMARKS.md, PnP).
+Here the two big parts are one kernel each:
 
 * :func:`hypotheses`: one program per (problem, block of hypotheses) draws each hypothesis's four distinct
   correspondences from the round's shared uniforms, solves P3P (Lambda Twist) on three, keeps the solution that best
@@ -15,9 +15,7 @@ the two big parts are one kernel each:
 
 Both follow the torch code step by step, in float64 (the scoring in float32, as there); tests run them in Triton's
 CPU interpreter (``TRITON_INTERPRET=1``) against the torch twins. Float constants that must be exact in float64 are
-built with ``tl.full``: a bare Python float literal is a float32 constant in Triton.
-
-Measured (H200, 10 instances x 7 templates, trained-like matches, CUDA graph): 15.2 ms -> 5.2 ms per image.
+built with ``tl.full``: a bare Python float literal is a float32 constant in Triton. Timings: BENCHMARKS.md, PnP.
 """
 
 from __future__ import annotations

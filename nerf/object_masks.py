@@ -36,7 +36,7 @@ The knobs and what each guards against:
   finer levels (``table_detail_penalty``, on in the tiny preset) keeps texels that few rays see near the coarse
   table colour.
 
-Measurements behind these choices: BENCHMARKS.md, "Phone capture without masks" and the figures formerly here.
+Measurements behind these choices: BENCHMARKS.md, "Phone capture without masks".
 
 Units: the public API is in millimetres with OpenCV cameras (``render(K, T_cam_from_obj, width, height)``); inside,
 the work frame is the box's (centre, radius = half its longest side), as ``NerfModel``'s.

@@ -223,9 +223,9 @@ def _add_capture(sub) -> None:
     p.add_argument("--obj-id", type=int, default=1, help="object id of the output")
     p.add_argument("--poses-only", action="store_true", help="stop after SfM and the object box")
     p.add_argument("--preset", choices=NERF_PRESETS, default=None, metavar="NAME",
-                   help="NeRF preset, one of %(choices)s (default: default): tiny is the CPU one, the others are "
-                        "for a GPU; without --masks it also picks the mask field's preset of that name, else its "
-                        "default (GPU) one")  # fmt: skip
+                   help="NeRF preset, one of %(choices)s (default: fast with CUDA, cpu without; the log gives the "
+                        "expected time); without --masks the mask field takes its preset of that name, else the "
+                        "machine's (tiny on a CPU, default on a GPU)")  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="NeRF training steps (overrides the preset)")
     p.add_argument("--level", type=int, default=1, choices=range(4), help="icosphere level of the templates")
     p.add_argument("--size", type=int, default=420, help="template size in pixels (a multiple of 14)")
@@ -319,7 +319,8 @@ def _cmd_estimate(args) -> int:
 # bop
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_bop(sub) -> None:
-    p = sub.add_parser("bop", parents=[_verbose()], help="BOP datasets: score results, make synthetic test sets")
+    p = sub.add_parser("bop", parents=[_verbose()],
+                       help="BOP datasets: run a submission, score results, make synthetic test sets")
     bsub = p.add_subparsers(dest="bop_cmd", required=True, metavar="{evaluate,synth,run}")
     _add_bop_evaluate(bsub)
     _add_bop_synth(bsub)
@@ -530,18 +531,24 @@ def main(argv: list[str] | None = None) -> int:
     from opformer_mf.workflows.outputs import Terminated, sigterm_as_interrupt
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in TRAINING:
-        return _run_training(argv[0], argv[1:])
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.verbose:
-        logging.getLogger().setLevel(logging.DEBUG)  # also when logging was set up before (in-process calls)
+    lead = 1 if argv[:1] in (["-v"], ["--verbose"]) else 0
+    if argv[lead:lead + 1] and argv[lead] in TRAINING:  # the training modules parse their own arguments
+        rest = [a for a in argv[lead + 1:] if a not in ("-v", "--verbose")]
+        verbose = bool(lead) or len(rest) < len(argv) - lead - 1
+        run = lambda: _run_training(argv[lead], rest)  # noqa: E731
+    else:
+        args = build_parser().parse_args(argv)
+        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                            format="%(levelname)s %(name)s: %(message)s")  # fmt: skip
+        if args.verbose:
+            logging.getLogger().setLevel(logging.DEBUG)  # also when logging was set up before (in-process calls)
+        verbose = args.verbose
+        run = lambda: int(args.func(args) or 0)  # noqa: E731
     try:
         with sigterm_as_interrupt():
-            return int(args.func(args) or 0)
+            return run()
     except (CliError, OSError, ValueError, RuntimeError, ImportError) as e:  # RuntimeError: e.g. no EGL
-        if args.verbose:
+        if verbose:
             raise
         print(f"opformer-mf: error: {e}", file=sys.stderr)
         return 2

@@ -152,7 +152,7 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
                 return json.load(f)
         with open(path, encoding="utf-8") as f:
             return json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError, OSError, EOFError) as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, EOFError, gzip.BadGzipFile) as e:
         raise JsonError(f"{path}: cannot parse {what}: {e}") from None
 
 

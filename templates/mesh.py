@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from opformer_mf.files import DataError
+
 log = logging.getLogger(__name__)
 
 DEFAULT_GREY = 0.7  # albedo of meshes that carry neither texture nor colours
@@ -23,7 +25,7 @@ _METRES_DIAGONAL_MM = 5.0  # a bbox diagonal below this (in "mm") is almost sure
 _MAX_ATLAS_SIDE = 8192
 
 
-class MeshError(ValueError):
+class MeshError(DataError):
     """A mesh file or array that cannot be used; the message names the file and the problem."""
 
 

@@ -271,3 +271,12 @@ def test_train_commands_hand_their_arguments_to_the_training_parsers(capsys):
     with pytest.raises(SystemExit) as e:
         main(["train-data", "--out", "x"])
     assert e.value.code == 2 and "--objects" in capsys.readouterr().err
+
+
+def test_train_takes_v_before_or_after_and_reports_bad_data_in_one_line(tmp_path, capsys):
+    for argv in (["-v", "train", "--data", str(tmp_path / "none")], ["train", "-v", "--data", str(tmp_path / "none")]):
+        with pytest.raises(FileNotFoundError, match="index.json"):  # -v: the traceback is not hidden
+            main(argv)
+    assert main(["train", "--data", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "index.json" in err[0] and err[0].startswith("opformer-mf: error:")

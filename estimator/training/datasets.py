@@ -35,10 +35,10 @@ def augment_image(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1
     """Photometric + resolution augmentation of a crop (uint8 [S, S, 3]): per-channel gain, brightness, contrast,
     saturation, gamma; sometimes Gaussian blur, a down-up resampling (a small object's crop), sensor noise.
 
-    The loader's hot spot (it ran 23 of a 31 ms item): the four linear colour steps are folded into one 3 x 4 colour
-    matrix and the rest runs in float32, in place; the random draws are the same, in the same order, as the former
-    step-by-step float64 version, whose output it reproduces up to 1 grey level on ~1e-6 of the pixels (float
-    rounding at the .5 boundaries; tests/estimator/test_train.py keeps that version as the reference).
+    The loader's hot spot: the four linear colour steps are folded into one 3 x 4 colour matrix and the rest runs in
+    float32, in place; the random draws are the same, in the same order, as the former step-by-step float64 version,
+    whose output it reproduces up to 1 grey level on ~1e-6 of the pixels (float rounding at the .5 boundaries;
+    tests/estimator/training/test_data.py keeps that version as the reference).
     """
     import cv2
 

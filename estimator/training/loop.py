@@ -40,6 +40,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from opformer_mf.files import atomic_write_json, atomic_write_text
 from opformer_mf.estimator.model import OPFormer, count_parameters, model_preset
 from opformer_mf.estimator.training.config import TrainConfig
 from opformer_mf.estimator.training.distributed import DistInfo, all_gather_objects, setup_distributed
@@ -218,9 +219,8 @@ class _Run:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.metrics_path = self.run_dir / "metrics.jsonl"
-        (self.run_dir / "config.json").write_text(json.dumps({"train": self.cfg.to_dict(),
-                                                              "model": self.model.config.to_dict(),
-                                                              "data": self.data_cfg.to_dict()}, indent=1))  # fmt: skip
+        atomic_write_json(self.run_dir / "config.json", {"train": self.cfg.to_dict(), "model": self.model.config.to_dict(),
+                                                         "data": self.data_cfg.to_dict()}, indent=1)  # fmt: skip
         if self.metrics_path.is_file():
             for line in self.metrics_path.read_text().splitlines():
                 try:
@@ -229,7 +229,7 @@ class _Run:
                     continue
                 if r.get("step", 0) <= self.start:
                     self.history.append(r)
-            self.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in self.history))
+            atomic_write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in self.history))
 
     def record(self, row: dict[str, Any]) -> None:
         self.history.append(row)
@@ -372,7 +372,7 @@ class _Run:
         in_sync = all(f == fps[0] for f in fps)
         if cfg.write_rank_hashes:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / f"rank_hash_{info.rank}.txt").write_text(fp + "\n")
+            atomic_write_text(self.run_dir / f"rank_hash_{info.rank}.txt", fp + "\n")
         summary = {"steps": step, "start_step": self.start, "stopped_early": stopped_early, "world_size": info.world,
                    "ranks_in_sync": in_sync, "parameters": count_parameters(self.model),
                    "trained_parameters": count_parameters(self.model, trainable_only=True),
@@ -382,7 +382,7 @@ class _Run:
                    "final_loss": next((r["loss"] for r in reversed(self.history) if "loss" in r), None)}  # fmt: skip
         if info.main:
             draw_plot(self.run_dir / "plot.png", self.history, f"({cfg.model_preset}, {self.size} px)")
-            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+            atomic_write_json(self.run_dir / "summary.json", summary, indent=1)
             mf = self.run_dir / "model.safetensors"
             size_mb = mf.stat().st_size / 1e6 if mf.is_file() else 0
             print(f"train: {step} steps ({step - self.start} this job, {self.samples_seen} samples, world "

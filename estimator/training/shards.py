@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from opformer_mf.files import atomic_write_bytes
+from opformer_mf.files import atomic_write_bytes, read_json
 from opformer_mf.geometry import icosphere
 from opformer_mf.synthetic.objects import ObjectEntry, SyntheticDataError
 from opformer_mf.synthetic.scenes import PATCH, DataConfig
@@ -209,16 +209,13 @@ def read_index(root: str | os.PathLike) -> dict[str, Any]:
     root = Path(root)
     path = root / "index.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: not a training-data folder (no index.json; run python -m "
-                                f"opformer_mf.estimator.training.data --out {root} ...)")  # fmt: skip
-    try:
-        index = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise TrainDataError(f"{path}: not valid JSON ({e})") from None
+        raise FileNotFoundError(f"{path}: not a training-data folder (no index.json; run opformer-mf "
+                                f"train-data --out {root} ...)")  # fmt: skip
+    index = read_json(path, "training-data index")
     if index.get("format") != DATA_FORMAT or index.get("format_version") != FORMAT_VERSION:
         raise TrainDataError(f"{path}: format {index.get('format')!r} v{index.get('format_version')}, expected "
                              f"{DATA_FORMAT!r} v{FORMAT_VERSION}")  # fmt: skip
-    objs = json.loads((root / "objects.json").read_text())["objects"]
+    objs = read_json(root / "objects.json", "training-data object table")["objects"]
     index["objects"] = [ObjectEntry.from_dict(o) for o in objs]
     index["config"] = DataConfig.from_dict(index["config"])
     return index

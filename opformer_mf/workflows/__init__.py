@@ -1,1 +1,2 @@
-"""Workflows: the recipes that chain the layers (onboarding, capture, estimation, evaluation, demo)."""
+"""Workflows: the recipes that chain the layers, one per command (onboard, capture, cad templates, estimate, bop synth
+and evaluation, bop_run, demo)."""

@@ -21,6 +21,7 @@ from opformer_mf.estimator.build import build_estimator
 from opformer_mf.estimator.embedding_cache import EmbeddingCache, default_cache_dir
 from opformer_mf.estimator.pipeline import EstimatorConfig
 from opformer_mf.geometry import check_K, make_K
+from opformer_mf.templates.renderer import RendererError
 from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
 __all__ = ["RefineRequest", "parse_K", "parse_bbox", "check_box_in_image", "load_detections", "estimate_image",
@@ -166,7 +167,7 @@ def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, d
         try:
             poses, res, refine_info = _refine(image, K, detections, poses, sets, est, req, device)
             refine_info["requested"] = req.config.mode
-        except DataError as e:  # RefineInputError, RenderableError, ImageError: the coarse poses are still written
+        except (DataError, RendererError) as e:  # bad depth, object file or mesh; no GL: the coarse poses are kept
             error = e
             refine_info["error"] = str(e)
     seconds_total = time.perf_counter() - t_start  # with loading the model and embedding the templates
@@ -245,7 +246,8 @@ def _check_refinement(req: RefineRequest | None) -> None:
     if req is None:
         return
     if req.depth is not None and req.depth_scale is None:
-        raise ValueError(f"--depth {req.depth}: give --depth-scale S (mm per depth unit; BOP: scene_camera's depth_scale)")
+        raise ValueError(f"--depth {req.depth}: give --depth-scale S (mm per depth unit; BOP: scene_camera's "
+                         "depth_scale)")
     if req.depth is not None and not Path(req.depth).is_file():
         raise FileNotFoundError(f"--depth {req.depth}: file not found")
     if req.config.mode == "depth" and req.depth is None:

@@ -1,6 +1,6 @@
 """BOP evaluation of the pose estimator: a test split + templates + a model -> BOP result CSVs -> BOP19 scores.
 
-What is scored (issue 6), on objects the network never saw in training:
+What is scored, on objects the network never saw in training:
 
 * ``"model"``: the full pipeline (crops -> descriptors -> matching -> PnP) of the given model file.
 * ``"retrieval"``: the same network's votes but no PnP: the pose of the top-voted template, see
@@ -10,7 +10,7 @@ What is scored (issue 6), on objects the network never saw in training:
 
 Detections: ``"gt"`` (one per GT instance with visible pixels: its visible mask and ``bbox_visib``, i.e. a perfect
 CNOS-like detector) or ``"default"`` (the dataset's ``default_detections/*_{dataset}-{split}.json``, e.g. the jittered
-masks plus false positives that ``templates/bop_synth.py`` writes). Only the images listed in
+masks plus false positives that ``opformer_mf/synthetic/bop_synth.py`` writes). Only the images listed in
 ``test_targets_bop19.json`` are run, as the toolkit evaluates only those.
 
 Results are written as ``{out_dir}/{method}_{dataset}-{split}.csv`` with BOP method names (no underscores:
@@ -34,9 +34,9 @@ from opformer_mf.bop.dataset import BopDataset, ImageRecord
 from opformer_mf.bop.results import Detection, pose_row, read_detections_json, result_filename, write_pose_csv
 from opformer_mf.devices import resolve_device
 from opformer_mf.estimator.build import build_estimator
-from opformer_mf.files import read_json
+from opformer_mf.files import DataError, atomic_write_text, read_json
 from opformer_mf.geometry import crop_camera, pose_from_crop
-from opformer_mf.templates.template_set import TemplateSet, TemplateSetError, read_metadata
+from opformer_mf.templates.template_set import TemplateSet, read_metadata
 
 __all__ = [
     "METHODS",
@@ -192,7 +192,7 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
                                          seed=int(o), overwrite=True)  # fmt: skip
         onboard_views(views, root, config=config, level=level, size=size, heldout=held, overwrite=True,
                       progress=progress)  # fmt: skip
-        key.write_text(digest + "\n")
+        atomic_write_text(key, digest + "\n")
         out[int(o)] = tdir
     return out
 
@@ -208,7 +208,7 @@ def _model_digest(ds: BopDataset, obj_id: int) -> str:
 def _cached_digest(template_dir: Path) -> str | None:
     try:
         return read_metadata(template_dir).get("source", {}).get("model_sha256")
-    except (OSError, TemplateSetError, AttributeError):
+    except (OSError, DataError, AttributeError):  # missing or corrupt: made again
         return None
 
 

@@ -312,7 +312,7 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
     t1 = time.perf_counter()
     stages.update({k: v for k, v in model.train_stats.get("stage_seconds", {}).items() if k != "total"})
     ts = templates_from_nerf(model, obj_id=views.obj_id, level=level, size=size, source=views.source,
-                             progress=progress)  # fmt: skip
+                             progress=progress).with_object(out / "nerf" / "nerf.pt")  # what refinement renders
     t2 = time.perf_counter()
     stages["templates"] = t2 - t1
     frame_warnings = model.check_object_frame(ts.frame)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.results import Detection
+from opformer_mf.files import DataError
 from opformer_mf.templates.template_set import TemplateSet
 
 from .config import BopRunConfig
@@ -90,7 +91,11 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey,
     poses = est.estimate(image, rec.camera.K, inputs) if inputs else []
     refined = None
     if inputs and cfg.refine != "none":
-        poses, refined = _refine(est, rec, image, inputs, poses, objects or {}, cfg)
+        try:
+            poses, refined = _refine(est, rec, image, inputs, poses, objects or {}, cfg)
+        except (DataError, RuntimeError) as e:  # no depth, nothing renders, no GL: the image keeps its coarse poses
+            log.warning("image %s: refinement skipped: %s", key, e)
+            refined = {"mode": "none", "requested": cfg.refine, "error": str(e)}
     wall = time.perf_counter() - t0
     rows, reasons = [], {}
     for p in poses:

@@ -124,8 +124,12 @@ def _finish(cfg: BopRunConfig, plan: RunPlan, stages: dict[str, Any], t_start: f
         log.warning("scoring failed: %s", score_error)
     t1 = time.perf_counter()
     sets = stages["sets"]
-    per_image = image_scores(plan, cfg, records)
-    png = overlay_grid(plan, cfg, records, sets, per_image)
+    try:
+        per_image = image_scores(plan, cfg, records)
+        png = overlay_grid(plan, cfg, records, sets, per_image)
+    except (OSError, ValueError, RuntimeError) as e:  # the CSV and scores stand; the picture is reported, not fatal
+        log.warning("overlay grid failed: %s: %s", type(e).__name__, e)
+        per_image, png = {}, None
     t2 = time.perf_counter()
     wall = dict(stages["wall"], **{"CSV + scoring": t1 - t0, "overlays": t2 - t1,
                                    "whole run (this session)": t2 - t_start})  # fmt: skip
