@@ -32,7 +32,6 @@ import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
 from opformer_mf.bop.results import Detection, pose_row, read_detections_json, result_filename, write_pose_csv
-from opformer_mf.devices import resolve_device
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.files import DataError, atomic_write_text, read_json
 from opformer_mf.geometry import crop_camera, pose_from_crop
@@ -165,17 +164,13 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
     Each lands in ``cache_dir/nerf_{preset}_L{level}_S{size}/obj_{id:06d}/templates`` (with the onboarding report
     beside it); existing ones are reused. Returns {obj_id: TemplateSet directory}.
     """
-    from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.templates.mesh import load_mesh
-    from opformer_mf.workflows.onboard import onboard_views, synthetic_views
+    from opformer_mf.workflows.onboard import nerf_config, onboard_views, synthetic_views
 
     ds = BopDataset(dataset_dir)
     ids = list(obj_ids) if obj_ids is not None else sorted(ds.models_info(eval=False))
     base = Path(cache_dir) / f"nerf_{preset}_L{level}_S{size}"
-    overrides: dict[str, Any] = {"device": str(resolve_device(device))}
-    if steps is not None:
-        overrides["steps"] = int(steps)
-    config = NerfConfig.preset(preset, **overrides)
+    config = nerf_config(preset, steps, device=device)
     out: dict[int, Path] = {}
     for o in ids:
         root = base / f"obj_{int(o):06d}"

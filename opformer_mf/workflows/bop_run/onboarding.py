@@ -59,16 +59,13 @@ def load_complete(cfg: BopRunConfig, obj_id: int) -> TemplateSet | None:
 
 
 def _onboard_static(cfg: BopRunConfig, plan: RunPlan, obj_id: int, d: Path, device: str) -> dict[str, Any]:
-    from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.readers import read_bop_onboarding
-    from opformer_mf.workflows.onboard import onboard_views
+    from opformer_mf.workflows.onboard import nerf_config, onboard_views
 
     views = read_bop_onboarding(plan.ds.root, obj_id, max_views=cfg.max_views)
-    overrides: dict[str, Any] = {"device": device}
-    if cfg.nerf_steps is not None:
-        overrides["steps"] = int(cfg.nerf_steps)
-    res = onboard_views(views, d, config=NerfConfig.preset(cfg.preset, **overrides), level=cfg.level,
-                        size=cfg.template_size, overwrite=True, progress=False)  # fmt: skip
+    config = nerf_config(cfg.preset, cfg.nerf_steps, device=device)
+    res = onboard_views(views, d, config=config, level=cfg.level, size=cfg.template_size, overwrite=True,
+                        progress=False)  # fmt: skip
     return {"views": len(views), "templates": len(res.templates), "nerf_s": res.seconds_train,
             "templates_s": res.seconds_templates}  # fmt: skip
 
