@@ -424,13 +424,6 @@ def refine_lm(R: Tensor, t: Tensor, X: Tensor, uv: Tensor, w: Tensor, K: Tensor,
 _MINIMAL = {"p3p": (P3P_SAMPLE_SIZE, p3p4_poses, 0), "dlt6": (SAMPLE_SIZE, dlt6_poses_fast, 3)}
 
 
-def _collinear(X: np.ndarray) -> bool:
-    """3D points on one line (or one point), relative to their spread."""
-    c = X - X.mean(0)
-    s = np.linalg.svd(c, compute_uv=False)
-    return bool(s[0] <= 1e-12 or s[1] <= _COLLINEAR_TOL * s[0])
-
-
 def _collinear_batch(X: np.ndarray, w: np.ndarray) -> np.ndarray:
     """[B] bool: the points X [B, N, 3] with w [B, N] True lie on one line (or one point); one batched eigvalsh."""
     wf = w.astype(np.float64)[..., None]

@@ -49,7 +49,8 @@ from torch import Tensor
 from opformer_mf.bop.results import Detection
 from opformer_mf.devices import resolve_device
 from opformer_mf.files import DataError, read_png16
-from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
+from opformer_mf.geometry import (CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, rotation_angle_deg,
+                                  warp_to_crop)
 from opformer_mf.templates.renderable import RenderBatch
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -237,11 +238,6 @@ def _pose_of(p: Any) -> np.ndarray | None:
     return T
 
 
-def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 # --------------------------------------------------------------------------------------------------------------------
 # the accept-or-stop loop shared by both modes
 # --------------------------------------------------------------------------------------------------------------------
@@ -286,10 +282,10 @@ def _iterate(observe: Callable[[np.ndarray, np.ndarray], _Obs], T0: np.ndarray, 
                 active[i], reason[i] = False, f"{cfg.iterations} iterations"
             elif c is None:
                 active[i], reason[i] = False, obs.reason[j] or "no update"
-            elif (_rotation_deg(c[:3, :3], T0[i][:3, :3]) > cfg.max_rotation_deg
+            elif (rotation_angle_deg(c[:3, :3], T0[i][:3, :3]) > cfg.max_rotation_deg
                   or np.linalg.norm(c[:3, 3] - T0[i][:3, 3]) > cfg.max_translation_radii * radius):  # fmt: skip
                 active[i], reason[i] = False, f"update {step + 1} too far from the coarse pose"
-            elif (_rotation_deg(c[:3, :3], cur[i][:3, :3]) < cfg.min_rotation_deg
+            elif (rotation_angle_deg(c[:3, :3], cur[i][:3, :3]) < cfg.min_rotation_deg
                   and np.linalg.norm(c[:3, 3] - cur[i][:3, 3]) < cfg.min_translation_mm):  # fmt: skip
                 active[i], reason[i] = False, f"converged after {kept[i]} updates"
             else:

@@ -83,9 +83,6 @@ def build_model(cfg: TrainConfig, size: int) -> OPFormer:
     return model
 
 
-_build_model = build_model  # the name benchmarks/bench_train.py uses
-
-
 def _make_loader(cfg: TrainConfig, seed: int, device: torch.device, resume_batches: int = 0):
     from torch.utils.data import DataLoader
 

@@ -50,7 +50,6 @@ __all__ = [
     "retrieval_pose",
     "run_methods",
     "evaluate_methods",
-    "evaluate_estimator",
     "summary_row",
     "ResultsMismatchError",
     "check_results_match",
@@ -362,12 +361,6 @@ def evaluate_methods(dataset_dir: str | Path, templates, model_or_path: Any, met
                           str(model_or_path) if isinstance(model_or_path, (str, Path)) else "given OPFormer")  # fmt: skip
         out[m] = res
     return out
-
-
-def evaluate_estimator(dataset_dir: str | Path, templates, method: str, model_or_path: Any, detections: str = "gt",
-                       out_dir: str | Path = ".", **kw) -> dict:
-    """Scores dict of one method (``"model"``, ``"retrieval"`` or ``"random"``), see :func:`evaluate_methods`."""
-    return evaluate_methods(dataset_dir, templates, model_or_path, (method,), detections, out_dir, **kw)[method]
 
 
 def summary_row(res: Mapping[str, Any]) -> dict[str, float | None]:
