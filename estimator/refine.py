@@ -56,6 +56,7 @@ from opformer_mf.templates.template_set import TemplateSet
 
 from .icp import ICPConfig, depth_fit_score, icp_point_to_plane, surface_points
 from .matching import MatchConfig, match_descriptors_batched
+from .oracle import crop_nocs
 from .pnp import PnPConfig, PnPResult, PoseEstimate, patch_centres, solve_pnp_ransac
 
 __all__ = ["MODES", "RefineConfig", "RefineInputError", "RefineResult", "Refinement", "check_depth", "load_depth",
@@ -358,18 +359,6 @@ def refine(image: np.ndarray, K: np.ndarray, detections: Sequence[Any], coarse_p
 # --------------------------------------------------------------------------------------------------------------------
 # rgb: render and compare
 # --------------------------------------------------------------------------------------------------------------------
-def _crop_nocs(nocs: np.ndarray, crop: CropCamera) -> np.ndarray:
-    """Ground-truth NOCS of a detection (oracle descriptors) in the crop, NaN where its bilinear footprint leaves the
-    object (the pipeline's rule)."""
-    import cv2
-
-    nocs = np.asarray(nocs, np.float32)
-    ok = np.isfinite(nocs).all(-1) & (nocs.sum(-1) > 0)
-    nc = warp_to_crop(np.where(ok[..., None], nocs, 0.0).astype(np.float32), crop, cv2.INTER_LINEAR)
-    okc = warp_to_crop(ok.astype(np.float32), crop, cv2.INTER_LINEAR)
-    return np.where((okc > 1.0 - 1e-4)[..., None], nc, np.nan).astype(np.float32)
-
-
 def _mask_in(mask: np.ndarray, crop: CropCamera) -> np.ndarray:
     import cv2
 
@@ -507,7 +496,7 @@ class _RgbObserver:
         mask = None if d.mask is None else warp_to_crop(np.asarray(d.mask, np.float32), crop, cv2.INTER_LINEAR)
         pixels = None if self.provider.device.type == "cuda" else warp_to_crop(self.image, crop)
         return _View(crop, pixels, _test_patches(None, crop, hw, p), _test_patches(d, crop, hw, p), mask,
-                     None if d.nocs is None else _crop_nocs(d.nocs, crop))  # fmt: skip
+                     None if d.nocs is None else crop_nocs(d.nocs, crop))  # fmt: skip
 
     def __call__(self, idx: np.ndarray, Ts: np.ndarray) -> _Obs:
         S = self.cfg.crop_size

@@ -23,16 +23,6 @@ DELTA = 15.0
 
 
 @pytest.fixture(scope="module")
-def renderer():
-    try:
-        r = Renderer(W, H)
-    except RendererError as e:  # no EGL on this machine
-        pytest.skip(f"no headless GL: {e}")
-    yield r
-    r.close()
-
-
-@pytest.fixture(scope="module")
 def meshes():
     box = make_textured_object(1, kind="box", size_mm=110, faces_target=600, texture_size=64)
     cyl = make_textured_object(2, kind="cylinder", size_mm=90, faces_target=800, texture_size=64)

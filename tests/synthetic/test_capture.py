@@ -11,21 +11,10 @@ from opformer_mf.geometry import backproject_depth, invert_pose, project, transf
 from opformer_mf.readers import read_bop_onboarding, read_colmap, read_transforms_json, write_colmap, write_transforms_json
 from opformer_mf.templates.mesh import load_mesh
 from opformer_mf.synthetic.procedural import make_textured_object
-from opformer_mf.templates.renderer import Renderer, RendererError
 from opformer_mf.synthetic.capture import heldout_views, make_synthetic_capture
 
 W, H = 96, 72
 OBJ = 5
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    try:
-        r = Renderer(W, H)
-    except RendererError as e:  # no EGL on this machine
-        pytest.skip(f"no headless GL: {e}")
-    yield r
-    r.close()
 
 
 @pytest.fixture(scope="module")

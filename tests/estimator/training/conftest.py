@@ -12,12 +12,8 @@ S = 112  # 8 x 8 patches
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny ops: a second OpenMP thread only adds synchronisation (and is catastrophic on a loaded 2-core box).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
+def one_thread(one_torch_thread):
     yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="session")
