@@ -31,6 +31,15 @@ from torch import Tensor
 __all__ = ["focal_contrastive", "opformer_loss", "opformer_loss_batched"]
 
 
+
+def _check_loss_args(tau: float, gamma: float, reduction: str) -> None:
+    if tau <= 0:
+        raise ValueError(f"tau must be > 0, got {tau}")
+    if gamma < 0:
+        raise ValueError(f"gamma must be >= 0, got {gamma}")
+    if reduction not in ("mean", "sum"):
+        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+
 def focal_contrastive(logits: Tensor, positives: Tensor, gamma: float) -> tuple[Tensor, Tensor]:
     """Per-anchor focal contrastive loss from scaled similarities.
 
@@ -74,12 +83,7 @@ def opformer_loss(
         raise ValueError(f"t2i_pos must be [{q}], got {tuple(t2i_pos.shape)}")
     if i2t_pos.shape != (p, q):
         raise ValueError(f"i2t_pos must be [{p}, {q}], got {tuple(i2t_pos.shape)}")
-    if tau <= 0:
-        raise ValueError(f"tau must be > 0, got {tau}")
-    if gamma < 0:
-        raise ValueError(f"gamma must be >= 0, got {gamma}")
-    if reduction not in ("mean", "sum"):
-        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+    _check_loss_args(tau, gamma, reduction)
     t2i_pos = t2i_pos.long()
     if bool((t2i_pos >= p).any()) or bool((t2i_pos < -1).any()):
         raise ValueError(
@@ -184,12 +188,7 @@ def opformer_loss_batched(
                          f"got {tuple(i2t_pos.shape)}")  # fmt: skip
     if tmpl_keep is not None and not fits(tmpl_keep, (q,)):
         raise ValueError(f"tmpl_keep must be [{', '.join(map(str, lead + (q,)))}], got {tuple(tmpl_keep.shape)}")
-    if tau <= 0:
-        raise ValueError(f"tau must be > 0, got {tau}")
-    if gamma < 0:
-        raise ValueError(f"gamma must be >= 0, got {gamma}")
-    if reduction not in ("mean", "sum"):
-        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+    _check_loss_args(tau, gamma, reduction)
     t2i_pos = t2i_pos.long()
     if t2i_pos.device.type == "cpu" and (bool((t2i_pos >= p).any()) or bool((t2i_pos < -1).any())):
         raise ValueError(f"t2i_pos entries must be -1 or in [0, {p}), got range [{int(t2i_pos.min())}, "
