@@ -31,7 +31,6 @@ from torch import Tensor
 __all__ = ["focal_contrastive", "opformer_loss", "opformer_loss_batched"]
 
 
-
 def _check_loss_args(tau: float, gamma: float, reduction: str) -> None:
     if tau <= 0:
         raise ValueError(f"tau must be > 0, got {tau}")
