@@ -35,7 +35,7 @@ fi
 { echo "chunk $CHUNK  preset $PRESET ${VIT_DEPTH:+vit_depth $VIT_DEPTH}  $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
   python -c "import torch, skimage; print('torch', torch.__version__, 'skimage', skimage.__version__)"; } | tee -a $R
-timeout 150 python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects $OBJECTS --images 100000 --size 224 \
+timeout $(( ${DATA_MIN%.*} * 60 + 90 )) python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects $OBJECTS --images 100000 --size 224 \
   --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $CHUNK --object-seed $(( CHUNK * OBJECTS )) \
   --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
 echo "data done at +$(( $(date +%s) - T0 )) s" | tee -a $R

@@ -123,16 +123,17 @@ def _task_shard(job: tuple[int, int, int]) -> dict[str, Any]:
 
 def _run_tasks(fn, jobs: list, workers: int, init_args: tuple, desc: str, progress: bool,
                deadline: float | None = None) -> list[dict[str, Any]]:  # fmt: skip
-    """Run jobs inline or in a spawn pool; past ``deadline`` (perf_counter) no further result is taken (the pool's
-    jobs in flight are killed; their files were never renamed into place)."""
+    """Run jobs inline or in a spawn pool. Past ``deadline`` (perf_counter) no new job starts; the jobs already
+    running finish and are kept, so a budget costs at most one job's time per worker and never discards work."""
     from tqdm.auto import tqdm
 
     results = []
+    late = lambda: deadline is not None and time.perf_counter() > deadline  # noqa: E731
     if workers <= 1 or len(jobs) <= 1:
         _worker_init(*init_args, pooled=False)
         try:
             for job in tqdm(jobs, desc=desc, disable=not progress, unit="job"):
-                if deadline is not None and time.perf_counter() > deadline:
+                if late():
                     break
                 results.append(fn(job))
         finally:
@@ -142,16 +143,27 @@ def _run_tasks(fn, jobs: list, workers: int, init_args: tuple, desc: str, progre
                     _WORKER[key] = None
         return results
     import multiprocessing as mp
+    from collections import deque
     from threading import RLock
 
     tqdm.set_lock(RLock())  # tqdm's default multiprocessing lock would leak a semaphore with a spawn pool
     ctx = mp.get_context("spawn")  # fresh processes: no inherited GL / CUDA state
-    with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init, initargs=init_args) as pool:
-        for r in tqdm(pool.imap_unordered(fn, jobs), total=len(jobs), desc=desc, disable=not progress, unit="job"):
-            results.append(r)
-            if deadline is not None and time.perf_counter() > deadline:
-                log.warning("%s: time budget reached after %d of %d jobs", desc, len(results), len(jobs))
+    n = min(workers, len(jobs))
+    todo, running = deque(jobs), deque()
+    with ctx.Pool(n, initializer=_worker_init, initargs=init_args) as pool, \
+            tqdm(total=len(jobs), desc=desc, disable=not progress, unit="job") as bar:  # fmt: skip
+        while todo or running:
+            while todo and len(running) < n and not late():  # one job in flight per worker
+                running.append(pool.apply_async(fn, (todo.popleft(),)))
+            if not running:
                 break
+            running[0].wait(0.05)
+            for r in [r for r in running if r.ready()]:
+                running.remove(r)
+                results.append(r.get())
+                bar.update(1)
+    if todo:
+        log.warning("%s: time budget reached after %d of %d jobs", desc, len(results), len(jobs))
     return results
 
 

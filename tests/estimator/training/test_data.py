@@ -153,3 +153,14 @@ def test_camera_effects_degrade_but_keep_the_outside_black(data_dir):
         assert out.shape == rgb.shape and out.dtype == np.uint8 and (out[:10] == 0).all()
         changed += int(not np.array_equal(out, rgb))
     assert 2 <= changed <= 18  # sometimes, not always
+
+
+def test_time_budget_keeps_the_jobs_in_flight(tmp_path):
+    """Past the deadline no job starts, but the ones already running (one per worker) finish and are kept."""
+    import time as _time
+
+    from opformer_mf.estimator.training.data import _run_tasks
+
+    init = ([], DataConfig().to_dict(), str(tmp_path), [0])
+    res = _run_tasks(_time.sleep, [0.5] * 6, 2, init, "sleep", False, deadline=_time.perf_counter() + 0.1)
+    assert len(res) == 2
