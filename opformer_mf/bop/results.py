@@ -134,6 +134,26 @@ class PoseEstimates:
         return T
 
 
+
+def default_detections_file(root: str | os.PathLike, dataset: str, split: str) -> Path:
+    """The one file under ``root/default_detections/`` (any depth) named ``{method}_{dataset}-{split}[_{id}].json
+    [.gz]``: BOP's default detections of this dataset and split. None, or several, is an error naming them."""
+    d = Path(root) / "default_detections"
+    cands = []
+    for p in sorted(d.rglob("*.json*")) if d.is_dir() else []:
+        try:
+            rn = parse_result_filename(p.name)
+        except ValueError:
+            continue
+        if rn.dataset == dataset and rn.split == split and rn.split_type is None and rn.ext in ("json", "json.gz"):
+            cands.append(p)
+    if len(cands) == 1:
+        return cands[0]
+    if not cands:
+        raise BopFormatError(f"{d}: no default detections *_{dataset}-{split}.json; name a file with --detections")
+    raise BopFormatError(f"{d}: {len(cands)} default detection files for {dataset}-{split} "
+                         f"({', '.join(str(c.relative_to(d)) for c in cands)}); name one with --detections")
+
 def check_rotations(R: np.ndarray, tol: float = DEFAULT_ROT_TOL) -> np.ndarray:
     """Bool [M]: R R^T = I within tol and det(R) > 0."""
     R = np.asarray(R, np.float64).reshape(-1, 3, 3)

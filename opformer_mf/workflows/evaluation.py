@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
-from opformer_mf.bop.results import Detection, pose_row, read_detections_json, result_filename, write_pose_csv
+from opformer_mf.bop.results import (Detection, default_detections_file, pose_row, read_detections_json, result_filename,
+                                     write_pose_csv)
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.files import DataError, atomic_write_text, read_json
 from opformer_mf.geometry import crop_camera, pose_from_crop
@@ -42,7 +43,6 @@ __all__ = [
     "METHOD_NAMES",
     "DETECTIONS",
     "dataset_name",
-    "default_detections_path",
     "image_detections",
     "cad_templates_for_dataset",
     "nerf_templates_for_dataset",
@@ -77,18 +77,6 @@ def dataset_name(ds: BopDataset) -> str:
     if not name:
         raise ValueError(f"{ds.root}: cannot derive a BOP dataset name (letters/digits) from the folder name")
     return name
-
-
-def default_detections_path(ds: BopDataset, split: str = "test") -> Path:
-    """``default_detections/*_{dataset}-{split}.json`` (the one file matching; several -> the first by name)."""
-    d = ds.root / "default_detections"
-    name = dataset_name(ds)
-    cands = sorted(d.glob(f"*_{name}-{split}.json")) + sorted(d.glob(f"*_{name}-{split}.json.gz"))
-    if not cands:
-        raise FileNotFoundError(f"{d}: no default detections file *_{name}-{split}.json")
-    if len(cands) > 1:
-        log.warning("several default detection files in %s; using %s", d, cands[0].name)
-    return cands[0]
 
 
 def _target_images(ds: BopDataset) -> list[tuple[int, int]]:
@@ -286,7 +274,7 @@ def run_methods(dataset_dir: str | Path, templates, model_or_path: Any, methods:
     default = None
     if detections == "default":
         default = {}
-        for d in read_detections_json(default_detections_path(ds, split)):
+        for d in read_detections_json(default_detections_file(ds.root, dataset_name(ds), split)):
             default.setdefault((d.scene_id, d.im_id), []).append(d)
     images = _target_images(ds)
     if max_images is not None:

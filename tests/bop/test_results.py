@@ -185,3 +185,18 @@ def test_detections_json_errors(tmp_path):
     p.write_text("[{]")
     with pytest.raises(JsonError, match="cannot parse"):
         read_detections_json(p)
+
+
+def test_default_detections_file_wants_exactly_one(tmp_path):
+    from opformer_mf.bop.results import default_detections_file
+
+    d = tmp_path / "default_detections"
+    with pytest.raises(BopFormatError, match="no default detections"):
+        default_detections_file(tmp_path, "ycbv", "test")
+    (d / "task1").mkdir(parents=True)
+    (d / "task1" / "cnos_ycbv-test.json").write_text("[]")
+    (d / "cnos_lmo-test.json").write_text("[]")  # another dataset: not a candidate
+    assert default_detections_file(tmp_path, "ycbv", "test").name == "cnos_ycbv-test.json"
+    (d / "sam6d_ycbv-test_1.json").write_text("[]")
+    with pytest.raises(BopFormatError, match="2 default detection files"):
+        default_detections_file(tmp_path, "ycbv", "test")

@@ -5,12 +5,11 @@ import numpy as np
 import pytest
 
 from opformer_mf.bop.dataset import BopDataset
-from opformer_mf.bop.results import parse_result_filename, read_pose_csv
+from opformer_mf.bop.results import default_detections_file, parse_result_filename, read_pose_csv
 from opformer_mf.estimator.checkpoint import save_model
 from opformer_mf.workflows.evaluation import (
     METHOD_NAMES,
     cad_templates_for_dataset,
-    default_detections_path,
     evaluate_methods,
     image_detections,
     load_template_sets,
@@ -142,7 +141,7 @@ def test_retrieval_exact_when_test_pose_is_a_template_pose(setup):
 def test_gt_and_default_detections(setup):
     ds_dir, _, _, _ = setup
     ds = BopDataset(ds_dir)
-    assert default_detections_path(ds).name == "gtjitter_synth-test.json"
+    assert default_detections_file(ds.root, "synth", "test").name == "gtjitter_synth-test.json"
     rec = ds.scene("test", 0).image(0)
     dets = image_detections(rec, "gt")
     assert len(dets) == sum(i.px_count_visib > 0 for i in rec.gt_infos)

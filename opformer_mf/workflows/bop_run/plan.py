@@ -11,12 +11,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from opformer_mf.bop.dataset import TARGETS_BOP19, TARGETS_BOP24, BopDataset, ModelInfo
-from opformer_mf.bop.results import Detection, parse_result_filename, read_detections_json, result_filename
-from opformer_mf.files import atomic_write_json, read_json
+from opformer_mf.bop.results import (Detection, default_detections_file, parse_result_filename, read_detections_json,
+                                     result_filename)
+from opformer_mf.files import BopFormatError, atomic_write_json, read_json
 
 from .config import BopRunConfig, BopRunError
 
-__all__ = ["RunPlan", "make_plan", "check_run_dir", "find_default_detections"]
+__all__ = ["RunPlan", "make_plan", "check_run_dir"]
 
 log = logging.getLogger(__name__)
 
@@ -99,24 +100,11 @@ def _targets(ds: BopDataset, cfg: BopRunConfig) -> tuple[list[ImageKey], dict[Im
     return images, counts
 
 
-def find_default_detections(ds: BopDataset, dataset_name: str, split: str) -> Path:
-    """The one file under ``default_detections/`` (any depth) named ``{method}_{dataset}-{split}[_{id}].json[.gz]``
-    for this dataset and split; none or several is an error naming them."""
-    d = ds.root / "default_detections"
-    cands = []
-    for p in sorted(d.rglob("*.json*")) if d.is_dir() else []:
-        try:
-            rn = parse_result_filename(p.name)
-        except ValueError:
-            continue
-        if rn.dataset == dataset_name and rn.split == split and rn.split_type is None and rn.ext in ("json", "json.gz"):
-            cands.append(p)
-    if len(cands) == 1:
-        return cands[0]
-    if not cands:
-        raise BopRunError(f"{d}: no default detections *_{dataset_name}-{split}.json; pass --detections FILE")
-    raise BopRunError(f"{d}: {len(cands)} default detection files for {dataset_name}-{split} "
-                      f"({', '.join(str(c.relative_to(d)) for c in cands)}); pick one with --detections FILE")  # fmt: skip
+def _default_detections(ds: BopDataset, name: str, split: str) -> Path:
+    try:
+        return default_detections_file(ds.root, name, split)
+    except BopFormatError as e:
+        raise BopRunError(str(e)) from None
 
 
 def _detections(path: Path, name: str, infos: dict[int, ModelInfo], images: list[ImageKey]
@@ -174,7 +162,7 @@ def make_plan(cfg: BopRunConfig) -> RunPlan:
     except ValueError as e:
         raise BopRunError(f"result file name: {e}") from None
     images, counts = _targets(ds, cfg)
-    det_path = cfg.detections if cfg.detections is not None else find_default_detections(ds, name, cfg.split)
+    det_path = cfg.detections if cfg.detections is not None else _default_detections(ds, name, cfg.split)
     dets = _detections(det_path, name, infos, images)
     return RunPlan(ds, name, cfg.out / csv_name, obj_ids, images, counts, dets, det_path,
                    _has_gt(ds, cfg.split, images), infos)  # fmt: skip
