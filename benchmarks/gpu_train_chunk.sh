@@ -22,6 +22,7 @@ set -o pipefail
 left() { echo $(( BUDGET_S - $(date +%s) + T0 )); }
 CHUNK_MIN=${CHUNK_MIN:-4}; TOTAL_MIN=${TOTAL_MIN:-12}; OBJECTS=${OBJECTS:-500}; DATA_MIN=${DATA_MIN:-1.4}
 PRESET=${PRESET:-small}; RUN=/tmp/${RUN_NAME:-run}; EVAL=${EVAL:-1}
+rm -rf /tmp/d224 /tmp/ev10 /tmp/evh /tmp/ev_* $RUN  # a warm machine keeps /tmp: 30+ GB of old data fill its disk
 mkdir -p $OUT $RUN; R=$OUT/report.txt
 CHUNK=0
 case "$RESUME" in /*|"") ;; *) RESUME=$REPO/$RESUME ;; esac  # relative to the repository root

@@ -43,7 +43,7 @@ from torch import Tensor
 from opformer_mf.files import atomic_write_json, atomic_write_text
 from opformer_mf.estimator.model import OPFormer, count_parameters, model_preset
 from opformer_mf.estimator.training.config import TrainConfig
-from opformer_mf.estimator.training.distributed import DistInfo, all_gather_objects, setup_distributed
+from opformer_mf.distributed import Ranks, init_ranks, rank_device
 from opformer_mf.estimator.training.plots import draw_plot
 from opformer_mf.estimator.training.state import (get_rng_state, load_state, lr_factor, make_optimizer, save_state,
                                                   set_rng_state)  # fmt: skip
@@ -128,24 +128,24 @@ def _data_id(root: str | Path) -> str:
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) a training; returns a summary dict. See the module doc."""
-    info, device = setup_distributed(cfg.device)
+    info = init_ranks(cfg.device)
+    device = torch.device(rank_device(cfg.device, info.local_rank, info.world))
+    if device.type == "cuda":
+        torch.cuda.set_device(device.index or 0)
     try:
         out = _Run(cfg, info, device).run()
-        if info.enabled:
-            # Every rank's last collectives complete before any tears gloo down: a rank that exited while the other
-            # still had work in flight aborted it at exit (SIGABRT). Only on success: after an error the other rank
-            # may never come.
-            dist.barrier()
+        # Every rank's last collectives complete before any tears gloo down: a rank that exited while the other still
+        # had work in flight aborted it at exit (SIGABRT). Only on success: after an error the other may never come.
+        info.barrier()
         return out
     finally:
-        if info.enabled and dist.is_initialized():
-            dist.destroy_process_group()
+        info.close()
 
 
 class _Run:
     """One process's part of a training run: set-up and resume, the step loop, saving, validation, the summary."""
 
-    def __init__(self, cfg: TrainConfig, info: DistInfo, device: torch.device) -> None:
+    def __init__(self, cfg: TrainConfig, info: Ranks, device: torch.device) -> None:
         from opformer_mf.estimator.training.shards import read_index
 
         self.t_start = time.perf_counter()
@@ -190,7 +190,7 @@ class _Run:
         if not cfg.resume or src is None:
             if cfg.init_weights:
                 _load_init_weights(self.model, cfg.init_weights)
-                if info.main:
+                if info.is_main:
                     log.info("initialised from %s", cfg.init_weights)
             return
         doc, rng = load_state(src, self.model, self.opt, self.sched)
@@ -207,12 +207,12 @@ class _Run:
             self.stream = old  # the same stream, its used items skipped
         else:
             self.stream = dict(self.stream, seed=cfg.seed * 1_000_003 + self.start, start_step=self.start)
-        if info.main:
+        if info.is_main:
             log.info("resumed %s at step %d (%s data stream)", src, self.start, "same" if same else "new")
 
     def open_log(self) -> None:
         """config.json; metrics.jsonl without lines past the resumed step (a crash after a save would repeat them)."""
-        if not self.info.main:
+        if not self.info.is_main:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.metrics_path = self.run_dir / "metrics.jsonl"
@@ -241,8 +241,8 @@ class _Run:
     def save(self, step: int) -> None:
         from opformer_mf.estimator.checkpoint import save_model
 
-        states = all_gather_objects(self.info, get_rng_state())
-        if not self.info.main:
+        states = self.info.all_gather(get_rng_state())
+        if not self.info.is_main:
             return
         cfg = self.cfg
         info = {"step": step, "elapsed_s": self.elapsed(), "world_size": self.info.world, "data_stream": self.stream,
@@ -286,7 +286,7 @@ class _Run:
         rec = {"step": step, **{k: float(v) for k, v in zip(keys, vec.tolist())}, "lr": self.sched.get_last_lr()[0],
                "images_per_s": n_log * self.cfg.batch * self.info.world / max(dt, 1e-9),
                "time_s": time.perf_counter() - self.t_start, "train_minutes": round(self.elapsed() / 60.0, 3)}
-        if self.info.main:
+        if self.info.is_main:
             self.record(rec)
             bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec.get('acc_i2t', 0):.2f}",
                             ips=f"{rec['images_per_s']:.1f}")  # fmt: skip
@@ -309,13 +309,13 @@ class _Run:
 
             held_out = HELD_OUT_FAMILY if HELD_OUT_FAMILY not in fams else None
         self.validators = (make_validators(cfg, self.size, self.run_dir, device, self.amp, fams, held_out)
-                           if info.main and cfg.val_every > 0 else [])  # fmt: skip
+                           if info.is_main and cfg.val_every > 0 else [])  # fmt: skip
         if info.enabled and info.world > 1:
             dist.barrier()
         loader, _ = _make_loader(cfg, self.stream["seed"], device, self.start - self.stream["start_step"])
         it = iter(loader)
         amp_ctx = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if self.amp else nullcontext
-        bar = tqdm(total=cfg.steps, initial=self.start, desc="train", disable=not (cfg.progress and info.main),
+        bar = tqdm(total=cfg.steps, initial=self.start, desc="train", disable=not (cfg.progress and info.is_main),
                    unit="step", dynamic_ncols=True)  # fmt: skip
         self.model.train()
         acc: dict[str, Tensor] = {}  # sums on the device: no host sync per step
@@ -350,7 +350,7 @@ class _Run:
                 acc, n_log, t_log = {}, 0, time.perf_counter()
             if self.validators and (step % cfg.val_every == 0 or step == cfg.steps or stop):
                 self.validate(step)  # also when a time budget stops the run: the exported model's numbers
-            if info.main and (step % (10 * cfg.log_every) == 0 or (self.validators and step % cfg.val_every == 0)):
+            if info.is_main and (step % (10 * cfg.log_every) == 0 or (self.validators and step % cfg.val_every == 0)):
                 draw_plot(self.run_dir / "plot.png", self.history, f"({cfg.model_preset}, {self.size} px)")
             if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
                 self.save(step)
@@ -365,7 +365,7 @@ class _Run:
 
         cfg, info = self.cfg, self.info
         fp = weights_fingerprint(self.model)
-        fps = all_gather_objects(info, fp)
+        fps = info.all_gather(fp)
         in_sync = all(f == fps[0] for f in fps)
         if cfg.write_rank_hashes:
             self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -377,7 +377,7 @@ class _Run:
                    "train_minutes_total": self.elapsed() / 60.0, "samples": self.samples_seen,
                    "last_val": self.last_val, "data_stream": self.stream,
                    "final_loss": next((r["loss"] for r in reversed(self.history) if "loss" in r), None)}  # fmt: skip
-        if info.main:
+        if info.is_main:
             draw_plot(self.run_dir / "plot.png", self.history, f"({cfg.model_preset}, {self.size} px)")
             atomic_write_json(self.run_dir / "summary.json", summary, indent=1)
             mf = self.run_dir / "model.safetensors"

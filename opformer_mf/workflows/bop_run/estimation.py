@@ -23,7 +23,7 @@ from opformer_mf.files import DataError
 from opformer_mf.templates.template_set import TemplateSet
 
 from .config import BopRunConfig
-from .dist import Ranks
+from opformer_mf.distributed import Ranks
 from .journal import Journal, image_key, object_key
 from .plan import ImageKey, RunPlan
 

@@ -19,7 +19,7 @@ from opformer_mf.files import atomic_write_json, read_json
 from opformer_mf.templates.template_set import TemplateSet
 
 from .config import BopRunConfig
-from .dist import Ranks
+from opformer_mf.distributed import Ranks
 from .journal import Journal, object_key
 from .plan import RunPlan
 

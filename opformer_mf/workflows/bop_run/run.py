@@ -22,7 +22,7 @@ from typing import Any
 from opformer_mf.files import atomic_write_bytes, atomic_write_json
 
 from .config import BopRunConfig
-from .dist import Ranks, init_ranks, rank_device
+from opformer_mf.distributed import Ranks, init_ranks, rank_device
 from .estimation import add_all_templates, build_run_estimator, run_estimation
 from .journal import Journal, latest_records, object_key
 from .onboarding import load_complete, onboard_objects, onboarding_todo
