@@ -148,15 +148,6 @@ def _draw_contour(img: np.ndarray, shape: Any, K: np.ndarray, T: np.ndarray, col
     return mask
 
 
-def _font(size: int):
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=size)  # Pillow >= 10.1: the bundled scalable font
-    except TypeError:
-        return ImageFont.load_default()
-
-
 def draw_refinement_overlay(
     image: np.ndarray,  # [H, W, 3] uint8 RGB
     K: np.ndarray,  # [3, 3]
@@ -196,6 +187,8 @@ def draw_refinement_overlay(
     canvas = Image.new("RGB", (2 * W, H + head), (0, 0, 0))
     canvas.paste(Image.fromarray(np.concatenate([left, right], axis=1)), (0, head))
     draw = ImageDraw.Draw(canvas)
+    from opformer_mf.templates.contact_sheet import font as _font
+
     font = _font(size)
     changed = sum(r.changed for r in result.instances)
     draw.text((4, 3), "coarse", fill=COARSE_COLOUR, font=font)

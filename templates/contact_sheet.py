@@ -10,7 +10,7 @@ import numpy as np
 
 from opformer_mf.files import write_png
 
-__all__ = ["colorize_depth", "colorize_error", "contact_sheet", "save_contact_sheet", "titled_grid", "colour_scale",
+__all__ = ["font", "colorize_depth", "colorize_error", "contact_sheet", "save_contact_sheet", "titled_grid", "colour_scale",
            "caption_band", "draw_text"]  # fmt: skip
 
 BACKGROUND = 32  # grey of the sheet behind the images
@@ -45,7 +45,8 @@ def colorize_error(err: np.ndarray, vmax: float, mask: np.ndarray | None = None)
     return out
 
 
-def _font(px: int):
+def font(px: int):
+    """Pillow's bundled scalable font at ``px`` pixels (its fixed bitmap font before Pillow 10.1)."""
     from PIL import ImageFont
 
     try:
@@ -60,7 +61,7 @@ def draw_text(img: np.ndarray, xy: tuple[int, int], text: str, px: int = 14, col
     from PIL import Image, ImageDraw
 
     im = Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8))
-    ImageDraw.Draw(im).text(xy, text, fill=tuple(colour), font=_font(px), anchor=anchor)
+    ImageDraw.Draw(im).text(xy, text, fill=tuple(colour), font=font(px), anchor=anchor)
     return np.asarray(im).copy()
 
 
@@ -140,10 +141,10 @@ def contact_sheet(rgb: np.ndarray, depth: np.ndarray, nocs: np.ndarray, mask: np
 
     im = Image.fromarray(sheet)
     draw = ImageDraw.Draw(im)
-    font = _font(max(10, px - 2))
+    fnt = font(max(10, px - 2))
     for i in range(n):
         r, c = divmod(i, columns)
-        draw.text((gap + c * cw + 3, head + r * (cell + gap) + 2), str(i), fill=TEXT, font=font)
+        draw.text((gap + c * cw + 3, head + r * (cell + gap) + 2), str(i), fill=TEXT, font=fnt)
     return np.asarray(im).copy()
 
 

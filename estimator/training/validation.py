@@ -167,9 +167,8 @@ class Validator:
     def score_poses(self, poses: dict[int, np.ndarray | None]) -> dict[str, float]:
         """BOP MSSD / MSPD recall of estimated crop-camera poses (None = failure, counted as a miss)."""
         from opformer_mf.bop.errors import mspd_batch, mssd_batch
+        from opformer_mf.bop.evaluate import CORRECT_TH_MSPD as mspd_th, CORRECT_TH_MSSD as mssd_th
 
-        mssd_th = np.arange(0.05, 0.51, 0.05)
-        mspd_th = np.arange(5, 51, 5).astype(np.float64)
         hits_mssd, hits_mspd, n_ok = np.zeros(len(mssd_th)), np.zeros(len(mspd_th)), 0
         for i, Te in poses.items():
             if Te is None:

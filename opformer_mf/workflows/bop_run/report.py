@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from opformer_mf.bop.evaluate import CORRECT_TH_MSSD
 from opformer_mf.bop.results import write_pose_csv
 from opformer_mf.files import read_json
 from opformer_mf.templates.template_set import TemplateSet
@@ -19,8 +20,6 @@ from .plan import ImageKey, RunPlan
 __all__ = ["write_csv", "score_csv", "image_scores", "onboarding_seconds", "time_table", "format_time_table", "overlay_grid"]
 
 log = logging.getLogger(__name__)
-
-MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # fractions of the diameter, as BOP19
 
 
 def write_csv(plan: RunPlan, records: dict[str, dict]) -> int:
@@ -83,7 +82,7 @@ def image_scores(plan: RunPlan, cfg: BopRunConfig, records: dict[str, dict]) -> 
             R = np.array([r["R"] for r in ests]).reshape(-1, 3, 3)
             t = np.array([r["t"] for r in ests]).reshape(-1, 3)
             e = mssd_batch(R, t, np.repeat(g.R[None], len(R), 0), np.repeat(g.t[None], len(R), 0), m).min()
-            vals.append(float(np.mean(e / m.diameter < MSSD_THRESHOLDS)))
+            vals.append(float(np.mean(e / m.diameter < CORRECT_TH_MSSD)))
         if vals:
             out[key] = float(np.mean(vals))
     return out
