@@ -167,7 +167,9 @@ def lift_pixels(depth: np.ndarray, K: np.ndarray, T_cam_from_obj: np.ndarray, uv
         valid &= (zmax - zmin) <= max_depth_jump
     z = np.where(valid, 1.0 / np.where(valid, inv_sum, 1.0), 0.0)
     K = np.asarray(K, dtype=np.float64)
-    cam = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    x = (uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]  # K^-1 [u, v, 1] with skew
+    cam = np.stack([x * z, y * z, z], axis=1)
     T = invert_pose(np.asarray(T_cam_from_obj, dtype=np.float64))
     pts = cam @ T[:3, :3].T + T[:3, 3]
     pts[~valid] = 0.0

@@ -119,12 +119,16 @@ def _associate(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Ten
     return pc, nc, q, ok
 
 
+def _median(x: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
+    """[B] median of x [B, n] over ok, and the count of ok."""
+    n = ok.sum(1)
+    srt = torch.where(ok, x, torch.full_like(x, float("inf"))).sort(dim=1).values
+    return srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0], n
+
+
 def _robust_sigma(e: Tensor, ok: Tensor) -> Tensor:
     """[B] 1.4826 x median |e| over ok (inf where nothing is ok)."""
-    a = torch.where(ok, e.abs(), torch.full_like(e, float("inf")))
-    n = ok.sum(1)
-    srt = a.sort(dim=1).values
-    med = srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0]
+    med, n = _median(e.abs(), ok)
     return torch.where(n > 0, 1.4826 * med, torch.full_like(med, float("inf")))
 
 
@@ -168,13 +172,6 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
         delta = torch.where((inl >= cfg.min_points)[:, None], delta, torch.zeros_like(delta))
         T = _apply(T, delta, c)
     return ICPResult(T, inl, rmse)
-
-
-def _median(x: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
-    """[B] median of x [B, n] over ok, and the count of ok."""
-    n = ok.sum(1)
-    srt = torch.where(ok, x, torch.full_like(x, float("inf"))).sort(dim=1).values
-    return srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0], n
 
 
 def _slide_along_ray(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Tensor, masks: Tensor,

@@ -88,6 +88,8 @@ __all__ = [
     "ModelProvider",
     "PoseEstimator",
     "estimates_to_bop_rows",
+    "mask_patch_fraction",
+    "patches_in_image",
 ]
 
 log = logging.getLogger(__name__)
@@ -395,10 +397,7 @@ class PoseEstimator:
             return f"no crop camera for box {box.tolist()}: {e}"
         if det.mask is not None and np.shape(det.mask) != (Himg, Wimg):
             return f"detection mask has shape {np.shape(det.mask)}, image is {Himg}x{Wimg}"
-        S, p = self.config.crop_size, self.patch
-        centres = patch_centres((S // p, S // p), p)
-        orig = crop.crop_to_orig(centres)
-        inside = (orig[:, 0] >= -0.5) & (orig[:, 0] <= Wimg - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= Himg - 0.5)
+        inside = patches_in_image(crop, (Himg, Wimg), self.patch)
         if not inside.any():
             return "no test patch inside the image"
         return _Instance(i, det, crop, inside, (Himg, Wimg))
@@ -409,16 +408,7 @@ class PoseEstimator:
         det = inst.det
         if det.mask is None:
             return None
-        import cv2
-
-        S, p = self.config.crop_size, self.patch
-        m = np.asarray(det.mask)
-        m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else m.astype(np.uint8)  # no copy
-        mc = warp_to_crop(m8, inst.crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
-        inst.crop_mask = mc.astype(bool)
-        n = S // p  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
-        counts = mc.reshape(n, p, S).sum(axis=1, dtype=np.int32).reshape(n, n, p).sum(axis=2)
-        frac = (counts / float(p * p)).reshape(-1)
+        frac, inst.crop_mask = mask_patch_fraction(det.mask, inst.crop, self.patch)
         inst.test_fg = inst.test_fg & (frac >= self.config.mask_patch_fraction)
         if not inst.test_fg.any():
             return "detection mask covers no patch of the crop"
@@ -810,6 +800,28 @@ class PoseEstimator:
             inliers=int(len(inl)), template_index=int(view), success=True, reason=None,
             mean_error_px=float(err_px), **info,
         )  # fmt: skip
+
+
+def patches_in_image(crop: CropCamera, image_hw: tuple[int, int], patch: int) -> np.ndarray:
+    """[P] bool: the crop's patches (row-major grid of ``crop.size // patch``) whose centre lies in the image."""
+    n = crop.size // patch
+    orig = crop.crop_to_orig(patch_centres((n, n), patch))
+    H, W = image_hw
+    return (orig[:, 0] >= -0.5) & (orig[:, 0] <= W - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= H - 0.5)
+
+
+def mask_patch_fraction(mask: np.ndarray, crop: CropCamera, patch: int) -> tuple[np.ndarray, np.ndarray]:
+    """A detection mask [H, W] (bool or 0/1) in the crop (nearest): the fraction [P] of each patch it covers, and the
+    crop mask [S, S] bool itself."""
+    import cv2
+
+    S = crop.size
+    m = np.asarray(mask)
+    m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else (m != 0).astype(np.uint8)  # no copy
+    mc = warp_to_crop(m8, crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
+    n = S // patch  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
+    counts = mc.reshape(n, patch, S).sum(axis=1, dtype=np.int32).reshape(n, n, patch).sum(axis=2)
+    return (counts / float(patch * patch)).reshape(-1), mc.astype(bool)
 
 
 def _union_inliers(sets: list[tuple], K: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[np.ndarray]:

@@ -48,15 +48,17 @@ from torch import Tensor
 
 from opformer_mf.bop.results import Detection
 from opformer_mf.devices import resolve_device
-from opformer_mf.files import DataError, read_png16
+from opformer_mf.files import DataError, read_depth_mm
 from opformer_mf.geometry import (CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, rotation_angle_deg,
                                   warp_to_crop)
 from opformer_mf.templates.renderable import RenderBatch
 from opformer_mf.templates.template_set import TemplateSet
 
+from .classic_matching import lift_pixels
 from .icp import ICPConfig, depth_fit_score, icp_point_to_plane, surface_points
 from .matching import MatchConfig, match_descriptors_batched
 from .oracle import crop_nocs
+from .pipeline import mask_patch_fraction, patches_in_image
 from .pnp import PnPConfig, PnPResult, PoseEstimate, patch_centres, solve_pnp_ransac
 
 __all__ = ["MODES", "RefineConfig", "RefineInputError", "RefineResult", "Refinement", "check_depth", "load_depth",
@@ -187,14 +189,14 @@ def check_depth(depth: np.ndarray, image_hw: tuple[int, int], depth_scale: float
 
 
 def load_depth(path: str | Path, depth_scale: float | None, image_hw: tuple[int, int] | None = None) -> np.ndarray:
-    """A 16-bit depth PNG -> float32 mm (value x ``depth_scale``), checked like :func:`check_depth`."""
-    path = Path(path)
+    """A depth image file (16-bit PNG, float TIFF) -> float32 [H, W] mm, read as BOP depth is
+    (``files.read_depth_mm``: value x ``depth_scale``) and checked like :func:`check_depth`."""
     if depth_scale is None:
-        raise RefineInputError(f"{path}: a depth PNG needs its depth scale (mm per unit: --depth-scale S)")
-    raw = read_png16(path)
-    if raw.ndim != 2:
-        raise RefineInputError(f"{path}: depth must be a single-channel 16-bit PNG, got shape {raw.shape}")
-    return check_depth(raw, image_hw or raw.shape, depth_scale, where=str(path))
+        raise RefineInputError(f"{path}: a depth image needs its depth scale (mm per unit: --depth-scale S)")
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise RefineInputError(f"{path}: depth scale must be a positive number, got {depth_scale}")
+    d = read_depth_mm(path, depth_scale)
+    return check_depth(d, d.shape if image_hw is None else image_hw, where=str(path))
 
 
 def resolve_mode(mode: str, has_depth: bool, can_render: bool, has_provider: bool) -> str:
@@ -359,27 +361,6 @@ def refine(image: np.ndarray, K: np.ndarray, detections: Sequence[Any], coarse_p
 # --------------------------------------------------------------------------------------------------------------------
 # rgb: render and compare
 # --------------------------------------------------------------------------------------------------------------------
-def _mask_in(mask: np.ndarray, crop: CropCamera) -> np.ndarray:
-    import cv2
-
-    return warp_to_crop(np.asarray(mask).astype(np.uint8), crop, cv2.INTER_NEAREST) > 0
-
-
-def _test_patches(det, crop: CropCamera, hw: tuple[int, int], patch: int) -> np.ndarray:
-    """[P] bool: crop patches whose centre lies in the image and, with a detection (None: none) that has a mask, half
-    of which the mask covers."""
-    S = crop.size
-    n = S // patch
-    orig = crop.crop_to_orig(patch_centres((n, n), patch))
-    H, W = hw
-    ok = (orig[:, 0] >= -0.5) & (orig[:, 0] <= W - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= H - 0.5)
-    if det is not None and det.mask is not None:
-        m = _mask_in(det.mask, crop).astype(np.float32)
-        frac = m.reshape(n, patch, n, patch).mean(axis=(1, 3)).reshape(-1)
-        ok &= frac >= 0.5
-    return ok
-
-
 def _own_render(desc, views: Tensor, n_views: int) -> tuple[Tensor, Tensor]:
     """Each descriptor row's own render's template descriptors at every render patch ([R, L, Pt, D], zero at
     background) and their foreground [R, Pt]: row r belongs to render ``views[r]`` of the ``n_views`` in the
@@ -430,28 +411,6 @@ def _peak(ap: Tensor, t: Tensor, vr: Tensor, rows: Tensor, q: Tensor, grid: int,
     return torch.where(good[:, None], o, torch.zeros_like(o)).to(ap.dtype), good
 
 
-def _lift(depth: np.ndarray, K: np.ndarray, T: np.ndarray, uv: np.ndarray, max_jump: float
-          ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Object points [k, 3] of render pixels uv [k, 2] (sub-pixel, OpenCV centres) from the render's depth [H, W]
-    (inverse depth interpolated bilinearly: exact on a plane) and its camera K / pose T; ok [k] where all four
-    pixels are on the surface within ``max_jump`` mm of each other."""
-    H, W = depth.shape
-    u0 = np.floor(uv[:, 0]).astype(np.int64)
-    v0 = np.floor(uv[:, 1]).astype(np.int64)
-    fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
-    ok = (u0 >= 0) & (v0 >= 0) & (u0 + 1 < W) & (v0 + 1 < H)
-    u0, v0 = np.where(ok, u0, 0), np.where(ok, v0, 0)
-    z = np.stack([depth[v0, u0], depth[v0, u0 + 1], depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]]).astype(np.float64)
-    w = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
-    ok &= (z > 0).all(0) & (z.max(0) - z.min(0) <= max_jump)
-    inv = (w / np.where(z > 0, z, 1.0)).sum(0)
-    zz = np.where(ok, 1.0 / np.where(ok, inv, 1.0), 0.0)
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
-    x = (uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    cam = np.stack([x * zz, y * zz, zz], axis=1)
-    return (cam - T[:3, 3]) @ T[:3, :3], ok
-
-
 def _soft_iou(a: np.ndarray, b: np.ndarray) -> float:
     """IoU of a bool mask and a soft one in [0, 1] (sum of minima over sum of maxima)."""
     a = a.astype(np.float32)
@@ -495,7 +454,9 @@ class _RgbObserver:
             return str(e)
         mask = None if d.mask is None else warp_to_crop(np.asarray(d.mask, np.float32), crop, cv2.INTER_LINEAR)
         pixels = None if self.provider.device.type == "cuda" else warp_to_crop(self.image, crop)
-        return _View(crop, pixels, _test_patches(None, crop, hw, p), _test_patches(d, crop, hw, p), mask,
+        inside = patches_in_image(crop, hw, p)
+        test_fg = inside if d.mask is None else inside & (mask_patch_fraction(d.mask, crop, p)[0] >= 0.5)
+        return _View(crop, pixels, inside, test_fg, mask,
                      None if d.nocs is None else crop_nocs(d.nocs, crop))  # fmt: skip
 
     def __call__(self, idx: np.ndarray, Ts: np.ndarray) -> _Obs:
@@ -618,7 +579,7 @@ class _RgbObserver:
         for n, j in enumerate(js):
             h = host[host[:, 0] == n]
             tp, q = h[:, 1].astype(np.int64), h[:, 2].astype(np.int64)
-            X, ok = _lift(depth[n], crops[n].K, Tc[n], centres[q] + p * h[:, 3:5], jump)
+            X, ok = lift_pixels(depth[n], crops[n].K, Tc[n], centres[q] + p * h[:, 3:5], jump)
             if ok.sum() >= max(4, cfg.pnp.min_correspondences):
                 problems.append((X[ok], centres[tp[ok]], crops[n].K))
                 owners.append((j, n))

@@ -52,6 +52,7 @@ class _Choices:
 
 NERF_PRESETS = _Choices("opformer_mf.nerf.config", "PRESETS")
 MATCHERS = _Choices("opformer_mf.estimator.pipeline", "MATCHERS")
+REFINE_MODES = _Choices("opformer_mf.estimator.refine", "MODES")
 MATCHER_HELP = ("2D-3D matches from the network's descriptors (learned), OpenCV SIFT keypoints between the crop and "
                 "the templates (classic: no training, good on textured objects at enough pixels), or the better pose "
                 "of the two refitted on both (both): learned, classic or both. Default learned")
@@ -279,8 +280,8 @@ def _add_estimate(sub) -> None:
                    help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
     p.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
     r = p.add_argument_group("refinement (after the coarse pose)")
-    r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
-                   help="rgb: render the object at the pose and match the image to the render; depth: ICP of the "
+    r.add_argument("--refine", choices=REFINE_MODES, metavar="MODE", default="none",
+                   help="none, rgb, depth or auto. rgb: render the object at the pose and match the image to the render; depth: ICP of the "
                         "rendered surface to --depth; auto: depth when given, else rgb when the object renders "
                         "(default none). A refined pose is kept only when a score without ground truth rises")
     r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="pose updates at most (default 3)")
@@ -444,8 +445,8 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--no-vsd", action="store_true", help="score BOP19 without VSD (no rendering)")
     r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
     r.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
-    r.add_argument("--refine", choices=("none", "rgb", "depth", "auto"), default="none",
-                   help="pose refinement after PnP (as estimate's --refine; depth uses the test images' depth)")
+    r.add_argument("--refine", choices=REFINE_MODES, metavar="MODE", default="none",
+                   help="none, rgb, depth or auto: pose refinement after PnP (as estimate's --refine; depth uses the test images' depth)")
     r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="refinement updates at most (default 3)")
     r.add_argument("--device", default="auto", help=DEVICE_HELP)
     r.set_defaults(func=_cmd_bop_run)

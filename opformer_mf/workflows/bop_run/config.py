@@ -20,9 +20,6 @@ class BopRunError(DataError):
     """A bad dataset, detections file, object id or run folder: reported in one line before any work is done."""
 
 
-REFINE_MODES = ("none", "rgb", "depth", "auto")
-
-
 @dataclass
 class BopRunConfig:
     """One BOP run: dataset + split + task -> ``out/METHOD_DATASET-SPLIT.csv``, scores, summary and overlays.
@@ -72,6 +69,7 @@ class BopRunConfig:
         if self.objects is not None:
             self.objects = tuple(int(o) for o in self.objects)
         from opformer_mf.estimator.pipeline import MATCHERS
+        from opformer_mf.estimator.refine import MODES as REFINE_MODES
         from opformer_mf.nerf.config import PRESETS
 
         for name, val, ok in (("task", self.task, TASKS), ("onboarding", self.onboarding, ONBOARDING),
