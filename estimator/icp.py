@@ -60,14 +60,15 @@ def surface_points(xyz: np.ndarray, depth: np.ndarray, T: np.ndarray, max_points
     render poses. A pixel is used when its 4-neighbours are on the surface within ``max_jump`` mm of depth (normals
     across an occluding edge are meaningless). Normals face the render's camera.
 
-    Returns points [B, N, 3], normals [B, N, 3] (object frame) and valid [B, N] bool, N = max_points (padded).
+    Returns points [B, N, 3], normals [B, N, 3] (object frame) and valid [B, N] bool, N = max_points (padded). The
+    subsample of a render depends on that render alone (one generator from ``seed`` each), not on its batch.
     """
     B = len(depth)
     pts = np.zeros((B, max_points, 3))
     nrm = np.zeros((B, max_points, 3))
     valid = np.zeros((B, max_points), bool)
-    rng = np.random.default_rng(seed)
     for b in range(B):
+        rng = np.random.default_rng(seed)
         d = depth[b]
         ok = d > 0
         inner = np.zeros_like(ok)

@@ -253,10 +253,11 @@ class _Obs:
     reason: list[str | None]
 
 
-def _iterate(observe: Callable[[np.ndarray, np.ndarray], _Obs], T0: np.ndarray, cfg: RefineConfig, radius: float
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str | None]]:  # fmt: skip
+def _iterate(observe: Callable[[np.ndarray, np.ndarray], _Obs], T0: np.ndarray, cfg: RefineConfig,
+             radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str | None]]:
     """Observe, keep the pose when its score beat the best so far, move to the candidate, repeat. Candidates more
-    than ``max_rotation_deg`` / ``max_translation_radii`` x radius from T0 end the iterations.
+    than ``max_rotation_deg`` / ``max_translation_radii`` x radius [B] (each instance's object) from T0 end the
+    iterations.
 
     Returns (T [B, 4, 4], score of T0 [B], score of T [B], updates kept [B], renders [B], reasons)."""
     B = len(T0)
@@ -286,7 +287,7 @@ def _iterate(observe: Callable[[np.ndarray, np.ndarray], _Obs], T0: np.ndarray, 
             elif c is None:
                 active[i], reason[i] = False, obs.reason[j] or "no update"
             elif (rotation_angle_deg(c[:3, :3], T0[i][:3, :3]) > cfg.max_rotation_deg
-                  or np.linalg.norm(c[:3, 3] - T0[i][:3, 3]) > cfg.max_translation_radii * radius):  # fmt: skip
+                  or np.linalg.norm(c[:3, 3] - T0[i][:3, 3]) > cfg.max_translation_radii * radius[i]):  # fmt: skip
                 active[i], reason[i] = False, f"update {step + 1} too far from the coarse pose"
             elif (rotation_angle_deg(c[:3, :3], cur[i][:3, :3]) < cfg.min_rotation_deg
                   and np.linalg.norm(c[:3, 3] - cur[i][:3, 3]) < cfg.min_translation_mm):  # fmt: skip
@@ -336,19 +337,18 @@ def refine(image: np.ndarray, K: np.ndarray, detections: Sequence[Any], coarse_p
             r.reason = f"detection mask has shape {np.shape(dets[j].mask)}, image is {image.shape[0]}x{image.shape[1]}"
         out.append(r)
     timings = {"render": 0.0, "describe": 0.0, "match": 0.0, "pnp": 0.0, "icp": 0.0}
-    groups: dict[int, list[int]] = {}
-    for k, r in enumerate(out):
-        if mode != "none" and r.reason is None:
-            groups.setdefault(r.obj_id, []).append(k)
-    for oid, ks in groups.items():
-        rend = objs[oid] if objs is not None else obj
-        T0 = np.stack([out[k].T_coarse for k in ks])
+    # Every instance of the image in one loop, whatever its object: renders and descriptors per object, the crops,
+    # matching, PnP and ICP of all of them together.
+    ks = [k for k, r in enumerate(out) if mode != "none" and r.reason is None]
+    if ks:
+        rends = [objs[out[k].obj_id] if objs is not None else obj for k in ks]
         sub = [dets[out[k].det_index] for k in ks]
         if mode == "rgb":
-            observe = _RgbObserver(image, K, sub, rend, provider, cfg, timings)
+            observe = _RgbObserver(image, K, sub, rends, provider, cfg, timings)
         else:
-            observe = _DepthObserver(depth_mm, K, sub, rend, cfg, timings, resolve_device(cfg.device))
-        T, s0, sb, kept, steps, reasons = _iterate(observe, T0, cfg, float(rend.frame.radius))
+            observe = _DepthObserver(depth_mm, K, sub, rends, cfg, timings, resolve_device(cfg.device))
+        radius = np.array([float(r.frame.radius) for r in rends])
+        T, s0, sb, kept, steps, reasons = _iterate(observe, np.stack([out[k].T_coarse for k in ks]), cfg, radius)
         for n, k in enumerate(ks):
             out[k] = replace(out[k], T=T[n] if kept[n] else out[k].T_coarse, mode=mode, score_coarse=float(s0[n]),
                              score=float(sb[n]), iterations=int(kept[n]), steps=int(steps[n]), reason=reasons[n])
@@ -422,6 +422,7 @@ def _soft_iou(a: np.ndarray, b: np.ndarray) -> float:
 class _View:
     """One instance's crop at the current pose and what it holds."""
 
+    j: int  # position in the observed batch
     crop: CropCamera
     pixels: np.ndarray | None  # [S, S, 3] uint8 the image in the crop (CPU; on CUDA all crops are cut there)
     inside: np.ndarray  # [P] bool patch centres inside the image
@@ -430,76 +431,104 @@ class _View:
     nocs: np.ndarray | None  # [S, S, 3] ground-truth NOCS in the crop (oracle descriptors), None without
 
 
+def _clock(device: torch.device) -> float:
+    """perf_counter once the device's queued work is done (CUDA stage timings then measure the work)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
+
+
+def _by_object(objs: Sequence[Any], idx: np.ndarray) -> list[list[int]]:
+    """Positions 0..len(idx)-1 grouped by the object (the same Renderable) of instance idx[n], first seen first."""
+    by: dict[int, list[int]] = {}
+    for n, i in enumerate(idx):
+        by.setdefault(id(objs[int(i)]), []).append(n)
+    return list(by.values())
+
+
 class _RgbObserver:
     """Render at the given poses, compare each crop with its render: the poses' scores and the next poses.
 
     The crop follows the pose (centred on its projected bounding sphere), so a pose's score is a function of the pose
-    alone, and the patch grid meets the object at a new phase every iteration."""
+    alone, and the patch grid meets the object at a new phase every iteration. Renders and descriptors are made per
+    object (one call for all its instances), the PnP of every instance in one call."""
 
-    def __init__(self, image, K, dets, obj, provider, cfg: RefineConfig, timings: dict[str, float]) -> None:
-        self.image, self.K, self.dets, self.obj, self.provider, self.cfg = image, K, dets, obj, provider, cfg
+    def __init__(self, image, K, dets, objs, provider, cfg: RefineConfig, timings: dict[str, float]) -> None:
+        self.image, self.K, self.dets, self.objs, self.provider, self.cfg = image, K, dets, objs, provider, cfg
         self.timings = timings
+        self.dev = provider.device
         self.patch = int(provider.patch_size)
+        self._image_t: Tensor | None = None  # the image on the device (CUDA crops), uploaded once
         if cfg.crop_size % self.patch:
             raise ValueError(f"RefineConfig.crop_size {cfg.crop_size} is not a multiple of the patch size {self.patch}")
 
-    def _view(self, i: int, T: np.ndarray) -> _View | str:
-        """Instance i's crop at pose T, or why there is none."""
+    def _view(self, i: int, j: int, T: np.ndarray) -> _View | str:
+        """Instance i's crop at pose T (batch position j), or why there is none."""
         import cv2
 
         d, p, S, hw = self.dets[i], self.patch, self.cfg.crop_size, self.image.shape[:2]
         try:
-            crop = crop_camera(self.K, sphere_box(T, self.obj.frame, self.K), S, self.cfg.crop_pad)
+            crop = crop_camera(self.K, sphere_box(T, self.objs[i].frame, self.K), S, self.cfg.crop_pad)
         except ValueError as e:
             return str(e)
         mask = None if d.mask is None else warp_to_crop(np.asarray(d.mask, np.float32), crop, cv2.INTER_LINEAR)
-        pixels = None if self.provider.device.type == "cuda" else warp_to_crop(self.image, crop)
+        pixels = None if self.dev.type == "cuda" else warp_to_crop(self.image, crop)
         inside = patches_in_image(crop, hw, p)
         test_fg = inside if d.mask is None else inside & (mask_patch_fraction(d.mask, crop, p)[0] >= 0.5)
-        return _View(crop, pixels, inside, test_fg, mask,
-                     None if d.nocs is None else crop_nocs(d.nocs, crop))  # fmt: skip
+        return _View(j, crop, pixels, inside, test_fg, mask, None if d.nocs is None else crop_nocs(d.nocs, crop))
 
     def __call__(self, idx: np.ndarray, Ts: np.ndarray) -> _Obs:
-        S = self.cfg.crop_size
         k = len(idx)
         score, cand, why = np.zeros(k), [None] * k, [None] * k
-        views, keep = [], []
+        views: dict[int, _View] = {}
         for j, (i, T) in enumerate(zip(idx, Ts)):
-            v = self._view(int(i), T)
+            v = self._view(int(i), j, T)
             if isinstance(v, str):
                 why[j] = v
             else:
-                views.append(v)
-                keep.append(j)
-        if not keep:
-            return _Obs(score, cand, why)
-        Tc = np.stack([pose_to_crop(Ts[j], v.crop) for j, v in zip(keep, views)])
-        t0 = time.perf_counter()
-        rb = self.obj.render(np.stack([v.crop.K for v in views]), Tc, S, S)
-        self.timings["render"] += time.perf_counter() - t0
-        full = rb.mask.reshape(len(rb), -1).any(1)
-        for n in np.nonzero(~full)[0]:
-            why[keep[n]] = "the render at this pose is empty"
-        sel = np.nonzero(full)[0]
-        if len(sel):
-            rb = RenderBatch(rb.rgb[sel], rb.depth[sel], rb.xyz[sel]) if len(sel) < len(rb) else rb
-            self._compare([keep[n] for n in sel], [views[n] for n in sel], Tc[sel], rb, score, cand, why)
+                views[j] = v
+        problems: list[tuple] = []
+        for group in _by_object(self.objs, idx):
+            vs = [views[j] for j in group if j in views]
+            if vs:
+                problems += self._observe_object(int(idx[vs[0].j]), vs, Ts, score, why)
+        self._solve(problems, cand, why)
         return _Obs(score, cand, why)
 
-    def _describe(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch):
+    def _observe_object(self, i0: int, vs: list[_View], Ts: np.ndarray, score: np.ndarray, why: list) -> list[tuple]:
+        """Render the instances ``vs`` of one object (that of instance i0) and compare: their scores (into score) and
+        PnP inputs."""
+        S, obj = self.cfg.crop_size, self.objs[i0]
+        Tc = np.stack([pose_to_crop(Ts[v.j], v.crop) for v in vs])
+        t0 = _clock(self.dev)
+        rb = obj.render(np.stack([v.crop.K for v in vs]), Tc, S, S)
+        self.timings["render"] += _clock(self.dev) - t0
+        full = rb.mask.reshape(len(rb), -1).any(1)
+        for n in np.nonzero(~full)[0]:
+            why[vs[n].j] = "the render at this pose is empty"
+        sel = np.nonzero(full)[0]
+        if not len(sel):
+            return []
+        if len(sel) < len(rb):
+            rb, vs, Tc = RenderBatch(rb.rgb[sel], rb.depth[sel], rb.xyz[sel]), [vs[n] for n in sel], Tc[sel]
+        return self._compare(vs, Tc, rb, obj, int(self.dets[i0].obj_id), score)
+
+    def _describe(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch, frame, obj_id: int):
         """Descriptors of the B test crops (rows 0..B-1) and, for the sub-patch step, of the renders as images (rows
         B..2B-1), against the renders as a B-view template set (view n = instance n)."""
-        cfg, dev, frame = self.cfg, self.provider.device, self.obj.frame
+        cfg, dev = self.cfg, self.dev
         B = len(views)
         # level 0 / vertex 0: the views have no icosphere meaning (nothing here asks for neighbours)
-        ts = TemplateSet(obj_id=int(self.dets[0].obj_id), rgb=rb.rgb, depth=rb.depth, mask=rb.mask,
-                         nocs=rb.nocs(frame), K=np.stack([v.crop.K for v in views]), poses=Tc, frame=frame, level=0,
+        ts = TemplateSet(obj_id=obj_id, rgb=rb.rgb, depth=rb.depth, mask=rb.mask, nocs=rb.nocs(frame),
+                         K=np.stack([v.crop.K for v in views]), poses=Tc, frame=frame, level=0,
                          view_vertex=np.zeros(B, np.int64))  # fmt: skip
         emb = self.provider.encode_templates(ts)
-        if dev.type == "cuda":  # one upload of the image, every crop in one grid_sample (the pipeline's crops)
+        if dev.type == "cuda":  # every crop in one grid_sample of the image uploaded once (the pipeline's crops)
             from .crops import image_to_tensor, warp_to_crops
 
-            x = warp_to_crops(image_to_tensor(self.image, dev), [v.crop for v in views])
+            if self._image_t is None:
+                self._image_t = image_to_tensor(self.image, dev)
+            x = warp_to_crops(self._image_t, [v.crop for v in views])
         else:
             x = torch.from_numpy(np.stack([v.pixels for v in views])).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
         if cfg.subpatch:
@@ -511,23 +540,23 @@ class _RgbObserver:
         nocs: list = [v.nocs for v in views]
         crops = [CropCamera(v.crop.K, np.eye(3), v.crop.K, S) for v in views]
         if cfg.subpatch:
-            nocs += list(np.where(rb.mask[..., None], rb.nocs(frame), np.nan))
+            nocs += list(np.where(rb.mask[..., None], ts.nocs, np.nan))
             crops += crops
         if any(n is None for n in nocs):
             nocs = [None] * len(nocs)
-        obj_id = int(self.dets[0].obj_id)
         rows = [(Detection(obj_id, np.zeros(4), nocs=n), c) for n, c in zip(nocs, crops)]
         return self.provider.describe(x, rows, emb, {})
 
-    def _compare(self, js: list[int], views: list[_View], Tc: np.ndarray, rb: RenderBatch, score: np.ndarray,
-                 cand: list, why: list) -> None:  # fmt: skip
-        """Scores and candidate poses of instances ``js`` (written into score / cand / why)."""
-        cfg, p, dev = self.cfg, self.patch, self.provider.device
-        B, S = len(js), cfg.crop_size
-        t0 = time.perf_counter()
-        desc = self._describe(views, Tc, rb)
-        self.timings["describe"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
+    def _compare(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch, obj, obj_id: int, score: np.ndarray
+                 ) -> list[tuple]:  # fmt: skip
+        """Scores (written into score) and PnP inputs (batch position, crop, render pose, render depth, matches
+        [m, 4] test patch, render patch, sub-patch offset x, y, max depth jump) of one object's instances."""
+        cfg, p, dev = self.cfg, self.patch, self.dev
+        B, S = len(views), cfg.crop_size
+        t0 = _clock(dev)
+        desc = self._describe(views, Tc, rb, obj.frame, obj_id)
+        t1 = _clock(dev)
+        self.timings["describe"] += t1 - t0
         inside = np.stack([v.inside for v in views])
         test_fg = np.stack([v.test_fg for v in views])
         rows = torch.arange(B, device=dev).repeat(2 if cfg.subpatch else 1)  # render of each row
@@ -563,33 +592,33 @@ class _RgbObserver:
             keep = ok | few[b]
             b, tp, q, off = b[keep], tp[keep], q[keep], off[keep]
         host = torch.cat([b[:, None].float(), tp[:, None].float(), q[:, None].float(), off.float()], 1).cpu().numpy()
-        self.timings["match"] += time.perf_counter() - t0
-        for n, (j, v) in enumerate(zip(js, views)):
-            score[j] = aligned[n] if v.mask is None else 0.5 * (aligned[n] + _soft_iou(rb.mask[n], v.mask))
-        self._solve(js, [v.crop for v in views], Tc, rb.depth, host, cand, why)
+        self.timings["match"] += time.perf_counter() - t1
+        jump = cfg.max_depth_jump * obj.frame.radius
+        out = []
+        for n, v in enumerate(views):
+            score[v.j] = aligned[n] if v.mask is None else 0.5 * (aligned[n] + _soft_iou(rb.mask[n], v.mask))
+            out.append((v.j, v.crop, Tc[n], rb.depth[n], host[host[:, 0] == n, 1:], jump))
+        return out
 
-    def _solve(self, js: list[int], crops: list[CropCamera], Tc: np.ndarray, depth: np.ndarray, host: np.ndarray,
-               cand: list, why: list) -> None:  # fmt: skip
-        """Lift the matched render pixels (host rows: instance, test patch, render patch, offset x, y) and solve."""
+    def _solve(self, problems: list[tuple], cand: list, why: list) -> None:
+        """Lift the matched render pixels of every instance (``_compare``'s PnP inputs) and solve them together."""
         cfg, p, S = self.cfg, self.patch, self.cfg.crop_size
         centres = patch_centres((S // p, S // p), p)
-        jump = cfg.max_depth_jump * self.obj.frame.radius
-        problems, owners = [], []
         t0 = time.perf_counter()
-        for n, j in enumerate(js):
-            h = host[host[:, 0] == n]
-            tp, q = h[:, 1].astype(np.int64), h[:, 2].astype(np.int64)
-            X, ok = lift_pixels(depth[n], crops[n].K, Tc[n], centres[q] + p * h[:, 3:5], jump)
+        pnp, owners = [], []
+        for j, crop, Tc, depth, h, jump in problems:
+            tp, q = h[:, 0].astype(np.int64), h[:, 1].astype(np.int64)
+            X, ok = lift_pixels(depth, crop.K, Tc, centres[q] + p * h[:, 2:4], jump)
             if ok.sum() >= max(4, cfg.pnp.min_correspondences):
-                problems.append((X[ok], centres[tp[ok]], crops[n].K))
-                owners.append((j, n))
+                pnp.append((X[ok], centres[tp[ok]], crop.K))
+                owners.append((j, crop))
             else:
                 why[j] = f"{int(ok.sum())} matches with a 3D point"
-        for (j, n), r in zip(owners, _solve_pnp(problems, cfg.pnp, self.provider.device)):
+        for (j, crop), r in zip(owners, _solve_pnp(pnp, cfg.pnp, self.dev)):
             if r.success:
                 T = np.eye(4)
                 T[:3, :3], T[:3, 3] = r.R, r.t
-                cand[j] = pose_from_crop(T, crops[n])
+                cand[j] = pose_from_crop(T, crop)
             else:
                 why[j] = f"PnP: {r.reason}"
         self.timings["pnp"] += time.perf_counter() - t0
@@ -610,12 +639,13 @@ def _solve_pnp(problems: list, cfg: PnPConfig, device: torch.device) -> list[PnP
 # depth: ICP
 # --------------------------------------------------------------------------------------------------------------------
 class _DepthObserver:
-    """Render the surface at the given poses, score them against the depth image and run ICP from them."""
+    """Render the surface at the given poses (per object), score them against the depth image and run ICP from them
+    (all instances in one call)."""
 
-    def __init__(self, depth: np.ndarray, K: np.ndarray, dets, obj, cfg: RefineConfig, timings: dict[str, float],
+    def __init__(self, depth: np.ndarray, K: np.ndarray, dets, objs, cfg: RefineConfig, timings: dict[str, float],
                  device: torch.device) -> None:  # fmt: skip
         self.dev = device
-        self.K, self.obj, self.cfg, self.timings = K, obj, cfg, timings
+        self.K, self.objs, self.cfg, self.timings = K, objs, cfg, timings
         H, W = depth.shape
         self.depth = torch.from_numpy(depth).to(self.dev, torch.float64)
         masks = []
@@ -630,29 +660,43 @@ class _DepthObserver:
             masks.append(m)
         self.masks = torch.from_numpy(np.stack(masks)).to(self.dev)
         self.Kt = torch.from_numpy(K).to(self.dev, torch.float64)
-        r = float(obj.frame.radius)
-        self.radius = r
-        self.sigma = cfg.icp.inlier_mm if cfg.icp.inlier_mm is not None else 0.03 * r
+        self.radius = np.array([float(o.frame.radius) for o in objs])
+        self.sigma = np.full(len(objs), cfg.icp.inlier_mm, float) if cfg.icp.inlier_mm is not None else 0.03 * self.radius
+
+    def _surface(self, idx: np.ndarray, Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Model points, normals [k, n, 3] and valid [k, n] of the surface each instance's render shows at Ts (no
+        points where the pose has no crop camera)."""
+        cfg, S, n = self.cfg, self.cfg.depth_render_size, self.cfg.icp.max_points
+        P, N, V = np.zeros((len(idx), n, 3)), np.zeros((len(idx), n, 3)), np.zeros((len(idx), n), bool)
+        for group in _by_object(self.objs, idx):
+            obj = self.objs[int(idx[group[0]])]
+            crops, js = [], []
+            for j in group:
+                try:
+                    crops.append(crop_camera(self.K, sphere_box(Ts[j], obj.frame, self.K), S, cfg.crop_pad))
+                    js.append(j)
+                except ValueError:  # the object reaches the camera: nothing to fit
+                    pass
+            if not js:
+                continue
+            Tc = np.stack([pose_to_crop(Ts[j], c) for j, c in zip(js, crops)])
+            rb = obj.render(np.stack([c.K for c in crops]), Tc, S, S)
+            P[js], N[js], V[js] = surface_points(rb.xyz, rb.depth, Tc, n, cfg.max_depth_jump * obj.frame.radius)
+        return P, N, V
 
     def __call__(self, idx: np.ndarray, Ts: np.ndarray) -> _Obs:
-        cfg, S = self.cfg, self.cfg.depth_render_size
-        k = len(idx)
-        t0 = time.perf_counter()
-        crops = [crop_camera(self.K, sphere_box(T, self.obj.frame, self.K), S, cfg.crop_pad) for T in Ts]
-        Tc = np.stack([pose_to_crop(T, c) for T, c in zip(Ts, crops)])
-        rb = self.obj.render(np.stack([c.K for c in crops]), Tc, S, S)
-        P, N, V = surface_points(rb.xyz, rb.depth, Tc, cfg.icp.max_points, cfg.max_depth_jump * self.radius)
-        self.timings["render"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        f = lambda a: torch.from_numpy(a).to(self.dev)  # noqa: E731
+        cfg, k = self.cfg, len(idx)
+        t0 = _clock(self.dev)
+        P, N, V = self._surface(idx, Ts)
+        t1 = _clock(self.dev)
+        self.timings["render"] += t1 - t0
+        f = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(self.dev)  # noqa: E731
         P, N, V, T = f(P), f(N), f(V), f(Ts.astype(np.float64))
         masks = self.masks[torch.from_numpy(idx).to(self.dev)]
-        sig = torch.full((k,), self.sigma, dtype=torch.float64, device=self.dev)
-        score = depth_fit_score(P, N, V, T, self.depth, self.Kt, masks, sig).cpu().numpy()
-        rad = torch.full((k,), self.radius, dtype=torch.float64, device=self.dev)
-        res = icp_point_to_plane(P, N, V, T, self.depth, self.Kt, masks, rad, cfg.icp)
+        score = depth_fit_score(P, N, V, T, self.depth, self.Kt, masks, f(self.sigma[idx])).cpu().numpy()
+        res = icp_point_to_plane(P, N, V, T, self.depth, self.Kt, masks, f(self.radius[idx]), cfg.icp)
         Tn, inl = res.T.cpu().numpy(), res.inliers.cpu().numpy()
-        self.timings["icp"] += time.perf_counter() - t0
+        self.timings["icp"] += time.perf_counter() - t1
         ok = (inl >= cfg.icp.min_points) & np.isfinite(Tn).all(axis=(1, 2))
         cand = [Tn[j] if ok[j] else None for j in range(k)]
         why = [None if ok[j] else f"ICP: {int(inl[j])} associated points (need {cfg.icp.min_points})" for j in range(k)]
