@@ -80,9 +80,9 @@ def _stats(errs: list[tuple[float, float, float]]) -> dict:
     if not errs:
         return {"n_errors": 0}
     e = np.asarray(errs)
-    return {"n_errors": len(e), "rot_deg_median": float(np.median(e[:, 0])), "trans_mm_median": float(np.median(e[:, 1])),
-            "ray_mm_median": float(np.median(e[:, 2])), "rot_deg_max": float(e[:, 0].max()),
-            "trans_mm_max": float(e[:, 1].max())}  # fmt: skip
+    med = np.median(e, axis=0)
+    return {"n_errors": len(e), "rot_deg_median": float(med[0]), "trans_mm_median": float(med[1]),
+            "ray_mm_median": float(med[2]), "rot_deg_max": float(e[:, 0].max()), "trans_mm_max": float(e[:, 1].max())}
 
 
 def _perturb(T: np.ndarray, deg: float, mm: float, rng: np.random.Generator) -> np.ndarray:
@@ -217,12 +217,12 @@ def _selection(ds, args) -> tuple[list[tuple[int, int]], list[int], str | None]:
 
 
 def _objects(kind: str, ds, ids: list[int], args, size: int) -> dict:
-    """{obj_id: (TemplateSet, Renderable)} of one object kind (templates cached under OUT/templates)."""
+    """{obj_id: (TemplateSet, Renderable)} of one object kind (templates cached under ``--template-cache``)."""
     from opformer_mf.templates.renderable import renderable_for_templates
     from opformer_mf.templates.template_set import TemplateSet
     from opformer_mf.workflows.evaluation import cad_templates_for_dataset, nerf_templates_for_dataset
 
-    cache = args.out / "templates"
+    cache = args.template_cache or args.out / "templates"
     t0 = time.perf_counter()
     if kind == "cad":
         dirs = cad_templates_for_dataset(ds.root, cache, level=args.level, size=size, obj_ids=ids)
@@ -447,6 +447,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="only these objects (comma-separated ids)")
     g.add_argument("--max-images", type=int, default=None, help="only the first N target images")
     g.add_argument("--level", type=int, default=1, help="template icosphere level")
+    g.add_argument("--template-cache", type=Path, default=None, help="CAD / NeRF templates (default OUT/templates)")
     g.add_argument("--nerf-preset", default="tiny")
     g.add_argument("--nerf-steps", type=int, default=None)
     g.add_argument("--nerf-views", type=int, default=24, help="synthetic capture views per hemisphere")

@@ -3,7 +3,8 @@
 One entry point, :func:`refine`, for every caller (the ``estimate`` workflow, BOP runs, the Python API). The object
 is a :class:`opformer_mf.templates.renderable.Renderable` (the CAD mesh, or the NeRF of onboarding).
 
-RGB render-and-compare (``mode="rgb"``), per iteration and batched over the instances of one object:
+RGB render-and-compare (``mode="rgb"``), per iteration, for every instance of the image at once (renders and
+descriptors in one call per object, PnP in one call for all):
 
 1. A virtual crop camera looks at the object's bounding sphere projected at the current pose (``crop_camera`` of the
    sphere's box); the image is cropped with it and the object rendered with it, so the render is a template at
@@ -21,7 +22,8 @@ RGB render-and-compare (``mode="rgb"``), per iteration and batched over the inst
    plane), and the project's PnP (RANSAC + LM polish) solves the pose from the test patch centres.
 
 Depth (``mode="depth"``): point-to-plane ICP (:mod:`.icp`) of the surface the render shows at the current pose to
-the observed depth inside the detection mask (or box), robust to occluders and background.
+the observed depth inside the detection mask (or box), robust to occluders and background; one ICP call for every
+instance of the image.
 
 Every update is kept only when a score that uses no ground truth rises (``min_gain``): RGB, the similarity of each
 crop patch to the render patch at the same place over the render's foreground (relative to the render's similarity
@@ -661,7 +663,8 @@ class _DepthObserver:
         self.masks = torch.from_numpy(np.stack(masks)).to(self.dev)
         self.Kt = torch.from_numpy(K).to(self.dev, torch.float64)
         self.radius = np.array([float(o.frame.radius) for o in objs])
-        self.sigma = np.full(len(objs), cfg.icp.inlier_mm, float) if cfg.icp.inlier_mm is not None else 0.03 * self.radius
+        inlier = cfg.icp.inlier_mm
+        self.sigma = 0.03 * self.radius if inlier is None else np.full(len(objs), inlier, float)
 
     def _surface(self, idx: np.ndarray, Ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Model points, normals [k, n, 3] and valid [k, n] of the surface each instance's render shows at Ts (no

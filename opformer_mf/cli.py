@@ -281,8 +281,9 @@ def _add_estimate(sub) -> None:
     p.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
     r = p.add_argument_group("refinement (after the coarse pose)")
     r.add_argument("--refine", choices=REFINE_MODES, metavar="MODE", default="none",
-                   help="none, rgb, depth or auto. rgb: render the object at the pose and match the image to the render; depth: ICP of the "
-                        "rendered surface to --depth; auto: depth when given, else rgb when the object renders "
+                   help="none, rgb, depth or auto. rgb: render the object at the pose and match the image to the "
+                        "render; depth: ICP of the rendered surface to --depth; auto: depth when given, else rgb when "
+                        "the object renders "
                         "(default none). A refined pose is kept only when a score without ground truth rises")
     r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="pose updates at most (default 3)")
     r.add_argument("--depth", type=Path, default=None, metavar="PNG", help="16-bit depth image of --image")
@@ -446,7 +447,8 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
     r.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
     r.add_argument("--refine", choices=REFINE_MODES, metavar="MODE", default="none",
-                   help="none, rgb, depth or auto: pose refinement after PnP (as estimate's --refine; depth uses the test images' depth)")
+                   help="none, rgb, depth or auto: pose refinement after PnP (as estimate's --refine; depth uses the "
+                        "test images' depth)")
     r.add_argument("--refine-iters", type=int, default=3, metavar="N", help="refinement updates at most (default 3)")
     r.add_argument("--device", default="auto", help=DEVICE_HELP)
     r.set_defaults(func=_cmd_bop_run)
