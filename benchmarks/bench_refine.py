@@ -272,15 +272,14 @@ def _with_oracle_nocs(rec, dets: list[Detection], gt_idx: list[int], gt_masks, m
 
 def _run_images(args, ds, images, ids, objs: dict, est, source: str, meshes: dict) -> tuple[dict, dict, dict, int]:
     """Coarse poses and their refinements on every image: (BOP rows, pose errors, seconds and steps, detections)."""
-    from opformer_mf.bop.results import pose_row
-    from opformer_mf.workflows.evaluation import default_detections_path, image_detections
-    from opformer_mf.bop.results import read_detections_json
+    from opformer_mf.bop.results import default_detections_file, pose_row, read_detections_json
     from opformer_mf.templates.renderer import Renderer
+    from opformer_mf.workflows.evaluation import dataset_name, image_detections
 
     default = None
-    if source == "default":
+    if source == "default":  # the file bop run reads
         default = {}
-        for d in read_detections_json(default_detections_path(ds, "test")):
+        for d in read_detections_json(default_detections_file(ds.root, dataset_name(ds), "test")):
             default.setdefault((d.scene_id, d.im_id), []).append(d)
     renderers: dict[tuple[int, int], Renderer] = {}
     rows = {m: [] for m in MODES}
