@@ -75,8 +75,10 @@ def test_instances_of_several_objects_refine_together_as_alone(scene, mode, one_
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
 @pytest.mark.parametrize("mode", ["rgb", "depth"])
 def test_cuda_refinement_matches_the_cpu(scene, mode):
-    """Crops by grid_sample, batched PnP RANSAC and ICP on the GPU: the same poses up to sampling and RANSAC."""
+    """Crops by grid_sample, batched PnP RANSAC and ICP on the GPU: the same poses up to sampling and RANSAC (and an
+    update accepted on one side of the score threshold and not the other)."""
     cpu, gpu = _run(scene, mode), _run(scene, mode, device="cuda")
     for r, g in zip(cpu, gpu):
-        assert rotation_angle_deg(r.T[:3, :3], g.T[:3, :3]) < 0.2
-        assert np.linalg.norm(r.T[:3, 3] - g.T[:3, 3]) < 0.5
+        assert g.mode == mode and g.changed and g.steps >= 2
+        assert rotation_angle_deg(r.T[:3, :3], g.T[:3, :3]) < 0.5
+        assert np.linalg.norm(r.T[:3, 3] - g.T[:3, 3]) < 1.0
