@@ -20,6 +20,7 @@ from opformer_mf.files import DataError
 
 log = logging.getLogger(__name__)
 
+MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")  # the mesh files load_mesh reads
 DEFAULT_GREY = 0.7  # albedo of meshes that carry neither texture nor colours
 _METRES_DIAGONAL_MM = 5.0  # a bbox diagonal below this (in "mm") is almost surely a model in metres
 _MAX_ATLAS_SIDE = 8192

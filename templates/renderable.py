@@ -21,15 +21,14 @@ from opformer_mf.files import DataError
 from opformer_mf.geometry import check_K
 from opformer_mf.nocs import ObjectFrame, object_frame_from_points
 
-from .mesh import Mesh, load_mesh
+from .mesh import MESH_SUFFIXES, Mesh, load_mesh
 from .template_set import OBJECT_KEY, TemplateSet
 
-__all__ = ["MESH_SUFFIXES", "MeshRenderable", "NerfRenderable", "RenderBatch", "Renderable", "RenderableError",
+__all__ = ["MeshRenderable", "NerfRenderable", "RenderBatch", "Renderable", "RenderableError",
            "find_object_file", "load_renderable", "renderable_for_templates", "renderables_for"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
-MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
 _ZIP_MAGIC = b"PK\x03\x04"  # torch.save's default container
 
 

@@ -147,7 +147,7 @@ class Validator:
         """PoseEstimator on every validation crop (its ground-truth visible box as the detection): sample index ->
         T_crop_from_obj [4, 4], or None when it failed."""
         from opformer_mf.estimator.pipeline import Detection, EstimatorConfig, PoseEstimator
-        from opformer_mf.synthetic.scenes import mask_box
+        from opformer_mf.bop.results import mask_bbox
 
         # float32 backbone: the estimator would otherwise cast the model being trained to bf16 in place
         cfg = EstimatorConfig(crop_size=self.size, autocast=self.amp, backbone_dtype="float32")
@@ -160,7 +160,7 @@ class Validator:
             mask = self.samples["mask"][i]
             if obj not in self.templates or not mask.any():
                 continue
-            r = est.estimate(self.samples["rgb"][i], self.samples["K"][i], [Detection(obj + 1, mask_box(mask))])[0]
+            r = est.estimate(self.samples["rgb"][i], self.samples["K"][i], [Detection(obj + 1, mask_bbox(mask))])[0]
             out[i] = r.T if r.success else None
         return out
 

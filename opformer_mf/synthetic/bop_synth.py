@@ -42,7 +42,7 @@ from typing import Sequence
 
 import numpy as np
 
-from opformer_mf.templates.mesh import Mesh, load_mesh
+from opformer_mf.templates.mesh import MESH_SUFFIXES, Mesh, load_mesh
 from opformer_mf.geometry import random_rotation
 
 from opformer_mf.templates.renderer import Light, Renderer
@@ -683,7 +683,6 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
 # ----------------------------------------------------------------------------------------------------------------------
 # command line (wired into `opformer-mf bop` by opformer_mf/cli.py)
 # ----------------------------------------------------------------------------------------------------------------------
-_MESH_EXTS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
 
 
 def expand_mesh_paths(paths: Sequence[Path]) -> tuple[list[Path], list[int] | None]:
@@ -694,9 +693,9 @@ def expand_mesh_paths(paths: Sequence[Path]) -> tuple[list[Path], list[int] | No
     for p in map(Path, paths):
         if p.is_dir():
             bop = sorted(q for q in p.glob("obj_*.ply") if re.fullmatch(r"obj_\d+\.ply", q.name))
-            found = bop or sorted(q for q in p.iterdir() if q.suffix.lower() in _MESH_EXTS and q.is_file())
+            found = bop or sorted(q for q in p.iterdir() if q.suffix.lower() in MESH_SUFFIXES and q.is_file())
             if not found:
-                raise FileNotFoundError(f"{p}: folder holds no mesh files ({', '.join(_MESH_EXTS)})")
+                raise FileNotFoundError(f"{p}: folder holds no mesh files ({', '.join(MESH_SUFFIXES)})")
             files += found
             ids += [int(q.stem[4:]) if bop else None for q in found]
         else:

@@ -32,14 +32,14 @@ import numpy as np
 from opformer_mf.files import DataError
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.synthetic.procedural import FAMILIES
+from opformer_mf.templates.mesh import MESH_SUFFIXES
 
-__all__ = ["HELDOUT_OBJECT_SEED", "HELD_OUT_FAMILY", "MESH_EXTS", "OCCLUDER_SEED", "ObjectEntry",
+__all__ = ["HELDOUT_OBJECT_SEED", "HELD_OUT_FAMILY", "OCCLUDER_SEED", "ObjectEntry",
            "SyntheticDataError", "TRAIN_FAMILIES", "VAL_OBJECT_SEED", "build_object_table", "find_meshes",
            "load_object_mesh", "mesh_cache_path", "read_mesh_cache", "write_mesh_cache"]
 
 log = logging.getLogger(__name__)
 
-MESH_EXTS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 VAL_OBJECT_SEED = 1_000_000
 HELDOUT_OBJECT_SEED = 1_500_000
 OCCLUDER_SEED = 2_000_000
@@ -85,12 +85,12 @@ def find_meshes(folder: str | os.PathLike) -> list[Path]:
         found = sorted(root.glob(pattern))
         if found:
             return found
-    found = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTS)
+    found = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
     if not found:
-        found = sorted(p for p in root.glob("*/*") if p.is_file() and p.suffix.lower() in MESH_EXTS)
+        found = sorted(p for p in root.glob("*/*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
     if not found:
         raise SyntheticDataError(f"{root}: no meshes found (looked for GSO */meshes/model.obj, ShapeNet "
-                             f"*/models/model_normalized.obj and {'/'.join(MESH_EXTS)} files)")  # fmt: skip
+                             f"*/models/model_normalized.obj and {'/'.join(MESH_SUFFIXES)} files)")  # fmt: skip
     return found
 
 

@@ -25,11 +25,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from opformer_mf.bop.results import mask_bbox
 from opformer_mf.geometry import crop_camera, make_K, pose_to_crop, random_rotation, warp_to_crop
 from opformer_mf.synthetic.objects import (OCCLUDER_SEED, TRAIN_FAMILIES, ObjectEntry, SyntheticDataError,
                                            load_object_mesh, mesh_cache_path, read_mesh_cache)  # fmt: skip
 
-__all__ = ["DataConfig", "PATCH", "SceneGenerator", "mask_box"]
+__all__ = ["DataConfig", "PATCH", "SceneGenerator"]
 
 log = logging.getLogger(__name__)
 
@@ -92,12 +93,6 @@ def _pose(R: np.ndarray, center_obj: np.ndarray, position_cam: np.ndarray) -> np
     T[:3, :3] = R
     T[:3, 3] = position_cam - R @ center_obj
     return T
-
-
-def mask_box(mask: np.ndarray) -> np.ndarray:
-    """Box [x, y, w, h] (px, float64) around the True pixels of a non-empty mask [H, W]."""
-    v, u = np.nonzero(mask)
-    return np.array([u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1], np.float64)
 
 
 class _Backgrounds:
@@ -303,7 +298,7 @@ class SceneGenerator:
             vf = n_vis / max(full, 1)
             if vf < c.min_visib_fract:
                 continue
-            s = self._crop_sample(meshes, poses, int(j), entries[j], K, mask_box(visib) / vs, light, vf, image_id)
+            s = self._crop_sample(meshes, poses, int(j), entries[j], K, np.asarray(mask_bbox(visib), np.float64) / vs, light, vf, image_id)
             if s is not None:
                 out.append(s)
         return out
