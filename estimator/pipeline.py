@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from opformer_mf.bop.results import Detection, pose_row
+from opformer_mf.bop.results import Detection
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -87,7 +87,6 @@ __all__ = [
     "DescriptorProvider",
     "ModelProvider",
     "PoseEstimator",
-    "estimates_to_bop_rows",
     "mask_patch_fraction",
     "patches_in_image",
 ]
@@ -508,7 +507,7 @@ class PoseEstimator:
         finished = self._solve_states(insts, entry, states)
         for k, inst in enumerate(insts):
             if out[k] is None:
-                out[k] = self._choose(inst, entry, states[k], {**fails[k], **finished.get(k, {})})
+                out[k] = self._choose(inst, states[k], {**fails[k], **finished.get(k, {})})
         timings["pnp"] += time.perf_counter() - t0
         return [e for e in out if e is not None]
 
@@ -697,8 +696,7 @@ class PoseEstimator:
                 "groups": groups, "reasons": reasons, "num_fg": info["num_fg_patches"], "kept": views, "cfg": cfg,
                 "name": "classic"}  # fmt: skip
 
-    def _choose(self, inst: _Instance, entry: _ObjectEntry, states: dict[str, dict], results: dict[str, PoseEstimate]
-                ) -> PoseEstimate:  # fmt: skip
+    def _choose(self, inst: _Instance, states: dict[str, dict], results: dict[str, PoseEstimate]) -> PoseEstimate:
         """One matcher's result; for "both", the union of the two match sets decides and fits the pose.
 
         Each successful pose is scored on ALL correspondences: the fraction of the learned matches it explains (at
@@ -893,9 +891,3 @@ def _safe_pnp_batched(problems: list, cfg: PnPConfig, device: torch.device) -> l
         log.exception("solve_pnp_ransac_batched raised")
         return [PnPResult(False, np.eye(3), np.zeros(3), np.zeros(0, np.int64), f"{type(e).__name__}: {e}")
                 for _ in problems]
-
-
-def estimates_to_bop_rows(scene_id: int, im_id: int, estimates: Sequence[PoseEstimate], time_s: float = -1.0
-                          ) -> list[dict]:
-    """Successful estimates as BOP results rows (scene_id, im_id, obj_id, score, R, t, time); failures are skipped."""
-    return [pose_row(scene_id, im_id, e.obj_id, e.score, e.R, e.t, time_s) for e in estimates if e.success]

@@ -88,8 +88,7 @@ def check_box_in_image(box, width: int, height: int, what: str = "--bbox") -> No
         raise ValueError(f"{what} {x:g},{y:g},{w:g},{h:g}: lies wholly outside the {width}x{height} image")
 
 
-def load_detections(path: Path, scene_id: int | None = None, im_id: int | None = None,
-                    min_score: float = 0.0) -> list[Detection]:
+def load_detections(path: Path, scene_id: int | None = None, im_id: int | None = None) -> list[Detection]:
     """A BOP default-detections JSON (filtered to one image when ids are given) or a list of {obj_id, bbox[, score]}."""
     raw = read_json(path)
     if not isinstance(raw, list):
@@ -97,11 +96,8 @@ def load_detections(path: Path, scene_id: int | None = None, im_id: int | None =
     if raw and "category_id" in raw[0]:
         out = []
         for d in read_detections_json(path):
-            if (scene_id is not None and d.scene_id != scene_id) or (im_id is not None and d.im_id != im_id):
-                continue
-            if d.score < min_score:
-                continue
-            out.append(d)
+            if (scene_id is None or d.scene_id == scene_id) and (im_id is None or d.im_id == im_id):
+                out.append(d)
         return out
     out = []
     for i, d in enumerate(raw):

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from opformer_mf.estimator.embedding_cache import EmbeddingCache, cache_file, default_cache_dir
 from opformer_mf.estimator.overlay import draw_pose_overlay
 from opformer_mf.estimator.oracle import OracleConfig, OracleProvider, viewpoint_of
-from opformer_mf.estimator.pipeline import Detection, EstimatorConfig, PoseEstimator, estimates_to_bop_rows
+from opformer_mf.estimator.pipeline import Detection, EstimatorConfig, PoseEstimator
 from opformer_mf.estimator.pnp import PnPConfig, PoseEstimate
 from opformer_mf.geometry import crop_camera, icosphere, make_K, pose_from_crop, pose_to_crop, rotation_angle_deg
 from opformer_mf.templates.cad import templates_from_mesh
@@ -215,8 +215,6 @@ def test_batched_instances_equal_single_runs(renderer, objects, oracle):
         assert b.inliers == single.inliers
     for e, T in zip(batch, (T1, T2, T1)):
         assert rotation_angle_deg(e.R, T[:3, :3]) < 3.0 and np.linalg.norm(e.t - T[:3, 3]) < 0.02 * T[2, 3]
-    rows = estimates_to_bop_rows(3, 7, batch, time_s=0.5)
-    assert len(rows) == 3 and rows[0]["scene_id"] == 3 and len(rows[0]["R"]) == 9
 
 
 # ------------------------------------------------------------------------------------------------ failures

@@ -111,7 +111,7 @@ def estimate_image_record(est, plan: RunPlan, cfg: BopRunConfig, key: ImageKey,
             "timings": dict(est.last_timings) if inputs else {}, "refine": refined}  # fmt: skip
 
 
-def add_all_templates(est, sets: dict[int, TemplateSet], cfg: BopRunConfig, ranks: Ranks, journal: Journal) -> None:
+def add_all_templates(est, sets: dict[int, TemplateSet], ranks: Ranks, journal: Journal) -> None:
     """Register every object's templates. Each rank first embeds its share (written to the run's embedding cache
     and journaled with the time it took), then, after a barrier, reads the others' from the cache."""
     mine = ranks.shard(sorted(sets))

@@ -81,7 +81,7 @@ def _work(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, devi
         if o not in sets and (ts := load_complete(cfg, o)) is not None:
             sets[o] = ts
     est, meta = build_run_estimator(cfg, device)
-    add_all_templates(est, sets, cfg, ranks, journal)
+    add_all_templates(est, sets, ranks, journal)
     t2 = time.perf_counter()
     n = run_estimation(est, plan, cfg, ranks, journal, done, sets)
     t3 = time.perf_counter()
