@@ -164,7 +164,7 @@ def nerf_templates_for_dataset(dataset_dir: str | Path, cache_dir: str | Path, l
         tdir = root / "templates"
         key = root / "model_sha256.txt"  # written last: its presence means the templates of this model are complete
         digest = _model_digest(ds, o)
-        if _cached_digest(tdir) is not None and key.is_file() and key.read_text().strip() == digest:
+        if key.is_file() and key.read_text().strip() == digest and _readable_set(tdir):
             out[int(o)] = tdir
             continue
         if root.exists():  # stale (another model, or an interrupted run): the NeRF must not resume from it
@@ -185,6 +185,14 @@ def _model_digest(ds: BopDataset, obj_id: int) -> str:
     if tex.is_file():
         h.update(tex.read_bytes())
     return h.hexdigest()[:16]
+
+
+def _readable_set(template_dir: Path) -> bool:
+    try:
+        read_metadata(template_dir)
+        return True
+    except (OSError, DataError):
+        return False
 
 
 def _cached_digest(template_dir: Path) -> str | None:

@@ -183,3 +183,20 @@ def test_cli_table_and_json(setup, tmp_path, capsys):
     assert capsys.readouterr().out.count("reused") == 2
     again = json.loads((out / "eval_bop.json").read_text())
     assert [r["AR"] for r in again["rows"]] == [r["AR"] for r in res["rows"]]
+
+
+def test_nerf_templates_are_made_once_per_model(setup, tmp_path, monkeypatch):
+    """A second call finds the complete NeRF TemplateSets of the same models and onboards nothing again."""
+    import opformer_mf.workflows.onboard as onboard
+    from opformer_mf.workflows.evaluation import nerf_templates_for_dataset
+
+    ds_dir, _, _, _ = setup
+    kw = dict(level=0, size=32, obj_ids=[1], preset="tiny", device="cpu", capture_size=48, n_views=12, steps=150)
+    first = nerf_templates_for_dataset(ds_dir, tmp_path / "nerf", **kw)
+    assert first[1].is_dir()
+
+    def fail(*a, **k):
+        raise AssertionError("onboarded again")
+
+    monkeypatch.setattr(onboard, "onboard_views", fail)
+    assert nerf_templates_for_dataset(ds_dir, tmp_path / "nerf", **kw) == first
