@@ -274,7 +274,8 @@ def match_descriptors_batched(
     dev = image.device
     B, L, P, d = image.shape
     if templates.dim() != 4 or templates.shape[0] not in (1, B) or templates.shape[1] != L or templates.shape[3] != d:
-        raise ValueError(f"template descriptors {tuple(templates.shape)} do not fit image descriptors {tuple(image.shape)}")
+        raise ValueError(f"template descriptors {tuple(templates.shape)} do not fit image descriptors "
+                         f"{tuple(image.shape)}")  # fmt: skip
     template_fg = template_fg.to(dev).bool().reshape(-1)
     M = template_fg.numel()
     fg_index = template_fg.nonzero().squeeze(1) if template_fg_index is None else template_fg_index.to(dev)  # [M_fg]

@@ -351,8 +351,9 @@ class PoseEstimator:
         if not ts.mask.any():
             reason = f"templates of object {ts.obj_id} have no foreground (every template mask is empty)"
             log.warning("add_templates: %s", reason)
-            entry = _ObjectEntry(ts.obj_id, None, np.zeros((n, grid[0] * grid[1], 3)), np.zeros((n, grid[0] * grid[1]), bool),
-                                 nb, torch.zeros(n * grid[0] * grid[1], dtype=torch.bool, device=self.device), n, grid,
+            entry = _ObjectEntry(ts.obj_id, None, np.zeros((n, grid[0] * grid[1], 3)),
+                                 np.zeros((n, grid[0] * grid[1]), bool), nb,
+                                 torch.zeros(n * grid[0] * grid[1], dtype=torch.bool, device=self.device), n, grid,
                                  ts_fp, error=reason)  # fmt: skip
             self.objects[int(ts.obj_id)] = entry
             return entry
@@ -446,7 +447,8 @@ class PoseEstimator:
             kw = lambda i: {"det_index": i, "det_score": float(dets[i].score)}  # noqa: E731
             if entry is None:
                 for i in idxs:
-                    results[i] = PoseEstimate.failure(obj_id, f"no templates for object {obj_id} (add_templates)", **kw(i))
+                    results[i] = PoseEstimate.failure(obj_id, f"no templates for object {obj_id} (add_templates)",
+                                                      **kw(i))  # fmt: skip
                 continue
             if entry.error is not None:
                 for i in idxs:

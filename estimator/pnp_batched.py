@@ -438,7 +438,8 @@ def _round_sizes(total: int, round_size: int | str | Sequence[int] | None, devic
     """Hypotheses per adaptive-stop round: ``None`` = one round of ``total``; an int = rounds of that size; a sequence
     = those rounds (the last one repeated until ``total``); "auto": on CUDA one round (a round costs a fixed ~600
     kernel launches plus a host sync whatever its size, and 800 hypotheses x a few hundred points are nothing to a
-    data-centre GPU, so stopping early saves less than a second round costs), on the CPU rounds of 100 (cost ~ hypotheses)."""
+    data-centre GPU, so stopping early saves less than a second round costs), on the CPU rounds of 100 (cost ~
+    hypotheses)."""
     if round_size is None:
         return [total]
     if isinstance(round_size, str):

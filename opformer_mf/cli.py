@@ -70,7 +70,8 @@ def _verbose() -> argparse.ArgumentParser:
 # templates
 # ----------------------------------------------------------------------------------------------------------------------
 def _add_templates(sub) -> None:
-    p = sub.add_parser("templates", parents=[_verbose()], help="make TemplateSets (RGB, depth, NOCS at icosphere views)")
+    p = sub.add_parser("templates", parents=[_verbose()],
+                       help="make TemplateSets (RGB, depth, NOCS at icosphere views)")
     tsub = p.add_subparsers(dest="templates_cmd", required=True, metavar="{from-mesh}")
     m = tsub.add_parser(
         "from-mesh", parents=[_verbose()],

@@ -1,7 +1,8 @@
 """Cameras, poses, icosphere viewpoints and perspective crops.
 
-Conventions (docs/CONVENTIONS.md): millimetres, OpenCV cameras (x right, y down, z forward), poses are ``T_cam_from_obj``
-4x4 float64. Pixel (u, v) with integer u (column) and v (row) is the ray ``K^-1 [u, v, 1]`` (OpenCV pixel centres).
+Conventions (docs/CONVENTIONS.md): millimetres, OpenCV cameras (x right, y down, z forward), poses are
+``T_cam_from_obj`` 4x4 float64. Pixel (u, v) with integer u (column) and v (row) is the ray ``K^-1 [u, v, 1]``
+(OpenCV pixel centres).
 Everything here is numpy float64: these are small arrays where exactness matters more than speed.
 """
 
@@ -81,7 +82,8 @@ def check_pose(T: np.ndarray, where: str = "pose", tol: float = 1e-4) -> np.ndar
     R = T[:3, :3]
     err = np.abs(R @ R.T - np.eye(3)).max()
     if err > tol or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: rotation is not orthonormal with det +1 (|R R^T - I| = {err:.2e}, det = {np.linalg.det(R):.4f})")
+        raise ValueError(f"{where}: rotation is not orthonormal with det +1 (|R R^T - I| = {err:.2e}, "
+                         f"det = {np.linalg.det(R):.4f})")
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
         raise ValueError(f"{where}: last row of a pose must be [0, 0, 0, 1]")
     return T

@@ -136,7 +136,8 @@ def _load_frames(frames: list[_Frame], image_scale: float, source: str, obj_id: 
                             "(resized images? scale the intrinsics too)")  # fmt: skip
         if fr.mask is None:
             if alpha is None:
-                raise MaskNotFoundError(f"{fr.image}: no mask for this view (the image has no alpha channel{mask_hint})")
+                raise MaskNotFoundError(f"{fr.image}: no mask for this view (the image has no alpha "
+                                        f"channel{mask_hint})")  # fmt: skip
             mask = alpha
         else:
             if not fr.mask.is_file():
@@ -150,7 +151,8 @@ def _load_frames(frames: list[_Frame], image_scale: float, source: str, obj_id: 
             masks = np.zeros((len(frames), *rgb.shape[:2]), bool)
         elif rgb.shape != images.shape[1:]:
             raise DataError(f"{fr.image}: image is {W}x{H}, unlike the first view {frames[0].image} "
-                            f"({images.shape[2]}x{images.shape[1]} after scaling); all views must share one size")  # fmt: skip
+                            f"({images.shape[2]}x{images.shape[1]} after scaling); all views must share one "
+                            "size")  # fmt: skip
         images[i], masks[i] = rgb, mask
         Ks.append(K)
         names.append(str(fr.image))
@@ -467,8 +469,8 @@ def _mask_in_dir(masks_dir: Path, rel: str, where: str, flat: bool = False) -> P
     for p in cands:
         if p.is_file():
             return p
-    raise MaskNotFoundError(f"{cands[1]}: mask not found (nor {', '.join(sorted({c.name for c in cands} - {cands[1].name}))}) "
-                            f"for {where}")  # fmt: skip
+    others = ", ".join(sorted({c.name for c in cands} - {cands[1].name}))
+    raise MaskNotFoundError(f"{cands[1]}: mask not found (nor {others}) for {where}")
 
 
 def read_transforms_json(path: str | os.PathLike, scale_mm_per_unit: float, masks_dir: str | os.PathLike | None = None,

@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 from opformer_mf.synthetic.objects import (HELD_OUT_FAMILY, TRAIN_FAMILIES, ObjectEntry, build_object_table,
-                                           find_meshes, load_object_mesh, mesh_cache_path, write_mesh_cache)  # fmt: skip
+                                           find_meshes, load_object_mesh, mesh_cache_path,
+                                           write_mesh_cache)  # fmt: skip
 from opformer_mf.synthetic.procedural import FAMILIES
 from opformer_mf.synthetic.scenes import PATCH, DataConfig, SceneGenerator
 

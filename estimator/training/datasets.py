@@ -282,7 +282,8 @@ class OnlineTrainingSet(IterableDataset):
         try:
             while True:
                 if image % self.cfg.shard_images == 0:
-                    subset = [objects[i] for i in rng.choice(len(objects), min(len(objects), self.cfg.objects_per_shard),
+                    subset = [objects[i] for i in rng.choice(len(objects),
+                                                             min(len(objects), self.cfg.objects_per_shard),
                                                              replace=False)]  # fmt: skip
                 for s in gen.samples(subset, image_id=image):
                     yield make_item(s, store, self.item, rng)

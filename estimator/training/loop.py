@@ -216,7 +216,8 @@ class _Run:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.metrics_path = self.run_dir / "metrics.jsonl"
-        atomic_write_json(self.run_dir / "config.json", {"train": self.cfg.to_dict(), "model": self.model.config.to_dict(),
+        atomic_write_json(self.run_dir / "config.json", {"train": self.cfg.to_dict(),
+                                                         "model": self.model.config.to_dict(),
                                                          "data": self.data_cfg.to_dict()}, indent=1)  # fmt: skip
         if self.metrics_path.is_file():
             for line in self.metrics_path.read_text().splitlines():
@@ -385,7 +386,8 @@ class _Run:
             print(f"train: {step} steps ({step - self.start} this job, {self.samples_seen} samples, world "
                   f"{info.world}) in {summary['seconds']:.1f} s; final loss {summary['final_loss']}; ranks in sync: "
                   f"{in_sync}; model {mf} ({size_mb:.1f} MB); "
-                  + (", ".join(f"{k} {v:.3f}" for k, v in self.last_val.items()) if self.last_val else "no validation"))  # fmt: skip
+                  + (", ".join(f"{k} {v:.3f}" for k, v in self.last_val.items())
+                     if self.last_val else "no validation"))  # fmt: skip
         return summary
 
 
@@ -457,7 +459,8 @@ def _schedule_args(p: argparse.ArgumentParser, d: TrainConfig) -> None:
                    "fraction of that time when it is ahead of the step count, so a time-limited run still ends at "
                    "--min-lr (set --steps high)")  # fmt: skip
     g.add_argument("--job-minutes", type=float, default=None, help="stop THIS job after this much training time "
-                   "(state and model written); the next job resumes (--max-minutes is the whole run's budget)")  # fmt: skip
+                   "(state and model written); the next job resumes (--max-minutes is the whole run's "
+                   "budget)")  # fmt: skip
     g.add_argument("--job-steps", type=int, default=None, help="stop THIS job after this many steps (the schedule "
                    "still spans --steps)")  # fmt: skip
 
@@ -466,7 +469,8 @@ def _model_args(p: argparse.ArgumentParser, d: TrainConfig) -> None:
     g = p.add_argument_group("model and loss")
     g.add_argument("--model-preset", choices=("tiny", "small", "large"), default=d.model_preset,
                    help="tiny: tests (0.26 M params); small: ViT-192x6 from scratch + d=144 (5.8 M, 11 MiB fp16); "
-                   f"large: the paper, frozen DINOv2 ViT-L + d=576 (needs --backbone-weights) (default {d.model_preset})")  # fmt: skip
+                   "large: the paper, frozen DINOv2 ViT-L + d=576 (needs --backbone-weights) "
+                   f"(default {d.model_preset})")  # fmt: skip
     g.add_argument("--vit-depth", type=int, default=None, help="override the preset's ViT depth (a deeper variant "
                    "of the small preset)")  # fmt: skip
     g.add_argument("--backbone-weights", default=None, help="local DINOv2 / timm ViT checkpoint (frozen by default)")
@@ -484,7 +488,8 @@ def _model_args(p: argparse.ArgumentParser, d: TrainConfig) -> None:
                    help="weights of the template->image and image->template terms (default 1 1)")  # fmt: skip
     g.add_argument("--loss-layers", choices=("each", "concat", "last"), default=d.loss_layers,
                    help="each: mean of the loss over the output decoder layers; concat: one loss on the layer-averaged "
-                   "similarity that matching uses (3x fewer loss evaluations); last: last layer only (default each)")  # fmt: skip
+                   "similarity that matching uses (3x fewer loss evaluations); last: last layer only "
+                   "(default each)")  # fmt: skip
     g.add_argument("--tol-factor", type=float, default=d.tol_factor, help="positive pairs: 3D distance < this x the "
                    f"larger patch footprint (mm) of crop and template (default {d.tol_factor})")  # fmt: skip
 

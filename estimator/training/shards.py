@@ -183,7 +183,8 @@ def write_shard(path: Path, samples: list[dict[str, Any]], n_images: int, size: 
         arrays = {"rgb": np.zeros((0, size, size, 3), np.uint8), "nocs": np.zeros((0, size, size, 3), np.float16),
                   "mask": np.zeros((0, size, size), bool), "obj": np.zeros(0, np.int64), "K": np.zeros((0, 3, 3)),
                   "pose": np.zeros((0, 4, 4)), "K_scene": np.zeros((0, 3, 3)), "R_crop_from_cam": np.zeros((0, 3, 3)),
-                  "box": np.zeros((0, 4)), "visib_fract": np.zeros(0, np.float32), "image_id": np.zeros(0, np.int64)}  # fmt: skip
+                  "box": np.zeros((0, 4)), "visib_fract": np.zeros(0, np.float32),
+                  "image_id": np.zeros(0, np.int64)}  # fmt: skip
     meta = {"format": SHARD_FORMAT, "format_version": str(FORMAT_VERSION), "samples": str(len(samples)),
             "images": str(n_images), "size": str(size)}  # fmt: skip
     _atomic_safetensors(path, arrays, meta)

@@ -115,7 +115,8 @@ def correspondence_targets(
     q = tmpl_points.shape[1]
     if img_valid.shape != (b, p) or tmpl_points.shape != (b, q, 3) or tmpl_valid.shape != (b, q):
         raise ValueError(f"correspondence_targets: inconsistent shapes img {tuple(img_points.shape)}/"
-                         f"{tuple(img_valid.shape)}, tmpl {tuple(tmpl_points.shape)}/{tuple(tmpl_valid.shape)}")  # fmt: skip
+                         f"{tuple(img_valid.shape)}, tmpl {tuple(tmpl_points.shape)}/"
+                         f"{tuple(tmpl_valid.shape)}")  # fmt: skip
     tol = torch.as_tensor(tol_mm, dtype=torch.float32, device=img_points.device).reshape(-1)
     tol = tol.expand(b) if tol.numel() == 1 else tol
     if tol.shape != (b,):

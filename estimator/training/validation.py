@@ -81,7 +81,8 @@ class Validator:
         from opformer_mf.bop.writers import compute_model_info
 
         # Every vertex (exact maxima; prepare_model bounds them with the convex hull, so this stays fast).
-        self.models[i] = prepare_model(i + 1, mesh.vertices.astype(np.float64), compute_model_info(i + 1, mesh.vertices))
+        self.models[i] = prepare_model(i + 1, mesh.vertices.astype(np.float64),
+                                       compute_model_info(i + 1, mesh.vertices))  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.samples.get("rgb", ()))

@@ -117,7 +117,8 @@ class ModelInfo:
             d[f"min_{a}"] = float(self.min_xyz[i])
             d[f"size_{a}"] = float(self.size_xyz[i])
         if len(self.symmetries_discrete):
-            d["symmetries_discrete"] = [np.asarray(s, np.float64).reshape(16).tolist() for s in self.symmetries_discrete]
+            d["symmetries_discrete"] = [np.asarray(s, np.float64).reshape(16).tolist()
+                                        for s in self.symmetries_discrete]
         if self.symmetries_continuous:
             d["symmetries_continuous"] = [
                 {"axis": np.asarray(s.axis, np.float64).tolist(), "offset": np.asarray(s.offset, np.float64).tolist()}
@@ -142,8 +143,8 @@ def parse_model_info(obj_id: int, entry: Any, path: Path) -> ModelInfo:
     disc = entry.get("symmetries_discrete", [])
     if not isinstance(disc, list):
         raise BopFormatError(f"{path}: {what}: symmetries_discrete must be a list")
-    sym_d = np.stack([_floats(s, 16, path, f"{what} symmetries_discrete[{i}]").reshape(4, 4) for i, s in enumerate(disc)]) \
-        if disc else np.zeros((0, 4, 4))
+    sym_d = np.stack([_floats(s, 16, path, f"{what} symmetries_discrete[{i}]").reshape(4, 4)
+                      for i, s in enumerate(disc)]) if disc else np.zeros((0, 4, 4))
     for i, s in enumerate(sym_d):
         R = s[:3, :3]
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
@@ -158,8 +159,10 @@ def parse_model_info(obj_id: int, entry: Any, path: Path) -> ModelInfo:
         axis = _floats(s["axis"], 3, path, f"{what} symmetries_continuous[{i}].axis")
         if np.linalg.norm(axis) == 0:
             raise BopFormatError(f"{path}: {what}: symmetries_continuous[{i}].axis is zero")
-        sym_c.append(ContinuousSymmetry(axis, _floats(s["offset"], 3, path, f"{what} symmetries_continuous[{i}].offset")))
-    known = {"diameter", "symmetries_discrete", "symmetries_continuous"} | {f"{k}_{a}" for k in ("min", "size") for a in "xyz"}
+        offset = _floats(s["offset"], 3, path, f"{what} symmetries_continuous[{i}].offset")
+        sym_c.append(ContinuousSymmetry(axis, offset))
+    known = {"diameter", "symmetries_discrete", "symmetries_continuous"}
+    known |= {f"{k}_{a}" for k in ("min", "size") for a in "xyz"}
     extra = {k: v for k, v in entry.items() if k not in known}
     return ModelInfo(obj_id, diameter, mins, sizes, sym_d, sym_c, extra)
 
@@ -167,7 +170,8 @@ def parse_model_info(obj_id: int, entry: Any, path: Path) -> ModelInfo:
 def load_models_info(path: Path) -> dict[int, ModelInfo]:
     path = Path(path)
     content = _dict(read_json(path, "models_info.json"), path, "models_info")
-    return {int_key(k, path, "object id"): parse_model_info(int_key(k, path, "object id"), v, path) for k, v in content.items()}
+    return {int_key(k, path, "object id"): parse_model_info(int_key(k, path, "object id"), v, path)
+            for k, v in content.items()}
 
 
 @dataclass
@@ -415,7 +419,8 @@ class Scene:
         if im_id not in self.cameras:
             raise KeyError(f"{self.path}: image {im_id} is not in scene_camera.json")
         infos = None if self.gt_infos is None else self.gt_infos.get(im_id)
-        return ImageRecord(self.scene_id, im_id, self.path, self.cameras[im_id], self.gts.get(im_id, []), infos, self.sensor)
+        return ImageRecord(self.scene_id, im_id, self.path, self.cameras[im_id], self.gts.get(im_id, []), infos,
+                           self.sensor)
 
     def __iter__(self) -> Iterator[ImageRecord]:
         return (self.image(i) for i in self.im_ids)
@@ -444,7 +449,8 @@ def load_scene(scene_dir: Path, scene_id: int, sensor: str | None = None, requir
         for im_id, lst in gts.items():
             n_info = len(infos.get(im_id, []))
             if n_info != len(lst):
-                raise BopFormatError(f"{info_path}: image {im_id} has {n_info} entries but scene_gt.json has {len(lst)}")
+                raise BopFormatError(f"{info_path}: image {im_id} has {n_info} entries but scene_gt.json has "
+                                     f"{len(lst)}")
     for im_id in gts:
         if im_id not in cameras:
             raise BopFormatError(f"{gt_path}: image {im_id} is missing from scene_camera.json")

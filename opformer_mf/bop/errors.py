@@ -62,7 +62,8 @@ class PreparedModel:
     r_all: float  # every vertex of every symmetric copy lies within r_all of the model origin
 
 
-def prepare_model(obj_id: int, points: np.ndarray, info: ModelInfo, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> PreparedModel:
+def prepare_model(obj_id: int, points: np.ndarray, info: ModelInfo,
+                  max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> PreparedModel:
     pts = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
     R, t = symmetry_transformations(info, max_sym_disc_step)
     D = 1 + len(info.symmetries_discrete)
@@ -214,8 +215,8 @@ def _min_over_syms(kind: str, Re, te, Rg, tg, K, model: PreparedModel, cap: np.n
     out = np.empty(len(Re))
     for a in range(0, len(Re), chunk):
         sl = slice(a, a + chunk)
-        out[sl] = _min_over_syms_chunk(_Pairs(kind, Re[sl], te[sl], Rg[sl], tg[sl], None if K is None else K[sl], model),
-                                       cap[sl])
+        pairs = _Pairs(kind, Re[sl], te[sl], Rg[sl], tg[sl], None if K is None else K[sl], model)
+        out[sl] = _min_over_syms_chunk(pairs, cap[sl])
     return out
 
 
@@ -387,15 +388,16 @@ def nonzero_box(depth: np.ndarray) -> tuple[int, int, int, int] | None:
 
 
 def vsd_from_depths(depth_test: np.ndarray, depth_est: np.ndarray, depth_gt: np.ndarray, K: np.ndarray, delta: float,
-                    taus: Sequence[float], diameter: float, normalized_by_diameter: bool = True, cost_type: str = "step",
-                    box_est: tuple | None = None, box_gt: tuple | None = None) -> np.ndarray:
+                    taus: Sequence[float], diameter: float, normalized_by_diameter: bool = True,
+                    cost_type: str = "step", box_est: tuple | None = None, box_gt: tuple | None = None) -> np.ndarray:
     """VSD [len(taus)] from rendered depths (pose_error.vsd after rendering).
 
     Only pixels where a rendered depth is > 0 can be in either visibility mask, so everything is computed on the
     bounding box of the two renders (pass precomputed boxes to skip the scan)."""
     taus = np.asarray(taus, np.float64)
     if not (depth_test.shape == depth_est.shape == depth_gt.shape):
-        raise ValueError(f"VSD: depth shapes differ: test {depth_test.shape}, est {depth_est.shape}, gt {depth_gt.shape}")
+        raise ValueError(f"VSD: depth shapes differ: test {depth_test.shape}, est {depth_est.shape}, "
+                         f"gt {depth_gt.shape}")
     if cost_type not in ("step", "tlinear"):
         raise ValueError(f"Unknown pixel matching cost {cost_type!r}")
     be = nonzero_box(depth_est) if box_est is None else box_est
@@ -408,7 +410,8 @@ def vsd_from_depths(depth_test: np.ndarray, depth_est: np.ndarray, depth_gt: np.
     dt = depth_test[y0:y1, x0:x1]
     de = depth_est[y0:y1, x0:x1]
     dg = depth_gt[y0:y1, x0:x1]
-    dist_test, dist_gt, dist_est = depth_to_dist(dt, K, x0, y0), depth_to_dist(dg, K, x0, y0), depth_to_dist(de, K, x0, y0)
+    dist_test, dist_gt = depth_to_dist(dt, K, x0, y0), depth_to_dist(dg, K, x0, y0)
+    dist_est = depth_to_dist(de, K, x0, y0)
     visib_gt = estimate_visib_mask_gt(dist_test, dist_gt, delta)
     visib_est = estimate_visib_mask_est(dist_test, dist_est, visib_gt, delta)
     inter = np.logical_and(visib_gt, visib_est)
@@ -434,6 +437,8 @@ def vsd(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, dept
     eval_calc_errors.py (the evaluation does)."""
     h, w = depth_test.shape
     K = np.asarray(K, np.float64)
-    d_est = np.asarray(renderer(int(obj_id), K, np.asarray(R_e, np.float64), np.asarray(t_e, np.float64).reshape(3), w, h), np.float32)
-    d_gt = np.asarray(renderer(int(obj_id), K, np.asarray(R_g, np.float64), np.asarray(t_g, np.float64).reshape(3), w, h), np.float32)
+    d_est = np.asarray(renderer(int(obj_id), K, np.asarray(R_e, np.float64), np.asarray(t_e, np.float64).reshape(3),
+                                w, h), np.float32)
+    d_gt = np.asarray(renderer(int(obj_id), K, np.asarray(R_g, np.float64), np.asarray(t_g, np.float64).reshape(3),
+                               w, h), np.float32)
     return vsd_from_depths(depth_test, d_est, d_gt, K, delta, taus, diameter, normalized_by_diameter, cost_type)

@@ -211,7 +211,8 @@ def _prepared_models(ds: BopDataset, obj_ids: list[int], opts: EvalOptions) -> d
     return {o: prepare_model(o, ds.model(o, eval=True).vertices, infos[o], opts.max_sym_disc_step) for o in obj_ids}
 
 
-def _pose_errors(P: _Problem, est: PoseEstimates, models: dict[int, PreparedModel], task: str) -> tuple[np.ndarray, np.ndarray]:
+def _pose_errors(P: _Problem, est: PoseEstimates, models: dict[int, PreparedModel],
+                 task: str) -> tuple[np.ndarray, np.ndarray]:
     """Raw MSSD (mm) and MSPD (px) per pair; values above the largest threshold only need to be above it."""
     pe, pg = np.asarray(P.pair_est, np.int64), np.asarray(P.pair_gt, np.int64)
     rows = np.asarray(P.est_row, np.int64)[pe]
@@ -426,7 +427,8 @@ def evaluate(dataset_dir: str | Path, split: str, results_csv: str | Path, task:
     t1 = time.perf_counter()
     e_mssd, e_mspd = _pose_errors(P, est, models, task)
     diam = np.array([infos[int(o)].diameter for o in pair_obj]) if len(pair_obj) else np.zeros(0)
-    width = np.asarray(P.im_width, np.float64)[np.asarray(P.est_img, np.int64)[m.pair_est]] if len(m.pair_est) else np.zeros(0)
+    width = (np.asarray(P.im_width, np.float64)[np.asarray(P.est_img, np.int64)[m.pair_est]] if len(m.pair_est)
+             else np.zeros(0))
     n_mssd = e_mssd / diam
     n_mspd = (640.0 / width) * e_mspd
     t2 = time.perf_counter()
@@ -463,14 +465,14 @@ def format_table(res: dict) -> str:
     if res["task"] == "bop19":
         lines.append(f"{'obj':>6} {'AR_VSD':>7} {'AR_MSSD':>7} {'AR_MSPD':>7} {'AR':>7} {'targets':>8}")
         for o, r in sorted(res["per_object"].items(), key=lambda kv: int(kv[0])):
-            lines.append(f"{o:>6} {f(r.get('ar_vsd')):>7} {f(r['ar_mssd']):>7} {f(r['ar_mspd']):>7} {f(r.get('ar')):>7} "
-                         f"{r['n_targets']:>8}")
+            lines.append(f"{o:>6} {f(r.get('ar_vsd')):>7} {f(r['ar_mssd']):>7} {f(r['ar_mspd']):>7} "
+                         f"{f(r.get('ar')):>7} {r['n_targets']:>8}")
         lines.append(f"{'all':>6} {f(res['bop19_average_recall_vsd']):>7} {f(res['bop19_average_recall_mssd']):>7} "
                      f"{f(res['bop19_average_recall_mspd']):>7} {f(res['bop19_average_recall']):>7} "
                      f"{res.get('n_targets', 0):>8}")
         if res.get("bop19_average_recall_mssd_mspd") is not None:
-            lines.append(f"VSD skipped: mean of AR_MSSD and AR_MSPD = {f(res['bop19_average_recall_mssd_mspd']).strip()} "
-                         "(not the BOP19 score)")
+            lines.append("VSD skipped: mean of AR_MSSD and AR_MSPD = "
+                         f"{f(res['bop19_average_recall_mssd_mspd']).strip()} (not the BOP19 score)")
         t = res.get("bop19_average_time_per_image", -1)
     else:
         lines.append(f"{'obj':>6} {'AP_MSSD':>7} {'AP_MSPD':>7} {'AP':>7} {'AP_mm':>7} {'GT':>8}")

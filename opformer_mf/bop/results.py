@@ -171,7 +171,8 @@ def check_consistent_timings(scene_id: np.ndarray, im_id: np.ndarray, time: np.n
         key = (s, i)
         if key in times:
             if abs(times[key] - t) > TIME_TOLERANCE_S:
-                return False, f"The running time for scene {s} and image {i} is not the same for all estimates.", times, available
+                msg = f"The running time for scene {s} and image {i} is not the same for all estimates."
+                return False, msg, times, available
         else:
             times[key] = t
     return True, "OK", times, available
@@ -233,7 +234,8 @@ def read_pose_csv(path: str | Path, max_per_image: int | None = None, rot_tol: f
             if rot_tol is not None and not check_rotations(np.array(R), rot_tol)[0]:
                 Rm = np.array(R).reshape(3, 3)
                 raise BopFormatError(f"{path}:{line_no}: R is not a rotation matrix (max |R R^T - I| = "
-                                     f"{np.abs(Rm @ Rm.T - np.eye(3)).max():.3g}, det = {np.linalg.det(Rm):.4f}, tol {rot_tol})")
+                                     f"{np.abs(Rm @ Rm.T - np.eye(3)).max():.3g}, det = {np.linalg.det(Rm):.4f}, "
+                                     f"tol {rot_tol})")
             sc.append(s), im.append(i), ob.append(o), scores.append(score), Rs.append(R), ts.append(t), times.append(tm)
     est = PoseEstimates(np.array(sc, np.int64), np.array(im, np.int64), np.array(ob, np.int64), np.array(scores),
                         np.array(Rs).reshape(-1, 3, 3), np.array(ts).reshape(-1, 3), np.array(times))
@@ -322,7 +324,8 @@ def rle_decode(rle: dict, what: str = "RLE") -> np.ndarray:
     if not isinstance(rle, dict) or "counts" not in rle or "size" not in rle:
         raise BopFormatError(f"{what}: RLE must be a dict with 'counts' and 'size'")
     size = rle["size"]
-    if not isinstance(size, (list, tuple)) or len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in size):
+    if (not isinstance(size, (list, tuple)) or len(size) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in size)):
         raise BopFormatError(f"{what}: RLE size must be [height, width], got {size!r}")
     h, w = int(size[0]), int(size[1])
     counts = rle["counts"]
@@ -480,8 +483,8 @@ def read_detections_json(path: str | Path, decode_check: bool = True, check_time
         dets.append(Detection(obj, bbox, float(score), scene_id=scene, im_id=im, time=float(tm), segmentation=seg,
                               extra={k: v for k, v in d.items() if k not in known}))
     if check_times and dets:
-        ok, msg, _, _ = check_consistent_timings(np.array([x.scene_id for x in dets]), np.array([x.im_id for x in dets]),
-                                                 np.array([x.time for x in dets]))
+        ok, msg, _, _ = check_consistent_timings(np.array([x.scene_id for x in dets]),
+                                                 np.array([x.im_id for x in dets]), np.array([x.time for x in dets]))
         if not ok:
             raise BopFormatError(f"{path}: {msg}")
     return dets
@@ -512,7 +515,8 @@ def write_detections_json(path: str | Path, dets: Iterable[Detection]) -> None:
     """BOP's detections JSON (gzipped when the name ends in .gz)."""
     dets = list(dets)
     ok, msg, _, _ = check_consistent_timings(np.array([d.scene_id for d in dets], np.int64),
-                                             np.array([d.im_id for d in dets], np.int64), np.array([d.time for d in dets]))
+                                             np.array([d.im_id for d in dets], np.int64),
+                                             np.array([d.time for d in dets]))
     if not ok:
         raise ValueError(f"{path}: {msg}")
     atomic_write_json(Path(path), [d.to_json() for d in dets], lines=True)

@@ -28,7 +28,8 @@ def continuous_steps(max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> int:
     return int(np.ceil(np.pi / max_sym_disc_step))
 
 
-def symmetry_transformations(info: ModelInfo, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> tuple[np.ndarray, np.ndarray]:
+def symmetry_transformations(info: ModelInfo,
+                             max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> tuple[np.ndarray, np.ndarray]:
     """(R [S, 3, 3], t [S, 3] mm) in the toolkit's order.
 
     Discrete set = identity + symmetries_discrete. Each continuous symmetry contributes n = ceil(pi/step) rotations

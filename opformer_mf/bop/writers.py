@@ -39,7 +39,8 @@ def write_models_info(path: str | Path, models_info: Mapping[int, ModelInfo | di
 def write_targets_bop19(path: str | Path, targets: Iterable[TargetBop19 | dict]) -> None:
     rows = []
     for t in targets:
-        d = t if isinstance(t, dict) else {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count}
+        d = t if isinstance(t, dict) else {"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id,
+                                           "inst_count": t.inst_count}
         rows.append({k: int(d[k]) for k in ("im_id", "inst_count", "obj_id", "scene_id")})
     atomic_write_json(Path(path), rows, lines=True)
 
@@ -52,8 +53,9 @@ def write_targets_bop24(path: str | Path, targets: Iterable[TargetBop24 | dict])
     atomic_write_json(Path(path), rows, lines=True)
 
 
-def targets_from_gt(scene_id: int, scene_gt: Mapping[int, Sequence[GTPose]], scene_gt_info: Mapping[int, Sequence[GTInfo]],
-                    visib_gt_min: float = 0.1, im_ids: Iterable[int] | None = None) -> tuple[list[TargetBop19], list[TargetBop24]]:
+def targets_from_gt(scene_id: int, scene_gt: Mapping[int, Sequence[GTPose]],
+                    scene_gt_info: Mapping[int, Sequence[GTInfo]], visib_gt_min: float = 0.1,
+                    im_ids: Iterable[int] | None = None) -> tuple[list[TargetBop19], list[TargetBop24]]:
     """Targets as the toolkit's scripts/create_test_targets.py builds them (bop19: objects with an instance of
     visib_fract >= visib_gt_min, inst_count = number of such instances; bop24: every image)."""
     t19: list[TargetBop19] = []

@@ -537,7 +537,8 @@ def cameras_overview(T_cam_from_obj: np.ndarray, box_size: np.ndarray, points: n
         if j == 2:  # side view: the table
             y = int(px(np.zeros(1), np.array([-half[2]]), x0)[0, 1])
             cv2.line(img, (x0, y), (x0 + size - 1, y), (150, 100, 50), 1)
-        lo, hi = px(np.array([-half[i]]), np.array([-half[j]]), x0)[0], px(np.array([half[i]]), np.array([half[j]]), x0)[0]
+        lo = px(np.array([-half[i]]), np.array([-half[j]]), x0)[0]
+        hi = px(np.array([half[i]]), np.array([half[j]]), x0)[0]
         cv2.rectangle(img, (int(lo[0]), int(hi[1])), (int(hi[0]), int(lo[1])), BOX_COLOUR, 2)
         c = px(centres[:, i], centres[:, j], x0)
         e = px(centres[:, i] + tick * axes[:, i], centres[:, j] + tick * axes[:, j], x0)

@@ -92,7 +92,8 @@ def synth_camera(width: int, height: int, hfov_deg: float = 58.0) -> np.ndarray:
 
 def procedural_meshes(n: int, seed: int = 0, size_mm: tuple[float, float] = (70.0, 180.0),
                       faces_target: int | None = None, texture_size: int = 512) -> list[Mesh]:
-    """n random textured objects (opformer_mf.synthetic.procedural) with bounding-sphere diameters drawn from ``size_mm``."""
+    """n random textured objects (opformer_mf.synthetic.procedural) with bounding-sphere diameters drawn from
+    ``size_mm``."""
     from opformer_mf.synthetic.procedural import make_textured_object
 
     if n < 1:

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from opformer_mf.files import atomic_dir, atomic_write_bytes, atomic_write_json, read_json, read_png16, write_png, write_png16
+from opformer_mf.files import (atomic_dir, atomic_write_bytes, atomic_write_json, read_json, read_png16, write_png,
+                               write_png16)
 from opformer_mf.geometry import invert_pose, look_at, make_K
 from opformer_mf.nocs import ObjectFrame, object_frame_from_points
 from opformer_mf.posed_views import PosedViews
@@ -299,7 +300,8 @@ def make_synthetic_capture(mesh: Mesh, out_dir: str | os.PathLike, obj_id: int =
                 atomic_write_json(held / "gt.json", {
                     "note": "ground truth for evaluation only; a model-free method must not read it",
                     "obj_id": obj_id, "object_frame": frame.to_dict(), "diameter_mm": diameter,
-                    "nocs_png_scale": NOCS_PNG_SCALE, "nocs": "nocs/{im:06d}.png, 16-bit RGB, value / scale, 0 off the object",
+                    "nocs_png_scale": NOCS_PNG_SCALE,
+                    "nocs": "nocs/{im:06d}.png, 16-bit RGB, value / scale, 0 off the object",
                     "image_size": [width, height],
                 })  # fmt: skip
             _write_models(tmp / "models_eval", mesh, obj_id)

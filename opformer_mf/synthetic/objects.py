@@ -198,7 +198,8 @@ def read_mesh_cache(path: Path):
     try:
         with np.load(path, allow_pickle=False) as z:
             return Mesh(z["vertices"], z["faces"], z["vertex_colors"] if "vertex_colors" in z else None,
-                        z["uvs"] if "uvs" in z else None, z["texture"] if "texture" in z else None, name=path.stem)  # fmt: skip
+                        z["uvs"] if "uvs" in z else None, z["texture"] if "texture" in z else None,
+                        name=path.stem)  # fmt: skip
     except (OSError, ValueError, KeyError) as e:
         log.warning("%s: unreadable mesh cache (%s); rebuilding the mesh", path, e)
         return None

@@ -213,7 +213,8 @@ def make_phone_orbit(out_dir: str | os.PathLike | None, n_frames: int = 80, loop
                 images[i], masks[i] = out.rgb, out.instance == 0
             else:
                 images[i] = cv2.resize(out.rgb, (width, height), interpolation=cv2.INTER_AREA)
-                cover = cv2.resize((out.instance == 0).astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+                cover = cv2.resize((out.instance == 0).astype(np.float32), (width, height),
+                                   interpolation=cv2.INTER_AREA)
                 masks[i] = cover >= 0.5
     finally:
         if own:

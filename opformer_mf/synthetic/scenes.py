@@ -98,7 +98,8 @@ def _pose(R: np.ndarray, center_obj: np.ndarray, position_cam: np.ndarray) -> np
 class _Backgrounds:
     """Background images for crops: random crops of a folder's images, or procedural clutter / pattern images."""
 
-    def __init__(self, folder: str | None, rng: np.random.Generator, pool: int = 8, photo_fraction: float = 0.0) -> None:
+    def __init__(self, folder: str | None, rng: np.random.Generator, pool: int = 8,
+                 photo_fraction: float = 0.0) -> None:
         self.files: list[Path] = []
         if folder:
             root = Path(folder)
@@ -298,7 +299,8 @@ class SceneGenerator:
             vf = n_vis / max(full, 1)
             if vf < c.min_visib_fract:
                 continue
-            s = self._crop_sample(meshes, poses, int(j), entries[j], K, np.asarray(mask_bbox(visib), np.float64) / vs, light, vf, image_id)
+            box = np.asarray(mask_bbox(visib), np.float64) / vs
+            s = self._crop_sample(meshes, poses, int(j), entries[j], K, box, light, vf, image_id)
             if s is not None:
                 out.append(s)
         return out

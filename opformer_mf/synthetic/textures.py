@@ -25,7 +25,8 @@ TEXTURE_KINDS = ("procedural", "photo", "label", "flat", "mixed")
 _KIND_WEIGHTS = (0.25, 0.2, 0.2, 0.15, 0.2)
 _WORDS = ("ORGANIC", "FRESH", "MILK", "TEA", "COFFEE", "NET WT", "500 g", "250 ml", "SOAP", "CLEAN", "RICE", "PASTA",
           "Best before", "Ingredients:", "sugar, salt", "MADE IN", "Lot 0421", "NEW", "EXTRA", "Classic", "TOY",
-          "Age 3+", "CAUTION", "100%", "Vitamin C", "Shampoo", "Original", "SPORT", "recycle", "www.example.com")  # fmt: skip
+          "Age 3+", "CAUTION", "100%", "Vitamin C", "Shampoo", "Original", "SPORT", "recycle",
+          "www.example.com")  # fmt: skip
 
 
 class PhotosMissingError(DataError, ImportError):

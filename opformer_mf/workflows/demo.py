@@ -141,7 +141,8 @@ def demo_overlay(image: np.ndarray, K: np.ndarray, T_gt: np.ndarray, pose, mesh,
     if pose.success:
         img = draw_pose_overlay(img, K, [pose], {1: mesh}, colour=EST_COLOUR)
         lines.append(f"magenta: estimate (score {pose.score:.2f}, {pose.inliers} inliers): rotation error "
-                     f"{result['rotation_error_deg']:.1f} deg, translation error {result['translation_error_mm']:.1f} mm")
+                     f"{result['rotation_error_deg']:.1f} deg, translation error "
+                     f"{result['translation_error_mm']:.1f} mm")
         colours.append(EST_COLOUR)
     else:
         lines.append(f"estimate failed: {pose.reason}")

@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from opformer_mf.bop.dataset import BopDataset, ImageRecord
-from opformer_mf.bop.results import (Detection, default_detections_file, pose_row, read_detections_json, result_filename,
-                                     write_pose_csv)
+from opformer_mf.bop.results import (Detection, default_detections_file, pose_row, read_detections_json,
+                                     result_filename, write_pose_csv)
 from opformer_mf.estimator.build import build_estimator
 from opformer_mf.files import DataError, atomic_write_text, read_json
 from opformer_mf.geometry import crop_camera, pose_from_crop
@@ -354,7 +354,8 @@ def evaluate_methods(dataset_dir: str | Path, templates, model_or_path: Any, met
         res["detections"] = detections
         res.update(stats.get(m, {}))  # n_detections, n_poses
         res["network"] = (f"random-init (seed {run_kw.get('seed', 0)})" if m == "random" else
-                          str(model_or_path) if isinstance(model_or_path, (str, Path)) else "given OPFormer")  # fmt: skip
+                          str(model_or_path) if isinstance(model_or_path, (str, Path))
+                          else "given OPFormer")  # fmt: skip
         out[m] = res
     return out
 
@@ -423,7 +424,8 @@ def score_results(dataset_dir: str | Path, results_csv: str | Path, split: str =
 
     results_csv = Path(results_csv)
     bop_task = "bop19" if task == "localization" else "bop24"
-    out = Path(out_json) if out_json is not None else results_csv.with_name(results_csv.stem + f"_scores_{bop_task}.json")
+    out = (Path(out_json) if out_json is not None
+           else results_csv.with_name(results_csv.stem + f"_scores_{bop_task}.json"))
     check_results_match(dataset_dir, results_csv, task, targets_filename, strict)
     renderer = None
     if bop_task == "bop19" and use_vsd:

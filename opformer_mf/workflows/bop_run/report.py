@@ -17,7 +17,8 @@ from .config import BopRunConfig
 from .journal import image_key, object_key
 from .plan import ImageKey, RunPlan
 
-__all__ = ["write_csv", "score_csv", "image_scores", "onboarding_seconds", "time_table", "format_time_table", "overlay_grid"]
+__all__ = ["write_csv", "score_csv", "image_scores", "onboarding_seconds", "time_table", "format_time_table",
+           "overlay_grid"]
 
 log = logging.getLogger(__name__)
 
