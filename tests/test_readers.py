@@ -44,7 +44,8 @@ def _views(n: int = 8, seed: int = 0, lower: bool = False) -> PosedViews:
         u, v = project(transform_points(T, np.zeros((1, 3))), K)[0]
         masks.append((xx - u) ** 2 + (yy - v) ** 2 < 12.0**2)
     return PosedViews(images=rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8), masks=np.stack(masks),
-                      K=np.repeat(K[None], n, 0), T_cam_from_obj=np.stack(poses), obj_id=OBJ, source="test")  # fmt: skip
+                      K=np.repeat(K[None], n, 0), T_cam_from_obj=np.stack(poses), obj_id=OBJ,
+                      source="test")  # fmt: skip
 
 
 def _same(a: PosedViews, b: PosedViews, pose_tol: float = 1e-6, k_tol: float = 1e-9) -> None:
@@ -78,12 +79,14 @@ def _edit_json(path: Path, fn) -> None:
 def test_bop_onboarding_merges_up_and_down_in_object_frame(onboarding):
     root, up, down = onboarding
     both = PosedViews(np.concatenate([up.images, down.images]), np.concatenate([up.masks, down.masks]),
-                      np.concatenate([up.K, down.K]), np.concatenate([up.T_cam_from_obj, down.T_cam_from_obj]))  # fmt: skip
+                      np.concatenate([up.K, down.K]),
+                      np.concatenate([up.T_cam_from_obj, down.T_cam_from_obj]))  # fmt: skip
     for where in (root, root / "onboarding_static"):
         v = read_bop_onboarding(where, OBJ)
         _same(v, both, pose_tol=0.0)
         assert v.obj_id == OBJ and "obj_000007_up" in v.source and "obj_000007_down" in v.source
-        assert v.names[0].endswith("obj_000007_up/rgb/000000.png") and v.names[8].endswith("obj_000007_down/rgb/000000.png")
+        assert v.names[0].endswith("obj_000007_up/rgb/000000.png")
+        assert v.names[8].endswith("obj_000007_down/rgb/000000.png")
     # One scene folder on its own, and read_bop_scene.
     _same(read_bop_onboarding(root / "onboarding_static" / "obj_000007_down", OBJ), down, pose_tol=0.0)
     _same(read_bop_scene(root / "onboarding_static" / "obj_000007_up", OBJ), up, pose_tol=0.0)

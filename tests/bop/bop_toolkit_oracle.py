@@ -162,7 +162,8 @@ def evaluate(task, targets, scene_gt, scene_gt_info, scene_K, ests, infos, pts, 
             for o, tgt in im_t.items():
                 n_top = None if det else tgt["inst_count"]
                 obj_ests = e_org.get(s, {}).get(im, {}).get(o, [])
-                for est_id, e in sorted(enumerate(obj_ests), key=lambda x: x[1]["score"], reverse=True)[slice(0, n_top)]:
+                ranked = sorted(enumerate(obj_ests), key=lambda x: x[1]["score"], reverse=True)
+                for est_id, e in ranked[slice(0, n_top)]:
                     per = {k: {} for k in types}
                     vis = {}
                     for gt_id, g in enumerate(gts):
@@ -185,8 +186,8 @@ def evaluate(task, targets, scene_gt, scene_gt_info, scene_K, ests, infos, pts, 
                     for k in types:
                         errs[k].append({"scene_id": s, "im_id": im, "obj_id": o, "est_id": est_id, "score": e["score"],
                                         "errors": per[k], "gt_visib_fracts": vis})
-    th = {"mssd": list(np.arange(0.05, 0.51, 0.05)), "mspd": list(np.arange(5, 51, 5)), "vsd": list(np.arange(0.05, 0.51, 0.05)),
-          "mssd_mm": list(range(2, 21, 2))}
+    th = {"mssd": list(np.arange(0.05, 0.51, 0.05)), "mspd": list(np.arange(5, 51, 5)),
+          "vsd": list(np.arange(0.05, 0.51, 0.05)), "mssd_mm": list(range(2, 21, 2))}
     obj_ids = sorted(infos)
     out = {}
     for k in types:
@@ -207,9 +208,11 @@ def evaluate(task, targets, scene_gt, scene_gt_info, scene_K, ests, infos, pts, 
                                 valid[gi] = True
                                 to_add[o] -= 1
                     im_m = [{"scene_id": s, "im_id": im, "obj_id": g["obj_id"], "gt_id": gi, "est_id": -1, "score": -1,
-                             "valid": valid[gi], "gt_visib_fract": ginfo[gi]["visib_fract"]} for gi, g in enumerate(gts)]
+                             "valid": valid[gi], "gt_visib_fract": ginfo[gi]["visib_fract"]}
+                            for gi, g in enumerate(gts)]
                     for o in set(g["obj_id"] for g in gts):
-                        e_im_o = [dict(e, errors={g: (v[tau_i] if tau_i is not None else v) for g, v in e["errors"].items()})
+                        e_im_o = [dict(e, errors={g: (v[tau_i] if tau_i is not None else v)
+                                                  for g, v in e["errors"].items()})
                                   for e in errs[k] if e["scene_id"] == s and e["im_id"] == im and e["obj_id"] == o]
                         for mt in match_poses(e_im_o, c, valid):
                             im_m[mt["gt_id"]].update(est_id=mt["est_id"], score=mt["score"])
@@ -238,7 +241,8 @@ def evaluate(task, targets, scene_gt, scene_gt_info, scene_K, ests, infos, pts, 
                         else:
                             ignore.add(sig)
                     ntar[o] = len(gt_ok)
-                    oe = [e for e in errs[k] if e["obj_id"] == o and (e["scene_id"], e["im_id"], e["obj_id"], e["est_id"]) not in ignore]
+                    oe = [e for e in errs[k]
+                          if e["obj_id"] == o and (e["scene_id"], e["im_id"], e["obj_id"], e["est_id"]) not in ignore]
                     oe = sorted(oe, key=lambda e: e["score"], reverse=True)
                     tp = np.array([(e["scene_id"], e["im_id"], e["obj_id"], e["est_id"]) in matched for e in oe], bool)
                     tpc, fpc = np.cumsum(tp), np.cumsum(~tp)

@@ -41,7 +41,8 @@ def _tiny_dataset(root, rng):
     """models_eval (2 objects, one with symmetries), test/000003 with 2 images, rgb/depth/masks, targets, onboarding."""
     verts = rng.uniform(-20, 20, (30, 3))
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])
-    infos = {1: compute_model_info(1, verts, [flip], [ContinuousSymmetry(np.array([0, 0, 1.0]), np.array([0, 1.0, 0]))]),
+    infos = {1: compute_model_info(1, verts, [flip],
+                                   [ContinuousSymmetry(np.array([0, 0, 1.0]), np.array([0, 1.0, 0]))]),
              7: compute_model_info(7, verts * 2)}
     for o, s in ((1, 1.0), (7, 2.0)):
         write_model_ply(root / "models_eval" / f"obj_{o:06d}.ply", verts * s, np.array([[0, 1, 2], [2, 3, 4]]))
@@ -73,7 +74,8 @@ def _tiny_dataset(root, rng):
         write_scene_gt(d / "scene_gt.json", {i: [GTPose(1, R, np.array([0, 0, 400.0 + i]))] for i in posed})
         for i in (0, 1):
             write_rgb_png(d / "rgb" / f"{i:06d}.png", np.zeros((48, 64, 3), np.uint8))
-            write_mask_png(d / "mask_visib" / f"{i:06d}_000000.png", np.pad(np.ones((10, 8), bool), ((10, 28), (20, 36))))
+            write_mask_png(d / "mask_visib" / f"{i:06d}_000000.png",
+                           np.pad(np.ones((10, 8), bool), ((10, 28), (20, 36))))
     return infos, gts, infos_gt, depth, mask
 
 

@@ -30,8 +30,8 @@ def _cylinder_points(n_ring=24, n_z=5, r=30.0, h=80.0):
 
 
 def _model(pts, disc=(), cont=()):
-    info = ModelInfo(1, points_diameter(pts), pts.min(0), np.ptp(pts, 0), np.asarray(list(disc), float).reshape(-1, 4, 4),
-                     list(cont))
+    info = ModelInfo(1, points_diameter(pts), pts.min(0), np.ptp(pts, 0),
+                     np.asarray(list(disc), float).reshape(-1, 4, 4), list(cont))
     return info, prepare_model(1, pts, info)
 
 

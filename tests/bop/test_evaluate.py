@@ -28,7 +28,8 @@ def _ren(world):
 def test_gt_as_estimates_scores_one(sphere_world, tmp_path):
     p = _csv(tmp_path, gt_records(sphere_world))
     r19 = evaluate(sphere_world.root, "test", p, "bop19", True, _ren(sphere_world), tmp_path / "s19.json")
-    for k in ("bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd"):
+    for k in ("bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
+              "bop19_average_recall_mspd"):
         assert r19[k] == 1.0, k
     assert r19["bop19_average_time_per_image"] == 0.25
     assert all(v["ar"] == 1.0 for v in r19["per_object"].values()) and set(r19["per_object"]) == {"1", "2", "3", "4"}
@@ -84,7 +85,8 @@ def test_estimates_for_absent_objects_are_ignored(sphere_world, tmp_path, caplog
     s, im = 1, 0
     absent = sorted(set(sphere_world.radii) - {g.obj_id for g in sphere_world.scene_gt[s][im]})
     assert absent, "fixture should leave an object out of image (1, 0)"
-    extra = [dict(scene_id=s, im_id=im, obj_id=absent[0], score=0.99, R=np.eye(3), t=np.array([0, 0, 700.0]), time=0.25),
+    extra = [dict(scene_id=s, im_id=im, obj_id=absent[0], score=0.99, R=np.eye(3), t=np.array([0, 0, 700.0]),
+                  time=0.25),
              dict(scene_id=s, im_id=im, obj_id=99, score=0.99, R=np.eye(3), t=np.array([0, 0, 700.0]), time=0.25)]
     with caplog.at_level(logging.WARNING, logger="opformer_mf.bop.evaluate"):
         r19 = evaluate(sphere_world.root, "test", _csv(tmp_path, recs + extra), "bop19", use_vsd=False)
@@ -138,7 +140,8 @@ def _noisy_estimates(world, rng):
                 if rng.random() < 0.85:
                     R = Rotation.from_rotvec(rng.normal(0, 0.15, 3)).as_matrix() @ g.R
                     t = g.t + rng.normal(0, [4.0, 4.0, 12.0])
-                    recs.append(dict(scene_id=s, im_id=im, obj_id=g.obj_id, score=float(np.round(rng.random(), 1)), R=R, t=t))
+                    recs.append(dict(scene_id=s, im_id=im, obj_id=g.obj_id, score=float(np.round(rng.random(), 1)),
+                                     R=R, t=t))
                 if rng.random() < 0.3:  # duplicate with another score
                     recs.append(dict(scene_id=s, im_id=im, obj_id=g.obj_id, score=float(np.round(rng.random(), 1)),
                                      R=g.R, t=g.t + rng.normal(0, 8.0, 3)))
@@ -193,7 +196,8 @@ def test_matches_the_toolkit_oracle_on_noisy_estimates(request, tmp_path, task, 
     else:
         for k in ("mssd", "mspd", "mssd_mm"):
             assert ours[f"bop24_mAP_{k}"] == pytest.approx(ref[k], abs=1e-12), k
-            assert {int(o): row[f"ap_{k}"] for o, row in ours["per_object"].items()} == pytest.approx(ref[k + "_obj"], abs=1e-12)
+            per_object = {int(o): row[f"ap_{k}"] for o, row in ours["per_object"].items()}
+            assert per_object == pytest.approx(ref[k + "_obj"], abs=1e-12)
         assert 0.05 < ours["bop24_mAP"] < 0.95
 
 

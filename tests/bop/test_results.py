@@ -123,8 +123,9 @@ def test_write_refuses_inconsistent_times_and_bad_rotations(tmp_path, rng):
 
 
 def test_top_per_image_keeps_toolkit_order(rng):
-    est = PoseEstimates(np.array([1, 2, 1, 1, 2]), np.array([0, 0, 0, 0, 0]), np.ones(5), np.array([0.1, 0.9, 0.5, 0.5, 0.2]),
-                        np.tile(np.eye(3), (5, 1, 1)), np.zeros((5, 3)), np.zeros(5))
+    est = PoseEstimates(np.array([1, 2, 1, 1, 2]), np.array([0, 0, 0, 0, 0]), np.ones(5),
+                        np.array([0.1, 0.9, 0.5, 0.5, 0.2]), np.tile(np.eye(3), (5, 1, 1)), np.zeros((5, 3)),
+                        np.zeros(5))
     # image (1, 0) first (first appearance), by score desc with ties in file order, then image (2, 0)
     assert top_per_image(est, 100).tolist() == [2, 3, 0, 1, 4]
     assert top_per_image(est, 2).tolist() == [2, 3, 1, 4]

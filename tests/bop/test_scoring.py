@@ -14,7 +14,8 @@ from opformer_mf.bop.scoring import (
 
 def _mi(gt_group, gt_obj, est_group, est_obj, score, pairs, valid=None, visib=None):
     gt_group = np.asarray(gt_group)
-    return MatchInput(gt_group, np.asarray(gt_obj), np.ones(len(gt_group), bool) if valid is None else np.asarray(valid),
+    return MatchInput(gt_group, np.asarray(gt_obj),
+                      np.ones(len(gt_group), bool) if valid is None else np.asarray(valid),
                       np.ones(len(gt_group)) if visib is None else np.asarray(visib, float), np.asarray(est_group),
                       np.asarray(est_obj), np.asarray(score, float), np.asarray([p[0] for p in pairs]),
                       np.asarray([p[1] for p in pairs]))
@@ -58,7 +59,8 @@ def test_greedy_matches_oracle_on_random_groups(rng):
         ths = np.array([0.2, 0.5, 0.8])
         gt_m, _ = match_greedy(m, err.reshape(-1), ths)
         for j, th in enumerate(ths):
-            errs = [{"est_id": e, "score": score[e], "errors": {g: err[e, g] for g in range(n_gt)}} for e in range(n_est)]
+            errs = [{"est_id": e, "score": score[e], "errors": {g: err[e, g] for g in range(n_gt)}}
+                    for e in range(n_est)]
             ref = {mt["gt_id"]: mt["est_id"] for mt in oracle.match_poses(errs, th, list(valid))}
             assert {g: int(e) for g, e in enumerate(gt_m[:, j]) if e >= 0} == ref
 

@@ -7,7 +7,8 @@ from opformer_mf.bop.symmetry import continuous_steps, rotation_matrix, symmetry
 
 
 def _info(disc=(), cont=()):
-    return ModelInfo(1, 100.0, np.zeros(3), np.ones(3), np.asarray(list(disc), np.float64).reshape(-1, 4, 4), list(cont))
+    return ModelInfo(1, 100.0, np.zeros(3), np.ones(3), np.asarray(list(disc), np.float64).reshape(-1, 4, 4),
+                     list(cont))
 
 
 def test_no_symmetry_is_identity_only():

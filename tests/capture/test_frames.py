@@ -34,7 +34,8 @@ def _texture(seed: int = 0, size: int = 800) -> np.ndarray:
     amp = 50.0
     for o in range(8):  # detail down to ~2 px, so blur is measurable
         g = 4 * 2**o
-        acc += amp * cv2.resize(rng.normal(0, 1, (g, g, 3)).astype(np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+        acc += amp * cv2.resize(rng.normal(0, 1, (g, g, 3)).astype(np.float32), (size, size),
+                                interpolation=cv2.INTER_CUBIC)
         amp *= 0.85
     return np.clip(acc + 128, 0, 255).astype(np.uint8)
 

@@ -294,7 +294,8 @@ def test_mask_box_grows_where_the_object_runs_into_it(orbit_capture):
     calls = []
     res3 = copy.copy(orbit_capture.result)
     res3.warnings = []
-    add_masks(res3, train_nerf=lambda v, b, z, d: calls.append(1) or AlwaysCut(float(np.linalg.norm(res3.box_size)) / 4),
+    add_masks(res3,
+              train_nerf=lambda v, b, z, d: calls.append(1) or AlwaysCut(float(np.linalg.norm(res3.box_size)) / 4),
               config=CaptureConfig(mask_box_rounds=1))  # fmt: skip
     assert len(calls) == 2
 

@@ -180,7 +180,8 @@ def test_test_foreground_mask_restricts_votes_and_matches():
     image, templates, views, truth = _planted(B=1, N=N, Pt=Pt, P=P, seed=6)
     test_fg = torch.zeros(1, P, dtype=torch.bool)
     test_fg[0, :5] = True
-    m = match_descriptors(image, templates, torch.ones(N * Pt, dtype=torch.bool), N, icosphere(0).neighbours, test_fg)[0]
+    m = match_descriptors(image, templates, torch.ones(N * Pt, dtype=torch.bool), N, icosphere(0).neighbours,
+                          test_fg)[0]
     assert int(m.votes.sum()) == 5 and m.num_fg_test_patches == 5
     assert set(m.test_patch.tolist()) <= set(range(5)) and len(m) >= 4
     # nothing votes: no template is selected and nothing matches

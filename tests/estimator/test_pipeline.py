@@ -71,7 +71,8 @@ def test_oracle_chain_is_exact_when_the_crop_camera_is_a_template_camera(rendere
     """Box chosen so the crop camera equals template camera v (same K; R_crop != I for off-centre boxes), object
     placed so that T_crop_from_obj = template pose v: every test patch centre then coincides with a template patch
     centre, the correspondences are exact, and the chain crop -> match -> lift -> PnP -> pose_from_crop must return
-    the pose to 1e-9 in R and 1e-6 mm in t. (refit_all is off: neighbour templates' quantised matches would pull the exact fit.)"""
+    the pose to 1e-9 in R and 1e-6 mm in t. (refit_all is off: neighbour templates' quantised matches would pull the
+    exact fit.)"""
     mesh, ts = objects[1]
     cfg = EstimatorConfig(crop_size=SIZE, pnp=PnPConfig(refit_all=False))
     est = PoseEstimator(provider=OracleProvider(), config=cfg)

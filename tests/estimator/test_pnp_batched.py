@@ -113,7 +113,8 @@ def test_degenerate_problems_fail_cleanly_and_alone():
     line_uv = (cam @ K.T)[:, :2] / cam[:, 2:3]
     nan_uv = uv.copy()
     nan_uv[3, 1] = np.nan
-    probs = [(X, uv, K), (line, line_uv, K), (X[:3], uv[:3], K), (X, nan_uv, K), (np.zeros((0, 3)), np.zeros((0, 2)), K),
+    probs = [(X, uv, K), (line, line_uv, K), (X[:3], uv[:3], K), (X, nan_uv, K),
+             (np.zeros((0, 3)), np.zeros((0, 2)), K),
              (np.repeat(X[:1], 30, 0), np.repeat(uv[:1], 30, 0), K)]  # fmt: skip
     res = solve_pnp_ransac_batched(probs, PnPConfig())
     assert res[0].success and _rot_deg(R, res[0].R) < 0.5

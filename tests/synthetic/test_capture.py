@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from opformer_mf.geometry import backproject_depth, invert_pose, project, transform_points
-from opformer_mf.readers import read_bop_onboarding, read_colmap, read_transforms_json, write_colmap, write_transforms_json
+from opformer_mf.readers import (read_bop_onboarding, read_colmap, read_transforms_json, write_colmap,
+                                 write_transforms_json)
 from opformer_mf.templates.mesh import load_mesh
 from opformer_mf.synthetic.procedural import make_textured_object
 from opformer_mf.synthetic.capture import heldout_views, make_synthetic_capture
@@ -99,7 +100,8 @@ def test_heldout_ground_truth_is_consistent(capture, mesh):
         obj = transform_points(invert_pose(views.T_cam_from_obj[i]), pts)
         np.testing.assert_allclose(frame.to_nocs(obj), nocs[i][vu[:, 0], vu[:, 1]], atol=2e-3)
         # NOCS -> object point -> projection lands on its own pixel.
-        uv = project(transform_points(views.T_cam_from_obj[i], frame.from_nocs(nocs[i][vu[:, 0], vu[:, 1]])), views.K[i])
+        obj_points = frame.from_nocs(nocs[i][vu[:, 0], vu[:, 1]])
+        uv = project(transform_points(views.T_cam_from_obj[i], obj_points), views.K[i])
         assert np.abs(uv - vu[:, ::-1]).max() < 0.2
     # Held-out viewpoints are not training viewpoints.
     train = read_bop_onboarding(capture.root, OBJ).camera_centers

@@ -43,7 +43,8 @@ def test_thin_and_holed_parts_are_thin_or_have_a_hole():
 
 
 def test_first_generator_is_unchanged():
-    kinds = [make_textured_object(s, size_mm=90, faces_target=200, texture_size=32).name.split("_")[1] for s in range(12)]
+    kinds = [make_textured_object(s, size_mm=90, faces_target=200, texture_size=32).name.split("_")[1]
+             for s in range(12)]
     assert kinds == ["composite", "blob", "composite", "composite", "torus", "torus", "blob", "composite", "torus",
                      "blob", "torus", "box"]  # fmt: skip
     assert set(kinds) <= set(KINDS) and KINDS == FAMILIES[: len(KINDS)]

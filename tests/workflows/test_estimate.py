@@ -62,9 +62,9 @@ def test_estimate_K_from_bop_scene_camera(scene, capsys):
             "1": {"cam_K": K.reshape(-1).tolist(), "depth_scale": 0.1}}  # fmt: skip
     (d / "scene_camera.json").write_text(json.dumps(cams))
     out = d / "p_cam.json"
-    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K", str(d / "scene_camera.json"),
-            "--bbox", ",".join(str(v) for v in box), "--out", str(out), "--weights", str(d / "tiny.safetensors"),
-            "--device", "cpu", "--allow-failures"]  # fmt: skip
+    argv = ["estimate", "--templates", str(d / "tpl"), "--image", str(d / "img.png"), "--K",
+            str(d / "scene_camera.json"), "--bbox", ",".join(str(v) for v in box), "--out", str(out), "--weights",
+            str(d / "tiny.safetensors"), "--device", "cpu", "--allow-failures"]  # fmt: skip
     assert main(argv) == 2 and "--im-id" in capsys.readouterr().err and not out.exists()
     assert main(argv + ["--im-id", "1"]) == 0
     np.testing.assert_allclose(json.loads(out.read_text())["K"], K)

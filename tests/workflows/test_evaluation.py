@@ -1,5 +1,6 @@
 """The BOP evaluation harness on a tiny generated test set: the three methods write valid BOP results that the
-toolkit-equivalent scorer reads, and the retrieval baseline's geometry (crop rotation + depth from box size) is right."""
+toolkit-equivalent scorer reads, and the retrieval baseline's geometry (crop rotation + depth from box size) is
+right."""
 
 import numpy as np
 import pytest

@@ -75,8 +75,8 @@ def _free_port() -> int:
 def test_two_process_ddp_keeps_ranks_identical(data_dir, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc-per-node=2",
-           f"--master-port={_free_port()}", "-m", "opformer_mf.estimator.training.loop", "--data", str(data_dir), "--out",
-           str(run), "--model-preset", "tiny", "--steps", "3", "--batch", "1", "--templates-per-step", "3",
+           f"--master-port={_free_port()}", "-m", "opformer_mf.estimator.training.loop", "--data", str(data_dir),
+           "--out", str(run), "--model-preset", "tiny", "--steps", "3", "--batch", "1", "--templates-per-step", "3",
            "--workers", "0", "--val-every", "0", "--log-every", "1", "--device", "cpu", "--warmup", "1", "--lr", "1e-3",
            "--no-progress", "--write-rank-hashes"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
