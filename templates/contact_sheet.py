@@ -3,7 +3,9 @@ titles), titled image grids, colour scales and caption bands. Text is drawn with
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -127,7 +129,8 @@ def contact_sheet(rgb: np.ndarray, depth: np.ndarray, nocs: np.ndarray, mask: np
     for c in range(columns):
         for k, title in enumerate(("RGB", "depth (near = bright)" if cell >= 120 else "depth", "NOCS")):
             sheet = draw_text(sheet, (gap + c * cw + k * cell + cell // 2, gap), title, px, anchor="ma")
-    for i in range(n):
+
+    def one(i: int) -> None:  # each view fills its own cell; numpy and OpenCV release the GIL
         r, c = divmod(i, columns)
         y, x = head + r * (cell + gap), gap + c * cw
         nocs8 = (np.clip(nocs[i], 0, 1) * 255).astype(np.uint8) * mask[i][..., None]
@@ -135,6 +138,9 @@ def contact_sheet(rgb: np.ndarray, depth: np.ndarray, nocs: np.ndarray, mask: np
             sheet[y : y + cell, x + k * cell : x + (k + 1) * cell] = cv2.resize(
                 img, (cell, cell), interpolation=cv2.INTER_AREA
             )
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+        list(ex.map(one, range(n)))
     # View indices in one pass (one Pillow round trip instead of one per view).
     from PIL import Image, ImageDraw
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -189,8 +191,10 @@ class TemplateSet:
             check_pose(self.poses[i], f"{where}: pose of view {i}")
 
     # ---------------------------------------------------------------------------------------------------------------
-    def save(self, out_dir: str | Path, overwrite: bool = False) -> Path:
-        """Write the directory format atomically (temp dir, then rename)."""
+    def save(self, out_dir: str | Path, overwrite: bool = False, workers: int | None = None) -> Path:
+        """Write the directory format atomically (temp dir, then rename). The views' PNGs are encoded and written on
+        ``workers`` threads (default: up to 8 cores; OpenCV's encoder releases the GIL); the files do not depend on
+        it."""
         self.validate(str(out_dir))
         out_dir = Path(out_dir)
         n, H, W = self.depth.shape
@@ -200,28 +204,12 @@ class TemplateSet:
         with atomic_dir(out_dir, overwrite=overwrite) as tmp:
             for sub in ("rgb", "depth", "mask_visib", "nocs"):
                 (tmp / sub).mkdir()
-            scene_camera, scene_gt, scene_gt_info = {}, {}, {}
-            for i in range(n):
-                write_png(tmp / "rgb" / f"{i:06d}.png", self.rgb[i])
-                write_png16(tmp / "depth" / f"{i:06d}.png", np.round(self.depth[i] / depth_scale).astype(np.uint16))
-                write_png(tmp / "mask_visib" / f"{i:06d}_000000.png", self.mask[i])
-                nocs16 = np.round(self.nocs[i] * NOCS_SCALE).astype(np.uint16) * self.mask[i][..., None]
-                write_png16(tmp / "nocs" / f"{i:06d}.png", nocs16.astype(np.uint16))
-                scene_camera[str(i)] = {"cam_K": self.K[i].reshape(-1).tolist(), "depth_scale": depth_scale}
-                scene_gt[str(i)] = [
-                    {
-                        "cam_R_m2c": self.poses[i, :3, :3].reshape(-1).tolist(),
-                        "cam_t_m2c": self.poses[i, :3, 3].tolist(),
-                        "obj_id": int(self.obj_id),
-                    }
-                ]
-                v, u = np.nonzero(self.mask[i])
-                bbox = [int(u.min()), int(v.min()), int(u.max() - u.min() + 1), int(v.max() - v.min() + 1)]
-                px = int(self.mask[i].sum())
-                scene_gt_info[str(i)] = [
-                    {"bbox_obj": bbox, "bbox_visib": bbox, "px_count_all": px, "px_count_valid": px,
-                     "px_count_visib": px, "visib_fract": 1.0}  # fmt: skip
-                ]
+            workers = workers or min(8, os.cpu_count() or 1)
+            with ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+                entries = list(ex.map(lambda i: self._write_view(tmp, i, depth_scale), range(n)))
+            scene_camera = {str(i): e[0] for i, e in enumerate(entries)}
+            scene_gt = {str(i): e[1] for i, e in enumerate(entries)}
+            scene_gt_info = {str(i): e[2] for i, e in enumerate(entries)}
             meta = {
                 "format": "opformer-mf-templates",
                 "format_version": FORMAT_VERSION,
@@ -245,6 +233,23 @@ class TemplateSet:
             (tmp / "templates.json").write_text(json.dumps(meta, indent=1))
         self.directory = out_dir
         return out_dir
+
+    def _write_view(self, tmp: Path, i: int, depth_scale: float) -> tuple[dict, list, list]:
+        """Write view ``i``'s four PNGs into ``tmp``; its (scene_camera, scene_gt, scene_gt_info) entries."""
+        write_png(tmp / "rgb" / f"{i:06d}.png", self.rgb[i])
+        write_png16(tmp / "depth" / f"{i:06d}.png", np.round(self.depth[i] / depth_scale).astype(np.uint16))
+        write_png(tmp / "mask_visib" / f"{i:06d}_000000.png", self.mask[i])
+        nocs16 = np.round(self.nocs[i] * NOCS_SCALE).astype(np.uint16) * self.mask[i][..., None]
+        write_png16(tmp / "nocs" / f"{i:06d}.png", nocs16.astype(np.uint16))
+        camera = {"cam_K": self.K[i].reshape(-1).tolist(), "depth_scale": depth_scale}
+        gt = [{"cam_R_m2c": self.poses[i, :3, :3].reshape(-1).tolist(), "cam_t_m2c": self.poses[i, :3, 3].tolist(),
+               "obj_id": int(self.obj_id)}]  # fmt: skip
+        v, u = np.nonzero(self.mask[i])
+        bbox = [int(u.min()), int(v.min()), int(u.max() - u.min() + 1), int(v.max() - v.min() + 1)]
+        px = int(self.mask[i].sum())
+        info = [{"bbox_obj": bbox, "bbox_visib": bbox, "px_count_all": px, "px_count_valid": px, "px_count_visib": px,
+                 "visib_fract": 1.0}]  # fmt: skip
+        return camera, gt, info
 
     @classmethod
     def load(cls, path: str | Path) -> "TemplateSet":
@@ -330,6 +335,4 @@ def _source_for(source: dict, out_dir: Path) -> dict:
         Path(obj).relative_to(parent)
     except ValueError:
         return source
-    import os
-
     return {**source, OBJECT_KEY: os.path.relpath(obj, Path(out_dir).resolve())}

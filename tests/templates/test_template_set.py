@@ -57,6 +57,41 @@ def test_save_load_lossless(tmp_path):
     assert np.abs(np.linalg.norm(pts - back.frame.center, axis=1) - 40.0).max() < 0.05
 
 
+def test_parallel_save_writes_the_same_bytes_with_the_umask(tmp_path):
+    """The threaded writer's files do not depend on the thread count, each PNG holds exactly OpenCV's encoding of
+    the view's array (the serial writer's bytes), and files and folders get the process umask's modes."""
+    import os
+
+    import cv2
+
+    ts = _fake_set(n_level=1, size=24)
+    old = os.umask(0o027)
+    try:
+        ts.save(tmp_path / "one", workers=1)
+        ts.save(tmp_path / "many", workers=5)
+    finally:
+        os.umask(old)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    assert len(files) == 4 * len(ts) + 4
+    for rel in files:
+        assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "many" / rel).read_bytes(), rel
+    depth_scale = json.loads((tmp_path / "one" / "templates.json").read_text())["depth_scale"]
+    i = 41
+    nocs16 = (np.round(ts.nocs[i] * 65535.0).astype(np.uint16) * ts.mask[i][..., None]).astype(np.uint16)
+    expect = {
+        f"rgb/{i:06d}.png": ts.rgb[i][..., ::-1],
+        f"depth/{i:06d}.png": np.round(ts.depth[i] / depth_scale).astype(np.uint16),
+        f"mask_visib/{i:06d}_000000.png": ts.mask[i].astype(np.uint8) * 255,
+        f"nocs/{i:06d}.png": nocs16[..., ::-1],
+    }
+    for rel, arr in expect.items():
+        assert (tmp_path / "many" / rel).read_bytes() == cv2.imencode(".png", np.ascontiguousarray(arr))[1].tobytes()
+    assert (tmp_path / "many").stat().st_mode & 0o777 == 0o750
+    assert (tmp_path / "many" / "rgb").stat().st_mode & 0o777 == 0o750
+    assert (tmp_path / "many" / "rgb" / "000000.png").stat().st_mode & 0o777 == 0o640
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left behind
+
+
 def test_bop_files_are_valid(tmp_path):
     _fake_set().save(tmp_path / "t")
     gt = json.loads((tmp_path / "t" / "scene_gt.json").read_text())
