@@ -7,16 +7,15 @@ z = radius * t / |K^-1 [u, v, 1]| (K's last row is [0, 0, 1]).
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
 from opformer_mf.nocs import ObjectFrame
+
+from .visual_hull import mask_distances
 
 __all__ = ["Cameras", "PixelPool"]
 
@@ -70,47 +69,35 @@ class PixelPool:
     def build(
         cls, images: list[np.ndarray], masks: list[np.ndarray], device: torch.device | str, band_rel: float = 0.3,
         band_min_px: float = 4.0, backgrounds: list[np.ndarray] | None = None, edge_px: float = 0.0,
+        outside: Tensor | np.ndarray | None = None,
     ) -> "PixelPool":  # fmt: skip
-        keys = ("fv", "fu", "fvv", "frgb", "fbg", "fedge", "bv", "bu", "bvv", "brgb", "bbg", "bedge")
+        """The pool of ``images`` / ``masks`` (lists or stacked arrays; sizes may differ), picked on ``device`` from
+        the views stacked (padded to the largest size), in view, row, column order. ``outside``: the masks'
+        ``visual_hull.mask_distances`` [N, Hmax, Wmax] if the caller has them (the trainer's visual hull does)."""
+        dev = torch.device(device)
         known = backgrounds is not None and edge_px > 0
-
-        def one(i: int) -> dict[str, np.ndarray]:
-            img, m = images[i], masks[i]
-            p: dict[str, np.ndarray] = {}
-            vs, us = np.nonzero(m)
-            p["fv"], p["fu"], p["fvv"], p["frgb"] = np.full(len(us), i), us, vs, img[vs, us]
-            if known:
-                bg = backgrounds[i]
-                # alpha 0: no view sees what lies behind (capture/backgrounds.py), so the mask is trusted there
-                seen = bg[..., 3] >= 128 if bg.shape[-1] == 4 else np.ones(m.shape, bool)
-                inside = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 5)  # distance to the background
-                p["fbg"], p["fedge"] = bg[vs, us, :3], (inside[vs, us] <= edge_px) & seen[vs, us]
-            band = max(band_min_px, band_rel * float(np.sqrt(m.sum())))
-            dist = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
-            vs, us = np.nonzero((dist > 0) & (dist <= band))
-            p["bv"], p["bu"], p["bvv"], p["brgb"] = np.full(len(us), i), us, vs, img[vs, us]
-            if known:
-                p["bbg"], p["bedge"] = bg[vs, us, :3], (dist[vs, us] <= edge_px) & seen[vs, us]
-            return p
-
-        # Per view on a thread pool (OpenCV and numpy's copies release the GIL): 100 views of 512 px are ~1 s of
-        # one core's time before training can start.
-        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
-            per_view = list(ex.map(one, range(len(images))))
-        parts = {k: [p[k] for p in per_view if k in p] for k in keys}
-        cat = {k: np.concatenate(v) if v else None for k, v in parts.items()}
-        n_fg, n_bg = len(cat["fu"]), len(cat["bu"])
-        both = lambda a, b, dt: torch.as_tensor(np.concatenate([cat[a], cat[b]]), dtype=dt, device=device)  # noqa: E731
-        return cls(
-            view=both("fv", "bv", torch.int64),
-            u=both("fu", "bu", torch.float32),
-            v=both("fvv", "bvv", torch.float32),
-            rgb=both("frgb", "brgb", torch.uint8),
-            n_fg=n_fg,
-            n_bg=n_bg,
-            bg_rgb=both("fbg", "bbg", torch.uint8) if known else None,
-            edge=both("fedge", "bedge", torch.bool) if known else None,
-        )
+        m = _stacked(masks, dev, bool)  # [N, Hm, Wm], False in the padding
+        N, Hm, Wm = m.shape
+        dist = torch.as_tensor(mask_distances(masks) if outside is None else outside).to(dev)  # inf in the padding
+        area = m.sum(dim=(1, 2)).cpu().numpy().astype(np.float64)
+        band = torch.as_tensor([max(band_min_px, band_rel * float(np.sqrt(a))) for a in area], dtype=torch.float32,
+                               device=dev)  # fmt: skip
+        fg = torch.nonzero(m)  # [n_fg, 3] (view, v, u)
+        bg = torch.nonzero((dist > 0) & (dist <= band[:, None, None]))
+        both = torch.cat([fg, bg])
+        rgb = _stacked(images, dev, np.uint8)
+        pool = cls(view=both[:, 0].contiguous(), u=both[:, 2].float(), v=both[:, 1].float(),
+                   rgb=rgb[both[:, 0], both[:, 1], both[:, 2]], n_fg=len(fg), n_bg=len(bg))  # fmt: skip
+        if known:
+            # alpha 0: no view sees what lies behind (capture/backgrounds.py), so the mask is trusted there
+            back = _stacked([b[..., :3] for b in backgrounds], dev, np.uint8)
+            seen = _stacked([b[..., 3] >= 128 if b.shape[-1] == 4 else np.ones(b.shape[:2], bool) for b in backgrounds],
+                            dev, bool)  # fmt: skip
+            inside = torch.as_tensor(mask_distances(masks, inside=True)).to(dev)  # distance to the background
+            near = torch.where(m, inside, dist) <= edge_px
+            idx = (both[:, 0], both[:, 1], both[:, 2])
+            pool.bg_rgb, pool.edge = back[idx], near[idx] & seen[idx]
+        return pool
 
     def sample(self, n: int, fg_fraction: float, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         """n pixel indices (about fg_fraction from the foreground) -> (indices [n] int64, is_fg [n] bool)."""
@@ -122,3 +109,16 @@ class PixelPool:
         idx = torch.cat([i_fg, i_bg])
         is_fg = torch.arange(n, device=dev) < n_fg
         return idx, is_fg
+
+
+def _stacked(arrays, device: torch.device, dtype) -> Tensor:
+    """Per-view arrays [H_i, W_i, ...] (a list, or one stacked array) as one tensor [N, Hmax, Wmax, ...] on
+    ``device``, zero-padded."""
+    if isinstance(arrays, np.ndarray):
+        return torch.as_tensor(np.asarray(arrays, dtype=dtype)).to(device)
+    Hm = max(a.shape[0] for a in arrays)
+    Wm = max(a.shape[1] for a in arrays)
+    out = np.zeros((len(arrays), Hm, Wm, *arrays[0].shape[2:]), dtype=dtype)
+    for i, a in enumerate(arrays):
+        out[i, : a.shape[0], : a.shape[1]] = a
+    return torch.as_tensor(out).to(device)

@@ -70,7 +70,7 @@ from .model import MODEL_FORMAT, NerfModel
 from .rays import Cameras, PixelPool
 from .rendering import distortion_loss
 from .step_graph import StepBatch, StepGraphs
-from .visual_hull import work_frame_and_hull
+from .visual_hull import HullViews, work_frame_and_hull
 
 __all__ = ["NerfConfig", "PRESETS", "train_nerf", "validate_views", "ViewsError", "BudgetError", "latest_checkpoint",
            "as_posed_views", "camera_opt_enabled"]
@@ -310,6 +310,7 @@ class _Run:
         self.fp = views_fingerprint(self.images, self.masks, self.K, self.T, box, self.backgrounds)
         self.out = Path(out_dir) if out_dir is not None else None
         self.stages: dict[str, float] = {}
+        self.hull_views: HullViews | None = None
         ckpt = self._model(resume, box)
         self.start = int(ckpt["step"]) if ckpt is not None else 0
         self.cams = Cameras.create(self.K, self.T, self.model.frame, dev)
@@ -361,9 +362,10 @@ class _Run:
         if box is not None:
             frame, hull = box_frame_and_hull(box, c.occ_resolution, dev)
         else:
+            self.hull_views = HullViews.from_masks(self.masks, self.K, self.T, dev)  # the pixel pool's distances too
             frame, hull = work_frame_and_hull(
                 self.masks, self.K, self.T, self.names, c.occ_resolution, dev, dilate_px=c.hull_dilate_px,
-                tolerance=c.hull_tolerance, pad=c.hull_pad,
+                tolerance=c.hull_tolerance, pad=c.hull_pad, hull_views=self.hull_views,
             )  # fmt: skip
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the caller's global RNG
             torch.manual_seed(c.seed)
@@ -448,8 +450,11 @@ class _Run:
     def prepare(self) -> None:
         """Training pixels, renderer, the loss's config and (CUDA) the step's graphs."""
         c, dev = self.config, self.dev
+        hv, self.hull_views = self.hull_views, None
         self.pool = PixelPool.build(self.images, self.masks, dev, band_rel=c.band_rel, band_min_px=c.band_min_px,
-                                    backgrounds=self.backgrounds, edge_px=c.edge_band_px)  # fmt: skip
+                                    backgrounds=self.backgrounds, edge_px=c.edge_band_px,
+                                    outside=None if hv is None else hv.dist)  # fmt: skip
+        del hv
         self.renderer = self.model.renderer()
         self.renderer.resolved_sampler()
         self.model.field.encoding.resolved_backend(dev)

@@ -26,7 +26,8 @@ from torch import Tensor
 from opformer_mf.files import DataError
 from opformer_mf.nocs import ObjectFrame
 
-__all__ = ["HullViews", "estimate_center_radius", "carve", "work_frame_and_hull", "VisualHullError"]
+__all__ = ["HullViews", "estimate_center_radius", "carve", "mask_distances", "work_frame_and_hull",
+           "VisualHullError"]
 
 log = logging.getLogger("opformer_mf.nerf")
 
@@ -47,22 +48,29 @@ class HullViews:
 
     @classmethod
     def from_masks(cls, masks: list[np.ndarray], K: np.ndarray, T: np.ndarray, device: torch.device) -> "HullViews":
-        Hm = max(m.shape[0] for m in masks)
-        Wm = max(m.shape[1] for m in masks)
-        dist = np.full((len(masks), Hm, Wm), np.inf, dtype=np.float32)
-
-        def one(i: int) -> None:  # threads: OpenCV releases the GIL
-            m = masks[i]
-            dist[i, : m.shape[0], : m.shape[1]] = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
-
-        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
-            list(ex.map(one, range(len(masks))))
         sizes = np.array([m.shape[:2] for m in masks], dtype=np.int64)
         return cls(
-            dist=torch.from_numpy(dist).to(device), sizes=torch.from_numpy(sizes).to(device),
+            dist=torch.from_numpy(mask_distances(masks)).to(device), sizes=torch.from_numpy(sizes).to(device),
             K=torch.as_tensor(K, dtype=torch.float64, device=device),
             T=torch.as_tensor(T, dtype=torch.float64, device=device),
         )  # fmt: skip
+
+
+def mask_distances(masks: list[np.ndarray], inside: bool = False) -> np.ndarray:
+    """float32 [N, Hmax, Wmax]: per pixel the distance (px, OpenCV's 5x5 L2) to the nearest mask pixel (0 inside),
+    or with ``inside`` to the nearest background pixel (0 outside); padded with +inf to the largest image size."""
+    Hm = max(m.shape[0] for m in masks)
+    Wm = max(m.shape[1] for m in masks)
+    dist = np.full((len(masks), Hm, Wm), np.inf, dtype=np.float32)
+
+    def one(i: int) -> None:  # threads: OpenCV releases the GIL
+        m = masks[i]
+        src = m if inside else ~m
+        dist[i, : m.shape[0], : m.shape[1]] = cv2.distanceTransform(src.astype(np.uint8), cv2.DIST_L2, 5)
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+        list(ex.map(one, range(len(masks))))
+    return dist
 
 
 def estimate_center_radius(masks: list[np.ndarray], K: np.ndarray, T: np.ndarray, names: list[str]) -> tuple[np.ndarray, float]:
@@ -114,41 +122,40 @@ def carve(
     tolerance: float = 0.0,
     chunk_points: int = 2**22,
 ) -> Tensor:
-    """bool [res, res, res] over the box [lo, hi] (mm, object frame), cells indexed (x, y, z) like OccupancyGrid."""
+    """bool [res, res, res] over the box [lo, hi] (mm, object frame), cells indexed (x, y, z) like OccupancyGrid.
+
+    The projection K (R p + t) of a cell centre p = lo + (ijk + 0.5) h is separable in i, j, k (K's last row is
+    [0, 0, 1]), so it is summed from per-axis terms for whole x-slabs of cells: no per-cell matrix products."""
     dev = hv.dist.device
-    lo_t = torch.as_tensor(lo, dtype=torch.float64, device=dev)
-    h = torch.as_tensor((np.asarray(hi) - np.asarray(lo)) / res, dtype=torch.float64, device=dev)  # [3] cell size
-    half_diag = 0.5 * float(torch.linalg.norm(h))
+    f64 = dict(dtype=torch.float64, device=dev)
+    h = (np.asarray(hi, np.float64) - np.asarray(lo, np.float64)) / res  # [3] cell size
+    half_diag = 0.5 * float(np.linalg.norm(h))
     N, Hm, Wm = hv.dist.shape
-    R = hv.T[:, :3, :3]
-    t = hv.T[:, :3, 3]
-    fx, fy = hv.K[:, 0, 0], hv.K[:, 1, 1]
-    f = torch.maximum(fx, fy)
-    H = hv.sizes[:, 0].to(torch.float64)
-    W = hv.sizes[:, 1].to(torch.float64)
+    KR = hv.K @ hv.T[:, :3, :3]  # [N, 3, 3]
+    Kt = (hv.K @ hv.T[:, :3, 3:4])[..., 0]  # [N, 3]
+    centres = [torch.as_tensor(lo[a] + (np.arange(res) + 0.5) * h[a], **f64) for a in range(3)]  # [res] per axis
+    # per image row c (u, v, z): the x term [N, res, 1] of every slab, the y + z + t term [N, 1, res^2] of a slab
+    ax = [(KR[:, c, 0, None] * centres[0])[:, :, None] for c in range(3)]
+    yz = [(KR[:, c, 1, None, None] * centres[1][:, None] + KR[:, c, 2, None, None] * centres[2]
+           + Kt[:, c, None, None]).reshape(N, 1, res * res) for c in range(3)]  # fmt: skip
+    hf = half_diag * torch.maximum(hv.K[:, 0, 0], hv.K[:, 1, 1])[:, None, None]  # [N, 1, 1]
+    H = hv.sizes[:, 0].to(torch.float64)[:, None, None]
+    W = hv.sizes[:, 1].to(torch.float64)[:, None, None]
+    base = (torch.arange(N, device=dev) * (Hm * Wm))[:, None, None]
     dist_flat = hv.dist.reshape(-1)
-    out = torch.empty(res**3, dtype=torch.bool, device=dev)
-    n_chunk = max(1, chunk_points // N)
-    for s in range(0, res**3, n_chunk):
-        idx = torch.arange(s, min(res**3, s + n_chunk), device=dev)
-        ijk = torch.stack([idx // (res * res), (idx // res) % res, idx % res], dim=-1)
-        p = lo_t + (ijk.to(torch.float64) + 0.5) * h  # [C, 3]
-        X = torch.einsum("nij,cj->nci", R, p) + t[:, None, :]  # [N, C, 3]
-        z = X[..., 2]
+    out = torch.empty(res, res * res, dtype=torch.bool, device=dev)
+    slabs = max(1, chunk_points // (N * res * res))
+    for s in range(0, res, slabs):
+        sl = slice(s, s + slabs)
+        z = yz[2] + ax[2][:, sl]  # [N, S, res^2]
         zs = z.clamp(min=1e-9)
-        uvw = torch.einsum("nij,ncj->nci", hv.K, X)
-        u = uvw[..., 0] / zs
-        v = uvw[..., 1] / zs
-        seen = (z > 0) & (u >= -0.5) & (u < W[:, None] - 0.5) & (v >= -0.5) & (v < H[:, None] - 0.5)
-        ui = torch.round(u).clamp(0, Wm - 1).long()
-        vi = torch.round(v).clamp(0, Hm - 1).long()
-        flat = (torch.arange(N, device=dev)[:, None] * Hm + vi) * Wm + ui
-        d = dist_flat[flat].to(torch.float64)
-        r_px = half_diag * f[:, None] / zs
-        outside = seen & (d > r_px + dilate_px)
+        u = (yz[0] + ax[0][:, sl]).div_(zs)
+        v = (yz[1] + ax[1][:, sl]).div_(zs)
+        seen = (z > 0) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+        flat = base + torch.round(v).clamp_(0, Hm - 1).long() * Wm + torch.round(u).clamp_(0, Wm - 1).long()
+        outside = seen & (dist_flat[flat] > hf / zs + dilate_px)
         n_seen = seen.sum(0)
-        keep = (n_seen > 0) & (outside.sum(0) <= tolerance * n_seen)
-        out[idx] = keep
+        out[sl] = (n_seen > 0) & (outside.sum(0) <= tolerance * n_seen)
     return out.view(res, res, res)
 
 
@@ -169,10 +176,12 @@ def work_frame_and_hull(
     tolerance: float = 0.05,
     pad: float = 1.1,
     coarse_resolution: int = 64,
+    hull_views: HullViews | None = None,
 ) -> tuple[ObjectFrame, Tensor]:
-    """Normalised work frame (centre, radius mm) and the hull (bool [R, R, R] on ``device``) over its box."""
+    """Normalised work frame (centre, radius mm) and the hull (bool [R, R, R] on ``device``) over its box.
+    ``hull_views``: the masks' HullViews when the caller made them already (the trainer shares their distances)."""
     center, r0 = estimate_center_radius(masks, K, T, names)
-    hv = HullViews.from_masks(masks, K, T, device)
+    hv = hull_views if hull_views is not None else HullViews.from_masks(masks, K, T, device)
     half = 1.5 * r0
     for _ in range(6):
         lo, hi = center - half, center + half

@@ -403,3 +403,32 @@ def test_onboarding_reports_its_stages_and_warns_on_a_short_run(views, tmp_path,
     q = json.loads((tmp_path / "onb" / "quality.json").read_text())
     assert q["stage_seconds"] == pytest.approx(st) and any("only 30 steps" in w for w in q["warnings"])
     assert "only 30 steps" in caplog.text
+
+
+def test_carve_equals_the_per_cell_projection(views):
+    """The visual hull's slab-wise projection keeps exactly the cells a direct per-cell K (R p + t) projection keeps."""
+    from opformer_mf.nerf.visual_hull import HullViews, carve
+
+    masks = list(views.masks)
+    hv = HullViews.from_masks(masks, views.K, views.T_cam_from_obj, torch.device("cpu"))
+    lo, hi, res, dilate, tol = CENTER - 60.0, CENTER + 60.0, 20, 2.0, 0.1
+    h = (hi - lo) / res
+    ijk = np.stack(np.meshgrid(*[np.arange(res)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    p = lo + (ijk + 0.5) * h
+    n_seen = np.zeros(len(p), int)
+    n_out = np.zeros(len(p), int)
+    for i, m in enumerate(masks):
+        X = p @ views.T_cam_from_obj[i][:3, :3].T + views.T_cam_from_obj[i][:3, 3]
+        uvw = X @ views.K[i].T
+        z = X[:, 2]
+        u, v = uvw[:, 0] / np.maximum(z, 1e-9), uvw[:, 1] / np.maximum(z, 1e-9)
+        H, W = m.shape
+        seen = (z > 0) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+        d = hv.dist[i].numpy()[np.clip(np.round(v), 0, H - 1).astype(int), np.clip(np.round(u), 0, W - 1).astype(int)]
+        r_px = 0.5 * np.linalg.norm(h) * max(views.K[i][0, 0], views.K[i][1, 1]) / np.maximum(z, 1e-9)
+        n_seen += seen
+        n_out += seen & (d > r_px + dilate)
+    keep_ref = (n_seen > 0) & (n_out <= tol * n_seen)
+    got = carve(hv, lo, hi, res, dilate, tol, chunk_points=3 * len(masks) * res * res).numpy().reshape(-1)
+    assert 0.05 < keep_ref.mean() < 0.6
+    assert (got != keep_ref).sum() <= 2  # float rounding at an exact threshold at most
