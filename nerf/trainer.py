@@ -71,6 +71,7 @@ from .rays import Cameras, PixelPool
 from .rendering import distortion_loss
 from .step_graph import StepBatch, StepGraphs
 from .visual_hull import HullViews, work_frame_and_hull
+from .warmup import Warmup
 
 __all__ = ["NerfConfig", "PRESETS", "train_nerf", "validate_views", "ViewsError", "BudgetError", "latest_checkpoint",
            "as_posed_views", "camera_opt_enabled"]
@@ -249,6 +250,7 @@ def train_nerf(
     box: np.ndarray | None = None,
     eval_at: Sequence[float] = (),
     on_eval: Callable[[NerfModel, dict], object] | None = None,
+    warmup: Warmup | None = None,
 ) -> NerfModel:
     """Train a NeRF on posed masked views; returns the model (and writes checkpoints + nerf.pt under out_dir).
 
@@ -270,9 +272,13 @@ def train_nerf(
     frame of the corrected cameras. ``train_stats["stage_seconds"]`` splits the call's wall time into set-up,
     compile (kernel warm-up and CUDA-graph captures, outside ``max_seconds``), train and checkpoints.
     Raises ``BudgetError`` before training when ``max_seconds`` cannot hold ``min_steps``.
+
+    ``warmup``: a ``nerf.warmup.Warmup`` the caller started earlier (e.g. before reading the views), joined before
+    the first kernel launch; what it did not finish by then counts as compile time. ``train_stats["setup_parts"]``
+    splits the set-up (views, visual hull and model, optimiser, pixel pool).
     """
     t_call = time.perf_counter()
-    run = _Run(views, config or NerfConfig(), out_dir, resume, box)
+    run = _Run(views, config or NerfConfig(), out_dir, resume, box, warmup)
     if run.nothing_to_train():
         return run.model
     run.prepare()
@@ -294,7 +300,9 @@ def camera_opt_enabled(config: NerfConfig, views) -> bool:
 class _Run:
     """One ``train_nerf`` call: its inputs, model, optimiser and loop state, set up in the order the call needs."""
 
-    def __init__(self, views, config: NerfConfig, out_dir, resume: bool, box) -> None:
+    def __init__(self, views, config: NerfConfig, out_dir, resume: bool, box, warmup: Warmup | None = None) -> None:
+        self.t_lap, self.setup_parts = time.perf_counter(), {}
+        self.warmup = warmup
         box = None if box is None else check_box(box)
         if box is not None and _all_true_masks(views):
             raise NotImplementedError(
@@ -311,7 +319,9 @@ class _Run:
         self.out = Path(out_dir) if out_dir is not None else None
         self.stages: dict[str, float] = {}
         self.hull_views: HullViews | None = None
+        self.lap("views")
         ckpt = self._model(resume, box)
+        self.lap("hull_and_model")
         self.start = int(ckpt["step"]) if ckpt is not None else 0
         self.cams = Cameras.create(self.K, self.T, self.model.frame, dev)
         self.corr = self._camera_correction(views, ckpt)
@@ -325,6 +335,8 @@ class _Run:
             groups.append({"params": self.corr.trainable(), "weight_decay": 0.0, "lr": c.camera_opt_lr})
         self.params = [p for g in groups for p in g["params"]]
         base_lrs = [g["lr"] for g in groups]
+        if warmup is not None:
+            warmup.wait_imports()  # the optimiser's first use imports torch._dynamo: not in two threads at once
         self.opt = torch.optim.Adam(groups, lr=c.lr, betas=c.betas, eps=c.eps, fused=dev.type == "cuda")
         self.clock = {"frac": 0.0}  # elapsed fraction of config.max_seconds (0 without a budget)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(c, self.clock))
@@ -337,9 +349,16 @@ class _Run:
         self.paused = 0.0  # seconds of checkpoints, callbacks and graph captures inside the loop
         self.t_loop = _clock()
         self.done, self.n_samples, self.stopped_by = self.start, 0, "steps"
-        self.compile_s, self.capture_s, self.checkpoint_s = 0.0, 0.0, 0.0
+        self.compile_s, self.capture_s, self.checkpoint_s, self.warmup_waited = 0.0, 0.0, 0.0, 0.0
         if ckpt is not None:
             self._restore(ckpt, base_lrs)
+        self.lap("optimiser")
+
+    def lap(self, name: str) -> None:
+        """Record the seconds since the last lap as set-up part ``name``."""
+        t = time.perf_counter()
+        self.setup_parts[name] = self.setup_parts.get(name, 0.0) + t - self.t_lap
+        self.t_lap = t
 
     # ---------------------------------------------------------------------------------------------------------------
     def _model(self, resume: bool, box) -> dict | None:
@@ -455,6 +474,7 @@ class _Run:
                                     backgrounds=self.backgrounds, edge_px=c.edge_band_px,
                                     outside=None if hv is None else hv.dist)  # fmt: skip
         del hv
+        self.lap("pixels")
         self.renderer = self.model.renderer()
         self.renderer.resolved_sampler()
         self.model.field.encoding.resolved_backend(dev)
@@ -471,6 +491,7 @@ class _Run:
         if c.cuda_graphs and dev.type == "cuda" and self.renderer.resolved_sampler() == "torch":
             self.graphs = StepGraphs(lambda b: _batch_loss(self.renderer, self.loss_cfg, b, self.cameras)[:2],
                                      self.params, self.scaler, autocast=self.model.autocast)  # fmt: skip
+        self.lap("renderer")
         log.info(
             "NeRF onboarding: %d views, %d fg + %d band pixels, %s, preset %s, %d steps, camera refinement %s",
             len(self.images), self.pool.n_fg, self.pool.n_bg, dev, c.preset_name, c.steps,
@@ -527,10 +548,13 @@ class _Run:
         a budget must be checked against ``min_steps``: one timed batch. Nothing trains: the gradients are dropped,
         and the batch comes from its own generator, so the training run is the one it would be without."""
         c, dev = self.config, self.dev
+        t0 = time.perf_counter()
+        if self.warmup is not None:
+            self.warmup_waited = self.warmup.wait()
+            self.compile_s += self.warmup_waited
         probe = c.max_seconds is not None and min(c.min_steps, c.steps) > self.start
         if dev.type != "cuda" and not probe:
             return None
-        t0 = time.perf_counter()
         gen = torch.Generator(device=dev)
         gen.manual_seed(c.seed + 104729)
         if dev.type == "cuda":
@@ -550,7 +574,7 @@ class _Run:
         took = t_march + _clock() - t
         self.opt.zero_grad(set_to_none=True)
         self.capture_s = 0.0  # the warm-up's capture is in compile_s already
-        self.compile_s += time.perf_counter() - t0
+        self.compile_s += time.perf_counter() - t0 - self.warmup_waited
         # a step's batch holds about target_samples samples once the batch size has adapted
         s = took * c.target_samples / max(0.5 * (b.samples.n_samples + b2.samples.n_samples), 1.0)
         log.info("NeRF warm-up %.2f s (kernel compilation on CUDA, a timed batch); ~%.1f ms a step",
@@ -684,6 +708,10 @@ class _Run:
                            train=max(self.train_wall_s - loop_other, 0.0))  # fmt: skip
         self.stages["total"] = time.perf_counter() - t_call
         model.train_stats["stage_seconds"] = dict(self.stages)
+        model.train_stats["setup_parts"] = dict(self.setup_parts)
+        if self.warmup is not None:
+            model.train_stats["warmup"] = {"waited_s": self.warmup_waited, **self.warmup.seconds,
+                                           "error": self.warmup.error}  # fmt: skip
         log.info("NeRF onboarding done in %.1f s (%d steps, %.1f s training, stopped by %s; set-up %.1f s, compile "
                  "%.1f s, checkpoints + nerf.pt %.2f s)", self.stages["total"], self.done, model.train_stats["seconds"],
                  self.stopped_by, self.stages["setup"], self.stages["compile"], self.checkpoint_s)  # fmt: skip

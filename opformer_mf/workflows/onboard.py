@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,6 +128,11 @@ class ViewSource:
                                                 **kw)  # fmt: skip
         return readers.read_colmap(self.colmap, self.images, self.masks, self.scale_mm, obj_id=self.obj_id, **kw)
 
+    @property
+    def poses_estimated(self) -> bool:
+        """Whether the source's poses come from SfM or a tracker (transforms.json, COLMAP), not from a renderer."""
+        return self.bop_onboarding is None
+
     def heldout_root(self) -> Path | None:
         """Ground truth that came with the source (a synthetic capture's ``heldout/``), if any."""
         return find_heldout(self.bop_onboarding) if self.bop_onboarding is not None else None
@@ -177,6 +183,7 @@ def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, 
     report (default: the one found next to a BOP onboarding source). A run that fails or is interrupted removes
     ``out_dir`` if it made it and no checkpoint is in it yet (with one, the same command resumes).
     """
+    from opformer_mf.nerf.warmup import Warmup
     from opformer_mf.workflows.checks import check_obj_id, check_template_size
     from opformer_mf.workflows.outputs import check_output_dir, output_dir
 
@@ -187,13 +194,20 @@ def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, 
     out = check_output_dir(out_dir, overwrite, resumable=True)
     if (out / "templates").exists() and not overwrite:
         raise FileExistsError(f"{out / 'templates'}: already onboarded (pass --overwrite to redo the templates)")
-    with output_dir(out, keep_partial=True):
-        t0 = time.perf_counter()
-        views = source.read()
-        held_root = Path(heldout) if heldout is not None else source.heldout_root()
-        held = HeldOut.from_synthetic_capture(held_root) if held_root is not None else None
-        return onboard_views(views, out, config=config, level=level, size=size, heldout=held, overwrite=overwrite,
-                             stage_seconds={"read": time.perf_counter() - t0})  # fmt: skip
+    # imports, CUDA start-up and kernel compilation on a thread while the views are read and set up
+    warmup = Warmup(config, position_grads=config.camera_opt == "on" or (config.camera_opt == "auto"
+                                                                          and source.poses_estimated))  # fmt: skip
+    try:
+        with output_dir(out, keep_partial=True):
+            t0 = time.perf_counter()
+            views = source.read()
+            held_root = Path(heldout) if heldout is not None else source.heldout_root()
+            held = HeldOut.from_synthetic_capture(held_root) if held_root is not None else None
+            return onboard_views(views, out, config=config, level=level, size=size, heldout=held,
+                                 overwrite=overwrite, stage_seconds={"read": time.perf_counter() - t0},
+                                 warmup=warmup)  # fmt: skip
+    finally:
+        warmup.wait()
 
 
 def onboard_summary(res: OnboardResult) -> str:
@@ -289,14 +303,20 @@ def _nice_ceil(x: float) -> float:
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
                   heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True,
-                  stage_seconds: dict | None = None) -> OnboardResult:
+                  stage_seconds: dict | None = None, warmup=None) -> OnboardResult:
     """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report.
 
     ``stage_seconds``: stages the caller timed before (e.g. ``{"read": s}``); the result's and quality.json's
-    ``stage_seconds`` add the NeRF's (setup, compile, train, checkpoints), templates, heldout and write. The camera
-    refinement's and the object frame check's warnings are logged and listed under ``warnings``."""
+    ``stage_seconds`` add the NeRF's (setup, compile, train, checkpoints), templates, heldout and write; they add up
+    to the call's wall time (the files are written while the held-out views render). The camera refinement's and the
+    object frame check's warnings are logged and listed under ``warnings``. ``warmup``: a ``nerf.warmup.Warmup`` the
+    caller started (default: one starts here, overlapping the set-up). A call that fails removes ``out_dir`` if it
+    made it and no file is in it yet (a ``BudgetError`` comes before any file); a folder that existed is left as it
+    was, apart from the NeRF's checkpoints (the same call resumes from them)."""
     from opformer_mf.nerf.config import resolve_preset
-    from opformer_mf.nerf.trainer import train_nerf
+    from opformer_mf.nerf.trainer import camera_opt_enabled
+    from opformer_mf.nerf.warmup import Warmup
+    from opformer_mf.workflows.outputs import output_dir
 
     out = Path(out_dir)
     if (out / "templates").exists() and not overwrite:
@@ -305,10 +325,26 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
     if config is None:
         config, msg = resolve_preset(None)
         log.info("%s", msg)
-    out.mkdir(parents=True, exist_ok=True)
-    stages = dict(stage_seconds or {})
+    own = warmup is None
+    if own:
+        warmup = Warmup(config, position_grads=camera_opt_enabled(config, views))
+    try:
+        with output_dir(out, keep_partial=True):
+            out.mkdir(parents=True, exist_ok=True)
+            return _onboard_into(views, out, config, level, size, heldout, overwrite, progress,
+                                 dict(stage_seconds or {}), warmup)  # fmt: skip
+    finally:
+        if own:
+            warmup.wait()
+
+
+def _onboard_into(views: PosedViews, out: Path, config, level: int, size: int, heldout: HeldOut | None,
+                  overwrite: bool, progress: bool, stages: dict, warmup) -> OnboardResult:
+    """``onboard_views`` once its arguments are checked and ``out`` exists."""
+    from opformer_mf.nerf.trainer import train_nerf
+
     t0 = time.perf_counter()
-    model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress)
+    model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress, warmup=warmup)
     t1 = time.perf_counter()
     stages.update({k: v for k, v in model.train_stats.get("stage_seconds", {}).items() if k != "total"})
     ts = templates_from_nerf(model, obj_id=views.obj_id, level=level, size=size, source=views.source,
@@ -319,21 +355,27 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
     for w in frame_warnings:
         log.warning("onboarding: %s", w)
     warnings = list(model.train_stats.get("cameras", {}).get("warnings", [])) + frame_warnings  # cameras: logged
-    ts.save(out / "templates", overwrite=overwrite)
-    save_contact_sheet(ts, out / "contact_sheet.png")
     quality: dict = {"seconds_train": t1 - t0, "seconds_templates": t2 - t1, "templates": len(ts), "size": size,
                      "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict(),
                      "train": dict(getattr(model, "train_stats", {})), "warnings": warnings,
                      "stage_seconds": stages}  # fmt: skip
-    if heldout is not None:
-        t_h = time.perf_counter()
-        q = quality_report(model, heldout, out / "heldout.png")
-        stages["heldout"] = time.perf_counter() - t_h
-        quality.update(q)
-        # The NeRF's own frame against the CAD one: how well NOCS normalisation is recovered without a model.
-        quality["frame_center_error_mm"] = float(np.linalg.norm(ts.frame.center - heldout.frame.center))
-        quality["frame_radius_error_pct"] = float(100 * abs(ts.frame.radius - heldout.frame.radius) / heldout.frame.radius)
+    with ThreadPoolExecutor(max_workers=1) as ex:  # PNG encoding (threads of its own) while the GPU renders
+        writing = ex.submit(_write_templates, ts, out, overwrite)
+        if heldout is not None:
+            t_h = time.perf_counter()
+            quality.update(quality_report(model, heldout, out / "heldout.png"))
+            stages["heldout"] = time.perf_counter() - t_h
+            # The NeRF's own frame against the CAD one: how well NOCS normalisation is recovered without a model.
+            quality["frame_center_error_mm"] = float(np.linalg.norm(ts.frame.center - heldout.frame.center))
+            quality["frame_radius_error_pct"] = float(100 * abs(ts.frame.radius - heldout.frame.radius)
+                                                      / heldout.frame.radius)  # fmt: skip
+        writing.result()
     stages["write"] = time.perf_counter() - t2 - stages.get("heldout", 0.0)
     atomic_write_json(out / "quality.json", quality)
     return OnboardResult(templates=ts, out_dir=out, quality=quality, seconds_train=t1 - t0, seconds_templates=t2 - t1,
                          n_views=len(views), stage_seconds=stages)  # fmt: skip
+
+
+def _write_templates(ts: TemplateSet, out: Path, overwrite: bool) -> None:
+    ts.save(out / "templates", overwrite=overwrite)
+    save_contact_sheet(ts, out / "contact_sheet.png")

@@ -81,3 +81,31 @@ def test_pixel_center_and_camera_opt_reach_the_reader_and_the_config(tmp_path):
     assert nerf_config("tiny", device="cpu", camera_opt="off").camera_opt == "off"
     assert nerf_config("tiny", device="cpu", camera_opt="on").camera_opt == "on"
     assert nerf_config("tiny", device="cpu").camera_opt == "auto"
+
+
+def test_a_budget_error_leaves_no_half_made_output(capture, tmp_path, monkeypatch):
+    """A BudgetError (raised after set-up, before training) leaves no new folder behind and an existing one as it
+    was, through onboard_views and the CLI (which says in one line what budget is needed)."""
+    import opformer_mf.nerf.trainer as trainer
+    from opformer_mf.nerf.config import NerfConfig
+    from opformer_mf.workflows.onboard import ViewSource, onboard_views
+
+    monkeypatch.setattr(trainer._Run, "warm_up", lambda self: 0.5)  # the warm-up measured 0.5 s a step
+    views = ViewSource(bop_onboarding=capture).read()
+    cfg = NerfConfig.preset("tiny", device="cpu", max_seconds=1.0, min_steps=50)
+    new = tmp_path / "deep" / "new"
+    with pytest.raises(trainer.BudgetError, match="give at least"):
+        onboard_views(views, new, config=cfg, level=0, size=28, progress=False)
+    assert not new.exists()
+    old = tmp_path / "old"
+    (old / "notes").mkdir(parents=True)
+    (old / "notes" / "mine.txt").write_text("keep")
+    before = sorted(str(p.relative_to(old)) for p in old.rglob("*"))
+    with pytest.raises(trainer.BudgetError):
+        onboard_views(views, old, config=cfg, level=0, size=28, progress=False)
+    assert sorted(str(p.relative_to(old)) for p in old.rglob("*")) == before
+    assert (old / "notes" / "mine.txt").read_text() == "keep"
+    out = tmp_path / "cli"
+    rc = main(["onboard", "--bop-onboarding", str(capture), "--obj-id", "1", "--out", str(out), "--preset", "tiny",
+               "--device", "cpu", "--level", "0", "--size", "28", "--max-seconds", "1"])  # fmt: skip
+    assert rc == 2 and not out.exists()
