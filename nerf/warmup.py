@@ -11,10 +11,12 @@ captures. The thread draws from its own generators only, so the training run is 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -31,10 +33,11 @@ log = logging.getLogger("opformer_mf.nerf")
 class Warmup:
     """A background warm-up for training with ``config`` (see the module docstring); ``wait()`` joins it.
 
-    ``position_grads``: also compile the hash grid's backward to the positions (camera refinement). A failure in the
-    thread is logged and changes nothing else: the trainer then compiles as it would without a warm-up."""
+    ``position_grads``: also compile the hash grid's backward to the positions (camera refinement). ``kernels``:
+    run the throw-away model (default: on CUDA only; elsewhere nothing compiles). A failure in the thread is logged
+    and changes nothing else: the trainer then compiles as it would without a warm-up."""
 
-    def __init__(self, config: NerfConfig, position_grads: bool = False) -> None:
+    def __init__(self, config: NerfConfig, position_grads: bool = False, kernels: bool | None = None) -> None:
         self.config = config
         self.device = resolve_device(config.device)
         self.position_grads = bool(position_grads)
@@ -42,12 +45,14 @@ class Warmup:
         self.seconds: dict[str, float] = {}
         self.error: str | None = None
         self._model = None
-        if self.device.type == "cuda":  # built here: its initialisation draws from the global generator
+        if kernels is None:
+            kernels = self.device.type == "cuda"
+        if kernels:  # the model is built here: its initialisation draws from the global generator
             from .model import NerfModel  # noqa: PLC0415
 
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
-                self._model = NerfModel(config, ObjectFrame(center=[0.0, 0.0, 0.0], radius=1.0))
+                self._model = NerfModel(config, ObjectFrame(center=np.zeros(3), radius=1.0))
         self._thread = threading.Thread(target=self._run, name="opformer-nerf-warmup", daemon=True)
         self._thread.start()
 
@@ -74,8 +79,9 @@ class Warmup:
             return
         t1 = time.perf_counter()
         try:
-            with torch.cuda.device(self.device):
+            with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
                 self._kernels()
+            if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
         except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
             self.error = f"{type(e).__name__}: {e}"
@@ -83,7 +89,7 @@ class Warmup:
         finally:
             self._model = None
         self.seconds["kernels"] = time.perf_counter() - t1
-        log.info("NeRF warm-up thread: imports %.1f s, CUDA kernels %.1f s", self.seconds["imports"],
+        log.info("NeRF warm-up thread: imports %.1f s, kernels %.1f s", self.seconds["imports"],
                  self.seconds["kernels"])  # fmt: skip
 
     def _kernels(self) -> None:
@@ -91,12 +97,15 @@ class Warmup:
         marching, under the config's autocast: the kernels and specialisations training and templates launch (the
         hash grid's fp32 forward is its first-use check's)."""
         from .rendering import distortion_loss  # noqa: PLC0415
+        from .sampling import _use_triton  # noqa: PLC0415
 
         c, dev = self.config, self.device
         model = self._model.to(dev)
         gen = torch.Generator(device=dev)
         gen.manual_seed(1)
         renderer = model.renderer()
+        if _use_triton(renderer.march_kernel, dev):  # a failure here raises instead of turning the trainer's off
+            renderer.march_kernel = "triton"
         n = 4096
         o = F.normalize(torch.randn(n, 3, device=dev, generator=gen), dim=-1) * 2.0
         d = F.normalize(torch.rand(n, 3, device=dev, generator=gen) * 0.5 - 0.25 - o, dim=-1)
