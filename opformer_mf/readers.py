@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,39 +127,49 @@ def _load_frames(frames: list[_Frame], image_scale: float, source: str, obj_id: 
         raise PosedViewsError(f"{source}: no views")
     if not (np.isfinite(image_scale) and 0.0 < image_scale <= 4.0):
         raise ValueError(f"image_scale must be in (0, 4], got {image_scale}")
-    images = masks = None
-    Ks, names = [], []
-    for i, fr in enumerate(frames):
-        rgb, alpha = _read_rgb_alpha(fr.image, want_alpha=fr.mask is None)
-        H, W = rgb.shape[:2]
-        if fr.size is not None and (W, H) != tuple(fr.size):
-            raise DataError(f"{fr.image}: image is {W}x{H} but its camera says {fr.size[0]}x{fr.size[1]} "
-                            "(resized images? scale the intrinsics too)")  # fmt: skip
-        if fr.mask is None:
-            if alpha is None:
-                raise MaskNotFoundError(f"{fr.image}: no mask for this view (the image has no alpha channel{mask_hint})")
-            mask = alpha
-        else:
-            if not fr.mask.is_file():
-                raise MaskNotFoundError(f"{fr.mask}: mask file not found (for image {fr.image}){mask_hint}")
-            mask = read_mask(fr.mask)
-            if mask.shape != (H, W):
-                raise DataError(f"{fr.mask}: mask is {mask.shape[1]}x{mask.shape[0]} but image {fr.image} is {W}x{H}")
-        rgb, mask, K = rescale_view(rgb, mask, fr.K, image_scale)
-        if images is None:
-            images = np.zeros((len(frames), *rgb.shape), np.uint8)
-            masks = np.zeros((len(frames), *rgb.shape[:2]), bool)
-        elif rgb.shape != images.shape[1:]:
-            raise DataError(f"{fr.image}: image is {W}x{H}, unlike the first view {frames[0].image} "
-                            f"({images.shape[2]}x{images.shape[1]} after scaling); all views must share one size")  # fmt: skip
+    rgb, mask, K0 = _decode_view(frames[0], image_scale, mask_hint)
+    images = np.empty((len(frames), *rgb.shape), np.uint8)
+    masks = np.empty((len(frames), *rgb.shape[:2]), bool)
+    images[0], masks[0] = rgb, mask
+
+    def one(i: int) -> np.ndarray:  # decoded into its slot; OpenCV and numpy's copies release the GIL
+        fr = frames[i]
+        rgb, mask, K = _decode_view(fr, image_scale, mask_hint)
+        if rgb.shape != images.shape[1:]:
+            raise DataError(f"{fr.image}: image is {rgb.shape[1]}x{rgb.shape[0]} after scaling, unlike the first "
+                            f"view {frames[0].image} ({images.shape[2]}x{images.shape[1]} after scaling); all views "
+                            "must share one size")  # fmt: skip
         images[i], masks[i] = rgb, mask
-        Ks.append(K)
-        names.append(str(fr.image))
+        return K
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+        Ks = [K0, *ex.map(one, range(1, len(frames)))]  # the first failing view's error, in view order
+    names = [str(fr.image) for fr in frames]
     views = PosedViews(images=images, masks=masks, K=np.stack(Ks), T_cam_from_obj=np.stack([f.T for f in frames]),
                        names=names, obj_id=obj_id, source=source, poses_estimated=poses_estimated)  # fmt: skip
     _check_distance(views)
     views.validate()
     return views
+
+
+def _decode_view(fr: _Frame, image_scale: float, mask_hint: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One frame's checked RGB [H, W, 3], mask [H, W] and K, rescaled by ``image_scale``."""
+    rgb, alpha = _read_rgb_alpha(fr.image, want_alpha=fr.mask is None)
+    H, W = rgb.shape[:2]
+    if fr.size is not None and (W, H) != tuple(fr.size):
+        raise DataError(f"{fr.image}: image is {W}x{H} but its camera says {fr.size[0]}x{fr.size[1]} "
+                        "(resized images? scale the intrinsics too)")  # fmt: skip
+    if fr.mask is None:
+        if alpha is None:
+            raise MaskNotFoundError(f"{fr.image}: no mask for this view (the image has no alpha channel{mask_hint})")
+        mask = alpha
+    else:
+        if not fr.mask.is_file():
+            raise MaskNotFoundError(f"{fr.mask}: mask file not found (for image {fr.image}){mask_hint}")
+        mask = read_mask(fr.mask)
+        if mask.shape != (H, W):
+            raise DataError(f"{fr.mask}: mask is {mask.shape[1]}x{mask.shape[0]} but image {fr.image} is {W}x{H}")
+    return rescale_view(rgb, mask, fr.K, image_scale)
 
 
 def _check_distance(views: PosedViews) -> None:
