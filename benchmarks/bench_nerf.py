@@ -29,7 +29,9 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
 Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
 for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--curve-specs fast:on fast:off
 default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
-``opformer-mf onboard`` from the shell to its last file on an empty Triton cache (``+opencv``: K restated first).
+``opformer-mf onboard`` from the shell to its last file (quality.json) on an empty Triton cache (``+opencv``: K
+restated first), first of all sections, and reports its stages: start (process start and imports, what the stages
+do not hold), quality.json's stages, the set-up's parts, the warm-up thread's, and the exit after the last file.
 
 Writes four files to OUT: bench_nerf.json, psnr_vs_time.png (held-out PSNR against training seconds, a line per
 curve, stars for the onboarding runs), heldout.png (the best onboarding run's held-out GT | NeRF | depths | error)
@@ -407,18 +409,41 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
     t0 = time.perf_counter()
     # cwd: not the checkout, whose opformer_mf/ (without the nerf/ link device_setup.sh makes) would shadow PYTHONPATH
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=str(work))
-    wall = time.perf_counter() - t0
-    res = {"cmd": " ".join(cmd[1:]), "rc": r.returncode, "wall_s": wall, "stdout_tail": r.stdout[-1500:],
+    wall, t_exit = time.perf_counter() - t0, time.time()
+    res = {"cmd": " ".join(cmd[1:]), "rc": r.returncode, "shell_to_exit_s": wall, "stdout_tail": r.stdout[-1500:],
            "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty"}  # fmt: skip
-    q_path = out / "quality.json"
+    q_path = out / "quality.json"  # the command's last file
     if q_path.is_file():
         q = json.loads(q_path.read_text())
         res.update({k: q.get(k) for k in ("psnr", "ssim", "mask_iou", "depth_mae_pct_diameter", "stage_seconds",
                                           "warnings", "templates")})  # fmt: skip
-        res["train_steps"] = q.get("train", {}).get("steps")
+        train = q.get("train", {})
+        res.update(train_steps=train.get("steps"), setup_parts=train.get("setup_parts"), warmup=train.get("warmup"))
+        # shell to the last file = to exit minus the exit (interpreter and CUDA teardown after quality.json); what
+        # the stages do not hold before that is process start and imports (and argument checks)
+        res["exit_s"] = max(t_exit - q_path.stat().st_mtime, 0.0)
+        res["wall_s"] = wall - res["exit_s"]
+        res["start_s"] = res["wall_s"] - sum((res.get("stage_seconds") or {}).values())
+    else:
+        res["wall_s"] = wall
     say(f"CLI onboard {preset} {seconds:g} s{' (K restated)' if restate_opencv else ''}: rc {r.returncode}, shell to "
-        f"last file {wall:.1f} s; PSNR {res.get('psnr')}, stages {res.get('stage_seconds')}")  # fmt: skip
+        f"last file {res['wall_s']:.1f} s (exit {res.get('exit_s', 0.0):.1f} s more); PSNR {res.get('psnr')}, "
+        f"{res.get('train_steps')} steps; {fmt_stages(res)}")  # fmt: skip
     return res
+
+
+def fmt_stages(r: dict) -> str:
+    """One line of a CLI run's stages (s): start (process start and imports), then quality.json's, the set-up's
+    parts and the warm-up thread's."""
+    st = {"start": r.get("start_s", float("nan")), **(r.get("stage_seconds") or {})}
+    out = "stages " + ", ".join(f"{k} {v:.1f}" for k, v in st.items())
+    if r.get("setup_parts"):
+        out += "; set-up " + ", ".join(f"{k} {v:.2f}" for k, v in r["setup_parts"].items())
+    w = r.get("warmup") or {}
+    if w:
+        out += (f"; warm-up thread imports {w.get('imports', 0.0):.1f}, kernels {w.get('kernels', 0.0):.1f}, waited "
+                f"{w.get('waited_s', 0.0):.1f}{', error ' + str(w['error']) if w.get('error') else ''}")
+    return out
 
 
 def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_at: list[float], **overrides) -> tuple:
@@ -930,9 +955,24 @@ def main() -> int:
     views, held, results["capture"] = cap
     say(f"capture: {len(views)} views + {len(held.views)} held-out at {s['size']} px in "
         f"{results['capture']['generate_s']:.1f} s (+ {results['capture']['read_s']:.1f} s reading back)")
+    cli_runs: list[dict] = []
+    results["cli_onboard"] = cli_runs
+    for i, spec in enumerate(args.cli_onboard or []):
+        restate = spec.endswith("+opencv")
+        preset, _, sec = spec.removesuffix("+opencv").partition("@")
+        sec_f = float(sec or 20.0)
+        if i > 0 and not deadline.allows(sec_f + 35, f"CLI onboard {spec}", results):
+            continue
+        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate: run_cli_onboard(
+            Path(results["capture"]["root"]), work, p, t, s, rs))  # fmt: skip
+        if r is not None:
+            cli_runs.append(r)
+
     if not args.only_onboarding and not args.no_hashgrid:
         results["hashgrid"] = section("hashgrid", lambda: bench_hashgrid(dev, s))
-    results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
+    in_process = bool(args.curve_specs or budgets or not args.only_onboarding)
+    if in_process:  # compile and start up outside the timed in-process runs (the CLI runs above start cold)
+        results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
 
     curves: dict = {}
     models: dict = {}
@@ -953,19 +993,6 @@ def main() -> int:
             curves[spec] = r[0]
             save()
         r = None
-    cli_runs: list[dict] = []
-    results["cli_onboard"] = cli_runs
-    for i, spec in enumerate(args.cli_onboard or []):
-        restate = spec.endswith("+opencv")
-        preset, _, sec = spec.removesuffix("+opencv").partition("@")
-        sec_f = float(sec or 20.0)
-        if i > 0 and not deadline.allows(sec_f + 35, f"CLI onboard {spec}", results):
-            continue
-        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate: run_cli_onboard(
-            Path(results["capture"]["root"]), work, p, t, s, rs))  # fmt: skip
-        if r is not None:
-            cli_runs.append(r)
-
     nerfacc_ok = False
     if args.nerfacc:
         def nerfacc_build():
@@ -1116,8 +1143,9 @@ def print_summary(summ: dict, results: dict) -> None:
             print(f"  {name}: camera refinement found principal point {cam['principal_point_shift_px']} px, focal "
                   f"{cam['focal_change_pct']:+.3f}%, rotation {cam['rotation_deg']}, translation {cam['translation_mm']}")
     for r in results.get("cli_onboard", []):
-        print(f"CLI onboard: {r['cmd']}\n  rc {r['rc']}, shell to last file {r['wall_s']:.1f} s, PSNR {r.get('psnr')}, "
-              f"steps {r.get('train_steps')}, stages {r.get('stage_seconds')}")
+        print(f"CLI onboard: {r['cmd']}\n  rc {r['rc']}, shell to last file {r['wall_s']:.1f} s (to exit "
+              f"{r['shell_to_exit_s']:.1f} s), PSNR {r.get('psnr')}, SSIM {r.get('ssim')}, mask IoU "
+              f"{r.get('mask_iou')}, {r.get('train_steps')} steps\n  {fmt_stages(r)}")
     if results.get("skipped"):
         print(f"skipped: {results['skipped']}")
     if results["errors"]:

@@ -106,12 +106,13 @@ class Warmup:
         renderer = model.renderer()
         if _use_triton(renderer.march_kernel, dev):  # a failure here raises instead of turning the trainer's off
             renderer.march_kernel = "triton"
-        n = 4096
+        n = 1024
         o = F.normalize(torch.randn(n, 3, device=dev, generator=gen), dim=-1) * 2.0
         d = F.normalize(torch.rand(n, 3, device=dev, generator=gen) * 0.5 - 0.25 - o, dim=-1)
         with model.autocast():
             model.grid.update(0, model.field.density, c.step_size, threshold=c.occ_threshold, decay=c.occ_decay,
                               warmup_steps=c.occ_warmup_steps, generator=gen)  # fmt: skip
+            model.grid.binary.fill_(True)  # every ray has samples: each kernel launches
             samples = renderer.sample(o, d, stratified=True, generator=gen)
             r = renderer.render_samples(o.clone().requires_grad_(self.position_grads), d, samples)
             loss = r["rgb"].float().square().sum() + r["opacity"].float().sum()
