@@ -19,6 +19,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +31,9 @@ from opformer_mf.templates.contact_sheet import (colorize_depth, colorize_error,
                                                  titled_grid)
 from opformer_mf.templates.from_nerf import render_views, templates_from_nerf
 from opformer_mf.templates.template_set import TemplateSet
+
+if TYPE_CHECKING:
+    from opformer_mf.nerf.warmup import Warmup
 
 __all__ = ["HeldOut", "OnboardResult", "ViewSource", "find_heldout", "nerf_config", "onboard", "onboard_views",
            "onboard_summary", "quality_report", "heldout_picture", "synthetic_views"]
@@ -181,7 +185,9 @@ def onboard(source: ViewSource, out_dir: str | Path, preset: str | None = None, 
 
     Every argument is checked before the views are read. ``heldout``: a synthetic capture root for the quality
     report (default: the one found next to a BOP onboarding source). A run that fails or is interrupted removes
-    ``out_dir`` if it made it and no checkpoint is in it yet (with one, the same command resumes).
+    ``out_dir`` if it made it and no checkpoint is in it yet (with one, the same command resumes). The NeRF's
+    start-up (``nerf.warmup.Warmup``: imports, and on CUDA the context and the kernels' compilation) runs on a
+    thread from before the views are read.
     """
     from opformer_mf.nerf.warmup import Warmup
     from opformer_mf.workflows.checks import check_obj_id, check_template_size
@@ -303,7 +309,7 @@ def _nice_ceil(x: float) -> float:
 
 def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: int = 1, size: int = 420,
                   heldout: HeldOut | None = None, overwrite: bool = False, progress: bool = True,
-                  stage_seconds: dict | None = None, warmup=None) -> OnboardResult:
+                  stage_seconds: dict | None = None, warmup: Warmup | None = None) -> OnboardResult:
     """Train a NeRF on ``views`` and write its templates, contact sheet and (with ``heldout``) a quality report.
 
     ``stage_seconds``: stages the caller timed before (e.g. ``{"read": s}``); the result's and quality.json's
@@ -339,7 +345,7 @@ def onboard_views(views: PosedViews, out_dir: str | Path, config=None, level: in
 
 
 def _onboard_into(views: PosedViews, out: Path, config, level: int, size: int, heldout: HeldOut | None,
-                  overwrite: bool, progress: bool, stages: dict, warmup) -> OnboardResult:
+                  overwrite: bool, progress: bool, stages: dict, warmup: Warmup) -> OnboardResult:
     """``onboard_views`` once its arguments are checked and ``out`` exists."""
     from opformer_mf.nerf.trainer import train_nerf
 
@@ -377,5 +383,6 @@ def _onboard_into(views: PosedViews, out: Path, config, level: int, size: int, h
 
 
 def _write_templates(ts: TemplateSet, out: Path, overwrite: bool) -> None:
+    """The TemplateSet and its contact sheet into ``out``."""
     ts.save(out / "templates", overwrite=overwrite)
     save_contact_sheet(ts, out / "contact_sheet.png")
