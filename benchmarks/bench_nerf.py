@@ -384,10 +384,38 @@ def run_own_budget_curve(views, held, spec: str, dev: torch.device, eval_at: lis
     return res, model
 
 
-def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict, restate_opencv: bool) -> dict:
+# `opformer-mf onboard` without the warm-up thread (nerf/warmup.py): the comparison run of `--cli-onboard ...+nowarm`
+NO_WARMUP_CLI = """
+import sys
+import opformer_mf.nerf.warmup as w
+
+class NoWarmup:
+    seconds, error = {}, None
+    def __init__(self, *args, **kwargs): pass
+    def wait(self): return 0.0
+    def wait_imports(self): pass
+
+w.Warmup = NoWarmup
+from opformer_mf.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def parse_cli_spec(spec: str) -> tuple[str, float, bool, bool]:
+    """``"fast@20+opencv+nowarm"`` -> ("fast", 20.0, restate K, warm-up thread): the preset, its ``--max-seconds``
+    (default 20), ``+opencv`` (K restated for OpenCV's centres first), ``+nowarm`` (without the warm-up thread)."""
+    head, *flags = spec.split("+")
+    if set(flags) - {"opencv", "nowarm"}:
+        raise SystemExit(f"--cli-onboard: unknown flags in {spec!r} (known: +opencv, +nowarm)")
+    preset, _, sec = head.partition("@")
+    return preset, float(sec or 20.0), "opencv" in flags, "nowarm" not in flags
+
+
+def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict, restate_opencv: bool,
+                    warmup: bool = True) -> dict:
     """``opformer-mf onboard`` as a user runs it, timed from the shell to its exit (every file written): read the
     capture, set up, compile, train, templates, write. ``restate_opencv``: on a copy whose K is restated for
-    OpenCV's centres (what ``--pixel-center corner`` does)."""
+    OpenCV's centres (what ``--pixel-center corner`` does). ``warmup=False``: without the warm-up thread."""
     src = root
     if restate_opencv:
         src = work / "capture_opencv"
@@ -399,9 +427,10 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
                 c["cam_K"][2] -= 0.5
                 c["cam_K"][5] -= 0.5
             cam_file.write_text(json.dumps(cams))
-    out = work / f"cli_onboard_{preset}_{seconds:g}{'_opencv' if restate_opencv else ''}"
+    out = work / f"cli_onboard_{preset}_{seconds:g}{'_opencv' if restate_opencv else ''}{'' if warmup else '_nowarm'}"
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "opformer_mf.cli", "onboard", "--bop-onboarding", str(src), "--obj-id", "1",
+    entry = ["-m", "opformer_mf.cli"] if warmup else ["-c", NO_WARMUP_CLI]
+    cmd = [sys.executable, *entry, "onboard", "--bop-onboarding", str(src), "--obj-id", "1",
            "--out", str(out), "--preset", preset, "--max-seconds", f"{seconds:g}", "--level", str(s["level"]),
            "--size", str(s["tsize"])]  # fmt: skip
     # a cold start as on a fresh machine: an empty Triton cache, so the CLI compiles every kernel itself
@@ -410,8 +439,10 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
     # cwd: not the checkout, whose opformer_mf/ (without the nerf/ link device_setup.sh makes) would shadow PYTHONPATH
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=str(work))
     wall, t_exit = time.perf_counter() - t0, time.time()
-    res = {"cmd": " ".join(cmd[1:]), "rc": r.returncode, "shell_to_exit_s": wall, "stdout_tail": r.stdout[-1500:],
-           "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty"}  # fmt: skip
+    shown = " ".join(["-m opformer_mf.cli", *cmd[1 + len(entry):]]) + ("" if warmup else " (no warm-up thread)")
+    res = {"cmd": shown, "rc": r.returncode, "shell_to_exit_s": wall, "stdout_tail": r.stdout[-1500:],
+           "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty",
+           "warmup_thread": warmup}  # fmt: skip
     q_path = out / "quality.json"  # the command's last file
     if q_path.is_file():
         q = json.loads(q_path.read_text())
@@ -426,7 +457,8 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
         res["start_s"] = res["wall_s"] - sum((res.get("stage_seconds") or {}).values())
     else:
         res["wall_s"] = wall
-    say(f"CLI onboard {preset} {seconds:g} s{' (K restated)' if restate_opencv else ''}: rc {r.returncode}, shell to "
+    say(f"CLI onboard {preset} {seconds:g} s{' (K restated)' if restate_opencv else ''}"
+        f"{'' if warmup else ' (no warm-up thread)'}: rc {r.returncode}, shell to "
         f"last file {res['wall_s']:.1f} s (exit {res.get('exit_s', 0.0):.1f} s more); PSNR {res.get('psnr')}, "
         f"{res.get('train_steps')} steps; {fmt_stages(res)}")  # fmt: skip
     return res
@@ -903,8 +935,9 @@ def main() -> int:
                     help="curves of presets at their own budget (steps), camera refinement on / off, e.g. fast:on "
                          "fast:off default:on@90; instead of --presets' time-budget curves")  # fmt: skip
     ap.add_argument("--cli-onboard", nargs="*", default=None, metavar="PRESET@SECONDS",
-                    help="time `opformer-mf onboard` from the shell to its last file, e.g. fast@20; a spec ending "
-                         "in '+opencv' runs on a copy with K restated for OpenCV's centres")  # fmt: skip
+                    help="time `opformer-mf onboard` from the shell to its last file, e.g. fast@20; '+opencv' runs "
+                         "on a copy with K restated for OpenCV's centres, '+nowarm' without the warm-up thread "
+                         "(e.g. fast@14+opencv+nowarm)")  # fmt: skip
     ap.add_argument("--no-hashgrid", action="store_true", help="skip the hash-grid throughput section")
     ap.add_argument("--deadline-s", type=float, default=400.0,
                     help="skip optional work (extra budget, nerfacc, profile) once the run has taken this long")
@@ -958,13 +991,11 @@ def main() -> int:
     cli_runs: list[dict] = []
     results["cli_onboard"] = cli_runs
     for i, spec in enumerate(args.cli_onboard or []):
-        restate = spec.endswith("+opencv")
-        preset, _, sec = spec.removesuffix("+opencv").partition("@")
-        sec_f = float(sec or 20.0)
+        preset, sec_f, restate, warm = parse_cli_spec(spec)
         if i > 0 and not deadline.allows(sec_f + 35, f"CLI onboard {spec}", results):
             continue
-        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate: run_cli_onboard(
-            Path(results["capture"]["root"]), work, p, t, s, rs))  # fmt: skip
+        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate, w=warm: run_cli_onboard(
+            Path(results["capture"]["root"]), work, p, t, s, rs, w))  # fmt: skip
         if r is not None:
             cli_runs.append(r)
 

@@ -1,10 +1,10 @@
 """Start-up work of NeRF training that can run while onboarding reads its views and sets up.
 
-``Warmup(config)`` starts one background thread that imports what an optimiser imports on its first use
-(``torch._dynamo``, a second or two) and, on CUDA, creates the context and runs a throw-away model of the config's
-architecture through everything a training step and a render launch: the Triton hash-grid kernels (fp16 and fp32
-outputs, the backward with and without position gradients), the marching kernels, the occupancy update and the
-loss's kernels. Triton keeps what it compiled in its in-process cache, so when the trainer launches the same kernels
+``Warmup(config)`` starts one background thread that, on CUDA, creates the context and runs a throw-away model of the
+config's architecture through everything a training step and a render launch: the Triton hash-grid kernels (fp16 and
+fp32 outputs, the backward with or without position gradients), the marching kernels, the occupancy update and the
+loss's kernels; then it imports what an optimiser imports on its first use (``torch._dynamo``, a second or two).
+Triton keeps what it compiled in its in-process cache, so when the trainer launches the same kernels
 (``train_nerf(..., warmup=w)`` waits for the thread first) its compile stage holds only what is left: the CUDA graph
 captures. The thread draws from its own generators only, so the training run is the one it would be without it.
 """
@@ -67,30 +67,31 @@ class Warmup:
         self.imported.wait()
 
     def _run(self) -> None:
+        """The kernels first (their compilation is mostly outside the GIL: MLIR passes, ptxas), then the imports
+        (pure Python: they share the GIL with the caller's work either way)."""
+        if self._model is not None:
+            t1 = time.perf_counter()
+            try:
+                with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+                    self._kernels()
+                if self.device.type == "cuda":
+                    torch.cuda.synchronize(self.device)
+            except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
+                self.error = f"{type(e).__name__}: {e}"
+                log.warning("NeRF warm-up thread failed (%s); kernels compile on first use", self.error)
+            finally:
+                self._model = None
+            self.seconds["kernels"] = time.perf_counter() - t1
         t0 = time.perf_counter()
         try:
             import torch._dynamo  # noqa: F401, PLC0415  (torch.optim imports it when the first optimiser is made)
         except Exception as e:  # noqa: BLE001  (the trainer's own import then fails with the real error)
-            self.error = f"{type(e).__name__}: {e}"
+            self.error = self.error or f"{type(e).__name__}: {e}"
         finally:
             self.imported.set()
         self.seconds["imports"] = time.perf_counter() - t0
-        if self._model is None:
-            return
-        t1 = time.perf_counter()
-        try:
-            with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
-                self._kernels()
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-        except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
-            self.error = f"{type(e).__name__}: {e}"
-            log.warning("NeRF warm-up thread failed (%s); kernels compile on first use", self.error)
-        finally:
-            self._model = None
-        self.seconds["kernels"] = time.perf_counter() - t1
-        log.info("NeRF warm-up thread: imports %.1f s, kernels %.1f s", self.seconds["imports"],
-                 self.seconds["kernels"])  # fmt: skip
+        log.info("NeRF warm-up thread: kernels %.1f s, imports %.1f s", self.seconds.get("kernels", 0.0),
+                 self.seconds["imports"])  # fmt: skip
 
     def _kernels(self) -> None:
         """One occupancy update, a training batch (marching, field, compositing, losses, backward) and a render's
