@@ -280,6 +280,8 @@ def train_nerf(
     t_call = time.perf_counter()
     run = _Run(views, config or NerfConfig(), out_dir, resume, box, warmup)
     if run.nothing_to_train():
+        if warmup is not None:
+            warmup.wait()
         return run.model
     run.prepare()
     run.stages["setup"] = time.perf_counter() - t_call

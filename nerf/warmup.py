@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import threading
 import time
 
@@ -28,6 +29,8 @@ from .config import NerfConfig
 __all__ = ["Warmup"]
 
 log = logging.getLogger("opformer_mf.nerf")
+
+SWITCH_INTERVAL_S = 5e-4  # the interpreter's GIL switch interval while the thread runs (Python's default: 5 ms)
 
 
 class Warmup:
@@ -53,6 +56,10 @@ class Warmup:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
                 self._model = NerfModel(config, ObjectFrame(center=np.zeros(3), radius=1.0))
+        # While two threads share the GIL, one that gives it up (file reads, OpenCV, CUDA syncs) waits up to a
+        # switch interval to get it back: shorter while the thread runs (the default comes back in ``wait``).
+        self._interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._interval, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._run, name="opformer-nerf-warmup", daemon=True)
         self._thread.start()
 
@@ -60,6 +67,9 @@ class Warmup:
         """Join the thread; returns the seconds this call waited."""
         t0 = time.perf_counter()
         self._thread.join()
+        if self._interval is not None:
+            sys.setswitchinterval(self._interval)
+            self._interval = None
         return time.perf_counter() - t0
 
     def wait_imports(self) -> None:

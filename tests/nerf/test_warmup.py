@@ -57,3 +57,12 @@ def test_cuda_warmup_leaves_training_unchanged(views):
     warmed = train_nerf(views, cfg, progress=False, warmup=Warmup(cfg))
     for (k, a), b in zip(plain.state_dict().items(), warmed.state_dict().values()):
         assert torch.equal(a, b), k
+
+
+def test_the_switch_interval_comes_back():
+    before = sys.getswitchinterval()
+    w = Warmup(_config())
+    assert sys.getswitchinterval() <= 5e-4
+    w.wait()
+    w.wait()
+    assert sys.getswitchinterval() == before
