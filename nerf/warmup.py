@@ -26,11 +26,23 @@ from opformer_mf.nocs import ObjectFrame
 
 from .config import NerfConfig
 
-__all__ = ["Warmup"]
+__all__ = ["Warmup", "short_switch_interval"]
 
 log = logging.getLogger("opformer_mf.nerf")
 
 SWITCH_INTERVAL_S = 5e-4  # the interpreter's GIL switch interval while the thread runs (Python's default: 5 ms)
+
+
+@contextlib.contextmanager
+def short_switch_interval(seconds: float = SWITCH_INTERVAL_S):
+    """A shorter GIL switch interval inside the block: while threads share the GIL, one that gave it up (file I/O,
+    OpenCV, CUDA syncs) waits up to an interval to get it back."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(min(old, seconds))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
 
 
 class Warmup:
@@ -56,8 +68,7 @@ class Warmup:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
                 self._model = NerfModel(config, ObjectFrame(center=np.zeros(3), radius=1.0))
-        # While two threads share the GIL, one that gives it up (file reads, OpenCV, CUDA syncs) waits up to a
-        # switch interval to get it back: shorter while the thread runs (the default comes back in ``wait``).
+        # a short GIL switch interval while the thread runs (see short_switch_interval; restored in ``wait``)
         self._interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._interval, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._run, name="opformer-nerf-warmup", daemon=True)

@@ -348,6 +348,7 @@ def _onboard_into(views: PosedViews, out: Path, config, level: int, size: int, h
                   overwrite: bool, progress: bool, stages: dict, warmup: Warmup) -> OnboardResult:
     """``onboard_views`` once its arguments are checked and ``out`` exists."""
     from opformer_mf.nerf.trainer import train_nerf
+    from opformer_mf.nerf.warmup import short_switch_interval
 
     t0 = time.perf_counter()
     model = train_nerf(views, config, out_dir=out / "nerf", resume=True, progress=progress, warmup=warmup)
@@ -365,7 +366,7 @@ def _onboard_into(views: PosedViews, out: Path, config, level: int, size: int, h
                      "object_frame": ts.frame.to_dict(), "nerf_config": config.to_dict(),
                      "train": dict(getattr(model, "train_stats", {})), "warnings": warnings,
                      "stage_seconds": stages}  # fmt: skip
-    with ThreadPoolExecutor(max_workers=1) as ex:  # PNG encoding (threads of its own) while the GPU renders
+    with short_switch_interval(), ThreadPoolExecutor(max_workers=1) as ex:  # PNGs encode while the GPU renders
         writing = ex.submit(_write_templates, ts, out, overwrite)
         if heldout is not None:
             t_h = time.perf_counter()
