@@ -60,14 +60,15 @@ def surface_points(xyz: np.ndarray, depth: np.ndarray, T: np.ndarray, max_points
     render poses. A pixel is used when its 4-neighbours are on the surface within ``max_jump`` mm of depth (normals
     across an occluding edge are meaningless). Normals face the render's camera.
 
-    Returns points [B, N, 3], normals [B, N, 3] (object frame) and valid [B, N] bool, N = max_points (padded).
+    Returns points [B, N, 3], normals [B, N, 3] (object frame) and valid [B, N] bool, N = max_points (padded). The
+    subsample of a render depends on that render alone (one generator from ``seed`` each), not on its batch.
     """
     B = len(depth)
     pts = np.zeros((B, max_points, 3))
     nrm = np.zeros((B, max_points, 3))
     valid = np.zeros((B, max_points), bool)
-    rng = np.random.default_rng(seed)
     for b in range(B):
+        rng = np.random.default_rng(seed)
         d = depth[b]
         ok = d > 0
         inner = np.zeros_like(ok)
@@ -119,12 +120,16 @@ def _associate(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Ten
     return pc, nc, q, ok
 
 
+def _median(x: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
+    """[B] median of x [B, n] over ok, and the count of ok."""
+    n = ok.sum(1)
+    srt = torch.where(ok, x, torch.full_like(x, float("inf"))).sort(dim=1).values
+    return srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0], n
+
+
 def _robust_sigma(e: Tensor, ok: Tensor) -> Tensor:
     """[B] 1.4826 x median |e| over ok (inf where nothing is ok)."""
-    a = torch.where(ok, e.abs(), torch.full_like(e, float("inf")))
-    n = ok.sum(1)
-    srt = a.sort(dim=1).values
-    med = srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0]
+    med, n = _median(e.abs(), ok)
     return torch.where(n > 0, 1.4826 * med, torch.full_like(med, float("inf")))
 
 
@@ -168,13 +173,6 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
         delta = torch.where((inl >= cfg.min_points)[:, None], delta, torch.zeros_like(delta))
         T = _apply(T, delta, c)
     return ICPResult(T, inl, rmse)
-
-
-def _median(x: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
-    """[B] median of x [B, n] over ok, and the count of ok."""
-    n = ok.sum(1)
-    srt = torch.where(ok, x, torch.full_like(x, float("inf"))).sort(dim=1).values
-    return srt.gather(1, ((n - 1).clamp_min(0) // 2)[:, None])[:, 0], n
 
 
 def _slide_along_ray(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Tensor, masks: Tensor,

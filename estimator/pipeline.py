@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from opformer_mf.bop.results import Detection, pose_row
+from opformer_mf.bop.results import Detection
 from opformer_mf.geometry import CropCamera, check_K, crop_camera, pose_from_crop, pose_to_crop, warp_to_crop
 from opformer_mf.templates.template_set import TemplateSet
 
@@ -87,7 +87,8 @@ __all__ = [
     "DescriptorProvider",
     "ModelProvider",
     "PoseEstimator",
-    "estimates_to_bop_rows",
+    "mask_patch_fraction",
+    "patches_in_image",
 ]
 
 log = logging.getLogger(__name__)
@@ -395,10 +396,7 @@ class PoseEstimator:
             return f"no crop camera for box {box.tolist()}: {e}"
         if det.mask is not None and np.shape(det.mask) != (Himg, Wimg):
             return f"detection mask has shape {np.shape(det.mask)}, image is {Himg}x{Wimg}"
-        S, p = self.config.crop_size, self.patch
-        centres = patch_centres((S // p, S // p), p)
-        orig = crop.crop_to_orig(centres)
-        inside = (orig[:, 0] >= -0.5) & (orig[:, 0] <= Wimg - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= Himg - 0.5)
+        inside = patches_in_image(crop, (Himg, Wimg), self.patch)
         if not inside.any():
             return "no test patch inside the image"
         return _Instance(i, det, crop, inside, (Himg, Wimg))
@@ -409,16 +407,7 @@ class PoseEstimator:
         det = inst.det
         if det.mask is None:
             return None
-        import cv2
-
-        S, p = self.config.crop_size, self.patch
-        m = np.asarray(det.mask)
-        m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else m.astype(np.uint8)  # no copy
-        mc = warp_to_crop(m8, inst.crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
-        inst.crop_mask = mc.astype(bool)
-        n = S // p  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
-        counts = mc.reshape(n, p, S).sum(axis=1, dtype=np.int32).reshape(n, n, p).sum(axis=2)
-        frac = (counts / float(p * p)).reshape(-1)
+        frac, inst.crop_mask = mask_patch_fraction(det.mask, inst.crop, self.patch)
         inst.test_fg = inst.test_fg & (frac >= self.config.mask_patch_fraction)
         if not inst.test_fg.any():
             return "detection mask covers no patch of the crop"
@@ -518,7 +507,7 @@ class PoseEstimator:
         finished = self._solve_states(insts, entry, states)
         for k, inst in enumerate(insts):
             if out[k] is None:
-                out[k] = self._choose(inst, entry, states[k], {**fails[k], **finished.get(k, {})})
+                out[k] = self._choose(inst, states[k], {**fails[k], **finished.get(k, {})})
         timings["pnp"] += time.perf_counter() - t0
         return [e for e in out if e is not None]
 
@@ -707,8 +696,7 @@ class PoseEstimator:
                 "groups": groups, "reasons": reasons, "num_fg": info["num_fg_patches"], "kept": views, "cfg": cfg,
                 "name": "classic"}  # fmt: skip
 
-    def _choose(self, inst: _Instance, entry: _ObjectEntry, states: dict[str, dict], results: dict[str, PoseEstimate]
-                ) -> PoseEstimate:  # fmt: skip
+    def _choose(self, inst: _Instance, states: dict[str, dict], results: dict[str, PoseEstimate]) -> PoseEstimate:
         """One matcher's result; for "both", the union of the two match sets decides and fits the pose.
 
         Each successful pose is scored on ALL correspondences: the fraction of the learned matches it explains (at
@@ -812,6 +800,28 @@ class PoseEstimator:
         )  # fmt: skip
 
 
+def patches_in_image(crop: CropCamera, image_hw: tuple[int, int], patch: int) -> np.ndarray:
+    """[P] bool: the crop's patches (row-major grid of ``crop.size // patch``) whose centre lies in the image."""
+    n = crop.size // patch
+    orig = crop.crop_to_orig(patch_centres((n, n), patch))
+    H, W = image_hw
+    return (orig[:, 0] >= -0.5) & (orig[:, 0] <= W - 0.5) & (orig[:, 1] >= -0.5) & (orig[:, 1] <= H - 0.5)
+
+
+def mask_patch_fraction(mask: np.ndarray, crop: CropCamera, patch: int) -> tuple[np.ndarray, np.ndarray]:
+    """A detection mask [H, W] (bool or 0/1) in the crop (nearest): the fraction [P] of each patch it covers, and the
+    crop mask [S, S] bool itself."""
+    import cv2
+
+    S = crop.size
+    m = np.asarray(mask)
+    m8 = m.view(np.uint8) if m.dtype == np.bool_ and m.flags.c_contiguous else (m != 0).astype(np.uint8)  # no copy
+    mc = warp_to_crop(m8, crop, interpolation=cv2.INTER_NEAREST)  # [S, S] uint8 in {0, 1}
+    n = S // patch  # foreground pixels per patch, summed one axis at a time (4x faster than a float mean)
+    counts = mc.reshape(n, patch, S).sum(axis=1, dtype=np.int32).reshape(n, n, patch).sum(axis=2)
+    return (counts / float(patch * patch)).reshape(-1), mc.astype(bool)
+
+
 def _union_inliers(sets: list[tuple], K: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[np.ndarray]:
     """Per correspondence set (X [n, 3], x [n, 2], threshold px, ...): the matches the crop pose (R, t) reprojects
     within that set's threshold (and in front of the camera), as bool masks."""
@@ -881,9 +891,3 @@ def _safe_pnp_batched(problems: list, cfg: PnPConfig, device: torch.device) -> l
         log.exception("solve_pnp_ransac_batched raised")
         return [PnPResult(False, np.eye(3), np.zeros(3), np.zeros(0, np.int64), f"{type(e).__name__}: {e}")
                 for _ in problems]
-
-
-def estimates_to_bop_rows(scene_id: int, im_id: int, estimates: Sequence[PoseEstimate], time_s: float = -1.0
-                          ) -> list[dict]:
-    """Successful estimates as BOP results rows (scene_id, im_id, obj_id, score, R, t, time); failures are skipped."""
-    return [pose_row(scene_id, im_id, e.obj_id, e.score, e.R, e.t, time_s) for e in estimates if e.success]

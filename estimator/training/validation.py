@@ -147,7 +147,7 @@ class Validator:
         """PoseEstimator on every validation crop (its ground-truth visible box as the detection): sample index ->
         T_crop_from_obj [4, 4], or None when it failed."""
         from opformer_mf.estimator.pipeline import Detection, EstimatorConfig, PoseEstimator
-        from opformer_mf.synthetic.scenes import mask_box
+        from opformer_mf.bop.results import mask_bbox
 
         # float32 backbone: the estimator would otherwise cast the model being trained to bf16 in place
         cfg = EstimatorConfig(crop_size=self.size, autocast=self.amp, backbone_dtype="float32")
@@ -160,16 +160,15 @@ class Validator:
             mask = self.samples["mask"][i]
             if obj not in self.templates or not mask.any():
                 continue
-            r = est.estimate(self.samples["rgb"][i], self.samples["K"][i], [Detection(obj + 1, mask_box(mask))])[0]
+            r = est.estimate(self.samples["rgb"][i], self.samples["K"][i], [Detection(obj + 1, mask_bbox(mask))])[0]
             out[i] = r.T if r.success else None
         return out
 
     def score_poses(self, poses: dict[int, np.ndarray | None]) -> dict[str, float]:
         """BOP MSSD / MSPD recall of estimated crop-camera poses (None = failure, counted as a miss)."""
         from opformer_mf.bop.errors import mspd_batch, mssd_batch
+        from opformer_mf.bop.evaluate import CORRECT_TH_MSPD as mspd_th, CORRECT_TH_MSSD as mssd_th
 
-        mssd_th = np.arange(0.05, 0.51, 0.05)
-        mspd_th = np.arange(5, 51, 5).astype(np.float64)
         hits_mssd, hits_mspd, n_ok = np.zeros(len(mssd_th)), np.zeros(len(mspd_th)), 0
         for i, Te in poses.items():
             if Te is None:

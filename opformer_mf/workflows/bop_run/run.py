@@ -22,7 +22,7 @@ from typing import Any
 from opformer_mf.files import atomic_write_bytes, atomic_write_json
 
 from .config import BopRunConfig
-from .dist import Ranks, init_ranks, rank_device
+from opformer_mf.distributed import Ranks, init_ranks, rank_device
 from .estimation import add_all_templates, build_run_estimator, run_estimation
 from .journal import Journal, latest_records, object_key
 from .onboarding import load_complete, onboard_objects, onboarding_todo
@@ -81,7 +81,7 @@ def _work(cfg: BopRunConfig, plan: RunPlan, ranks: Ranks, journal: Journal, devi
         if o not in sets and (ts := load_complete(cfg, o)) is not None:
             sets[o] = ts
     est, meta = build_run_estimator(cfg, device)
-    add_all_templates(est, sets, cfg, ranks, journal)
+    add_all_templates(est, sets, ranks, journal)
     t2 = time.perf_counter()
     n = run_estimation(est, plan, cfg, ranks, journal, done, sets)
     t3 = time.perf_counter()
