@@ -29,7 +29,9 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
 Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
 for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--curve-specs fast:on fast:off
 default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
-``opformer-mf onboard`` from the shell to its last file on an empty Triton cache (``+opencv``: K restated first).
+``opformer-mf onboard`` from the shell to its last file (quality.json) on an empty Triton cache (``+opencv``: K
+restated first), first of all sections, and reports its stages: start (process start and imports, what the stages
+do not hold), quality.json's stages, the set-up's parts, the warm-up thread's, and the exit after the last file.
 
 Writes four files to OUT: bench_nerf.json, psnr_vs_time.png (held-out PSNR against training seconds, a line per
 curve, stars for the onboarding runs), heldout.png (the best onboarding run's held-out GT | NeRF | depths | error)
@@ -382,10 +384,38 @@ def run_own_budget_curve(views, held, spec: str, dev: torch.device, eval_at: lis
     return res, model
 
 
-def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict, restate_opencv: bool) -> dict:
+# `opformer-mf onboard` without the warm-up thread (nerf/warmup.py): the comparison run of `--cli-onboard ...+nowarm`
+NO_WARMUP_CLI = """
+import sys
+import opformer_mf.nerf.warmup as w
+
+class NoWarmup:
+    seconds, error = {}, None
+    def __init__(self, *args, **kwargs): pass
+    def wait(self): return 0.0
+    def wait_imports(self): pass
+
+w.Warmup = NoWarmup
+from opformer_mf.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def parse_cli_spec(spec: str) -> tuple[str, float, bool, bool]:
+    """``"fast@20+opencv+nowarm"`` -> ("fast", 20.0, restate K, warm-up thread): the preset, its ``--max-seconds``
+    (default 20), ``+opencv`` (K restated for OpenCV's centres first), ``+nowarm`` (without the warm-up thread)."""
+    head, *flags = spec.split("+")
+    if set(flags) - {"opencv", "nowarm"}:
+        raise SystemExit(f"--cli-onboard: unknown flags in {spec!r} (known: +opencv, +nowarm)")
+    preset, _, sec = head.partition("@")
+    return preset, float(sec or 20.0), "opencv" in flags, "nowarm" not in flags
+
+
+def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict, restate_opencv: bool,
+                    warmup: bool = True) -> dict:
     """``opformer-mf onboard`` as a user runs it, timed from the shell to its exit (every file written): read the
     capture, set up, compile, train, templates, write. ``restate_opencv``: on a copy whose K is restated for
-    OpenCV's centres (what ``--pixel-center corner`` does)."""
+    OpenCV's centres (what ``--pixel-center corner`` does). ``warmup=False``: without the warm-up thread."""
     src = root
     if restate_opencv:
         src = work / "capture_opencv"
@@ -397,9 +427,10 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
                 c["cam_K"][2] -= 0.5
                 c["cam_K"][5] -= 0.5
             cam_file.write_text(json.dumps(cams))
-    out = work / f"cli_onboard_{preset}_{seconds:g}{'_opencv' if restate_opencv else ''}"
+    out = work / f"cli_onboard_{preset}_{seconds:g}{'_opencv' if restate_opencv else ''}{'' if warmup else '_nowarm'}"
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "opformer_mf.cli", "onboard", "--bop-onboarding", str(src), "--obj-id", "1",
+    entry = ["-m", "opformer_mf.cli"] if warmup else ["-c", NO_WARMUP_CLI]
+    cmd = [sys.executable, *entry, "onboard", "--bop-onboarding", str(src), "--obj-id", "1",
            "--out", str(out), "--preset", preset, "--max-seconds", f"{seconds:g}", "--level", str(s["level"]),
            "--size", str(s["tsize"])]  # fmt: skip
     # a cold start as on a fresh machine: an empty Triton cache, so the CLI compiles every kernel itself
@@ -407,18 +438,44 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
     t0 = time.perf_counter()
     # cwd: not the checkout, whose opformer_mf/ (without the nerf/ link device_setup.sh makes) would shadow PYTHONPATH
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=str(work))
-    wall = time.perf_counter() - t0
-    res = {"cmd": " ".join(cmd[1:]), "rc": r.returncode, "wall_s": wall, "stdout_tail": r.stdout[-1500:],
-           "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty"}  # fmt: skip
-    q_path = out / "quality.json"
+    wall, t_exit = time.perf_counter() - t0, time.time()
+    shown = " ".join(["-m opformer_mf.cli", *cmd[1 + len(entry):]]) + ("" if warmup else " (no warm-up thread)")
+    res = {"cmd": shown, "rc": r.returncode, "shell_to_exit_s": wall, "stdout_tail": r.stdout[-1500:],
+           "stderr_tail": r.stderr[-3000:], "restated_opencv": restate_opencv, "triton_cache": "empty",
+           "warmup_thread": warmup}  # fmt: skip
+    q_path = out / "quality.json"  # the command's last file
     if q_path.is_file():
         q = json.loads(q_path.read_text())
         res.update({k: q.get(k) for k in ("psnr", "ssim", "mask_iou", "depth_mae_pct_diameter", "stage_seconds",
                                           "warnings", "templates")})  # fmt: skip
-        res["train_steps"] = q.get("train", {}).get("steps")
-    say(f"CLI onboard {preset} {seconds:g} s{' (K restated)' if restate_opencv else ''}: rc {r.returncode}, shell to "
-        f"last file {wall:.1f} s; PSNR {res.get('psnr')}, stages {res.get('stage_seconds')}")  # fmt: skip
+        train = q.get("train", {})
+        res.update(train_steps=train.get("steps"), setup_parts=train.get("setup_parts"), warmup=train.get("warmup"))
+        # shell to the last file = to exit minus the exit (interpreter and CUDA teardown after quality.json); what
+        # the stages do not hold before that is process start and imports (and argument checks)
+        res["exit_s"] = max(t_exit - q_path.stat().st_mtime, 0.0)
+        res["wall_s"] = wall - res["exit_s"]
+        res["start_s"] = res["wall_s"] - sum((res.get("stage_seconds") or {}).values())
+    else:
+        res["wall_s"] = wall
+    say(f"CLI onboard {preset} {seconds:g} s{' (K restated)' if restate_opencv else ''}"
+        f"{'' if warmup else ' (no warm-up thread)'}: rc {r.returncode}, shell to "
+        f"last file {res['wall_s']:.1f} s (exit {res.get('exit_s', 0.0):.1f} s more); PSNR {res.get('psnr')}, "
+        f"{res.get('train_steps')} steps; {fmt_stages(res)}")  # fmt: skip
     return res
+
+
+def fmt_stages(r: dict) -> str:
+    """One line of a CLI run's stages (s): start (process start and imports), then quality.json's, the set-up's
+    parts and the warm-up thread's."""
+    st = {"start": r.get("start_s", float("nan")), **(r.get("stage_seconds") or {})}
+    out = "stages " + ", ".join(f"{k} {v:.1f}" for k, v in st.items())
+    if r.get("setup_parts"):
+        out += "; set-up " + ", ".join(f"{k} {v:.2f}" for k, v in r["setup_parts"].items())
+    w = r.get("warmup") or {}
+    if w:
+        out += (f"; warm-up thread imports {w.get('imports', 0.0):.1f}, kernels {w.get('kernels', 0.0):.1f}, waited "
+                f"{w.get('waited_s', 0.0):.1f}{', error ' + str(w['error']) if w.get('error') else ''}")
+    return out
 
 
 def run_curve(views, held, preset: str, dev: torch.device, seconds: float, eval_at: list[float], **overrides) -> tuple:
@@ -878,8 +935,9 @@ def main() -> int:
                     help="curves of presets at their own budget (steps), camera refinement on / off, e.g. fast:on "
                          "fast:off default:on@90; instead of --presets' time-budget curves")  # fmt: skip
     ap.add_argument("--cli-onboard", nargs="*", default=None, metavar="PRESET@SECONDS",
-                    help="time `opformer-mf onboard` from the shell to its last file, e.g. fast@20; a spec ending "
-                         "in '+opencv' runs on a copy with K restated for OpenCV's centres")  # fmt: skip
+                    help="time `opformer-mf onboard` from the shell to its last file, e.g. fast@20; '+opencv' runs "
+                         "on a copy with K restated for OpenCV's centres, '+nowarm' without the warm-up thread "
+                         "(e.g. fast@14+opencv+nowarm)")  # fmt: skip
     ap.add_argument("--no-hashgrid", action="store_true", help="skip the hash-grid throughput section")
     ap.add_argument("--deadline-s", type=float, default=400.0,
                     help="skip optional work (extra budget, nerfacc, profile) once the run has taken this long")
@@ -930,9 +988,22 @@ def main() -> int:
     views, held, results["capture"] = cap
     say(f"capture: {len(views)} views + {len(held.views)} held-out at {s['size']} px in "
         f"{results['capture']['generate_s']:.1f} s (+ {results['capture']['read_s']:.1f} s reading back)")
+    cli_runs: list[dict] = []
+    results["cli_onboard"] = cli_runs
+    for i, spec in enumerate(args.cli_onboard or []):
+        preset, sec_f, restate, warm = parse_cli_spec(spec)
+        if i > 0 and not deadline.allows(sec_f + 35, f"CLI onboard {spec}", results):
+            continue
+        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate, w=warm: run_cli_onboard(
+            Path(results["capture"]["root"]), work, p, t, s, rs, w))  # fmt: skip
+        if r is not None:
+            cli_runs.append(r)
+
     if not args.only_onboarding and not args.no_hashgrid:
         results["hashgrid"] = section("hashgrid", lambda: bench_hashgrid(dev, s))
-    results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
+    in_process = bool(args.curve_specs or budgets or not args.only_onboarding)
+    if in_process:  # compile and start up outside the timed in-process runs (the CLI runs above start cold)
+        results["warmup"] = section("warmup", lambda: warm_up(views, held, presets[0], dev, s))
 
     curves: dict = {}
     models: dict = {}
@@ -953,19 +1024,6 @@ def main() -> int:
             curves[spec] = r[0]
             save()
         r = None
-    cli_runs: list[dict] = []
-    results["cli_onboard"] = cli_runs
-    for i, spec in enumerate(args.cli_onboard or []):
-        restate = spec.endswith("+opencv")
-        preset, _, sec = spec.removesuffix("+opencv").partition("@")
-        sec_f = float(sec or 20.0)
-        if i > 0 and not deadline.allows(sec_f + 35, f"CLI onboard {spec}", results):
-            continue
-        r = section(f"cli_onboard_{spec}", lambda p=preset, t=sec_f, rs=restate: run_cli_onboard(
-            Path(results["capture"]["root"]), work, p, t, s, rs))  # fmt: skip
-        if r is not None:
-            cli_runs.append(r)
-
     nerfacc_ok = False
     if args.nerfacc:
         def nerfacc_build():
@@ -1116,8 +1174,9 @@ def print_summary(summ: dict, results: dict) -> None:
             print(f"  {name}: camera refinement found principal point {cam['principal_point_shift_px']} px, focal "
                   f"{cam['focal_change_pct']:+.3f}%, rotation {cam['rotation_deg']}, translation {cam['translation_mm']}")
     for r in results.get("cli_onboard", []):
-        print(f"CLI onboard: {r['cmd']}\n  rc {r['rc']}, shell to last file {r['wall_s']:.1f} s, PSNR {r.get('psnr')}, "
-              f"steps {r.get('train_steps')}, stages {r.get('stage_seconds')}")
+        print(f"CLI onboard: {r['cmd']}\n  rc {r['rc']}, shell to last file {r['wall_s']:.1f} s (to exit "
+              f"{r['shell_to_exit_s']:.1f} s), PSNR {r.get('psnr')}, SSIM {r.get('ssim')}, mask IoU "
+              f"{r.get('mask_iou')}, {r.get('train_steps')} steps\n  {fmt_stages(r)}")
     if results.get("skipped"):
         print(f"skipped: {results['skipped']}")
     if results["errors"]:
