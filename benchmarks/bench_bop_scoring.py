@@ -103,8 +103,10 @@ def main(argv: list[str] | None = None) -> int:
         res = evaluate(root, "test", csv, task, use_vsd=use_vsd, depth_renderer=renderer)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         print(format_table(res))
-        print(f"{task}: wall {wall:.2f} s, process CPU {cpu:.2f} s, stages {json.dumps({k: round(v, 2) for k, v in res['timing'].items()})}")
-        report[task] = {"wall_s": wall, "cpu_s": cpu, "timing": res["timing"], "n_estimates": res["n_estimates_evaluated"],
+        print(f"{task}: wall {wall:.2f} s, process CPU {cpu:.2f} s, "
+              f"stages {json.dumps({k: round(v, 2) for k, v in res['timing'].items()})}")
+        report[task] = {"wall_s": wall, "cpu_s": cpu, "timing": res["timing"],
+                        "n_estimates": res["n_estimates_evaluated"],
                         "score": res.get("bop19_average_recall", res.get("bop24_mAP"))}
     print(json.dumps(report, indent=1))
     if tmp is not None:

@@ -366,7 +366,8 @@ def main() -> None:
           + f" (the derived masks there: {ious[held].mean():.3f})")
     print(f"{'object offset SfM vs true':<28}{geo['object_offset_px_mean']:.2f} px mean, "
           f"{geo['object_offset_px_max']:.2f} px max; true mask IoU vs mesh at SfM / true camera "
-          f"{geo['iou_true_mask_vs_mesh_at_sfm_camera_mean']:.3f} / {geo['iou_true_mask_vs_mesh_at_true_camera_mean']:.3f}")
+          f"{geo['iou_true_mask_vs_mesh_at_sfm_camera_mean']:.3f} / "
+          f"{geo['iou_true_mask_vs_mesh_at_true_camera_mean']:.3f}")
     for k, v in out["seconds"].items():
         print(f"{'  ' + k + ' s':<28}{v:.1f}")
     (args.out / "bench_capture.json").write_text(json.dumps({**out, "mask_iou": ious.round(4).tolist()}, indent=2))

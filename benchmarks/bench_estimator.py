@@ -437,7 +437,8 @@ def bench_oracle_accuracy(args) -> dict:
     with Renderer(640, 480) as r:
         for size in args.oracle_sizes:
             meshes = [make_textured_object(s) for s in range(1, args.oracle_objects + 1)]
-            sets = [templates_from_mesh(m, obj_id=i + 1, level=1, size=size, progress=False) for i, m in enumerate(meshes)]
+            sets = [templates_from_mesh(m, obj_id=i + 1, level=1, size=size, progress=False)
+                    for i, m in enumerate(meshes)]  # fmt: skip
             ests = {}
             for name, pcfg in modes.items():
                 e = PoseEstimator(provider=OracleProvider(), config=EstimatorConfig(crop_size=size, pnp=pcfg))
@@ -494,7 +495,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--small", action="store_true", help="tiny ViT and 112 px: a quick CPU run")
     p.add_argument("--crop", type=int, default=None, help="crop and template size (default 420, --small 112)")
     p.add_argument("--level", type=int, default=1, help="icosphere level of the templates (1 = 42)")
-    p.add_argument("--templates", default="spheres", choices=["spheres", "box", "cylinder", "blob", "torus", "composite"],
+    p.add_argument("--templates", default="spheres",
+                   choices=["spheres", "box", "cylinder", "blob", "torus", "composite"],
                    help="templates: ray-cast spheres (no renderer; they fill ~80%% of the template patches) or a "
                         "procedural object of that kind rendered by the CAD renderer (40-55%%, like real objects)")
     p.add_argument("--instances", type=int, default=10)

@@ -828,8 +828,9 @@ def run_onboarding(views, held, preset: str, dev: torch.device, budget: float, s
         "checkpoint_mb": sum(f.stat().st_size for f in (run_dir / "nerf").rglob("*") if f.is_file()) / 2**20,
     }  # fmt: skip
     shutil.rmtree(run_dir / "nerf", ignore_errors=True)
-    say(f"onboarding {preset}{_fmt_overrides(overrides)} {budget:g} s: {st['steps']} steps, train_nerf {t1 - t0:.1f} s + {len(ts)} templates "
-        f"{t2 - t1:.1f} s = {t2 - t0:.1f} s; PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE "
+    say(f"onboarding {preset}{_fmt_overrides(overrides)} {budget:g} s: {st['steps']} steps, "
+        f"train_nerf {t1 - t0:.1f} s + {len(ts)} templates {t2 - t1:.1f} s = {t2 - t0:.1f} s; "
+        f"PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE "
         f"{q['depth_mae_mm']:.2f} mm ({q['depth_mae_pct_diameter']:.2f}%), NOCS {q['nocs_error_mm']:.2f} mm; "
         f"peak {fmt_mem(mem)}")  # fmt: skip
     return res
@@ -1172,7 +1173,8 @@ def print_summary(summ: dict, results: dict) -> None:
         cam = c.get("cameras")
         if cam:
             print(f"  {name}: camera refinement found principal point {cam['principal_point_shift_px']} px, focal "
-                  f"{cam['focal_change_pct']:+.3f}%, rotation {cam['rotation_deg']}, translation {cam['translation_mm']}")
+                  f"{cam['focal_change_pct']:+.3f}%, rotation {cam['rotation_deg']}, "
+                  f"translation {cam['translation_mm']}")
     for r in results.get("cli_onboard", []):
         print(f"CLI onboard: {r['cmd']}\n  rc {r['rc']}, shell to last file {r['wall_s']:.1f} s (to exit "
               f"{r['shell_to_exit_s']:.1f} s), PSNR {r.get('psnr')}, SSIM {r.get('ssim')}, mask IoU "

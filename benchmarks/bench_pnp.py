@@ -200,8 +200,9 @@ def run(args) -> dict:
                     timing, res = _time(fn, args.repeats, sync)
                     one_round_cuda = dev.type == "cuda" and rs in ("auto", "all")
                     label = f"{rs}, eager" if graph is False else (f"{rs}, graph" if one_round_cuda else rs)
-                    row = {"backend": f"torch ({kern} kernels)", "where": where, "round_size": label, "first_call_s": first_s, **timing,
-                           **_accuracy(res, gts), **_agreement(res, ref, probs), "aten_ops": count_ops(fn)}  # fmt: skip
+                    row = {"backend": f"torch ({kern} kernels)", "where": where, "round_size": label,
+                           "first_call_s": first_s, **timing, **_accuracy(res, gts), **_agreement(res, ref, probs),
+                           "aten_ops": count_ops(fn)}  # fmt: skip
                     if dev.type == "cuda":
                         row["host_syncs"] = count_host_syncs(fn)
                     rows.append(row)

@@ -99,8 +99,8 @@ def main() -> None:
             rows.append(("render, no back-face culling", len(P), w, c, float(out.mask.mean())))
             record[f"render_nocull_{len(P)}_s"] = w
 
-    print(f"GL: {record['gl_renderer']} | CPUs: {os.cpu_count()} | LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', '-')}"
-          f" | {platform.processor() or platform.machine()}")
+    print(f"GL: {record['gl_renderer']} | CPUs: {os.cpu_count()} | "
+          f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', '-')} | {platform.processor() or platform.machine()}")
     print(f"mesh: procedural {args.kind}, {mesh.num_faces} faces, {mesh.num_vertices} vertices, texture "
           f"{args.texture}^2 (generated in {t_mesh:.2f} s); first call (upload) {t_upload:.2f} s")
     print(f"{'what':30s} {'views':>5s} {'size':>5s} {'wall s':>8s} {'cpu s':>8s} {'templates/s':>12s} {'covered':>8s}")

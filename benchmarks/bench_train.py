@@ -11,8 +11,8 @@ What is timed:
   over ``--gen-images`` scenes of procedural objects, after a warm-up scene; and ``templates_from_mesh`` of one object
   at icosphere level 2 (162 views). EGL: llvmpipe on a CPU machine, the NVIDIA driver on a GPU one.
 * ``train``: full optimizer steps (backbone + adapter on B x (K + 1) images, batched encoder + decoder, batched loss
-  on the output layers, backward, AdamW; no host sync inside the timed loop) on synthetic batches already on the device, after 2 warm-up steps; bf16 autocast
-  on CUDA. Also the peak GPU memory.
+  on the output layers, backward, AdamW; no host sync inside the timed loop) on synthetic batches already on the
+  device, after 2 warm-up steps; bf16 autocast on CUDA. Also the peak GPU memory.
 * ``loader`` (with ``--data``): items/s of ``ShardedTrainingSet`` through a DataLoader with ``--workers`` workers.
 * ``--profile N``: N more steps, each stage timed with a device sync at its end (so their sum exceeds the unprofiled
   step time, which overlaps them): data wait (``next`` on the DataLoader of ``--data``, pinned memory on CUDA; without

@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         w, h = args.synth_size
         meshes = procedural_meshes(args.make_synth, seed=args.synth_seed)
         summary = make_bop_synth(meshes, args.dataset, n_scenes=args.synth_scenes,
-                                 images_per_scene=args.synth_images, objects_per_image=tuple(args.synth_objects_per_image),
+                                 images_per_scene=args.synth_images,
+                                 objects_per_image=tuple(args.synth_objects_per_image),
                                  width=w, height=h, seed=args.synth_seed, overwrite=args.overwrite_synth,
                                  progress=args.progress)  # fmt: skip
         print(summary, flush=True)
@@ -208,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
                 row = {"method": m, "detections": det, "templates": kind, **summary_row(r),
                        "n_targets": r["n_targets"], "n_estimates": r["n_estimates_in_file"],
                        "n_detections": r.get("n_detections"), "n_poses": r.get("n_poses"),
-                       "time_per_image_s": r["bop19_average_time_per_image"], "result_csv": r["result_csv"]}  # fmt: skip
+                       "time_per_image_s": r["bop19_average_time_per_image"],
+                       "result_csv": r["result_csv"]}  # fmt: skip
                 rows.append(row)
                 full[f"{kind}/{det}/{m}"] = r
             write_report(rows, full, done=False)

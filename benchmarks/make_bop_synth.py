@@ -41,7 +41,8 @@ def main() -> None:
 
     t = time.perf_counter()
     meshes = procedural_meshes(args.n_meshes, seed=0)
-    print(f"{len(meshes)} procedural meshes ({sum(m.num_faces for m in meshes)} faces) in {time.perf_counter() - t:.1f} s")
+    print(f"{len(meshes)} procedural meshes ({sum(m.num_faces for m in meshes)} faces) in "
+          f"{time.perf_counter() - t:.1f} s")
     renderer = Renderer(args.width, args.height)
     print(f"GL: {renderer.gl_renderer} (software: {renderer.software})")
     per_scene = max(1, args.images // args.scenes)
@@ -58,8 +59,8 @@ def main() -> None:
     dt = time.perf_counter() - t
     n = summary.n_images
     print(summary)
-    print(f"{n} images x {args.objects} objects at {args.width}x{args.height}: {dt:.1f} s, {1000 * dt / n:.1f} ms/image, "
-          f"{n / dt:.1f} images/s (write_workers={args.write_workers})")  # fmt: skip
+    print(f"{n} images x {args.objects} objects at {args.width}x{args.height}: {dt:.1f} s, "
+          f"{1000 * dt / n:.1f} ms/image, {n / dt:.1f} images/s (write_workers={args.write_workers})")  # fmt: skip
     if prof:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(25)

@@ -269,15 +269,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:<18}{s['wall_us'] / n / 1e3:9.2f}{s['gpu_us'] / n / 1e3:9.2f}{s['kernels'] / n:9.0f}"
                   f"{s['launches'] / n:9.0f}")  # fmt: skip
     ka = prof.key_averages()
-    (args.out / "kernels.txt").write_text(ka.table(sort_by="self_cuda_time_total", row_limit=45, max_name_column_width=70))
-    (args.out / "host_ops.txt").write_text(ka.table(sort_by="self_cpu_time_total", row_limit=45, max_name_column_width=70))
+    (args.out / "kernels.txt").write_text(ka.table(sort_by="self_cuda_time_total", row_limit=45,
+                                                   max_name_column_width=70))  # fmt: skip
+    (args.out / "host_ops.txt").write_text(ka.table(sort_by="self_cpu_time_total", row_limit=45,
+                                                    max_name_column_width=70))  # fmt: skip
     print(ka.table(sort_by="self_cuda_time_total", row_limit=25, max_name_column_width=60))
     for n, f in originals.items():
         setattr(model, n, f)
     comp = compiled(model, args.crop, len(dets), est.objects[1].embedding, args.compile) if args.compile else {}
     (args.out / "profile.json").write_text(json.dumps({"medians_ms": med, "split_per_call": {
         k: {kk: (vv / n if kk != "calls" else vv) for kk, vv in v.items()} for k, v in split.items()},
-        "experiments_ms": exp, "compiled": comp, "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "torch": torch.__version__}, indent=1))  # fmt: skip
+        "experiments_ms": exp, "compiled": comp,
+        "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu", "torch": torch.__version__},
+        indent=1))  # fmt: skip
     return 0
 
 

@@ -150,7 +150,9 @@ class NerfConfig:
         if self.camera_opt not in ("auto", "on", "off"):
             raise ValueError(f"NerfConfig.camera_opt must be auto|on|off, got {self.camera_opt!r}")
         if self.hashgrid_backend not in ("auto", "torch", "triton", "tcnn"):
-            raise ValueError(f"NerfConfig.hashgrid_backend must be auto|torch|triton|tcnn, got {self.hashgrid_backend!r}")
+            raise ValueError(
+                f"NerfConfig.hashgrid_backend must be auto|torch|triton|tcnn, got {self.hashgrid_backend!r}"
+            )
 
     @property
     def step_size(self) -> float:

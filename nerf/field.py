@@ -53,8 +53,9 @@ class NerfField(nn.Module):
             base_resolution=base_resolution, max_resolution=max_resolution, backend=backend,
         )  # fmt: skip
         self.density_net = nn.Sequential(
-            nn.Linear(self.encoding.n_output_dims, hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, geo_feat_dim)
-        )
+            nn.Linear(self.encoding.n_output_dims, hidden_dim), nn.ReLU(inplace=True),
+            nn.Linear(hidden_dim, geo_feat_dim),
+        )  # fmt: skip
         self.dir_encoding = SHEncoding(sh_degree)
         layers: list[nn.Module] = []
         d_in = self.dir_encoding.n_output_dims + geo_feat_dim

@@ -109,7 +109,9 @@ def grid_indices_weights(x: Tensor, meta: dict) -> tuple[Tensor, Tensor]:
     parts = []
     if nd > 0:
         res = meta["resolution32"][None, :nd, None, None, None]  # [1, nd, 1, 1, 1]
-        dense_idx = cz[:, :nd, :, None, None] * (res * res) + cy[:, :nd, None, :, None] * res + cx[:, :nd, None, None, :]
+        dense_idx = (
+            cz[:, :nd, :, None, None] * (res * res) + cy[:, :nd, None, :, None] * res + cx[:, :nd, None, None, :]
+        )
         parts.append(dense_idx.reshape(n, nd, 8) % meta["size32"][None, :nd, None] + off[None, :nd, None])
     if nd < L:
         # hashed levels all hold T = 2^k entries, so (h mod 2^32) mod T is a mask
@@ -204,10 +206,13 @@ class HashGridEncoding(nn.Module):
             torch.empty(self.n_entries * n_features_per_level, dtype=table_dtype).uniform_(-init_range, init_range)
         )
         L = n_levels
-        self.register_buffer("_scale", torch.tensor([s.scale for s in self.levels], dtype=torch.float32), persistent=False)
-        self.register_buffer("_res", torch.tensor([s.resolution for s in self.levels], dtype=torch.int64), persistent=False)
+        self.register_buffer("_scale", torch.tensor([s.scale for s in self.levels], dtype=torch.float32),
+                             persistent=False)  # fmt: skip
+        self.register_buffer("_res", torch.tensor([s.resolution for s in self.levels], dtype=torch.int64),
+                             persistent=False)  # fmt: skip
         self.register_buffer("_size", torch.tensor([s.size for s in self.levels], dtype=torch.int64), persistent=False)
-        self.register_buffer("_offset", torch.tensor([s.offset for s in self.levels], dtype=torch.int64), persistent=False)
+        self.register_buffer("_offset", torch.tensor([s.offset for s in self.levels], dtype=torch.int64),
+                             persistent=False)  # fmt: skip
         for name in ("res", "size", "offset"):
             self.register_buffer(f"_{name}32", getattr(self, f"_{name}").int(), persistent=False)
         self.register_buffer("_dense", torch.tensor([s.dense for s in self.levels], dtype=torch.bool), persistent=False)
@@ -262,7 +267,9 @@ class HashGridEncoding(nn.Module):
                 b = "triton"
             else:
                 b = "torch"
-            why = "" if b != "torch" or dev != "cuda" else f" (tcnn: {_TCNN_ERR}; triton installed: {triton_available()})"
+            why = (
+                "" if b != "torch" or dev != "cuda" else f" (tcnn: {_TCNN_ERR}; triton installed: {triton_available()})"
+            )
             log.info("hash grid backend for %s tensors: %s%s", dev, b, why)
         elif b != "torch" and dev != "cuda":
             raise BackendUnavailableError(f"HashGridEncoding: backend {b!r} runs on CUDA tensors only, got {dev}")
@@ -306,7 +313,8 @@ class HashGridEncoding(nn.Module):
             if not err < 1e-2:  # relative to the output's scale (tcnn computes in fp16)
                 raise RuntimeError(f"differs from the torch reference by {err:.3g} (relative)")
         except Exception as e:  # compile errors, missing symbols, wrong results
-            log.error("hash grid backend %s failed its first-use check (%s: %s); using torch", backend, type(e).__name__, e)
+            log.error("hash grid backend %s failed its first-use check (%s: %s); using torch", backend,
+                      type(e).__name__, e)  # fmt: skip
             self._resolved[dev] = "torch"
             return "torch"
         return backend

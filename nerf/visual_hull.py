@@ -73,7 +73,9 @@ def mask_distances(masks: list[np.ndarray], inside: bool = False) -> np.ndarray:
     return dist
 
 
-def estimate_center_radius(masks: list[np.ndarray], K: np.ndarray, T: np.ndarray, names: list[str]) -> tuple[np.ndarray, float]:
+def estimate_center_radius(
+    masks: list[np.ndarray], K: np.ndarray, T: np.ndarray, names: list[str]
+) -> tuple[np.ndarray, float]:
     """Centre (mm, object frame) nearest to the mask-centroid rays, and a generous radius (mm)."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
@@ -102,8 +104,8 @@ def estimate_center_radius(masks: list[np.ndarray], K: np.ndarray, T: np.ndarray
         X = R @ p + t
         if X[2] <= 0:
             raise VisualHullError(
-                f"{names[i]}: the object (centre triangulated from the masks at {np.round(p, 1).tolist()} mm) is behind "
-                f"this camera (z = {X[2]:.1f} mm); poses must be T_cam_from_obj in OpenCV convention"
+                f"{names[i]}: the object (centre triangulated from the masks at {np.round(p, 1).tolist()} mm) is "
+                f"behind this camera (z = {X[2]:.1f} mm); poses must be T_cam_from_obj in OpenCV convention"
             )
         uv = (K[i] @ X)[:2] / X[2]
         vs, us = np.nonzero(m)
@@ -161,8 +163,9 @@ def carve(
 
 def _touches_border(occ: Tensor) -> bool:
     return bool(
-        occ[0].any() or occ[-1].any() or occ[:, 0].any() or occ[:, -1].any() or occ[:, :, 0].any() or occ[:, :, -1].any()
-    )
+        occ[0].any() or occ[-1].any() or occ[:, 0].any() or occ[:, -1].any()
+        or occ[:, :, 0].any() or occ[:, :, -1].any()
+    )  # fmt: skip
 
 
 def work_frame_and_hull(

@@ -12,8 +12,8 @@ import numpy as np
 
 from opformer_mf.files import write_png
 
-__all__ = ["font", "colorize_depth", "colorize_error", "contact_sheet", "save_contact_sheet", "titled_grid", "colour_scale",
-           "caption_band", "draw_text"]  # fmt: skip
+__all__ = ["font", "colorize_depth", "colorize_error", "contact_sheet", "save_contact_sheet", "titled_grid",
+           "colour_scale", "caption_band", "draw_text"]  # fmt: skip
 
 BACKGROUND = 32  # grey of the sheet behind the images
 TEXT = (235, 235, 235)
@@ -109,7 +109,8 @@ def titled_grid(rows: Sequence[Sequence[np.ndarray]], titles: Sequence[str], cel
         for c, img in enumerate(row):
             interp = cv2.INTER_AREA if img.shape[0] > cell else cv2.INTER_NEAREST
             y, x = head + r * (cell + gap), gap + c * (cell + gap)
-            sheet[y : y + cell, x : x + cell] = cv2.resize(np.ascontiguousarray(img), (cell, cell), interpolation=interp)
+            sheet[y : y + cell, x : x + cell] = cv2.resize(np.ascontiguousarray(img), (cell, cell),
+                                                           interpolation=interp)  # fmt: skip
     return sheet
 
 

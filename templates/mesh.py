@@ -66,7 +66,8 @@ class Mesh:
         if self.texture is not None:
             self.texture = np.ascontiguousarray(self.texture)
             if self.texture.dtype != np.uint8 or self.texture.ndim != 3 or self.texture.shape[2] != 3:
-                raise MeshError(f"{where}: texture must be [H, W, 3] uint8, got {self.texture.shape} {self.texture.dtype}")
+                raise MeshError(f"{where}: texture must be [H, W, 3] uint8, got {self.texture.shape} "
+                                f"{self.texture.dtype}")  # fmt: skip
         if (self.texture is None) != (self.uvs is None):
             raise MeshError(f"{where}: texture and uvs must be given together")
 
@@ -344,7 +345,9 @@ def _flat_colors(p: _Part) -> np.ndarray:
     return np.tile(np.asarray(c, np.float32).reshape(1, 3), (len(p.vertices), 1))
 
 
-def _merge_parts(parts: list[_Part], path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+def _merge_parts(
+    parts: list[_Part], path: Path
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """Concatenate parts: one texture kept as is, several packed into an atlas, else baked to vertex colours."""
     offs = np.cumsum([0] + [len(p.vertices) for p in parts])
     vertices = np.concatenate([p.vertices for p in parts])
@@ -396,7 +399,8 @@ def _sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     def at(yy, xx):
         return img[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)]
 
-    return ((at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx) * (1 - fy) + (at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx) * fy).astype(np.float32)
+    return ((at(y0, x0) * (1 - fx) + at(y0, x0 + 1) * fx) * (1 - fy)
+            + (at(y0 + 1, x0) * (1 - fx) + at(y0 + 1, x0 + 1) * fx) * fy).astype(np.float32)  # fmt: skip
 
 
 def _pack_atlas(parts: list[_Part]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -436,7 +440,8 @@ def _pack_atlas(parts: list[_Part]) -> tuple[np.ndarray, np.ndarray] | None:
     for t, (r0, c0) in zip(tiles, pos):
         h, w = t.shape[:2]
         # Edge-replicate into the padding so linear/mip filtering does not bleed neighbours in.
-        atlas[r0 - pad : r0 + h + pad, c0 - pad : c0 + w + pad] = np.pad(t, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+        atlas[r0 - pad : r0 + h + pad, c0 - pad : c0 + w + pad] = np.pad(t, ((pad, pad), (pad, pad), (0, 0)),
+                                                                         mode="edge")  # fmt: skip
     uvs = []
     for p, ti in zip(parts, tile_of):
         (r0, c0), (h, w) = pos[ti], tiles[ti].shape[:2]
@@ -475,7 +480,8 @@ def load_mesh(path: str | os.PathLike, units: str = "mm", max_bytes: int = 512 *
         raise MeshError(f"{path}: not a regular file")
     size = path.stat().st_size
     if size > max_bytes:
-        raise MeshError(f"{path}: file is {size / 2**20:.1f} MiB, over the {max_bytes / 2**20:.0f} MiB limit (max_bytes)")
+        raise MeshError(f"{path}: file is {size / 2**20:.1f} MiB, over the {max_bytes / 2**20:.0f} MiB limit "
+                        "(max_bytes)")  # fmt: skip
     if size == 0:
         raise MeshError(f"{path}: empty file")
     with open(path, "rb") as f:
@@ -510,7 +516,8 @@ def load_mesh(path: str | os.PathLike, units: str = "mm", max_bytes: int = 512 *
         if found:
             raise MeshError(f"{path}: texture {', '.join(str(path.parent / n) for n in found)} could not be decoded "
                             "(corrupt or not an image)")  # fmt: skip
-        raise MeshError(f"{path}: references texture/material {', '.join(referenced)} that could not be loaded (missing file?)")
+        raise MeshError(f"{path}: references texture/material {', '.join(referenced)} that could not be loaded "
+                        "(missing file?)")  # fmt: skip
 
     vertices, faces, colors, uvs, texture = _merge_parts(parts, path)
 

@@ -67,7 +67,9 @@ class Light:
         phi = rng.uniform(0.0, 2 * np.pi)
         d = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), -np.cos(theta)])
         tint = 1.0 - rng.uniform(0.0, 0.15, size=3)
-        return Light(d, ambient=float(rng.uniform(0.15, 0.5)), diffuse=float(rng.uniform(0.4, 0.9)), colour=tint / tint.max())
+        return Light(
+            d, ambient=float(rng.uniform(0.15, 0.5)), diffuse=float(rng.uniform(0.4, 0.9)), colour=tint / tint.max()
+        )
 
 
 @dataclass
@@ -81,7 +83,8 @@ class RenderOutput:
         self.mask = self.depth > 0
 
     def nocs(self, center: np.ndarray, radius: float) -> np.ndarray:
-        """[B, H, W, 3] float32: (xyz - center) / (2 radius) + 0.5 on the mask, 0 outside (NOCS, docs/CONVENTIONS.md)."""
+        """[B, H, W, 3] float32: (xyz - center) / (2 radius) + 0.5 on the mask, 0 outside
+        (NOCS, docs/CONVENTIONS.md)."""
         return _nocs(self.xyz, self.mask, np.asarray(center, np.float32), float(radius))
 
     def __len__(self) -> int:
@@ -147,7 +150,8 @@ def _near_far(z_center: np.ndarray, radius: np.ndarray | float) -> tuple[float, 
     z_center = np.asarray(z_center, np.float64)
     far = float((z_center + radius).max()) * 1.01 + 1.0
     near = float((z_center - radius).min()) * 0.99 - 1.0
-    # Camera inside/behind a bounding sphere: keep far/near <= 1e4 so a 24-bit depth buffer still resolves ~0.01% of far.
+    # Camera inside/behind a bounding sphere: keep far/near <= 1e4 so a 24-bit depth buffer still resolves
+    # ~0.01% of far.
     near = max(near, far * 1e-4, 1e-3)
     return near, max(far, near * 1.001 + 1e-3)
 
@@ -437,7 +441,9 @@ class Renderer:
         self.anisotropy = float(anisotropy if anisotropy is not None else (1.0 if self.software else 8.0))
         if self.width > self.max_size or self.height > self.max_size:
             self.close()
-            raise RendererError(f"image {self.width}x{self.height} exceeds this GL's max framebuffer size {self.max_size}")
+            raise RendererError(
+                f"image {self.width}x{self.height} exceeds this GL's max framebuffer size {self.max_size}"
+            )
         log.info("renderer: %s via %s", self.gl_renderer, self.backend)
         with self.ctx:
             self._prog = self.ctx.program(vertex_shader=_VS, fragment_shader=_FS)

@@ -314,7 +314,9 @@ class TemplateSet:
             mask[i] = img["mask"]
             nocs[i] = img["nocs"].astype(np.float32) / nocs_scale
             if not np.array_equal(mask[i], depth[i] > 0):
-                raise TemplateSetError(f"{files['mask']}: mask disagrees with {files['depth'].name} (mask != depth > 0)")
+                raise TemplateSetError(
+                    f"{files['mask']}: mask disagrees with {files['depth'].name} (mask != depth > 0)"
+                )
         ts = cls(
             obj_id=int(meta["obj_id"]), rgb=rgb, depth=depth, mask=mask, nocs=nocs, K=K, poses=poses, frame=frame,
             level=level, view_vertex=view_vertex, source=meta.get("source", {}),

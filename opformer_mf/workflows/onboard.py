@@ -128,8 +128,8 @@ class ViewSource:
         if self.bop_onboarding is not None:
             return readers.read_bop_onboarding(self.bop_onboarding, self.obj_id, **kw)
         if self.transforms is not None:
-            return readers.read_transforms_json(self.transforms, self.scale_mm, masks_dir=self.masks, obj_id=self.obj_id,
-                                                **kw)  # fmt: skip
+            return readers.read_transforms_json(self.transforms, self.scale_mm, masks_dir=self.masks,
+                                                obj_id=self.obj_id, **kw)  # fmt: skip
         return readers.read_colmap(self.colmap, self.images, self.masks, self.scale_mm, obj_id=self.obj_id, **kw)
 
     @property

@@ -36,7 +36,8 @@ BOX = np.stack([CENTER - 1.2 * RADII, CENTER + 1.2 * RADII])
 
 
 def _unmasked(views):
-    v = SimpleNamespace(**{k: copy.deepcopy(getattr(views, k)) for k in ("images", "masks", "K", "T_cam_from_obj", "names")})
+    v = SimpleNamespace(**{k: copy.deepcopy(getattr(views, k))
+                           for k in ("images", "masks", "K", "T_cam_from_obj", "names")})  # fmt: skip
     v.masks = np.ones_like(v.masks)
     return v
 

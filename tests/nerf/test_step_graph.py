@@ -111,8 +111,9 @@ def test_step_graphs_replay_the_eager_step_with_camera_refinement():
             o, d, _ = corr.rays(cams, view, u, w)
         with model.autocast():
             s = model.renderer().sample(o, d, stratified=True, generator=g)
-        b = StepBatch(o, d, s, torch.rand(n, 3, device="cuda", generator=g), torch.rand(n, 3, device="cuda", generator=g),
-                      torch.ones(n, device="cuda"), torch.ones(n, device="cuda"), torch.full((), 1.0 / n, device="cuda"),
+        b = StepBatch(o, d, s, torch.rand(n, 3, device="cuda", generator=g),
+                      torch.rand(n, 3, device="cuda", generator=g), torch.ones(n, device="cuda"),
+                      torch.ones(n, device="cuda"), torch.full((), 1.0 / n, device="cuda"),
                       view=view, u=u, v=w)  # fmt: skip
         for p in params:
             p.grad = None

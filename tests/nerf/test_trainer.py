@@ -33,7 +33,8 @@ def micro_config(**kw) -> NerfConfig:
 
 
 def _mutated(views, **changes):
-    v = SimpleNamespace(**{k: copy.deepcopy(getattr(views, k)) for k in ("images", "masks", "K", "T_cam_from_obj", "names")})
+    v = SimpleNamespace(**{k: copy.deepcopy(getattr(views, k))
+                           for k in ("images", "masks", "K", "T_cam_from_obj", "names")})  # fmt: skip
     for k, f in changes.items():
         setattr(v, k, f(getattr(v, k)))
     return v
@@ -48,14 +49,17 @@ BAD = {
     "count mismatch": (dict(masks=lambda m: m[:-1]), "12 images but 11 masks"),
     "pose count": (dict(T_cam_from_obj=lambda t: t[:-2]), "12 images but 10 poses"),
     "nan pose": (dict(T_cam_from_obj=lambda t: _set(t, 3, np.full((4, 4), np.nan))), "synthetic/003.*NaN"),
-    "non-rotation": (dict(T_cam_from_obj=lambda t: _set(t, 2, np.diag([1.1, 1.0, 1.0, 1.0]) @ t[2])), "synthetic/002.*orthonormal"),
+    "non-rotation": (dict(T_cam_from_obj=lambda t: _set(t, 2, np.diag([1.1, 1.0, 1.0, 1.0]) @ t[2])),
+                     "synthetic/002.*orthonormal"),
     "reflection": (dict(T_cam_from_obj=lambda t: _set(t, 2, np.diag([-1.0, 1.0, 1.0, 1.0]) @ t[2])), "det"),
     "empty mask": (dict(masks=lambda m: _set(m, 5, np.zeros_like(m[5]))), "synthetic/005: mask is empty"),
     "all foreground": (dict(masks=lambda m: _set(m, 1, np.ones_like(m[1]))), "synthetic/001: mask covers 100"),
     "mask dtype": (dict(masks=lambda m: m.astype(np.uint8)), "mask must be bool"),
     "metres": (dict(T_cam_from_obj=lambda t: _metres(t)), "metres"),
     "nan K": (dict(K=lambda k: _set(k, 0, np.full((3, 3), np.nan))), "synthetic/000: K"),
-    "single K, sizes differ": (dict(images=lambda im: [im[0][:30]] + list(im[1:]), masks=lambda m: [m[0][:30]] + list(m[1:]), K=lambda k: k[0]), "differ in size.*one K per view"),
+    "single K, sizes differ": (dict(images=lambda im: [im[0][:30]] + list(im[1:]),
+                                    masks=lambda m: [m[0][:30]] + list(m[1:]), K=lambda k: k[0]),
+                               "differ in size.*one K per view"),
 }  # fmt: skip
 
 

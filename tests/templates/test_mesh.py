@@ -144,7 +144,8 @@ def test_units(tmp_path):
         m = load_mesh(tmp_path / "metres.stl", units=units)
         np.testing.assert_allclose(m.vertices.max(0) - m.vertices.min(0), [50, 60, 70], rtol=1e-5)
     trimesh.creation.box(extents=[50, 60, 70]).export(tmp_path / "mm.stl")
-    np.testing.assert_allclose(np.ptp(load_mesh(tmp_path / "mm.stl", units="auto").vertices, 0), [50, 60, 70], rtol=1e-6)
+    np.testing.assert_allclose(np.ptp(load_mesh(tmp_path / "mm.stl", units="auto").vertices, 0), [50, 60, 70],
+                               rtol=1e-6)
     with pytest.raises(MeshError, match="units must be"):
         load_mesh(tmp_path / "mm.stl", units="inch")
 

@@ -214,7 +214,8 @@ def test_vertex_colours_are_interpolated(renderer):
     v = np.array([[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]], np.float32)
     cols = np.array([[0.0, 0.5, 0.8], [1.0, 0.5, 0.8], [1.0, 0.5, 0.8], [0.0, 0.5, 0.8]], np.float32)
     quad = Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]), vertex_colors=cols)
-    out = renderer.render(quad, make_K(800.0), pose(np.eye(3), [0, 0, 500.0])[None], light=Light(ambient=1.0, diffuse=0.0))
+    out = renderer.render(quad, make_K(800.0), pose(np.eye(3), [0, 0, 500.0])[None],
+                          light=Light(ambient=1.0, diffuse=0.0))
     m = out.mask[0]
     red_expect = (out.xyz[0][m][:, 0] + 50.0) / 100.0 * 255.0
     assert np.abs(out.rgb[0][m][:, 0] - red_expect).max() <= 1.5
@@ -288,7 +289,8 @@ def test_batched_chunks_equal_single_renders():
             np.testing.assert_array_equal(batch.depth[i], one.depth[0])
             np.testing.assert_array_equal(batch.xyz[i], one.xyz[0])
     np.testing.assert_allclose(depth_only, batch.depth, atol=1e-4)
-    assert batch.rgb.shape == (5, 120, 160, 3) and batch.depth.dtype == np.float32 and batch.xyz.shape == (5, 120, 160, 3)
+    assert batch.rgb.shape == (5, 120, 160, 3) and batch.depth.dtype == np.float32
+    assert batch.xyz.shape == (5, 120, 160, 3)
 
 
 def test_background_and_nocs(renderer):
