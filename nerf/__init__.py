@@ -20,13 +20,13 @@ _WHERE = {
 
 __all__ = list(_WHERE)
 
-if TYPE_CHECKING:
-    from .config import PRESETS, NerfConfig
-    from .field import NerfField
-    from .hashgrid import BackendUnavailableError, HashGridEncoding
-    from .model import NerfModel
-    from .occupancy import OccupancyGrid
-    from .trainer import ViewsError, train_nerf, validate_views
+if TYPE_CHECKING:  # for type checkers and editors; at run time __getattr__ imports
+    from .config import PRESETS, NerfConfig  # noqa: F401
+    from .field import NerfField  # noqa: F401
+    from .hashgrid import BackendUnavailableError, HashGridEncoding  # noqa: F401
+    from .model import NerfModel  # noqa: F401
+    from .occupancy import OccupancyGrid  # noqa: F401
+    from .trainer import ViewsError, train_nerf, validate_views  # noqa: F401
 
 
 def __getattr__(name: str):
