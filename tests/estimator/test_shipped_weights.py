@@ -11,9 +11,9 @@ import torch
 from opformer_mf.estimator.checkpoint import load_model
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "estimator" / "weights" / "opformer_small.safetensors"
-SHA256 = "e29ce4129698a1ab6ef9547dcadc834542a07213cf135b907623d893ce05900f"
+SHA256 = "07b9bb4b32326ce0c5fecfa2892390846fa178051aea6097c439c2aa650f7001"
 # Projections of the image / template descriptors of every output layer onto fixed random directions (see _checksum).
-CHECKSUM = [7.37866, -20.337549, -10.148588, 11.485155, 30.802243, -2.855761]
+CHECKSUM = [7.855151, -14.043211, -11.366276, 8.377424, 32.393805, -3.288536]
 
 
 def _fixed_input(size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
