@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from opformer_mf.bop.results import mask_bbox
 from opformer_mf.files import (
     DataError,
     atomic_dir,
@@ -244,8 +245,7 @@ class TemplateSet:
         camera = {"cam_K": self.K[i].reshape(-1).tolist(), "depth_scale": depth_scale}
         gt = [{"cam_R_m2c": self.poses[i, :3, :3].reshape(-1).tolist(), "cam_t_m2c": self.poses[i, :3, 3].tolist(),
                "obj_id": int(self.obj_id)}]  # fmt: skip
-        v, u = np.nonzero(self.mask[i])
-        bbox = [int(u.min()), int(v.min()), int(u.max() - u.min() + 1), int(v.max() - v.min() + 1)]
+        bbox = list(mask_bbox(self.mask[i]))
         px = int(self.mask[i].sum())
         info = [{"bbox_obj": bbox, "bbox_visib": bbox, "px_count_all": px, "px_count_valid": px, "px_count_visib": px,
                  "visib_fract": 1.0}]  # fmt: skip
