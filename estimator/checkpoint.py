@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from opformer_mf.files import DataError, atomic_write_bytes
+from opformer_mf.files import DataError, atomic_write_bytes, read_safetensors_header
 
 from .backbone import ViTWeightsError, check_state_dict
 from .model import OPFormer, OPFormerConfig
@@ -112,22 +112,7 @@ def save_model(
 
 def read_model_meta(path: str | Path) -> dict[str, Any]:
     """Validated header of a model file: ``format_version``, ``config`` (dict), ``meta`` (dict), ... ."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"model file not found: {path}")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            header = f.metadata() or {}
-    except Exception as e:
-        raise ModelFileError(f"{path}: not a readable safetensors file ({e})") from None
-    if header.get("format") != FORMAT:
-        raise ModelFileError(f"{path}: not an opformer-mf model file (header format {header.get('format')!r}, "
-                             f"expected {FORMAT!r})")
-    version = header.get("format_version")
-    if version != str(FORMAT_VERSION):
-        raise ModelFileError(f"{path}: model format version {version!r}; this code reads version {FORMAT_VERSION}")
+    header = read_safetensors_header(path, FORMAT, FORMAT_VERSION, ModelFileError, "an opformer-mf model file")
     try:
         config = json.loads(header["config"])
         meta = json.loads(header.get("meta", "{}"))

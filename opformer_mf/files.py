@@ -23,7 +23,7 @@ __all__ = [
     "BopFormatError", "DataError", "ImageError", "JsonError", "MAX_FILE_BYTES", "MAX_IMAGE_PIXELS", "atomic_dir",
     "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "dumps_json_lines", "image_size", "inside",
     "join_inside", "read_depth_mm", "read_depth_raw", "read_image", "read_json", "read_mask", "read_png16",
-    "safe_relpath", "write_png", "write_png16",
+    "read_safetensors_header", "safe_relpath", "write_png", "write_png16",
 ]
 
 # Decoding a hostile PNG can allocate gigabytes: the header is read first and anything larger is refused.
@@ -298,6 +298,30 @@ def read_depth_mm(path: str | os.PathLike, depth_scale: float, expect_wh: tuple[
     d = read_depth_raw(path, expect_wh).astype(np.float32)
     d *= np.float32(depth_scale)
     return d
+
+
+def read_safetensors_header(path: str | os.PathLike, fmt: str, version: str | int,
+                            error: type[Exception] = DataError, what: str | None = None) -> dict[str, str]:
+    """The string metadata of a safetensors file whose ``format`` is ``fmt`` and ``format_version`` is ``version``;
+    a missing file is FileNotFoundError, an unreadable file or another format / version one ``error`` naming it
+    (``what``: the kind of file, for the message).
+    Reads the header only (safetensors parses no tensor data to open a file)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found")
+    try:
+        with safe_open(str(path), framework="np") as f:
+            meta = f.metadata() or {}
+    except Exception as e:
+        raise error(f"{path}: not a readable safetensors file ({e})") from None
+    if meta.get("format") != fmt:
+        raise error(f"{path}: not {what or 'a ' + fmt + ' file'} (header format {meta.get('format')!r}, "
+                    f"expected {fmt!r})")
+    if meta.get("format_version") != str(version):
+        raise error(f"{path}: format version {meta.get('format_version')!r}; this code reads version {version}")
+    return meta
 
 
 def _write_cv2_png(path: Path, img: np.ndarray) -> None:

@@ -80,3 +80,22 @@ def test_errors_share_one_root_and_name_the_file(tmp_path):
         files.read_png16(p)
     with pytest.raises(DataError, match="leaves the dataset"):
         files.inside(tmp_path, "../x")
+
+
+def test_safetensors_header_names_the_file_and_the_problem(tmp_path):
+    from safetensors.numpy import save_file
+
+    from opformer_mf.files import read_safetensors_header
+
+    p = tmp_path / "a.safetensors"
+    save_file({"x": np.zeros(2, np.float32)}, str(p), metadata={"format": "fmt-a", "format_version": "2"})
+    assert read_safetensors_header(p, "fmt-a", 2)["format"] == "fmt-a"
+    with pytest.raises(DataError, match=r"a\.safetensors: not a fmt-b file \(header format 'fmt-a'"):
+        read_safetensors_header(p, "fmt-b", 2)
+    with pytest.raises(DataError, match="format version '2'; this code reads version 3"):
+        read_safetensors_header(p, "fmt-a", 3)
+    (tmp_path / "b.safetensors").write_bytes(b"\x00" * 16)
+    with pytest.raises(DataError, match="b.safetensors: not a readable safetensors file"):
+        read_safetensors_header(tmp_path / "b.safetensors", "fmt-a", 2)
+    with pytest.raises(FileNotFoundError):
+        read_safetensors_header(tmp_path / "c.safetensors", "fmt-a", 2)

@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from opformer_mf.files import atomic_write_bytes, read_json
+from opformer_mf.files import atomic_write_bytes, read_json, read_safetensors_header
 from opformer_mf.geometry import icosphere
 from opformer_mf.synthetic.objects import ObjectEntry, SyntheticDataError
 from opformer_mf.synthetic.scenes import PATCH, DataConfig
@@ -103,20 +103,7 @@ def write_templates(path: Path, arrays: dict[str, np.ndarray], entry: ObjectEntr
 
 
 def read_header(path: Path, fmt: str) -> dict[str, str]:
-    from safetensors import safe_open
-
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: file not found")
-    try:
-        with safe_open(str(path), framework="np") as f:
-            meta = f.metadata() or {}
-    except Exception as e:
-        raise TrainDataError(f"{path}: not a readable safetensors file ({e})") from None
-    if meta.get("format") != fmt:
-        raise TrainDataError(f"{path}: format {meta.get('format')!r}, expected {fmt!r}")
-    if meta.get("format_version") != str(FORMAT_VERSION):
-        raise TrainDataError(f"{path}: format version {meta.get('format_version')!r}, this code reads {FORMAT_VERSION}")
-    return meta
+    return read_safetensors_header(path, fmt, FORMAT_VERSION, TrainDataError)
 
 
 class TemplateStore:
