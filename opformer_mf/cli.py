@@ -55,7 +55,8 @@ MATCHERS = _Choices("opformer_mf.estimator.pipeline", "MATCHERS")
 REFINE_MODES = _Choices("opformer_mf.estimator.refine", "MODES")
 MATCHER_HELP = ("2D-3D matches from the network's descriptors (learned), OpenCV SIFT keypoints between the crop and "
                 "the templates (classic: no training, good on textured objects at enough pixels), or the better pose "
-                "of the two refitted on both (both): learned, classic or both. Default learned")
+                "of the two refitted on both (both): learned, classic or both. Default both: it scored at least as well "
+                "as learned wherever both were measured; learned alone is faster")
 DEVICE_HELP = f"{devices.DEVICE_HELP} (default auto: CUDA when available)"
 
 
@@ -279,7 +280,7 @@ def _add_estimate(sub) -> None:
                         "~/.cache/opformer-mf/embeddings)")  # fmt: skip
     p.add_argument("--allow-failures", action="store_true",
                    help="exit 0 even when some detections get no pose (default: exit 1)")  # fmt: skip
-    p.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
+    p.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="both", help=MATCHER_HELP)
     r = p.add_argument_group("refinement (after the coarse pose)")
     r.add_argument("--refine", choices=REFINE_MODES, metavar="MODE", default="none",
                    help="none, rgb, depth or auto. rgb: render the object at the pose and match the image to the "
@@ -446,7 +447,7 @@ def _add_bop_run(sub) -> None:
     r.add_argument("--det-threshold", type=float, default=0.1, help="detection task: minimum detection score")
     r.add_argument("--no-vsd", action="store_true", help="score BOP19 without VSD (no rendering)")
     r.add_argument("--retry-failed", action="store_true", help="redo objects / images a previous session failed")
-    r.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="learned", help=MATCHER_HELP)
+    r.add_argument("--matcher", choices=MATCHERS, metavar="NAME", default="both", help=MATCHER_HELP)
     r.add_argument("--refine", choices=REFINE_MODES, metavar="MODE", default="none",
                    help="none, rgb, depth or auto: pose refinement after PnP (as estimate's --refine; depth uses the "
                         "test images' depth)")

@@ -134,7 +134,7 @@ def _refine(image: np.ndarray, K: np.ndarray, detections: list[dict], poses: lis
 def estimate_image(template_dirs: list[Path], image_path: Path, K: np.ndarray, detections: list[dict], out: Path,
                    weights: Path | None = None, random_init: bool = False, device: str = "auto",
                    cache_dir: Path | None = None, refinement: RefineRequest | None = None,
-                   matcher: str = "learned") -> dict:
+                   matcher: str = "both") -> dict:
     """Run the estimator (and the refinement asked for) on one image; writes ``out`` (poses JSON), ``out``'s stem
     + ``_overlay.png`` and, when refined, + ``_refine_overlay.png``. A refinement input that cannot be used (depth
     of another size, NaN depth, an object file that is no NeRF or mesh) raises after the coarse poses are written."""
@@ -194,7 +194,7 @@ def run_estimate(template_dirs: list[Path], image_path: Path, K: str, out: Path,
                  obj_id: int | None = None, detections: Path | None = None, scene_id: int | None = None,
                  im_id: int | None = None, weights: Path | None = None, random_init: bool = False,
                  device: str = "auto", cache_dir: Path | None = None, refinement: RefineRequest | None = None,
-                 matcher: str = "learned") -> dict:
+                 matcher: str = "both") -> dict:
     """``opformer-mf estimate``: every input checked first (see the module doc), then :func:`estimate_image`.
 
     ``K``: the --K string (fx,fy,cx,cy or a camera JSON / BOP scene_camera.json with ``im_id``). Either ``bbox``

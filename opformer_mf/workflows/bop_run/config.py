@@ -48,7 +48,7 @@ class BopRunConfig:
     det_score_threshold: float = 0.1  # detection task: detections scoring below are dropped
     max_dets_per_image: int = 100  # detection task: BOP24 evaluates at most 100 estimates per image
     score: str = "product"  # CSV row score, see SCORES
-    matcher: str = "learned"  # learned | classic | both (EstimatorConfig.matcher)
+    matcher: str = "both"  # learned | classic | both (EstimatorConfig.matcher)
     refine: str = "none"  # none | rgb | depth | auto (depth: the test images' depth; estimator.refine)
     refine_iters: int = 3
     use_vsd: bool = True  # BOP19 scoring with VSD (renders the models_eval meshes)
