@@ -54,6 +54,7 @@ _bootstrap()
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from opformer_mf.bop.results import mask_bbox  # noqa: E402
 from opformer_mf.estimator.pipeline import Detection, EstimatorConfig, PoseEstimator  # noqa: E402
 from opformer_mf.geometry import make_K  # noqa: E402
 from opformer_mf.nocs import ObjectFrame  # noqa: E402
@@ -132,9 +133,7 @@ def sphere_scene(n_instances: int, n_objects: int, H: int = 960, W: int = 1280, 
         m = index == k
         obj_id = 1 + k % n_objects
         img[m] = _texture(pts[m], obj_id)
-        v, u = np.nonzero(m)
-        dets.append(Detection(obj_id, np.array([u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1.0]),
-                              1.0, m))  # fmt: skip
+        dets.append(Detection(obj_id, mask_bbox(m), 1.0, m))
     return img, K, dets
 
 
@@ -454,8 +453,7 @@ def bench_oracle_accuracy(args) -> dict:
                     T[:3, 3] = [rng.uniform(-80, 80), rng.uniform(-60, 60), rng.uniform(450, 700)]
                     o = r.render(mesh, K, T[None])
                     m = o.mask[0]
-                    v, u = np.nonzero(m)
-                    box = np.array([u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1], np.float64)
+                    box = np.array(mask_bbox(m), np.float64)
                     box += rng.uniform(-0.03, 0.03, 4) * box[[2, 3, 2, 3]]
                     nocs = o.nocs(ts.frame.center, ts.frame.radius)[0]
                     nocs[~m] = np.nan

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from opformer_mf.bop.results import Detection
+from opformer_mf.bop.results import Detection, mask_bbox
 from opformer_mf.estimator.oracle import OracleProvider
 from opformer_mf.estimator.refine import RefineConfig, refine
 from opformer_mf.geometry import rotation_angle_deg
@@ -135,8 +135,7 @@ def _timing_scene(args):
     dets = []
     for i in range(n):
         vis = sc.instance == i
-        v, u = np.nonzero(vis)
-        box = [u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1]
+        box = list(mask_bbox(vis))
         gt_nocs = np.where(vis[..., None], nocs, np.nan).astype(np.float32) if args.provider == "oracle" else None
         dets.append(Detection(1, np.asarray(box, float), 1.0, vis, gt_nocs))
     return sc.rgb, sc.depth, K, dets, gts, obj

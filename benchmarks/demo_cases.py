@@ -13,6 +13,7 @@ import os
 import numpy as np
 import torch
 
+from opformer_mf.bop.results import mask_bbox
 from opformer_mf.estimator.build import SHIPPED_WEIGHTS, build_estimator
 from opformer_mf.estimator.pipeline import EstimatorConfig
 from opformer_mf.geometry import look_at, make_K, rotation_angle_deg
@@ -45,8 +46,7 @@ def main() -> None:
         for e_i, eye in enumerate(EYES):
             T_gt = look_at(eye, np.array([15.0, -10.0, 0.0]))
             test = renderer.render(mesh, K, T_gt[None])
-            v, u = np.nonzero(test.mask[0])
-            box = [float(u.min()), float(v.min()), float(u.max() - u.min() + 1), float(v.max() - v.min() + 1)]
+            box = [float(x) for x in mask_bbox(test.mask[0])]
             row, n = [], n + 1
             for k, est in ests.items():
                 p = est.estimate(test.rgb[0], K, [{"obj_id": 1, "bbox": box}])[0]

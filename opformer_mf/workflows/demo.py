@@ -62,6 +62,7 @@ def run_demo(out: Path, level: int = 1, size: int = 420, seed: int = 0, overwrit
 
 def _run_demo(out: Path, level: int, size: int, seed: int, overwrite: bool, nerf: bool, dev) -> DemoResult:
     from opformer_mf.estimator.build import SHIPPED_WEIGHTS, build_estimator
+    from opformer_mf.bop.results import mask_bbox
     from opformer_mf.estimator.pipeline import EstimatorConfig
     from opformer_mf.nerf.config import NerfConfig
     from opformer_mf.templates.cad import templates_from_mesh
@@ -105,8 +106,7 @@ def _run_demo(out: Path, level: int, size: int, seed: int, overwrite: bool, nerf
     test = Renderer(W, H).render(mesh, K, T_gt[None])
     image = test.rgb[0]
     write_png(out / "test_image.png", image)
-    v, u = np.nonzero(test.mask[0])
-    box = [float(u.min()), float(v.min()), float(u.max() - u.min() + 1), float(v.max() - v.min() + 1)]
+    box = [float(x) for x in mask_bbox(test.mask[0])]
     est, _ = build_estimator(device=dev, config=EstimatorConfig(matcher="both"))  # the commands' default matcher
     which = f"shipped model {SHIPPED_WEIGHTS.name}"
     est.add_templates(cad)

@@ -12,6 +12,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from opformer_mf.bop.results import mask_bbox
 from opformer_mf.estimator.classic_matching import (
     ClassicConfig,
     crop_features,
@@ -50,8 +51,7 @@ def scenes(renderer, textured):
         T[:3, 3] = [rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(350, 450)]
         r = renderer.render(mesh, K_IMG, T[None])
         mask = r.mask[0]
-        v, u = np.nonzero(mask)
-        box = np.array([u.min(), v.min(), u.max() - u.min() + 1, v.max() - v.min() + 1], np.float64)
+        box = np.array(mask_bbox(mask), np.float64)
         box += rng.uniform(-0.03, 0.03, 4) * box[[2, 3, 2, 3]]
         nocs = r.nocs(ts.frame.center, ts.frame.radius)[0]
         nocs[~mask] = np.nan
