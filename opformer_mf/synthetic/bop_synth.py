@@ -38,7 +38,7 @@ from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -465,6 +465,18 @@ def _write_image_files(scene_dir: Path, im_id: int, rgb: np.ndarray, depth_raw: 
         write_png(scene_dir / "mask_visib" / f"{stem}_{k:06d}.png", v)
 
 
+def _quantise_depth(depth: np.ndarray, depth_scale: float, pre: tuple[np.ndarray, np.ndarray]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(raw uint16 [H,W] for the depth PNG, float64 [H,W] distance image of that PNG as a reader gets it back)."""
+    raw = np.round(depth.astype(np.float64) / depth_scale)
+    if raw.max(initial=0) > _MAX_RAW_DEPTH:
+        raise ValueError(f"bop synth: depth {depth.max():.0f} mm overflows the 16-bit PNG (depth_scale {depth_scale})")
+    raw = raw.astype(np.uint16)
+    depth_im = raw.astype(np.float32)  # exactly what a reader (and the toolkit) gets back from the PNG
+    depth_im *= np.float32(depth_scale)
+    return raw, _dist(depth_im, *pre)
+
+
 @dataclass
 class _Image:
     idx: np.ndarray  # [n] mesh index of each GT instance
@@ -491,14 +503,7 @@ def _render_image(renderer: Renderer, meshes: list[Mesh], boxes: list, radii: np
     bg = random_background(rng_look, H, W)
     scene = renderer.render_scene([meshes[k] for k in idx], list(poses), K, light=light, background=bg)
 
-    raw = np.round(scene.depth.astype(np.float64) / depth_scale)
-    if raw.max(initial=0) > _MAX_RAW_DEPTH:
-        raise ValueError(f"bop synth: depth {scene.depth.max():.0f} mm overflows the 16-bit PNG "
-                         f"(depth_scale {depth_scale})")
-    raw = raw.astype(np.uint16)
-    depth_im = raw.astype(np.float32)  # exactly what a reader (and the toolkit) gets back from the PNG
-    depth_im *= np.float32(depth_scale)
-    dist_im = _dist(depth_im, *pre)
+    raw, dist_im = _quantise_depth(scene.depth, depth_scale, pre)
 
     amodal = np.empty((len(idx), H, W), np.float32)
     for k in np.unique(idx):  # instances of one mesh in one batched call
@@ -555,20 +560,20 @@ def _check_args(n_scenes, images_per_scene, n_range, width, height, split, datas
             raise ValueError(f"bop synth: {msg}")
 
 
-def _write_scene(scene_dir: Path, scene_id: int, n_images: int, renderer: Renderer, meshes: list[Mesh],
-                 obj_ids: list[int], cfg: _Settings, rngs: tuple, writer: _Writer, bar) -> tuple[list, list, list, int]:
-    """Render and write one scene; returns (bop19 targets, bop24 targets, detections, instances)."""
+RenderImage = Callable[[int, np.random.Generator, np.random.Generator], _Image]  # (n objects, rng_layout, rng_look)
+
+
+def _write_scene(scene_dir: Path, scene_id: int, n_images: int, render: RenderImage, obj_ids: list[int],
+                 cfg: _Settings, rngs: tuple, writer: _Writer, bar) -> tuple[list, list, list, int]:
+    """Render (with ``render``) and write one scene; returns (bop19 targets, bop24 targets, detections, instances)."""
     from opformer_mf.bop.dataset import CameraInfo, GTPose
     from opformer_mf.bop.writers import targets_from_gt, write_scene_camera, write_scene_gt, write_scene_gt_info
 
     rng_layout, rng_look, rng_det = rngs
-    boxes = [m.bbox() for m in meshes]
-    radii = np.array([m.bounding_radius() for m in meshes])
     cams, gts, infos, dets = {}, {}, {}, []
     for im_id in range(n_images):
         n = int(rng_layout.integers(cfg.n_range[0], cfg.n_range[1] + 1))
-        im = _render_image(renderer, meshes, boxes, radii, cfg.K, cfg.pre, n, cfg.max_instances, cfg.depth_range,
-                           cfg.depth_scale, cfg.visib_delta, rng_layout, rng_look)  # fmt: skip
+        im = render(n, rng_layout, rng_look)
         cams[im_id] = CameraInfo(cfg.K.copy(), float(cfg.depth_scale))
         gts[im_id] = [GTPose(obj_ids[k], T[:3, :3].copy(), T[:3, 3].copy()) for k, T in zip(im.idx, im.poses)]
         infos[im_id] = im.infos
@@ -603,38 +608,17 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    n_range = (objects_per_image,) * 2 if np.isscalar(objects_per_image) else tuple(objects_per_image)
-    n_range = (int(n_range[0]), int(n_range[1]))
+    n_range = _n_range(objects_per_image)
     _check_args(n_scenes, images_per_scene, n_range, width, height, split, dataset_name, detections_jitter,
                 false_positive_rate, depth_range_mm, depth_scale, max_instances, hfov_deg, visib_delta)  # fmt: skip
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: output directory exists (pass overwrite=True / --overwrite to replace it)")
-    meshes = _load_meshes(meshes, units)
-    obj_ids = _check_obj_ids(obj_ids, len(meshes))
-    r_max = max(m.bounding_radius() for m in meshes)
-    far = max(depth_range_mm[1], 1.5 * r_max) + r_max
-    if far / depth_scale > _MAX_RAW_DEPTH:
-        raise ValueError(f"bop synth: depths up to {far:.0f} mm do not fit a 16-bit PNG with depth_scale "
-                         f"{depth_scale}; use depth_scale >= {far / _MAX_RAW_DEPTH:.3g}")  # fmt: skip
-    if n_range[1] > len(meshes) * max_instances:
-        log.warning("bop synth: at most %d objects per image with %d meshes x max_instances %d",
-                    len(meshes) * max_instances, len(meshes), max_instances)  # fmt: skip
-
-    from tqdm.auto import tqdm
-
-    from opformer_mf.files import atomic_write_json
-    from opformer_mf.bop.results import result_filename, write_detections_json
-    from opformer_mf.bop.writers import write_targets_bop19, write_targets_bop24
-    from opformer_mf.files import atomic_dir
+    meshes, obj_ids = _check_inputs(meshes, out_dir, obj_ids, n_range, overwrite, units, depth_range_mm, depth_scale,
+                                    max_instances)  # fmt: skip
+    from opformer_mf.bop.results import result_filename
 
     det_name = result_filename(DETECTIONS_METHOD, dataset_name, split, ext="json")
     K = synth_camera(width, height, hfov_deg)
     cfg = _Settings(K, _dist_factors(K, height, width), n_range, max_instances, tuple(map(float, depth_range_mm)),
                     float(depth_scale), visib_delta, float(detections_jitter), float(false_positive_rate))  # fmt: skip
-    # Independent streams: the layouts (and so the GT) do not depend on the look or on the detections.
-    rngs = tuple(np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))
-    camera = {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale), "fx": float(K[0, 0]),
-              "fy": float(K[1, 1]), "height": int(height), "width": int(width)}  # fmt: skip
     settings = {
         "generator": "opformer_mf.synthetic.bop_synth", "dataset_name": dataset_name, "split": split,
         "obj_ids": obj_ids, "meshes": [m.name for m in meshes], "n_scenes": n_scenes,
@@ -654,28 +638,83 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
                         "re-uploaded all the time", renderer.max_cached_meshes, len(meshes))  # fmt: skip
     else:  # every mesh stays on the GPU: re-uploading costs normals + mipmaps each time
         renderer = Renderer(width, height, max_cached_meshes=max(16, len(meshes)))
-    t19, t24, dets, n_inst = [], [], [], 0
+    boxes = [m.bbox() for m in meshes]
+    radii = np.array([m.bounding_radius() for m in meshes])
+
+    def render(n: int, rng_layout: np.random.Generator, rng_look: np.random.Generator) -> _Image:
+        return _render_image(renderer, meshes, boxes, radii, cfg.K, cfg.pre, n, cfg.max_instances, cfg.depth_range,
+                             cfg.depth_scale, cfg.visib_delta, rng_layout, rng_look)  # fmt: skip
+
     try:
-        with atomic_dir(out_dir, overwrite=overwrite) as tmp:
-            writer = _Writer(write_workers)
-            try:  # the writer's threads must be done before atomic_dir removes the temp folder on an error
-                _write_models(tmp, meshes, obj_ids)
-                atomic_write_json(tmp / "camera.json", camera, lines=True)
-                with tqdm(total=n_scenes * images_per_scene, desc="bop synth", unit="img", disable=not progress) as bar:
-                    for scene_id in range(n_scenes):
-                        a, b, c, n = _write_scene(tmp / split / f"{scene_id:06d}", scene_id, images_per_scene, renderer,
-                                                  meshes, obj_ids, cfg, rngs, writer, bar)  # fmt: skip
-                        t19, t24, dets, n_inst = t19 + a, t24 + b, dets + c, n_inst + n
-                write_targets_bop19(tmp / "test_targets_bop19.json", t19)
-                write_targets_bop24(tmp / "test_targets_bop24.json", t24)
-                write_detections_json(tmp / "default_detections" / det_name, dets)
-                atomic_write_json(tmp / "bop_synth.json", settings, lines=True)
-                writer.finish()
-            finally:
-                writer.close()
+        return _write_split(out_dir, overwrite, meshes, obj_ids, cfg, seed, n_scenes, images_per_scene, split,
+                            det_name, _camera_json(K, width, height, depth_scale), settings, render, progress,
+                            write_workers, t0, "bop synth")  # fmt: skip
     finally:
         if own:
             renderer.close()
+
+
+def _n_range(objects_per_image: int | tuple[int, int]) -> tuple[int, int]:
+    n_range = (objects_per_image,) * 2 if np.isscalar(objects_per_image) else tuple(objects_per_image)
+    return int(n_range[0]), int(n_range[1])
+
+
+def _check_inputs(meshes, out_dir: Path, obj_ids, n_range: tuple[int, int], overwrite: bool, units: str,
+                  depth_range_mm: tuple[float, float], depth_scale: float, max_instances: int
+                  ) -> tuple[list[Mesh], list[int]]:
+    """(centred meshes, obj_ids) after the checks that need the meshes: output folder, ids, depth PNG range."""
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir}: output directory exists (pass overwrite=True / --overwrite to replace it)")
+    meshes = _load_meshes(meshes, units)
+    obj_ids = _check_obj_ids(obj_ids, len(meshes))
+    r_max = max(m.bounding_radius() for m in meshes)
+    far = max(depth_range_mm[1], 1.5 * r_max) + r_max
+    if far / depth_scale > _MAX_RAW_DEPTH:
+        raise ValueError(f"bop synth: depths up to {far:.0f} mm do not fit a 16-bit PNG with depth_scale "
+                         f"{depth_scale}; use depth_scale >= {far / _MAX_RAW_DEPTH:.3g}")  # fmt: skip
+    if n_range[1] > len(meshes) * max_instances:
+        log.warning("bop synth: at most %d objects per image with %d meshes x max_instances %d",
+                    len(meshes) * max_instances, len(meshes), max_instances)  # fmt: skip
+    return meshes, obj_ids
+
+
+def _camera_json(K: np.ndarray, width: int, height: int, depth_scale: float) -> dict:
+    """camera.json of a BOP dataset (OpenCV K)."""
+    return {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(depth_scale), "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]), "height": int(height), "width": int(width)}  # fmt: skip
+
+
+def _write_split(out_dir: Path, overwrite: bool, meshes: list[Mesh], obj_ids: list[int], cfg: _Settings, seed: int,
+                 n_scenes: int, images_per_scene: int, split: str, det_name: str, camera: dict, settings: dict,
+                 render: RenderImage, progress: bool, write_workers: int, t0: float, desc: str) -> BopSynthSummary:
+    """Write the whole dataset (models, scenes made by ``render``, targets, default detections, settings) into a
+    temp folder renamed to ``out_dir`` at the end; shared by every generator that writes this layout."""
+    from tqdm.auto import tqdm
+
+    from opformer_mf.bop.results import write_detections_json
+    from opformer_mf.bop.writers import write_targets_bop19, write_targets_bop24
+    from opformer_mf.files import atomic_dir, atomic_write_json
+
+    # Independent streams: the layouts (and so the GT) do not depend on the look or on the detections.
+    rngs = tuple(np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))
+    t19, t24, dets, n_inst = [], [], [], 0
+    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        writer = _Writer(write_workers)
+        try:  # the writer's threads must be done before atomic_dir removes the temp folder on an error
+            _write_models(tmp, meshes, obj_ids)
+            atomic_write_json(tmp / "camera.json", camera, lines=True)
+            with tqdm(total=n_scenes * images_per_scene, desc=desc, unit="img", disable=not progress) as bar:
+                for scene_id in range(n_scenes):
+                    a, b, c, n = _write_scene(tmp / split / f"{scene_id:06d}", scene_id, images_per_scene, render,
+                                              obj_ids, cfg, rngs, writer, bar)  # fmt: skip
+                    t19, t24, dets, n_inst = t19 + a, t24 + b, dets + c, n_inst + n
+            write_targets_bop19(tmp / "test_targets_bop19.json", t19)
+            write_targets_bop24(tmp / "test_targets_bop24.json", t24)
+            write_detections_json(tmp / "default_detections" / det_name, dets)
+            atomic_write_json(tmp / "bop_synth.json", settings, lines=True)
+            writer.finish()
+        finally:
+            writer.close()
     n_fp = sum(1 for d in dets if d.extra.get("synth_gt_id", -1) < 0)
     return BopSynthSummary(out_dir, split, obj_ids, n_scenes, n_scenes * images_per_scene, n_inst, len(t19), len(dets),
                            n_fp, out_dir / "default_detections" / det_name, time.perf_counter() - t0)
