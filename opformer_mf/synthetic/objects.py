@@ -14,6 +14,7 @@ validation, in-family      1,000,000 ..                 :data:`TRAIN_FAMILIES`
 validation, held-out       1,500,000 ..                 :data:`HELD_OUT_FAMILY` only
 occluders                  2,000,000 ..                 :data:`TRAIN_FAMILIES`
 evaluation sets (BOP)      3,000,000 .. (x1000 + i)     ``make_textured_object`` (``benchmarks/eval_bop.py``)
+evaluation, other objects  none (own seeds)             ``synthetic.outside_objects`` (``make_outside_bop.py``)
 =========================  ===========================  ===============================================
 """
 
