@@ -9,7 +9,8 @@
 #               root (absent: a new run). Two chunks in one call: run the script twice, the second with RESUME=$OUT
 #               copied elsewhere (the second's $OUT then replaces the first's files; report.txt keeps both)
 #   CHUNK_MIN   training minutes in this job (default 4)      TOTAL_MIN  the whole run's cosine schedule (default 12)
-#   OBJECTS     new procedural objects of this chunk (default 500; chunk k uses seeds k*OBJECTS..)   DATA_MIN (1.4)
+#   OBJECTS     new procedural objects of this chunk (default 500; chunk k uses seeds SEED0 + k*OBJECTS..)   DATA_MIN (1.4)
+#   SEED0       first object seed of the run (default 0; a run from INIT takes seeds its model never saw)
 #   LR (5e-4)  WARMUP (200)  VAL_OBJECTS (8 per validation set)  VAL_IMAGES (48)
 #   PRESET (small)  VIT_DEPTH (preset's)  INIT (a model file to start a new run from)  RUN_NAME (run)
 #   EVAL (1: BOP19 AR with GT boxes of this model on the model card's 10 test objects and on 10 of the held-out family)
@@ -37,7 +38,7 @@ fi
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
   python -c "import torch, skimage; print('torch', torch.__version__, 'skimage', skimage.__version__)"; } | tee -a $R
 timeout $(( ${DATA_MIN%.*} * 60 + 90 )) python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects $OBJECTS --images 100000 --size 224 \
-  --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $CHUNK --object-seed $(( CHUNK * OBJECTS )) \
+  --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $(( ${SEED0:-0} + CHUNK )) --object-seed $(( ${SEED0:-0} + CHUNK * OBJECTS )) \
   --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
 echo "data done at +$(( $(date +%s) - T0 )) s" | tee -a $R
 timeout $(( $(left) - 20 )) python -m opformer_mf.estimator.train --data /tmp/d224 --out $RUN --model-preset $PRESET \
