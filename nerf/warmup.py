@@ -12,6 +12,7 @@ captures. The thread draws from its own generators only, so the training run is 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import logging
 import sys
 import threading
@@ -105,7 +106,9 @@ class Warmup:
             self.seconds["kernels"] = time.perf_counter() - t1
         t0 = time.perf_counter()
         try:
-            import torch._dynamo  # noqa: F401, PLC0415  (torch.optim imports it when the first optimiser is made)
+            # torch.optim imports it when the first optimiser is made. importlib, not `import torch._dynamo`: that
+            # statement would make `torch` a local name of this whole function, unbound in the CUDA branch above.
+            importlib.import_module("torch._dynamo")
         except Exception as e:  # noqa: BLE001  (the trainer's own import then fails with the real error)
             self.error = self.error or f"{type(e).__name__}: {e}"
         finally:

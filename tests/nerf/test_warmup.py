@@ -54,7 +54,9 @@ def test_training_with_a_warmup_is_training_without(views):
 def test_cuda_warmup_leaves_training_unchanged(views):
     cfg = _config(device="cuda", steps=20)
     plain = train_nerf(views, cfg, progress=False)
-    warmed = train_nerf(views, cfg, progress=False, warmup=Warmup(cfg))
+    w = Warmup(cfg)
+    warmed = train_nerf(views, cfg, progress=False, warmup=w)
+    assert w.error is None and w.seconds["kernels"] > 0.0
     for (k, a), b in zip(plain.state_dict().items(), warmed.state_dict().values()):
         assert torch.equal(a, b), k
 
