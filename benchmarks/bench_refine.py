@@ -148,10 +148,11 @@ def bench_timing(args, est) -> dict:
     coarse = [_perturb(T, 5.0, 10.0, np.random.default_rng(100 + i)) for i, T in enumerate(gts)]
     n = len(gts)
     out = {"instances": n, "image": list(args.size), "provider": args.provider, "crop_size": crop,
-           "device": str(dev), "repeats": args.repeats,
+           "device": str(dev), "icp_device": args.icp_device or args.device, "repeats": args.repeats,
            "coarse": _stats([_errors(c, g) for c, g in zip(coarse, gts)])}  # fmt: skip
     for mode in ("rgb", "depth"):
-        cfg = RefineConfig(mode=mode, iterations=args.iterations, crop_size=crop, device=args.device)
+        icp_dev = args.icp_device or args.device
+        cfg = RefineConfig(mode=mode, iterations=args.iterations, crop_size=crop, device=icp_dev)
         kw = {"depth": depth if mode == "depth" else None, "provider": est.provider, "config": cfg}
         warm = (dets, coarse) if dev.type == "cuda" else (dets[:1], coarse[:1])  # CPU: the full call is the cost
         refine(image, K, *warm, obj, **kw)
@@ -309,7 +310,7 @@ def _run_images(args, ds, images, ids, objs: dict, est, source: str, meshes: dic
         t_img = {"coarse": t_est}
         for mode in ("rgb", "depth"):
             cfg = RefineConfig(mode=mode, iterations=args.iterations, crop_size=est.config.crop_size,
-                               device=args.device)  # fmt: skip
+                               device=args.icp_device or args.device)  # fmt: skip
             _sync(dev)
             t0 = time.perf_counter()
             res = refine(image, K, dets, coarse, {o: x for o, (_, x) in objs.items()},
@@ -427,6 +428,7 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--device", default="cpu", help="cpu or cuda: descriptors, PnP, ICP, NeRF")
+    ap.add_argument("--icp-device", default=None, help="where depth refinement's ICP runs (default: --device)")
     ap.add_argument("--provider", choices=("oracle", "model"), default="oracle")
     ap.add_argument("--weights", type=Path, default=None, help="model file (default: the shipped one)")
     ap.add_argument("--iterations", type=int, default=3)
