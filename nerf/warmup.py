@@ -1,13 +1,12 @@
 """Start-up work of NeRF training that can run while onboarding reads its views and sets up.
 
-``Warmup(config)`` starts two background threads. One imports what an optimiser imports on its first use
-(``torch._dynamo``: seconds, more on a cold disk). The other, on CUDA, creates the context and runs a throw-away model
-of the config's architecture through everything a training step and a render launch: the Triton hash-grid kernels
-(fp16 and fp32 outputs, the backward with or without position gradients), the marching kernels, the occupancy update
-and the loss's kernels. The imports hold the GIL and the compilation mostly does not, so the two overlap. Triton keeps
-what it compiled in its in-process cache, so when the trainer launches the same kernels (``train_nerf(...,
-warmup=w)`` waits for the threads first) its compile stage holds only what is left: the CUDA graph captures. The
-threads draw from their own generators only, so the training run is the one it would be without them.
+``Warmup(config)`` starts one background thread that, on CUDA, creates the context and runs a throw-away model of the
+config's architecture through everything a training step and a render launch: the Triton hash-grid kernels (fp16 and
+fp32 outputs, the backward with or without position gradients), the marching kernels, the occupancy update and the
+loss's kernels; then it imports what an optimiser imports on its first use (``torch._dynamo``, a second or two).
+Triton keeps what it compiled in its in-process cache, so when the trainer launches the same kernels
+(``train_nerf(..., warmup=w)`` waits for the thread first) its compile stage holds only what is left: the CUDA graph
+captures. The thread draws from its own generators only, so the training run is the one it would be without it.
 """
 
 from __future__ import annotations
@@ -32,7 +31,7 @@ __all__ = ["Warmup", "short_switch_interval"]
 
 log = logging.getLogger("opformer_mf.nerf")
 
-SWITCH_INTERVAL_S = 5e-4  # the interpreter's GIL switch interval while the threads run (Python's default: 5 ms)
+SWITCH_INTERVAL_S = 5e-4  # the interpreter's GIL switch interval while the thread runs (Python's default: 5 ms)
 
 
 @contextlib.contextmanager
@@ -62,7 +61,6 @@ class Warmup:
         self.seconds: dict[str, float] = {}
         self.error: str | None = None
         self._model = None
-        self._logged = False
         if kernels is None:
             kernels = self.device.type == "cuda"
         if kernels:  # the model is built here: its initialisation draws from the global generator
@@ -71,60 +69,53 @@ class Warmup:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
                 self._model = NerfModel(config, ObjectFrame(center=np.zeros(3), radius=1.0))
-        # a short GIL switch interval while the threads run (see short_switch_interval; restored in ``wait``)
+        # a short GIL switch interval while the thread runs (see short_switch_interval; restored in ``wait``)
         self._interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._interval, SWITCH_INTERVAL_S))
-        # two threads: the imports are pure Python (they hold the GIL), the kernels' compilation mostly runs outside
-        # it (MLIR passes, ptxas), so the two overlap instead of adding up
-        self._threads = [threading.Thread(target=self._imports, name="opformer-nerf-warmup-imports", daemon=True)]
-        if self._model is not None:
-            self._threads.append(threading.Thread(target=self._compile, name="opformer-nerf-warmup", daemon=True))
-        for t in self._threads:
-            t.start()
+        self._thread = threading.Thread(target=self._run, name="opformer-nerf-warmup", daemon=True)
+        self._thread.start()
 
     def wait(self) -> float:
-        """Join the threads; returns the seconds this call waited."""
+        """Join the thread; returns the seconds this call waited."""
         t0 = time.perf_counter()
-        for t in self._threads:
-            t.join()
-        if not self._logged:
-            self._logged = True
-            log.info("NeRF warm-up threads: kernels %.1f s, imports %.1f s", self.seconds.get("kernels", 0.0),
-                     self.seconds.get("imports", 0.0))  # fmt: skip
+        self._thread.join()
         if self._interval is not None:
             sys.setswitchinterval(self._interval)
             self._interval = None
         return time.perf_counter() - t0
 
     def wait_imports(self) -> None:
-        """Return once the imports are done (an import must not run in two threads at once)."""
+        """Return once the thread's imports are done (an import must not run in two threads at once)."""
         self.imported.wait()
 
-    def _compile(self) -> None:
-        """The throw-away model through a training step and a render (see ``_kernels``)."""
-        t1 = time.perf_counter()
-        try:
-            with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
-                self._kernels()
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-        except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
-            self.error = f"{type(e).__name__}: {e}"
-            log.warning("NeRF warm-up thread failed (%s); kernels compile on first use", self.error)
-        finally:
-            self._model = None
-        self.seconds["kernels"] = time.perf_counter() - t1
-
-    def _imports(self) -> None:
-        """What the first optimiser imports (``torch._dynamo``)."""
+    def _run(self) -> None:
+        """The kernels first (their compilation is mostly outside the GIL: MLIR passes, ptxas), then the imports
+        (pure Python: they share the GIL with the caller's work either way)."""
+        if self._model is not None:
+            t1 = time.perf_counter()
+            try:
+                with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+                    self._kernels()
+                if self.device.type == "cuda":
+                    torch.cuda.synchronize(self.device)
+            except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
+                self.error = f"{type(e).__name__}: {e}"
+                log.warning("NeRF warm-up thread failed (%s); kernels compile on first use", self.error)
+            finally:
+                self._model = None
+            self.seconds["kernels"] = time.perf_counter() - t1
         t0 = time.perf_counter()
         try:
+            # torch.optim imports it when the first optimiser is made. importlib, not `import torch._dynamo`: that
+            # statement would make `torch` a local name of this whole function, unbound in the CUDA branch above.
             importlib.import_module("torch._dynamo")
         except Exception as e:  # noqa: BLE001  (the trainer's own import then fails with the real error)
             self.error = self.error or f"{type(e).__name__}: {e}"
         finally:
             self.imported.set()
         self.seconds["imports"] = time.perf_counter() - t0
+        log.info("NeRF warm-up thread: kernels %.1f s, imports %.1f s", self.seconds.get("kernels", 0.0),
+                 self.seconds["imports"])  # fmt: skip
 
     def _kernels(self) -> None:
         """One occupancy update, a training batch (marching, field, compositing, losses, backward) and a render's
