@@ -55,6 +55,35 @@ def _both(v: str, choices: tuple[str, ...]) -> list[str]:
     return list(choices) if v == "both" else [v]
 
 
+def _with_setting(cfg, setting: str):
+    """A copy of the dataclass ``cfg`` with one ``field.sub=value`` setting, the value read as the field's type."""
+    name, sep, text = setting.partition("=")
+    head, _, rest = name.strip().partition(".")
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    if not sep or head not in fields:
+        raise ValueError(f"--set {setting!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
+    old = getattr(cfg, head)
+    if rest:
+        if not dataclasses.is_dataclass(old):
+            raise ValueError(f"--set {setting!r}: {head} has no sub-fields")
+        return dataclasses.replace(cfg, **{head: _with_setting(old, f"{rest}={text}")})
+    text = text.strip()
+    if text.lower() == "none":
+        value = None
+    elif isinstance(old, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"--set {setting!r}: {head} takes true or false")
+        value = text.lower() in ("true", "1")
+    elif isinstance(old, (int, float)):
+        try:
+            value = type(old)(float(text)) if isinstance(old, float) else int(text)
+        except ValueError:
+            raise ValueError(f"--set {setting!r}: {head} takes a {type(old).__name__}") from None
+    else:
+        value = text
+    return dataclasses.replace(cfg, **{head: value})
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (written by --make-synth)")
@@ -91,7 +120,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="EstimatorConfig.matcher: learned descriptors, classic OpenCV features, or both")
     ap.add_argument("--classic-feature", choices=FEATURES, default=None, help="ClassicConfig.feature (default sift)")
     ap.add_argument("--classic-views", choices=VIEW_MODES, default=None,
-                    help="ClassicConfig.views: templates the classic matcher tries (default auto)")
+                    help="ClassicConfig.views: templates the classic matcher tries (default: ClassicConfig's)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                    help="any EstimatorConfig field, nested ones dotted (crop_pad=1.4, match.threshold=0.1, "
+                         "pnp.reprojection_error=20, classic.ratio=0.9); repeatable, applied after the flags above")
     ap.add_argument("--seed", type=int, default=0, help="random-init seed of the 'random' baseline")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--progress", action="store_true")
@@ -111,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     est_cfg = EstimatorConfig(compile=args.compile, matcher=args.matcher, classic=classic)
     if args.min_matches is not None:
         est_cfg = dataclasses.replace(est_cfg, match=dataclasses.replace(est_cfg.match, min_matches=args.min_matches))
+    for setting in args.settings:
+        try:
+            est_cfg = _with_setting(est_cfg, setting)
+        except ValueError as e:
+            ap.error(str(e))
+    classic = est_cfg.classic
 
     if args.make_synth is not None and (args.overwrite_synth or not args.dataset.exists()):
         from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
@@ -156,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         ar_note = " (AR = mean of MSSD, MSPD: VSD skipped)" if args.no_vsd else ""
         lines = [f"BOP19 on {args.dataset} ({args.split}), weights {args.weights}{ar_note}; "
                  f"matcher {est_cfg.matcher}, min_matches {est_cfg.match.min_matches}"
-                 + (f", classic {classic.feature} views {classic.views}" if est_cfg.matcher != "learned" else ""),
+                 + (f", classic {classic.feature} views {classic.views}" if est_cfg.matcher != "learned" else "")
+                 + "".join(f", {v}" for v in args.settings),
                  f"{'method':<10} {'dets':<8} {'tmpl':<5} {'AR':>6} {'VSD':>6} {'MSSD':>6} {'MSPD':>6} {'est':>5} "
                  f"{'tgt':>5} {'posed':>7} {'s/img':>6}"]  # fmt: skip
         for r in rows:
