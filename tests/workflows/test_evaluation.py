@@ -186,6 +186,33 @@ def test_cli_table_and_json(setup, tmp_path, capsys):
     assert [r["AR"] for r in again["rows"]] == [r["AR"] for r in res["rows"]]
 
 
+def test_eval_bop_set_reads_nested_fields_by_type():
+    """eval_bop --set FIELD=VALUE: nested fields by dots, values read as the field's type, bad ones one clear error."""
+    import importlib.util
+    from pathlib import Path
+
+    from opformer_mf.estimator.pipeline import EstimatorConfig
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "eval_bop.py"
+    spec = importlib.util.spec_from_file_location("eval_bop", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg = EstimatorConfig()
+    for s in ("crop_pad=1.4", "match.threshold=0.1", "match.use_neighbours=false", "match.min_matches=64",
+              "pnp.reprojection_error=20", "classic.feature=orb", "template_size=none"):
+        cfg = mod._with_setting(cfg, s)
+    assert cfg.crop_pad == 1.4 and cfg.match.threshold == 0.1 and cfg.match.use_neighbours is False
+    assert cfg.match.min_matches == 64 and cfg.pnp.reprojection_error == 20.0 and cfg.classic.feature == "orb"
+    assert cfg.template_size is None and EstimatorConfig().match.threshold != 0.1  # copies: the default is untouched
+    for bad, msg in (("nope=1", "FIELD one of"), ("crop_pad", "FIELD=VALUE"), ("crop_pad.x=1", "no sub-fields"),
+                     ("match.threshold=high", "float"), ("match.use_neighbours=maybe", "true or false"),
+                     ("match.threshold=2", "threshold")):
+        with pytest.raises(ValueError, match=msg):
+            mod._with_setting(cfg, bad)
+    with pytest.raises(SystemExit):  # the CLI: an argparse error, before any work
+        mod.main(["--dataset", "x", "--weights", "w", "--out", "o", "--set", "nope=1"])
+
+
 def test_nerf_templates_are_made_once_per_model(setup, tmp_path, monkeypatch):
     """A second call finds the complete NeRF TemplateSets of the same models and onboards nothing again."""
     import opformer_mf.workflows.onboard as onboard
