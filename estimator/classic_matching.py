@@ -44,7 +44,9 @@ VIEW_MODES = ("auto", "votes", "retrieval", "union")
 class ClassicConfig:
     feature: str = "sift"  # "sift" | "orb" | "akaze"
     max_features: int = 1000  # keypoints per image (SIFT, ORB); AKAZE keeps its detector threshold
-    sift_contrast: float = 0.04  # SIFT's contrastThreshold (OpenCV's default 0.04; lower = more, weaker keypoints)
+    # SIFT's contrastThreshold (OpenCV's 0.04; lower = more, weaker keypoints). Half of OpenCV's: crops and templates
+    # of a few hundred px, often of low-contrast objects, give too few keypoints at 0.04.
+    sift_contrast: float = 0.02
     ratio: float = 0.8  # Lowe's ratio test on descriptor distances
     mutual: bool = True  # keep only mutual nearest neighbours
     border_px: int = 3  # without a detection mask: keypoints this far inside the crop's in-image part
