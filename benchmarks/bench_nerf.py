@@ -393,7 +393,6 @@ class NoWarmup:
     seconds, error = {}, None
     def __init__(self, *args, **kwargs): pass
     def wait(self): return 0.0
-    def wait_imports(self): pass
 
 w.Warmup = NoWarmup
 from opformer_mf.cli import main
@@ -473,7 +472,7 @@ def fmt_stages(r: dict) -> str:
         out += "; set-up " + ", ".join(f"{k} {v:.2f}" for k, v in r["setup_parts"].items())
     w = r.get("warmup") or {}
     if w:
-        out += (f"; warm-up thread imports {w.get('imports', 0.0):.1f}, kernels {w.get('kernels', 0.0):.1f}, waited "
+        out += (f"; warm-up thread kernels {w.get('kernels', 0.0):.1f}, waited "
                 f"{w.get('waited_s', 0.0):.1f}{', error ' + str(w['error']) if w.get('error') else ''}")
     return out
 
@@ -567,6 +566,7 @@ class _CountingDensity:
 
 def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfacc: bool) -> dict:
     """Where a training step's and a template render's time goes, on a copy of a trained model."""
+    from opformer_mf.nerf.adam import Adam
     from opformer_mf.nerf.rays import Cameras, PixelPool
     from opformer_mf.nerf.sampling import march_rays
     from opformer_mf.nerf.step_graph import StepBatch
@@ -681,7 +681,7 @@ def profile(model, views, dev: torch.device, s: dict, out_dir: Path, with_nerfac
     # one eager training step, phase by phase (the trainer's batch and loss; syncs between phases)
     groups = [{"params": [field.encoding.params], "weight_decay": 0.0},
               {"params": field.mlp_parameters(), "weight_decay": cfg.mlp_weight_decay}]  # fmt: skip
-    opt = torch.optim.Adam(groups, lr=1e-4, betas=cfg.betas, eps=cfg.eps, fused=dev.type == "cuda")
+    opt = Adam(groups, lr=1e-4, betas=cfg.betas, eps=cfg.eps)  # the trainer's optimiser
     use_amp = dev.type == "cuda" and cfg.amp
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp, init_scale=2.0**10)
 

@@ -63,6 +63,7 @@ from opformer_mf.geometry import rescale_K
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews
 
+from .adam import Adam
 from .rays import Cameras
 from .sampling import ray_aabb
 from .trainer import check_box
@@ -470,9 +471,8 @@ def train_mask_field(views: PosedViews, box: np.ndarray, table_z: float, config:
     in_box = _box_pixels(model, cams, n, H, W)
     if in_box.numel() == 0:
         raise ValueError("train_mask_field: the box is in no view")
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=1e-15)
+    opt = Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, eps=1e-15)  # not torch.optim's (see adam.py)
     decay = math.log(max(cfg.lr_final_factor, 1e-8)) / cfg.steps
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: math.exp(decay * min(k, cfg.steps)))
     gen = torch.Generator(device=dev)
     gen.manual_seed(cfg.seed)
     n_box = int(round(cfg.rays * cfg.box_fraction))
@@ -497,7 +497,7 @@ def train_mask_field(views: PosedViews, box: np.ndarray, table_z: float, config:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        sched.step()
+        opt.set_lr_factor(math.exp(decay * min(step + 1, cfg.steps)))
         sum_mse += mse.detach()
         n_log += 1
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:

@@ -24,8 +24,8 @@ math as the eager step, which the CPU runs. The hot path has no ``.item()``: the
 occupied region's bounds, and one at each eval callback and at the time budget's end).
 
 Checkpoints (``out_dir/checkpoints/step_XXXXXXX.pt``, every ``checkpoint_every`` steps and at the end, written
-atomically, loaded with ``weights_only=True``) hold the model, optimiser, scheduler, scaler, RNG, batch-size and
-camera-correction state, so a resumed run continues exactly. The final model is ``out_dir/nerf.pt``
+atomically, loaded with ``weights_only=True``) hold the model, optimiser, scaler, RNG, batch-size and camera-correction
+state, so a resumed run continues exactly. The final model is ``out_dir/nerf.pt``
 (``NerfModel.load``).
 
 Time budget: with ``config.max_seconds`` training stops after that much loop time (set-up, compilation, checkpoints,
@@ -64,6 +64,7 @@ from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews, PosedViewsError
 from opformer_mf.posed_views import _as_list as _posed_as_list
 
+from .adam import Adam
 from .camera_opt import CameraCorrection
 from .config import ARCH_FIELDS, PRESETS, NerfConfig
 from .model import MODEL_FORMAT, NerfModel
@@ -336,12 +337,9 @@ class _Run:
         if self.corr is not None:
             groups.append({"params": self.corr.trainable(), "weight_decay": 0.0, "lr": c.camera_opt_lr})
         self.params = [p for g in groups for p in g["params"]]
-        base_lrs = [g["lr"] for g in groups]
-        if warmup is not None:
-            warmup.wait_imports()  # the optimiser's first use imports torch._dynamo: not in two threads at once
-        self.opt = torch.optim.Adam(groups, lr=c.lr, betas=c.betas, eps=c.eps, fused=dev.type == "cuda")
+        self.opt = Adam(groups, betas=c.betas, eps=c.eps)  # not torch.optim's: that imports torch._dynamo (seconds)
         self.clock = {"frac": 0.0}  # elapsed fraction of config.max_seconds (0 without a budget)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _lr_lambda(c, self.clock))
+        self.lr_at = _lr_lambda(c, self.clock)  # step -> lr factor, set after each step for the next one
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp, init_scale=2.0**10)
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(c.seed)
@@ -353,7 +351,8 @@ class _Run:
         self.done, self.n_samples, self.stopped_by = self.start, 0, "steps"
         self.compile_s, self.capture_s, self.checkpoint_s, self.warmup_waited = 0.0, 0.0, 0.0, 0.0
         if ckpt is not None:
-            self._restore(ckpt, base_lrs)
+            self._restore(ckpt)
+        self.opt.set_lr_factor(self.lr_at(self.start))
         self.lap("optimiser")
 
     def lap(self, name: str) -> None:
@@ -405,20 +404,18 @@ class _Run:
             corr.load_state_dict(ckpt["camera_opt"])
         return corr.to(self.dev)
 
-    def _restore(self, ckpt: dict, base_lrs: list[float]) -> None:
-        """Optimiser, schedule, scaler, RNG and batch-size state of a checkpoint (an exact continuation)."""
+    def _restore(self, ckpt: dict) -> None:
+        """Optimiser, schedule clock, scaler, RNG and batch-size state of a checkpoint (an exact continuation; the
+        lr follows from the step and the clock). The optimiser state may be a torch.optim.Adam's (older
+        checkpoints): the layout and the numerics are the same."""
         c, dev, budget = self.config, self.dev, self.config.max_seconds
         tr = ckpt["trainer"]
         self.prior_elapsed = float(tr.get("elapsed_s", 0.0))
         self.clock["frac"] = self.prior_elapsed / budget if budget else 0.0
-        self.opt.load_state_dict(ckpt["optimizer"])
-        lam = _lr_lambda(c, self.clock)
-        for g, base in zip(self.opt.param_groups, base_lrs):
-            g["fused"] = dev.type == "cuda"
-            g["lr"] = base * lam(self.start)
-        self.sched.load_state_dict(ckpt["scheduler"])
-        self.sched.lr_lambdas = [lam] * len(self.opt.param_groups)
-        self.sched.base_lrs = list(base_lrs)
+        try:
+            self.opt.load_state_dict(ckpt["optimizer"])
+        except ValueError as e:
+            raise ValueError(f"{self.ckpt_path}: {e}; use another out_dir or resume=False") from e
         if self.use_amp and ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
         if tr.get("device", dev.type) == dev.type:
@@ -440,8 +437,8 @@ class _Run:
         t_ck, t_wall, seconds = _clock(), time.perf_counter(), self.elapsed()
         payload = self.model.payload()
         payload.update(
-            format=CKPT_FORMAT, step=step, optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(),
-            scaler=self.scaler.state_dict(), rng=self.gen.get_state(), views_fingerprint=self.fp,
+            format=CKPT_FORMAT, step=step, optimizer=self.opt.state_dict(), scaler=self.scaler.state_dict(),
+            rng=self.gen.get_state(), views_fingerprint=self.fp,
             trainer={"n_rays": self.n_rays, "samples_per_ray": -1.0 if self.spr is None else self.spr,
                      "device": self.dev.type, "elapsed_s": seconds},
         )  # fmt: skip
@@ -612,7 +609,7 @@ class _Run:
         self.scaler.update()
         if c.max_seconds is not None:  # host clock, no sync: the step's nonzero calls keep the host near the GPU
             self.clock["frac"] = self.elapsed() / c.max_seconds
-        self.sched.step()
+        self.opt.set_lr_factor(self.lr_at(step + 1))
         # Batch size for ~target_samples samples; n_samples is a host int (the packed tensor's length).
         n = b.samples.n_samples
         s = max(n, 1) / self.n_rays

@@ -3,8 +3,7 @@
 ``Warmup(config)`` starts one background thread that, on CUDA, creates the context and runs a throw-away model of the
 config's architecture through everything a training step and a render launch: the Triton hash-grid kernels (fp16 and
 fp32 outputs, the backward with or without position gradients), the marching kernels, the occupancy update and the
-loss's kernels; then it imports what an optimiser imports on its first use (``torch._dynamo``, a second or two).
-Triton keeps what it compiled in its in-process cache, so when the trainer launches the same kernels
+loss's kernels. Triton keeps what it compiled in its in-process cache, so when the trainer launches the same kernels
 (``train_nerf(..., warmup=w)`` waits for the thread first) its compile stage holds only what is left: the CUDA graph
 captures. The thread draws from its own generators only, so the training run is the one it would be without it.
 """
@@ -12,7 +11,6 @@ captures. The thread draws from its own generators only, so the training run is 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import logging
 import sys
 import threading
@@ -57,7 +55,6 @@ class Warmup:
         self.config = config
         self.device = resolve_device(config.device)
         self.position_grads = bool(position_grads)
-        self.imported = threading.Event()  # set once the optimiser's imports are done
         self.seconds: dict[str, float] = {}
         self.error: str | None = None
         self._model = None
@@ -84,38 +81,23 @@ class Warmup:
             self._interval = None
         return time.perf_counter() - t0
 
-    def wait_imports(self) -> None:
-        """Return once the thread's imports are done (an import must not run in two threads at once)."""
-        self.imported.wait()
-
     def _run(self) -> None:
-        """The kernels first (their compilation is mostly outside the GIL: MLIR passes, ptxas), then the imports
-        (pure Python: they share the GIL with the caller's work either way)."""
-        if self._model is not None:
-            t1 = time.perf_counter()
-            try:
-                with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
-                    self._kernels()
-                if self.device.type == "cuda":
-                    torch.cuda.synchronize(self.device)
-            except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
-                self.error = f"{type(e).__name__}: {e}"
-                log.warning("NeRF warm-up thread failed (%s); kernels compile on first use", self.error)
-            finally:
-                self._model = None
-            self.seconds["kernels"] = time.perf_counter() - t1
-        t0 = time.perf_counter()
+        """The kernels (their compilation is mostly outside the GIL: MLIR passes, ptxas)."""
+        if self._model is None:
+            return
+        t1 = time.perf_counter()
         try:
-            # torch.optim imports it when the first optimiser is made. importlib, not `import torch._dynamo`: that
-            # statement would make `torch` a local name of this whole function, unbound in the CUDA branch above.
-            importlib.import_module("torch._dynamo")
-        except Exception as e:  # noqa: BLE001  (the trainer's own import then fails with the real error)
-            self.error = self.error or f"{type(e).__name__}: {e}"
+            with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+                self._kernels()
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+        except Exception as e:  # noqa: BLE001  (the trainer compiles on first use instead, and reports errors)
+            self.error = f"{type(e).__name__}: {e}"
+            log.warning("NeRF warm-up thread failed (%s); kernels compile on first use", self.error)
         finally:
-            self.imported.set()
-        self.seconds["imports"] = time.perf_counter() - t0
-        log.info("NeRF warm-up thread: kernels %.1f s, imports %.1f s", self.seconds.get("kernels", 0.0),
-                 self.seconds["imports"])  # fmt: skip
+            self._model = None
+        self.seconds["kernels"] = time.perf_counter() - t1
+        log.info("NeRF warm-up thread: kernels %.1f s", self.seconds["kernels"])
 
     def _kernels(self) -> None:
         """One occupancy update, a training batch (marching, field, compositing, losses, backward) and a render's

@@ -35,7 +35,6 @@ def test_warmup_runs_its_kernels_without_touching_global_random_state(position_g
     w = Warmup(_config(), position_grads=position_grads, kernels=True)  # the CUDA path's work, on the CPU
     waited = w.wait()
     assert w.error is None and waited >= 0.0 and w.seconds["kernels"] > 0.0
-    assert "torch._dynamo" in sys.modules and w.imported.is_set()
     assert torch.equal(torch.rand(4), expect)
 
 
