@@ -1,19 +1,18 @@
-"""Adam for NeRF training without ``torch.optim``: constructing the first ``torch.optim.Optimizer`` imports
-``torch._dynamo`` (seconds of a cold start); this class imports nothing beyond torch.
+"""Adam for NeRF training without ``torch.optim``, whose first optimiser imports ``torch._dynamo`` (seconds of a cold
+start).
 
-The numerics are ``torch.optim.Adam``'s: L2 weight decay added to the gradient (not AdamW), bias-corrected moments,
-``eps`` outside the root. ``fused=True`` runs the kernel ``Adam(fused=True)`` runs (``torch._fused_adam_``, CPU and
-CUDA); ``fused=False`` runs the same formula in plain torch (the reference the tests compare with). Param groups are
-dicts as torch's (``params``, ``lr``, ``weight_decay``), and ``_step_supports_amp_scaling`` tells
-``torch.amp.GradScaler`` to hand its ``grad_scale`` / ``found_inf`` tensors to ``step``: the unscaling and the skip of
-a step with inf/NaN gradients happen on the device, without a sync. The lr schedule is the caller's:
-``set_lr_factor(f)`` sets each group's lr to ``f`` times its ``initial_lr``. ``state_dict()`` has torch.optim.Adam's
-layout (per-parameter ``step`` / ``exp_avg`` / ``exp_avg_sq`` by index, plus ``lr_factor``), so it loads a torch
-Adam's state too.
+``torch.optim.Adam``'s numerics (L2 weight decay added to the gradient, not AdamW): ``fused=True`` runs the kernel
+``Adam(fused=True)`` runs (``torch._fused_adam_``, CPU and CUDA), ``fused=False`` the formula in plain torch (the
+tests' reference). Param groups are dicts as torch's (``params``, ``lr``, ``weight_decay``); with
+``_step_supports_amp_scaling`` ``torch.amp.GradScaler`` hands ``step`` its ``grad_scale`` / ``found_inf``, so the
+unscaling and the skip of a step with inf/NaN gradients happen on the device, without a sync. The lr schedule is the
+caller's: ``set_lr_factor(f)`` sets each group's lr to ``f * initial_lr``. ``state_dict()`` has torch.optim.Adam's
+layout (plus ``lr_factor``), so a torch Adam's state loads too.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable
 
@@ -22,11 +21,10 @@ from torch import Tensor
 
 __all__ = ["Adam"]
 
-_STATE_KEYS = ("step", "exp_avg", "exp_avg_sq")
-
 
 class Adam:
-    """Adam over ``params`` (tensors, or group dicts with ``params`` and optionally ``lr`` / ``weight_decay``)."""
+    """Adam over ``params`` (tensors, or group dicts with ``params`` and optionally ``lr`` / ``weight_decay``);
+    ``fused``: the fused kernel, else the plain-torch formula (see the module docstring)."""
 
     _step_supports_amp_scaling = True  # GradScaler sets self.grad_scale / self.found_inf around step()
 
@@ -76,11 +74,9 @@ class Adam:
     def state_dict(self) -> dict:
         """torch.optim.Adam's layout: ``state`` {index: {step, exp_avg, exp_avg_sq}} (the tensors themselves, not
         copies), ``param_groups`` (hyperparameters and parameter indices), plus ``lr_factor``."""
-        flat = [p for g in self.param_groups for p in g["params"]]
-        groups, i = [], 0
-        for g in self.param_groups:
-            groups.append({k: v for k, v in g.items() if k != "params"})
-            groups[-1]["params"], i = list(range(i, i + len(g["params"]))), i + len(g["params"])
+        flat, index = [p for g in self.param_groups for p in g["params"]], itertools.count()
+        groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": [next(index) for _ in g["params"]]}
+                  for g in self.param_groups]  # fmt: skip
         state = {j: dict(self.state[p]) for j, p in enumerate(flat) if p in self.state}
         return {"state": state, "param_groups": groups, "lr_factor": self.lr_factor}
 
@@ -99,7 +95,7 @@ class Adam:
         state = {}
         for j, s in sd["state"].items():
             p = by_index.get(j)
-            if p is None or any(k not in s for k in _STATE_KEYS) or s["exp_avg"].shape != p.shape:
+            if p is None or any(k not in s for k in ("step", "exp_avg", "exp_avg_sq")) or s["exp_avg"].shape != p.shape:
                 got = tuple(s["exp_avg"].shape) if "exp_avg" in s else None
                 raise ValueError(f"optimiser state: parameter {j} does not match (state shape {got}, keys "
                                  f"{sorted(s)}; parameter shape {None if p is None else tuple(p.shape)})")

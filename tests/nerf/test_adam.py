@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from nerf_synthetic import make_views
+from opformer_mf.nerf import train_nerf
 from opformer_mf.nerf.adam import Adam
+from test_trainer import micro_config
 
 BETAS, EPS = (0.9, 0.99), 1e-15
 
@@ -189,6 +193,22 @@ def test_training_never_imports_dynamo(tmp_path):
     here = Path(__file__).parent
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(here), os.environ.get("PYTHONPATH", "")])}
     r = subprocess.run([sys.executable, "-c", TRAIN_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
-                       timeout=120)  # fmt: skip
+                       check=False, timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     assert "dynamo imported: False" in r.stdout, r.stdout
+
+
+def test_trainer_resumes_exactly_mid_schedule(tmp_path):
+    """With a warm-up and a decay (the lr follows the step): the step-4 checkpoint of an 8-step run, resumed, gives
+    the straight run, camera corrections included."""
+    views = make_views(n=12, size=32)
+    cfg = micro_config(lr_warmup_steps=3, lr_final_factor=0.1, camera_opt="on", keep_checkpoints=3)
+    straight = train_nerf(views, cfg, out_dir=tmp_path / "a", progress=False)
+    (tmp_path / "b" / "checkpoints").mkdir(parents=True)
+    shutil.copy(tmp_path / "a" / "checkpoints" / "step_0000004.pt", tmp_path / "b" / "checkpoints")
+    resumed = train_nerf(views, cfg, out_dir=tmp_path / "b", progress=False)
+    for (k, a), b in zip(straight.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), k
+    ck = torch.load(tmp_path / "b" / "checkpoints" / "step_0000008.pt", weights_only=True)
+    assert ck["optimizer"]["lr_factor"] == pytest.approx(0.1)  # the schedule's end
+    assert ck["optimizer"]["param_groups"][2]["lr"] == pytest.approx(0.1 * cfg.camera_opt_lr)
