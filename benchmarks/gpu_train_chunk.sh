@@ -13,6 +13,8 @@
 #   SEED0       first object seed of the run (default 0; a run from INIT takes seeds its model never saw)
 #   LR (5e-4)  WARMUP (200)  VAL_OBJECTS (8 per validation set)  VAL_IMAGES (48)
 #   PRESET (small)  VIT_DEPTH (preset's)  INIT (a model file to start a new run from)  RUN_NAME (run)
+#   CONTINUE=1 with INIT and LOG: carry on the run that wrote INIT (committed float16 weights and the run's
+#               metrics log LOG, both relative to the repository root), without its state: `train --continue-run`
 #   EVAL (1: BOP19 AR with GT boxes of this model on the model card's 10 test objects and on 10 of the held-out family)
 #   BASELINES / BASELINES_EV10: eval_bop methods (e.g. model,retrieval,random) run with the shipped model on the
 #   held-out-family / model-card set        BUDGET_S (560: the whole script's deadline)
@@ -31,6 +33,11 @@ if [ -n "$RESUME" ] && [ -f "$RESUME/state/state.json" ]; then
   cp $RESUME/metrics.jsonl $RUN/metrics.jsonl
   CHUNK=$(python -c "import json,sys; print(1 + max([-1] + [json.loads(l).get('chunk', -1) for l in open(sys.argv[1])]))" $RUN/metrics.jsonl)
   EXTRA="--resume-from $RESUME/state"
+fi
+if [ -z "$EXTRA" ] && [ "$CONTINUE" = 1 ] && [ -n "$INIT" ] && [ -f "$REPO/$LOG" ]; then
+  cp $REPO/$LOG $RUN/metrics.jsonl
+  CHUNK=$(python -c "import json,sys; print(1 + max([-1] + [json.loads(l).get('chunk', -1) for l in open(sys.argv[1])]))" $RUN/metrics.jsonl)
+  EXTRA="--continue-run"
 fi
 [ -n "$VIT_DEPTH" ] && EXTRA="$EXTRA --vit-depth $VIT_DEPTH"
 [ -n "$INIT" ] && EXTRA="$EXTRA --init-weights $REPO/$INIT"  # a new run starting from a model file (ignored on resume)

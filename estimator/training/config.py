@@ -27,6 +27,9 @@ class TrainConfig:
     vit_depth: int | None = None  # override the preset's ViT depth (architecture variants of the small preset)
     backbone_weights: str | None = None  # local DINOv2 / timm checkpoint (large preset)
     init_weights: str | None = None  # model.safetensors to start from (fresh optimizer); ignored when resuming
+    # with init_weights: continue the run that wrote that file (its step count and training minutes, from the file's
+    # metadata), the optimizer's moments rebuilt over a re-warm-up of `warmup` steps
+    continue_run: bool = False
     train_backbone: bool | None = None  # None: train it iff it is not loaded from --backbone-weights
     templates_per_step: int = 8  # K
     near_templates: int | None = None  # among K: views nearest the crop's viewpoint (default ceil(K / 2))

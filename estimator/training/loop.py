@@ -104,14 +104,14 @@ def _make_loader(cfg: TrainConfig, seed: int, device: torch.device, resume_batch
     return DataLoader(ds, **kw), ds
 
 
-def _load_init_weights(model: OPFormer, path: str | Path) -> None:
+def _load_init_weights(model: OPFormer, path: str | Path) -> dict[str, Any]:
     """Copy the weights of a model file (estimator/checkpoint.py) into ``model``: a run that continues an earlier
     one whose optimizer state is not at hand. The architectures must match exactly. A file saved without its
-    backbone needs --backbone-weights as well."""
+    backbone needs --backbone-weights as well. Returns the file's training metadata."""
     from opformer_mf.estimator.checkpoint import load_model
 
     src = model.backbone.weights_source
-    other, _ = load_model(path, backbone_weights=src["path"] if src else None)
+    other, header = load_model(path, backbone_weights=src["path"] if src else None)
     if other.config.to_dict() != model.config.to_dict():
         raise ValueError(f"{path}: another architecture ({other.config.backbone.name}, d={other.config.dim}) than "
                          f"--model-preset gives ({model.config.backbone.name}, d={model.config.dim})")
@@ -119,6 +119,7 @@ def _load_init_weights(model: OPFormer, path: str | Path) -> None:
         own = model.state_dict()
         for k, v in other.state_dict().items():
             own[k].copy_(v.to(own[k].dtype))
+    return dict(header.get("meta") or {})
 
 
 def _data_id(root: str | Path) -> str:
@@ -166,10 +167,11 @@ class _Run:
         if cfg.compile:
             self.step_mod.embed = torch.compile(self.step_mod.embed)  # type: ignore[method-assign]
         self.opt = make_optimizer(self.model, cfg.lr, cfg.weight_decay, cfg.betas)
-        min_ratio = cfg.min_lr / cfg.lr if cfg.lr > 0 else 0.0
+        self.min_lr_ratio = cfg.min_lr / cfg.lr if cfg.lr > 0 else 0.0
         self.clock = {"frac": 0.0}  # elapsed fraction of --max-minutes (rank 0's, broadcast)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(
-            s, cfg.warmup, cfg.steps, min_ratio, self.clock["frac"] if cfg.time_schedule else 0.0))  # fmt: skip
+        # --continue-run: the cosine resumes at the file's step (``offset``), its warm-up starts again
+        self.sched_offset = 0
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)
         self.start, self.prior_elapsed = 0, 0.0
         self.stream = {"id": self.data_id, "seed": cfg.seed * 1_000_003, "start_step": 0, "batch": cfg.batch,
                        "workers": cfg.workers, "world": info.world}  # fmt: skip
@@ -177,6 +179,13 @@ class _Run:
         self.last_val: dict[str, float] = {}
         self.samples_seen = 0
         self.t_loop = time.perf_counter()
+
+    def _lr_factor(self, s: int) -> float:
+        """The schedule's multiplier after ``s`` steps of this scheduler (see ``lr_factor``)."""
+        cfg, off = self.cfg, self.sched_offset
+        frac = self.clock["frac"] if cfg.time_schedule else 0.0
+        f = lr_factor(s + off, cfg.warmup, cfg.steps, self.min_lr_ratio, frac)
+        return f * min(1.0, (s + 1) / cfg.warmup) if off and cfg.warmup > 0 else f
 
     # -- set-up --------------------------------------------------------------------------------------------------
     def resume(self) -> None:
@@ -189,8 +198,10 @@ class _Run:
                 raise FileNotFoundError(f"--resume-from {src}: no state.json")
         if not cfg.resume or src is None:
             if cfg.init_weights:
-                _load_init_weights(self.model, cfg.init_weights)
-                if info.is_main:
+                meta = _load_init_weights(self.model, cfg.init_weights)
+                if cfg.continue_run:
+                    self._continue_from(meta)
+                elif info.is_main:
                     log.info("initialised from %s", cfg.init_weights)
             return
         doc, rng = load_state(src, self.model, self.opt, self.sched)
@@ -209,6 +220,21 @@ class _Run:
             self.stream = dict(self.stream, seed=cfg.seed * 1_000_003 + self.start, start_step=self.start)
         if info.is_main:
             log.info("resumed %s at step %d (%s data stream)", src, self.start, "same" if same else "new")
+
+    def _continue_from(self, meta: dict[str, Any]) -> None:
+        """--continue-run: the step count and training time of the run that wrote --init-weights (its metadata), so
+        the schedule, the time budget and the log carry on; a new data stream; the moments start from zero."""
+        cfg = self.cfg
+        if "steps" not in meta or "train_minutes" not in meta:
+            raise ValueError(f"{cfg.init_weights}: no training metadata (steps, train_minutes) to continue from")
+        self.start, self.prior_elapsed = int(meta["steps"]), 60.0 * float(meta["train_minutes"])
+        self.sched_offset = self.start
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self._lr_factor)  # its first lr with the offset
+        torch.manual_seed(cfg.seed + self.info.rank + 1000 * self.start)
+        self.stream = dict(self.stream, seed=cfg.seed * 1_000_003 + self.start, start_step=self.start)
+        if self.info.is_main:
+            log.info("continuing %s at step %d (%.1f training minutes), re-warm-up %d steps", cfg.init_weights,
+                     self.start, self.prior_elapsed / 60.0, cfg.warmup)  # fmt: skip
 
     def open_log(self) -> None:
         """config.json; metrics.jsonl without lines past the resumed step (a crash after a save would repeat them)."""
@@ -476,6 +502,10 @@ def _model_args(p: argparse.ArgumentParser, d: TrainConfig) -> None:
     g.add_argument("--backbone-weights", default=None, help="local DINOv2 / timm ViT checkpoint (frozen by default)")
     g.add_argument("--init-weights", default=None, help="start from this model.safetensors (same --model-preset; "
                    "fresh optimizer and warm-up): continues a run whose training state is elsewhere")  # fmt: skip
+    g.add_argument("--continue-run", action="store_true", help="with --init-weights: carry on the run that wrote "
+                   "it (step count, training minutes and schedule from the file's metadata; the optimizer's "
+                   "moments rebuilt over a re-warm-up of --warmup steps): a fresh machine continues from committed "
+                   "weights")  # fmt: skip
     g.add_argument("--train-backbone", action=argparse.BooleanOptionalAction, default=None,
                    help="train the ViT too (default: yes unless --backbone-weights is given)")  # fmt: skip
     g.add_argument("--templates-per-step", type=int, default=d.templates_per_step, help="K templates per sample "

@@ -60,3 +60,32 @@ def test_state_files_are_sharded_small_and_checked(data_dir, tmp_path, tiny_cfg)
     victim.write_bytes(victim.read_bytes()[:-8] + b"\0" * 8)
     with pytest.raises(TrainStateError, match="SHA-256"):
         load_state(folder, model, opt, sched)
+
+
+def test_a_run_continues_from_its_model_file_alone(data_dir, tmp_path, tiny_cfg):
+    """--continue-run: a fresh machine holding only the committed model file (float16) carries on the run: its step
+    count, training minutes and cosine position, a re-warm-up of --warmup steps, a new data stream."""
+    kw = dict(steps=8, warmup=3, lr=1e-3, min_lr=1e-4, log_every=1)
+    s1 = train(tiny_cfg(data_dir, tmp_path / "b", job_steps=3, **kw))
+    assert s1["steps"] == 3
+    s2 = train(tiny_cfg(data_dir, tmp_path / "c", init_weights=str(tmp_path / "b" / "model.safetensors"),
+                        continue_run=True, **kw))
+    assert s2["start_step"] == 3 and s2["steps"] == 8 and s2["data_stream"]["start_step"] == 3
+    assert s2["train_minutes_total"] > s1["train_minutes_total"]
+    from opformer_mf.estimator.training.state import lr_factor
+
+    lrs = {r["step"]: r["lr"] for r in map(json.loads, (tmp_path / "c" / "metrics.jsonl").read_text().splitlines())
+           if "lr" in r}
+    # the lr logged at step k is the next step's: the cosine at k, times the re-warm-up min(1, (k - 3 + 1) / 3)
+    for step in (4, 5, 6):
+        want = 1e-3 * lr_factor(step, 3, 8, 0.1) * min(1.0, (step - 3 + 1) / 3)
+        assert lrs[step] == pytest.approx(want, rel=1e-6), (step, lrs)
+    wb, wc = _weights(tmp_path / "b"), _weights(tmp_path / "c")
+    assert any(not torch.equal(wb[k], wc[k]) for k in wb)  # it trained
+    with pytest.raises(ValueError, match="no training metadata"):
+        from opformer_mf.estimator.checkpoint import save_model
+        from opformer_mf.estimator.training.loop import build_model
+
+        save_model(tmp_path / "bare.safetensors", build_model(tiny_cfg(data_dir, tmp_path / "x"), 112), {})
+        train(tiny_cfg(data_dir, tmp_path / "d", init_weights=str(tmp_path / "bare.safetensors"), continue_run=True,
+                       **kw))
