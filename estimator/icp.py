@@ -100,9 +100,9 @@ def _associate(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Ten
                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Model points in the camera (pc [B, n, 3]), normals (nc), observed partners (q) and ok [B, n] (partner exists:
     in the image, in the instance's mask, depth > 0, model point in front of the camera)."""
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    pc = torch.einsum("bij,bnj->bni", R, P) + t[:, None]
-    nc = torch.einsum("bij,bnj->bni", R, N)
+    Rt = T[:, :3, :3].transpose(1, 2)
+    pc = torch.baddbmm(T[:, None, :3, 3], P, Rt)  # R p + t
+    nc = torch.bmm(N, Rt)
     H, W = depth.shape
     z = pc[..., 2]
     zs = torch.where(z > 1e-6, z, torch.ones_like(z))
@@ -110,9 +110,9 @@ def _associate(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Ten
     v = torch.round(K[1, 1] * pc[..., 1] / zs + K[1, 2])
     inside = (z > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & w
     iu, iv = u.clamp(0, W - 1).long(), v.clamp(0, H - 1).long()
-    d = depth[iv, iu]
-    b = torch.arange(P.shape[0], device=P.device)[:, None].expand_as(iu)
-    ok = inside & (d > 0) & mask[b, iv, iu]
+    flat = iv * W + iu  # one flat gather each: cheaper than indexing with two or three index tensors
+    d = depth.reshape(-1)[flat]
+    ok = inside & (d > 0) & mask.reshape(mask.shape[0], -1).gather(1, flat)
     # the observed point on the ray of pixel (iu, iv) (K^-1 [u, v, 1] scaled to its depth)
     y = (iv.to(d.dtype) - K[1, 2]) / K[1, 1]
     x = (iu.to(d.dtype) - K[0, 2] - K[0, 1] * y) / K[0, 0]
@@ -169,7 +169,7 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
         H = torch.einsum("bni,bnj->bij", J * wt[..., None], J)
         g = torch.einsum("bni,bn->bi", J * wt[..., None], e)
         H = H + cfg.damping * torch.diag_embed(torch.diagonal(H, dim1=1, dim2=2)) + 1e-9 * eye
-        delta = torch.linalg.solve(H, g[..., None])[..., 0]
+        delta = torch.linalg.solve_ex(H, g[..., None])[0][..., 0]  # no error check: no host sync on CUDA
         delta = torch.where((inl >= cfg.min_points)[:, None], delta, torch.zeros_like(delta))
         T = _apply(T, delta, c)
     return ICPResult(T, inl, rmse)
