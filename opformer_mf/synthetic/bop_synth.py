@@ -588,6 +588,28 @@ def _write_scene(scene_dir: Path, scene_id: int, n_images: int, render: RenderIm
     return t19, t24, dets, sum(len(g) for g in gts.values())
 
 
+def _begin(meshes, out_dir: Path, obj_ids, objects_per_image, camera: Callable[[int, int, float], np.ndarray], *,
+           n_scenes: int, images_per_scene: int, width: int, height: int, split: str, dataset_name: str,
+           detections_jitter: float, false_positive_rate: float, overwrite: bool, depth_range_mm, depth_scale: float,
+           hfov_deg: float, max_instances: int, visib_delta: float | None, units: str
+           ) -> tuple[list[Mesh], list[int], str, _Settings]:  # fmt: skip
+    """What every generator of a split starts with: the arguments checked (ValueError naming the problem), the meshes
+    loaded, the default detections file's name and the split's settings with ``camera(width, height, hfov_deg)``'s
+    K (OpenCV pixel centres)."""
+    from opformer_mf.bop.results import result_filename
+
+    n_range = _n_range(objects_per_image)
+    _check_args(n_scenes, images_per_scene, n_range, width, height, split, dataset_name, detections_jitter,
+                false_positive_rate, depth_range_mm, depth_scale, max_instances, hfov_deg, visib_delta)  # fmt: skip
+    meshes, obj_ids = _check_inputs(meshes, out_dir, obj_ids, n_range, overwrite, units, depth_range_mm, depth_scale,
+                                    max_instances)  # fmt: skip
+    det_name = result_filename(DETECTIONS_METHOD, dataset_name, split, ext="json")
+    K = camera(width, height, hfov_deg)
+    cfg = _Settings(K, _dist_factors(K, height, width), n_range, max_instances, tuple(map(float, depth_range_mm)),
+                    float(depth_scale), visib_delta, float(detections_jitter), float(false_positive_rate))  # fmt: skip
+    return meshes, obj_ids, det_name, cfg
+
+
 def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os.PathLike,
                    obj_ids: Sequence[int] | None = None, n_scenes: int = 2, images_per_scene: int = 10,
                    objects_per_image: int | tuple[int, int] = (3, 5), width: int = 640, height: int = 480,
@@ -608,17 +630,13 @@ def make_bop_synth(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | os
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    n_range = _n_range(objects_per_image)
-    _check_args(n_scenes, images_per_scene, n_range, width, height, split, dataset_name, detections_jitter,
-                false_positive_rate, depth_range_mm, depth_scale, max_instances, hfov_deg, visib_delta)  # fmt: skip
-    meshes, obj_ids = _check_inputs(meshes, out_dir, obj_ids, n_range, overwrite, units, depth_range_mm, depth_scale,
-                                    max_instances)  # fmt: skip
-    from opformer_mf.bop.results import result_filename
-
-    det_name = result_filename(DETECTIONS_METHOD, dataset_name, split, ext="json")
-    K = synth_camera(width, height, hfov_deg)
-    cfg = _Settings(K, _dist_factors(K, height, width), n_range, max_instances, tuple(map(float, depth_range_mm)),
-                    float(depth_scale), visib_delta, float(detections_jitter), float(false_positive_rate))  # fmt: skip
+    meshes, obj_ids, det_name, cfg = _begin(
+        meshes, out_dir, obj_ids, objects_per_image, synth_camera, n_scenes=n_scenes,
+        images_per_scene=images_per_scene, width=width, height=height, split=split, dataset_name=dataset_name,
+        detections_jitter=detections_jitter, false_positive_rate=false_positive_rate, overwrite=overwrite,
+        depth_range_mm=depth_range_mm, depth_scale=depth_scale, hfov_deg=hfov_deg, max_instances=max_instances,
+        visib_delta=visib_delta, units=units)  # fmt: skip
+    K, n_range = cfg.K, cfg.n_range
     settings = {
         "generator": "opformer_mf.synthetic.bop_synth", "dataset_name": dataset_name, "split": split,
         "obj_ids": obj_ids, "meshes": [m.name for m in meshes], "n_scenes": n_scenes,

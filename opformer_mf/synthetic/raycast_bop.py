@@ -29,16 +29,12 @@ import numpy as np
 
 from opformer_mf.geometry import random_rotation
 from opformer_mf.synthetic.bop_synth import (
-    DETECTIONS_METHOD,
     BopSynthSummary,
+    _begin,
     _camera_json,
-    _check_args,
-    _check_inputs,
-    _dist_factors,
     _gt_info,
     _Image,
     _layout,
-    _n_range,
     _Outside,
     _outside_silhouette,
     _pick_objects,
@@ -118,18 +114,13 @@ def make_raycast_bop(meshes: Sequence[Mesh | str | os.PathLike], out_dir: str | 
     leaves nothing behind. Returns the summary (printable in one line)."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    n_range = _n_range(objects_per_image)
-    _check_args(n_scenes, images_per_scene, n_range, width, height, split, dataset_name, detections_jitter,
-                false_positive_rate, depth_range_mm, depth_scale, max_instances, hfov_deg, visib_delta)  # fmt: skip
-    meshes, obj_ids = _check_inputs(meshes, out_dir, obj_ids, n_range, overwrite, units, depth_range_mm, depth_scale,
-                                    max_instances)  # fmt: skip
-    from opformer_mf.bop.results import result_filename
-
-    det_name = result_filename(DETECTIONS_METHOD, dataset_name, split, ext="json")
-    K_render = raycast_camera(width, height, hfov_deg)
-    K = opencv_K(K_render)
-    cfg = _Settings(K, _dist_factors(K, height, width), n_range, max_instances, tuple(map(float, depth_range_mm)),
-                    float(depth_scale), visib_delta, float(detections_jitter), float(false_positive_rate))  # fmt: skip
+    meshes, obj_ids, det_name, cfg = _begin(
+        meshes, out_dir, obj_ids, objects_per_image, lambda w, h, f: opencv_K(raycast_camera(w, h, f)),
+        n_scenes=n_scenes, images_per_scene=images_per_scene, width=width, height=height, split=split,
+        dataset_name=dataset_name, detections_jitter=detections_jitter, false_positive_rate=false_positive_rate,
+        overwrite=overwrite, depth_range_mm=depth_range_mm, depth_scale=depth_scale, hfov_deg=hfov_deg,
+        max_instances=max_instances, visib_delta=visib_delta, units=units)  # fmt: skip
+    K, K_render, n_range = cfg.K, raycast_camera(width, height, hfov_deg), cfg.n_range
     rng_mat = np.random.default_rng(np.random.SeedSequence([int(seed), 7]))
     materials = [random_material(rng_mat) for _ in meshes]
     settings = {
