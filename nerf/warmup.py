@@ -82,7 +82,7 @@ class Warmup:
         return time.perf_counter() - t0
 
     def _run(self) -> None:
-        """The kernels (their compilation is mostly outside the GIL: MLIR passes, ptxas)."""
+        """The throw-away model through the kernels (see ``_kernels``)."""
         if self._model is None:
             return
         t1 = time.perf_counter()
