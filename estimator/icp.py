@@ -18,15 +18,24 @@ for all instances, restricted per instance to its detection mask (or box).
   it: both fall outside the gate once the fit is close.
 
 Everything is float64 torch on the depth's device; instances are padded to the same number of points (weight 0).
+The loop has no host synchronisation, so on CUDA it runs as one captured CUDA graph per shape (about 1,000 small
+kernels replayed in one launch instead of launched one by one from Python): the batch is padded to a power of two
+with empty instances so that the few graphs of a run are captured once and replayed for every image. The eager loop
+is the same code, and what the CPU and the tests run.
 """
 
 from __future__ import annotations
 
+import logging
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
+
+log = logging.getLogger(__name__)
 
 __all__ = ["ICPConfig", "ICPResult", "depth_fit_score", "icp_point_to_plane", "surface_points"]
 
@@ -41,6 +50,7 @@ class ICPConfig:
     damping: float = 1e-4  # Levenberg-Marquardt damping, relative to the normal matrix's diagonal
     max_points: int = 600  # model points per instance (subsampled from the render)
     ray_init: bool = True  # slide along the viewing ray to the median depth difference first (module notes)
+    cuda_graph: bool = True  # on CUDA, replay the loop as a captured graph (module notes); False: launch eagerly
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.min_points < 6 or self.max_points < self.min_points:
@@ -142,6 +152,17 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
     defaults of the config. All float64 except the bool tensors, on one device.
     """
     cfg = config or ICPConfig()
+    args = (points, normals, valid, T0, depth, K, masks, radius)
+    if T0.device.type == "cuda" and cfg.cuda_graph:
+        out = _graphed(args, cfg)
+        if out is not None:
+            return out
+    return _icp(*args, cfg)
+
+
+def _icp(points: Tensor, normals: Tensor, valid: Tensor, T0: Tensor, depth: Tensor, K: Tensor, masks: Tensor,
+         radius: Tensor, cfg: ICPConfig) -> ICPResult:  # fmt: skip
+    """The eager loop (:func:`icp_point_to_plane`'s arguments); also what a CUDA graph captures."""
     T = T0.clone()
     B = T.shape[0]
     dev, dt = T.device, T.dtype
@@ -173,6 +194,76 @@ def icp_point_to_plane(points: Tensor, normals: Tensor, valid: Tensor, T0: Tenso
         delta = torch.where((inl >= cfg.min_points)[:, None], delta, torch.zeros_like(delta))
         T = _apply(T, delta, c)
     return ICPResult(T, inl, rmse)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# CUDA graphs
+# --------------------------------------------------------------------------------------------------------------------
+_GRAPH_LOCK = threading.Lock()
+_GRAPHS: OrderedDict[tuple, _Graph | None] = OrderedDict()  # None: capture failed for that key, run eagerly
+_MAX_GRAPHS = 16
+
+
+def _pad_batch(args: tuple[Tensor, ...], B: int) -> tuple[Tensor, ...]:
+    """ICP arguments with the batch padded to B by empty instances (no valid points, identity pose, radius 1, empty
+    mask): they associate nothing, so their update is 0 and they leave the real instances as they were."""
+    points, normals, valid, T0, depth, K, masks, radius = args
+    n = B - T0.shape[0]
+    if n == 0:
+        return args
+
+    def pad(x: Tensor, fill: float | bool = 0) -> Tensor:
+        return torch.cat([x, torch.full((n, *x.shape[1:]), fill, dtype=x.dtype, device=x.device)])
+
+    eye = torch.eye(4, dtype=T0.dtype, device=T0.device).expand(n, 4, 4)
+    return (pad(points), pad(normals), pad(valid, False), torch.cat([T0, eye]), depth, K, pad(masks, False),
+            pad(radius, 1.0))  # fmt: skip
+
+
+class _Graph:
+    """One captured ICP loop: static input buffers, the graph, and its outputs (copied out on every replay)."""
+
+    def __init__(self, args: tuple[Tensor, ...], cfg: ICPConfig) -> None:
+        self.inputs = tuple(a.clone() for a in args)
+        side = torch.cuda.Stream(device=args[0].device)
+        side.wait_stream(torch.cuda.current_stream(args[0].device))
+        with torch.cuda.stream(side):  # warm-up outside the capture (library handles, workspaces)
+            for _ in range(2):
+                _icp(*self.inputs, cfg)
+        torch.cuda.current_stream(args[0].device).wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.out = _icp(*self.inputs, cfg)
+
+    def __call__(self, args: tuple[Tensor, ...]) -> ICPResult:
+        for dst, src in zip(self.inputs, args):
+            dst.copy_(src)
+        self.graph.replay()
+        return ICPResult(self.out.T.clone(), self.out.inliers.clone(), self.out.rmse.clone())
+
+
+def _graphed(args: tuple[Tensor, ...], cfg: ICPConfig) -> ICPResult | None:
+    """The loop through a cached CUDA graph for the batch padded to a power of two; None when capture fails (the
+    caller then runs it eagerly, and this key is not tried again)."""
+    B = args[3].shape[0]
+    Bp = 1 << max(0, (B - 1).bit_length())
+    padded = _pad_batch(args, Bp)
+    key = (str(args[0].device), cfg) + tuple((tuple(a.shape), a.dtype) for a in padded)
+    with _GRAPH_LOCK:
+        if key not in _GRAPHS:
+            try:
+                _GRAPHS[key] = _Graph(padded, cfg)
+            except RuntimeError as e:  # an op that cannot be captured on this build: eager from now on
+                log.warning("ICP: CUDA graph capture failed (%s); running eagerly", e)
+                _GRAPHS[key] = None
+            while len(_GRAPHS) > _MAX_GRAPHS:
+                _GRAPHS.popitem(last=False)
+        _GRAPHS.move_to_end(key)
+        g = _GRAPHS[key]
+        if g is None:
+            return None
+        out = g(padded)
+    return ICPResult(out.T[:B], out.inliers[:B], out.rmse[:B])
 
 
 def _slide_along_ray(P: Tensor, N: Tensor, w: Tensor, T: Tensor, depth: Tensor, K: Tensor, masks: Tensor,

@@ -192,6 +192,42 @@ def test_icp_torch_cpu_path_aligns_a_batch():
     assert (res.inliers > 100).all()
 
 
+def _icp_batch(renderer, obj, B: int, seed: int = 0) -> tuple:
+    """ICP inputs of B perturbed copies of one instance (each its own perturbation), float64 numpy."""
+    gt = _gt_poses()[0]
+    rb = obj.render(K_IMG, gt[None], W, H)
+    P, N, V = surface_points(rb.xyz, rb.depth, gt[None], 300, 5.0)
+    rng = np.random.default_rng(seed)
+    T0 = np.stack([_perturb(gt, 3.0, 6.0, rng) for _ in range(B)])
+    rep = lambda a: np.repeat(a, B, axis=0)  # noqa: E731
+    return (rep(P), rep(N), rep(V), T0, rb.depth[0].astype(np.float64), K_IMG, rep(rb.mask),
+            np.full(B, obj.frame.radius))  # fmt: skip
+
+
+def test_icp_padded_batch_leaves_the_real_instances_as_they_were(renderer, obj):
+    """The CUDA graph path pads the batch with empty instances: on the eager loop, the first B results of the padded
+    batch are those of the batch alone, and the padding keeps its identity pose."""
+    from opformer_mf.estimator.icp import _icp, _pad_batch
+
+    args = tuple(torch.from_numpy(np.asarray(a)) for a in _icp_batch(renderer, obj, 3))
+    cfg = ICPConfig()
+    alone, padded = _icp(*args, cfg), _icp(*_pad_batch(args, 4), cfg)
+    assert torch.equal(alone.T, padded.T[:3]) and torch.equal(alone.inliers, padded.inliers[:3])
+    assert torch.equal(padded.T[3], torch.eye(4, dtype=torch.float64)) and padded.inliers[3] == 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
+def test_icp_cuda_graph_matches_the_eager_loop(renderer, obj):
+    """The captured graph, replayed for batches of 3 (padded to 4), 4 and 3 again with new poses, gives what the
+    eager loop gives on the same device (a stale input buffer or a wrong slice would not)."""
+    for seed, B in enumerate((3, 4, 3)):
+        args = tuple(torch.from_numpy(np.asarray(a)).cuda() for a in _icp_batch(renderer, obj, B, seed))
+        eager = icp_point_to_plane(*args, ICPConfig(cuda_graph=False))
+        graph = icp_point_to_plane(*args, ICPConfig())
+        assert torch.allclose(eager.T, graph.T, atol=1e-9), B
+        assert torch.equal(eager.inliers, graph.inliers)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
 def test_icp_cuda_matches_cpu(renderer, obj):
     gt = _gt_poses()[0]
