@@ -46,6 +46,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from opformer_mf.bop.results import Detection, mask_bbox
+from opformer_mf.estimator.icp import ICPConfig
 from opformer_mf.estimator.oracle import OracleProvider
 from opformer_mf.estimator.refine import RefineConfig, refine
 from opformer_mf.geometry import rotation_angle_deg
@@ -150,12 +151,18 @@ def bench_timing(args, est) -> dict:
     out = {"instances": n, "image": list(args.size), "provider": args.provider, "crop_size": crop,
            "device": str(dev), "icp_device": args.icp_device or args.device, "repeats": args.repeats,
            "coarse": _stats([_errors(c, g) for c, g in zip(coarse, gts)])}  # fmt: skip
-    for mode in ("rgb", "depth"):
-        icp_dev = args.icp_device or args.device
-        cfg = RefineConfig(mode=mode, iterations=args.iterations, crop_size=crop, device=icp_dev)
-        kw = {"depth": depth if mode == "depth" else None, "provider": est.provider, "config": cfg}
+    icp_dev = args.icp_device or args.device
+    # on CUDA also the eager ICP loop (ICPConfig.cuda_graph=False): what the captured graph saves
+    for mode in ("rgb", "depth") + (("depth_eager",) if torch.device(icp_dev).type == "cuda" else ()):
+        cfg = RefineConfig(mode=mode.split("_")[0], iterations=args.iterations, crop_size=crop, device=icp_dev,
+                           icp=ICPConfig(cuda_graph=mode != "depth_eager"))  # fmt: skip
+        kw = {"depth": depth if mode != "rgb" else None, "provider": est.provider, "config": cfg}
         warm = (dets, coarse) if dev.type == "cuda" else (dets[:1], coarse[:1])  # CPU: the full call is the cost
+        _sync(dev)
+        t0 = time.perf_counter()
         refine(image, K, *warm, obj, **kw)
+        _sync(dev)
+        first = time.perf_counter() - t0  # GL context, CUDA init and kernels, ICP graph capture
         runs = []
         for _ in range(max(1, args.repeats)):
             _sync(dev)
@@ -165,12 +172,12 @@ def bench_timing(args, est) -> dict:
             runs.append((time.perf_counter() - t0, res))
         wall, res = sorted(runs, key=lambda r: r[0])[len(runs) // 2]
         steps = sum(x.steps for x in res.instances)
-        out[mode] = {"seconds": wall, "steps": steps, "ms_per_instance_step": 1e3 * wall / steps,
+        out[mode] = {"seconds": wall, "first_call_s": first, "steps": steps, "ms_per_instance_step": 1e3 * wall / steps,
                      "ms_per_instance_step_all": [1e3 * w / steps for w, _ in runs],
                      "timings_s": res.timings, "changed": sum(x.changed for x in res.instances),
                      **_stats([_errors(x.T, g) for x, g in zip(res.instances, gts)])}  # fmt: skip
         o = out[mode]
-        print(f"{mode:>5}: {o['ms_per_instance_step']:.1f} ms per instance per step ({n} instances, {steps} steps, "
+        print(f"{mode:>11}: {o['ms_per_instance_step']:.1f} ms per instance per step ({n} instances, {steps} steps, "
               f"{wall:.3f} s); median error {o['rot_deg_median']:.2f} deg, {o['trans_mm_median']:.2f} mm "
               f"({o['ray_mm_median']:.2f} along the ray); coarse {out['coarse']['rot_deg_median']:.2f} deg, "
               f"{out['coarse']['trans_mm_median']:.2f} mm", flush=True)  # fmt: skip
@@ -404,7 +411,7 @@ def write_report(report: dict, out: Path) -> None:
                f"crops, {a['iterations']} iterations, median of {t['repeats']} calls.", "",
                "| mode | ms / instance / step | steps | changed | median error after (rot deg, t mm, along the ray mm) "
                "| max (rot deg, t mm) | stages (s) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-        for m in ("rgb", "depth"):
+        for m in (m for m in ("rgb", "depth", "depth_eager") if m in t):
             o = t[m]
             st = ", ".join(f"{k} {v:.3f}" for k, v in o["timings_s"].items() if v > 0)
             md.append(f"| {m} | {o['ms_per_instance_step']:.1f} | {o['steps']} | {o['changed']} of {t['instances']} | "

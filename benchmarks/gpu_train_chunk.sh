@@ -16,8 +16,12 @@
 #   CONTINUE=1 with INIT and LOG: carry on the run that wrote INIT (committed float16 weights and the run's
 #               metrics log LOG, both relative to the repository root), without its state: `train --continue-run`
 #   EVAL (1: BOP19 AR with GT boxes of this model on the model card's 10 test objects and on 10 of the held-out family)
+#   EVAL_SETS ("ev10 evh": the model card's set, the held-out family's; "ev10" alone for a shorter call)
 #   BASELINES / BASELINES_EV10: eval_bop methods (e.g. model,retrieval,random) run with the shipped model on the
 #   held-out-family / model-card set        BUDGET_S (560: the whole script's deadline)
+#   REUSE_DATA=1: keep the training data and test sets a previous run of this script left in /tmp (two runs on the
+#               same data in one call, e.g. the architecture comparison of issue 21 item 3)
+#   SAVE (all: state/, model, metrics.jsonl; metrics: only metrics-$RUN_NAME.jsonl, so a second run keeps the first's)
 REPO=$PWD; T0=$(date +%s); BUDGET_S=${BUDGET_S:-560}
 source benchmarks/device_setup.sh
 cd /tmp/pkg  # the repo root would shadow the package shim (device_setup.sh)
@@ -25,7 +29,9 @@ set -o pipefail
 left() { echo $(( BUDGET_S - $(date +%s) + T0 )); }
 CHUNK_MIN=${CHUNK_MIN:-4}; TOTAL_MIN=${TOTAL_MIN:-12}; OBJECTS=${OBJECTS:-500}; DATA_MIN=${DATA_MIN:-1.4}
 PRESET=${PRESET:-small}; RUN=/tmp/${RUN_NAME:-run}; EVAL=${EVAL:-1}
-rm -rf /tmp/d224 /tmp/ev10 /tmp/evh /tmp/ev_* $RUN  # a warm machine keeps /tmp: 30+ GB of old data fill its disk
+if [ "$REUSE_DATA" = 1 ] && [ -d /tmp/d224 ]; then rm -rf /tmp/ev_* $RUN; else
+  rm -rf /tmp/d224 /tmp/ev10 /tmp/evh /tmp/ev_* $RUN  # a warm machine keeps /tmp: 30+ GB of old data fill its disk
+fi
 mkdir -p $OUT $RUN; R=$OUT/report.txt
 CHUNK=0
 case "$RESUME" in /*|"") ;; *) RESUME=$REPO/$RESUME ;; esac  # relative to the repository root
@@ -44,6 +50,7 @@ fi
 { echo "chunk $CHUNK  preset $PRESET ${VIT_DEPTH:+vit_depth $VIT_DEPTH}  $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
   python -c "import torch, skimage; print('torch', torch.__version__, 'skimage', skimage.__version__)"; } | tee -a $R
+[ "$REUSE_DATA" = 1 ] && [ -d /tmp/d224 ] && echo "training data reused: $(ls /tmp/d224 | wc -l) files" | tee -a $R ||
 timeout $(( ${DATA_MIN%.*} * 60 + 90 )) python -m opformer_mf.estimator.train_data --out /tmp/d224 --objects $OBJECTS --images 100000 --size 224 \
   --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $(( ${SEED0:-0} + CHUNK )) --object-seed $(( ${SEED0:-0} + CHUNK * OBJECTS )) \
   --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
@@ -78,8 +85,9 @@ if res.is_file():
         with open(run / "metrics.jsonl", "a") as f: f.write(json.dumps(row) + "\n")
 PY
 }
+EVAL_SETS=${EVAL_SETS:-ev10 evh}
 if [ "$EVAL" = 1 ]; then
-  timeout $(( $(left) - 30 )) python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
+  [ -d /tmp/ev10 ] && [ -d /tmp/evh ] || timeout $(( $(left) - 30 )) python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
 import numpy as np
 from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 from opformer_mf.synthetic.objects import HELD_OUT_FAMILY
@@ -91,14 +99,16 @@ meshes = [make_object(3_500_000 + i, HELD_OUT_FAMILY, size_mm=float(s)) for i, s
 print(make_bop_synth(meshes, "/tmp/evh", n_scenes=5, images_per_scene=10, objects_per_image=(3, 5), width=640,
                      height=480, seed=3500, progress=False))
 PY
-  bop bop /tmp/ev10 $RUN/model.safetensors model
-  bop bop_heldout /tmp/evh $RUN/model.safetensors model
+  [[ " $EVAL_SETS " == *" ev10 "* ]] && bop bop /tmp/ev10 $RUN/model.safetensors model
+  [[ " $EVAL_SETS " == *" evh "* ]] && bop bop_heldout /tmp/evh $RUN/model.safetensors model
   # BASELINES: methods (model,retrieval,random) run with the model file SHIPPED (the repo's, or $SHIPPED)
   SHIPPED=${SHIPPED:-estimator/weights/opformer_small.safetensors}
   [ -n "$BASELINES" ] && bop shipped_heldout /tmp/evh $REPO/$SHIPPED $BASELINES
   [ -n "$BASELINES_EV10" ] && bop shipped /tmp/ev10 $REPO/$SHIPPED $BASELINES_EV10
 fi
-mkdir -p $OUT/state
-cp $RUN/state/* $OUT/state/; cp $RUN/model.safetensors $RUN/metrics.jsonl $OUT/
+if [ "${SAVE:-all}" = metrics ]; then cp $RUN/metrics.jsonl $OUT/metrics-${RUN_NAME:-run}.jsonl; else
+  mkdir -p $OUT/state
+  cp $RUN/state/* $OUT/state/; cp $RUN/model.safetensors $RUN/metrics.jsonl $OUT/
+fi
 echo "all done at +$(( $(date +%s) - T0 )) s" | tee -a $R
 ls -la $OUT $OUT/state

@@ -179,21 +179,24 @@ TRAIN_SCRIPT = """
 import sys
 from nerf_synthetic import make_views
 from opformer_mf.nerf import NerfConfig, train_nerf
-cfg = NerfConfig.preset("tiny", steps=2, n_levels=4, log2_hashmap_size=10, base_resolution=4, max_resolution=32.0,
+cfg = NerfConfig.preset(sys.argv[2], steps=2, n_levels=4, log2_hashmap_size=10, base_resolution=4, max_resolution=32.0,
                         hidden_dim=16, occ_resolution=16, render_steps=64, target_samples=2048, init_rays=256,
                         min_rays=64, max_rays=512, occ_update_every=2, occ_warmup_steps=4, lr_warmup_steps=0,
-                        checkpoint_every=1, frame_resolution=16, min_steps=0, device="cpu")
+                        checkpoint_every=1, frame_resolution=16, min_steps=0, device=sys.argv[3])
 model = train_nerf(make_views(n=12, size=32), cfg, out_dir=sys.argv[1], progress=False)
 assert model.train_stats["steps"] == 2
 print("dynamo imported:", "torch._dynamo" in sys.modules)
 """
 
 
-def test_training_never_imports_dynamo(tmp_path):
+@pytest.mark.parametrize("preset, device", [("tiny", "cpu"), pytest.param("fast", "cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])  # fmt: skip
+def test_training_never_imports_dynamo(tmp_path, preset, device):
+    """The CUDA preset (CUDA-graph step, fused kernels) as well as the CPU one."""
     here = Path(__file__).parent
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(here), os.environ.get("PYTHONPATH", "")])}
-    r = subprocess.run([sys.executable, "-c", TRAIN_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
-                       check=False, timeout=120)  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", TRAIN_SCRIPT, str(tmp_path), preset, device], capture_output=True,
+                       text=True, env=env, check=False, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     assert "dynamo imported: False" in r.stdout, r.stdout
 
