@@ -176,6 +176,16 @@ def bench_timing(args, est) -> dict:
                      "ms_per_instance_step_all": [1e3 * w / steps for w, _ in runs],
                      "timings_s": res.timings, "changed": sum(x.changed for x in res.instances),
                      **_stats([_errors(x.T, g) for x, g in zip(res.instances, gts)])}  # fmt: skip
+        if args.profile:  # one more call under torch.profiler: where the time of a step goes (operators, host)
+            from torch.profiler import ProfilerActivity, profile
+
+            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+            with profile(activities=acts) as prof:
+                refine(image, K, dets, coarse, obj, **kw)
+                _sync(dev)
+            key = "cuda_time_total" if dev.type == "cuda" else "cpu_time_total"
+            tables = [prof.key_averages().table(sort_by=k, row_limit=40) for k in (key, "self_cpu_time_total")]
+            (args.out / f"profile_{mode}.txt").write_text("\n\n".join(tables))
         o = out[mode]
         print(f"{mode:>11}: {o['ms_per_instance_step']:.1f} ms per instance per step ({n} instances, {steps} steps, "
               f"{wall:.3f} s); median error {o['rot_deg_median']:.2f} deg, {o['trans_mm_median']:.2f} mm "
@@ -442,6 +452,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--instances", type=int, default=10, help="timing: instances in the image (0: skip)")
     ap.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="timing image size")
     ap.add_argument("--repeats", type=int, default=3, help="timing: calls measured (their median is reported)")
+    ap.add_argument("--profile", action="store_true", help="timing: also OUT/profile_MODE.txt (torch.profiler tables)")
     g = ap.add_argument_group("AR")
     g.add_argument("--bop-dataset", type=Path, default=None, help="a bop_synth set (made if missing)")
     g.add_argument("--make-synth", type=int, default=0, metavar="N_OBJECTS")
