@@ -69,7 +69,7 @@ from .classic_matching import ClassicConfig, ClassicTemplates, crop_features, de
 from .crops import image_to_tensor, resolve_crop_backend, warp_to_crops
 from .embedding_cache import EmbeddingCache
 from .matching import MatchConfig, match_descriptors_batched, neighbour_table
-from .model import Descriptors
+from .model import Descriptors, TemplateEmbedding, patchify_template_nocs
 from .pnp import (
     PnPConfig,
     PnPResult,
@@ -234,6 +234,29 @@ class ModelProvider:
     @torch.no_grad()
     def describe(self, crops: Tensor, views: Sequence[tuple[Detection, CropCamera]], emb: Any,
                  timings: dict[str, float]) -> Descriptors:  # fmt: skip
+        return self._describe(crops, emb, timings)[0]
+
+    @torch.no_grad()
+    def describe_and_encode(self, crops: Tensor, views: Sequence[tuple[Detection, CropCamera]], ts: TemplateSet,
+                            template_rows: Tensor, timings: dict[str, float]) -> tuple[Any, Descriptors]:  # fmt: skip
+        """``describe(crops, views, encode_templates(ts))`` with one backbone pass instead of two: template i's
+        image is crop row ``template_rows[i]`` (render-and-compare describes the renders as images too), so its
+        backbone and adapter tokens are taken from the crops' pass. Returns (embedding, descriptors)."""
+        nocs = torch.from_numpy(np.ascontiguousarray(ts.nocs, dtype=np.float32)).to(self.device).permute(0, 3, 1, 2)
+        mask = torch.from_numpy(np.ascontiguousarray(ts.mask)).to(self.device) != 0
+        m = self.model
+
+        def encode(tokens: Tensor, grid: tuple[int, int]) -> TemplateEmbedding:
+            t = tokens.index_select(0, template_rows.to(tokens.device))
+            pn, fg = patchify_template_nocs(nocs, mask, self.patch_size)
+            return TemplateEmbedding(m.encode(t.reshape(1, -1, t.shape[-1]), pn, fg), pn, fg, len(ts), grid)
+
+        desc, emb = self._describe(crops, encode, timings)
+        return emb, desc
+
+    def _describe(self, crops: Tensor, emb: Any, timings: dict[str, float]) -> tuple[Descriptors, Any]:
+        """Backbone, adapter and decoder of the crops against emb, a TemplateEmbedding or a function of the crops'
+        (tokens, grid) that makes one (:meth:`describe_and_encode`). Returns (descriptors, the embedding)."""
         m = self.model
         dev = self.device
         sync = (lambda: _sync(dev)) if self.sync_timing else (lambda: None)
@@ -246,6 +269,8 @@ class ModelProvider:
             grid = m.backbone.check_image_size(crops.shape[-2], crops.shape[-1])
             tokens = m.adapt(feats, grid)
             del feats
+            if callable(emb):
+                emb = emb(tokens, grid)
             sync()
             t2 = time.perf_counter()
             desc = m.decode(tokens, grid, emb, layer_fn=self.layer_fns[1])
@@ -254,7 +279,7 @@ class ModelProvider:
         timings["backbone"] = timings.get("backbone", 0.0) + t1 - t0
         timings["adapter"] = timings.get("adapter", 0.0) + t2 - t1
         timings["decoder"] = timings.get("decoder", 0.0) + t3 - t2
-        return desc
+        return desc, emb
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -524,7 +524,6 @@ class _RgbObserver:
         ts = TemplateSet(obj_id=obj_id, rgb=rb.rgb, depth=rb.depth, mask=rb.mask, nocs=rb.nocs(frame),
                          K=np.stack([v.crop.K for v in views]), poses=Tc, frame=frame, level=0,
                          view_vertex=np.zeros(B, np.int64))  # fmt: skip
-        emb = self.provider.encode_templates(ts)
         if dev.type == "cuda":  # every crop in one grid_sample of the image uploaded once (the pipeline's crops)
             from .crops import image_to_tensor, warp_to_crops
 
@@ -547,7 +546,10 @@ class _RgbObserver:
         if any(n is None for n in nocs):
             nocs = [None] * len(nocs)
         rows = [(Detection(obj_id, np.zeros(4), nocs=n), c) for n, c in zip(nocs, crops)]
-        return self.provider.describe(x, rows, emb, {})
+        both = getattr(self.provider, "describe_and_encode", None)
+        if cfg.subpatch and both is not None:  # the renders are rows B..2B-1: one backbone pass for both
+            return both(x, rows, ts, torch.arange(B, 2 * B, device=dev), {})[1]
+        return self.provider.describe(x, rows, self.provider.encode_templates(ts), {})
 
     def _compare(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch, obj, obj_id: int, score: np.ndarray
                  ) -> list[tuple]:  # fmt: skip

@@ -375,6 +375,33 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
     assert est3.cache.stats["computed"] == 1
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])  # fmt: skip
+def test_describe_and_encode_is_describe_of_encode_templates(objects, device):
+    """Render-and-compare's one-pass call (the templates' images are rows of the crop batch) gives the embedding and
+    descriptors of encode_templates then describe (two backbone passes)."""
+    from opformer_mf.estimator.backbone import vit_tiny_reg4
+    from opformer_mf.estimator.model import OPFormer, OPFormerConfig
+
+    torch.manual_seed(0)
+    cfg = OPFormerConfig(backbone=dataclasses.replace(vit_tiny_reg4(), depth=2), dim=48, heads=2, ffn_hidden=96,
+                         encoder_layers=1, image_size=112)  # fmt: skip
+    est = PoseEstimator(OPFormer(cfg).eval(), crop_size=112, device=device)
+    full, sel = templates_from_mesh(objects[1][0], obj_id=1, level=0, size=112, progress=False), [2, 7, 9]
+    ts = dataclasses.replace(full, **{k: getattr(full, k)[sel] for k in ("rgb", "depth", "mask", "nocs", "K", "poses",
+                                                                         "view_vertex")})  # fmt: skip
+    crops = torch.from_numpy(np.concatenate([ts.rgb[::-1][:2], ts.rgb])).to(device).permute(0, 3, 1, 2) / 255.0
+    p = est.provider
+    ref_emb = p.encode_templates(ts)
+    ref = p.describe(crops.float(), None, ref_emb, {})
+    emb, got = p.describe_and_encode(crops.float(), None, ts, torch.arange(2, 5), {})
+    tol = {"atol": 2e-2, "rtol": 0} if device == "cuda" else {"atol": 1e-5, "rtol": 1e-5}  # bf16 on CUDA
+    torch.testing.assert_close(emb.tokens.float(), ref_emb.tokens.float(), **tol)
+    assert torch.equal(emb.fg, ref_emb.fg) and emb.n_templates == 3
+    torch.testing.assert_close(got.image.float(), ref.image.float(), **tol)
+    torch.testing.assert_close(got.templates.float(), ref.templates.float(), **tol)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("part", ["backbone", "decoder"])
 def test_cuda_bf16_descriptors_follow_float32(objects, part):
