@@ -51,13 +51,15 @@ def test_training_with_a_warmup_is_training_without(views):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
 def test_cuda_warmup_leaves_training_unchanged(views):
+    """On CUDA the hash grid's backward adds with atomics, so two runs differ in the last bits: the warmed run must
+    stay within that noise (a warm-up drawing from the global generator would change the initialisation)."""
     cfg = _config(device="cuda", steps=20)
     plain = train_nerf(views, cfg, progress=False)
     w = Warmup(cfg)
     warmed = train_nerf(views, cfg, progress=False, warmup=w)
     assert w.error is None and w.seconds["kernels"] > 0.0
-    for (k, a), b in zip(plain.state_dict().items(), warmed.state_dict().values()):
-        assert torch.equal(a, b), k
+    for (k, a), b in zip(plain.named_parameters(), warmed.parameters()):  # the occupancy grid follows from these
+        assert torch.allclose(a.float(), b.float(), rtol=0.0, atol=1e-3), k
 
 
 def test_the_switch_interval_comes_back():
