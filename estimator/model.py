@@ -491,10 +491,16 @@ class OPFormer(nn.Module):
         if tuple(template_mask.shape) != (n, *hw):
             raise ValueError(f"template_mask must be [{n}, {hw[0]}, {hw[1]}], got {tuple(template_mask.shape)}")
         tokens, grid = self.embed_images(template_rgb, chunk_size)  # [N, P, d]
+        return self.encode_template_tokens(tokens, grid, template_nocs, template_mask)
+
+    def encode_template_tokens(self, tokens: Tensor, grid: tuple[int, int], template_nocs: Tensor,
+                               template_mask: Tensor) -> TemplateEmbedding:  # fmt: skip
+        """The template encoder on N templates' adapter tokens [N, Hp * Wp, d] (:meth:`embed_images` of their
+        images, or rows of a batch that also holds test crops), with their NOCS [N, 3, H, W] and masks [N, H, W]."""
         nocs, fg = patchify_template_nocs(template_nocs.to(tokens.device), template_mask.to(tokens.device) != 0,
                                           self.patch_size)
-        tokens = tokens.reshape(1, -1, tokens.shape[-1])
-        return TemplateEmbedding(self.encode(tokens, nocs, fg), nocs, fg, n, (grid[0], grid[1]))
+        flat = tokens.reshape(1, -1, tokens.shape[-1])
+        return TemplateEmbedding(self.encode(flat, nocs, fg), nocs, fg, tokens.shape[0], (grid[0], grid[1]))
 
     def decode(self, image_tokens: Tensor, image_grid: tuple[int, int], templates: TemplateEmbedding,
                layer_fn: DecoderStepFn | None = None) -> Descriptors:  # fmt: skip

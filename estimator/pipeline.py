@@ -69,7 +69,7 @@ from .classic_matching import ClassicConfig, ClassicTemplates, crop_features, de
 from .crops import image_to_tensor, resolve_crop_backend, warp_to_crops
 from .embedding_cache import EmbeddingCache
 from .matching import MatchConfig, match_descriptors_batched, neighbour_table
-from .model import Descriptors, TemplateEmbedding, patchify_template_nocs
+from .model import Descriptors, TemplateEmbedding
 from .pnp import (
     PnPConfig,
     PnPResult,
@@ -150,6 +150,9 @@ def _sync(device: torch.device) -> None:
 
 
 class DescriptorProvider(Protocol):
+    """What the estimator and refinement ask of descriptors. A provider may also have ``describe_and_encode``
+    (:meth:`ModelProvider.describe_and_encode`), which refinement uses when present."""
+
     patch_size: int
     device: torch.device
 
@@ -210,14 +213,16 @@ class ModelProvider:
     def _amp(self):
         return torch.autocast("cuda", dtype=torch.bfloat16) if self.autocast else nullcontext()
 
+    def _template_tensors(self, ts: TemplateSet) -> tuple[Tensor, Tensor]:
+        """NOCS [N, 3, H, W] float and masks [N, H, W] of a TemplateSet on the device."""
+        nocs = torch.from_numpy(np.ascontiguousarray(ts.nocs, dtype=np.float32)).to(self.device).permute(0, 3, 1, 2)
+        return nocs, torch.from_numpy(np.ascontiguousarray(ts.mask)).to(self.device)
+
     @torch.no_grad()
     def encode_templates(self, ts: TemplateSet) -> Any:
-        dev = self.device
-        rgb = torch.from_numpy(np.ascontiguousarray(ts.rgb)).to(dev).permute(0, 3, 1, 2).float() / 255.0
-        nocs = torch.from_numpy(np.ascontiguousarray(ts.nocs, dtype=np.float32)).to(dev).permute(0, 3, 1, 2)
-        mask = torch.from_numpy(np.ascontiguousarray(ts.mask)).to(dev)
+        rgb = torch.from_numpy(np.ascontiguousarray(ts.rgb)).to(self.device).permute(0, 3, 1, 2).float() / 255.0
         with self._amp():
-            emb = self.model.encode_templates(rgb, nocs, mask, chunk_size=self.template_chunk)
+            emb = self.model.encode_templates(rgb, *self._template_tensors(ts), chunk_size=self.template_chunk)
         return emb
 
     def embedding_to_tensors(self, emb: Any) -> Mapping[str, Tensor]:
@@ -242,14 +247,11 @@ class ModelProvider:
         """``describe(crops, views, encode_templates(ts))`` with one backbone pass instead of two: template i's
         image is crop row ``template_rows[i]`` (render-and-compare describes the renders as images too), so its
         backbone and adapter tokens are taken from the crops' pass. Returns (embedding, descriptors)."""
-        nocs = torch.from_numpy(np.ascontiguousarray(ts.nocs, dtype=np.float32)).to(self.device).permute(0, 3, 1, 2)
-        mask = torch.from_numpy(np.ascontiguousarray(ts.mask)).to(self.device) != 0
-        m = self.model
+        nocs, mask = self._template_tensors(ts)
 
         def encode(tokens: Tensor, grid: tuple[int, int]) -> TemplateEmbedding:
-            t = tokens.index_select(0, template_rows.to(tokens.device))
-            pn, fg = patchify_template_nocs(nocs, mask, self.patch_size)
-            return TemplateEmbedding(m.encode(t.reshape(1, -1, t.shape[-1]), pn, fg), pn, fg, len(ts), grid)
+            rows = tokens.index_select(0, template_rows.to(tokens.device))
+            return self.model.encode_template_tokens(rows, grid, nocs, mask)
 
         desc, emb = self._describe(crops, encode, timings)
         return emb, desc
