@@ -4,6 +4,7 @@ throughput, peak GPU memory. One call gives every figure the issue asks for.
     python benchmarks/bench_nerf.py --out /tmp/bench_nerf               # GPU, the issue's setting (~4-5 min, H100)
     python benchmarks/bench_nerf.py --out /tmp/bench_nerf --nerfacc     # + nerfacc's sampler (its JIT build ~1 min)
     python benchmarks/bench_nerf.py --smoke --out /tmp/bench_smoke      # CPU, tiny sizes: the script end to end
+    python benchmarks/bench_nerf.py --replot RUN/bench_nerf.json --out /tmp/p  # only psnr_vs_time.png, again
 
 Needs ``import opformer_mf`` (an install, or PYTHONPATH as ``benchmarks/device_setup.sh`` sets it); runs from any
 directory. Sections, in order (the JSON is rewritten after each, so a run cut short keeps what it measured):
@@ -855,51 +856,87 @@ def parse_variant(text: str) -> dict:
     return out
 
 
-def plot(path: Path, curves: dict, onboard: list[dict]) -> None:
-    """PSNR against training seconds (cv2 drawing: no matplotlib on the device)."""
-    import cv2
+def plot_title(results: dict) -> str:
+    """``"<GPU or device>: <views> views + <held-out> held-out at <size> px[, headlight, K half a pixel off]"``, from
+    a bench_nerf JSON's ``env`` and ``capture``."""
+    env, cap = results.get("env") or {}, results.get("capture") or {}
+    title = str(env.get("gpu") or env.get("device") or "unknown device")
+    if cap:
+        title += f": capture of {cap.get('views')} views + {cap.get('heldout')} held-out at {cap.get('size')} px"
+        title += ", headlight, K half a pixel off" if cap.get("outside") else ""
+    return title
 
-    from opformer_mf.files import write_png
 
-    series = [(name, [(p["seconds"], p["psnr"]) for p in c["points"]]) for name, c in curves.items() if c.get("points")]
-    marks = [(o["train_stats"]["seconds"], o["quality"]["psnr"], o["preset"]) for o in onboard]
-    pts = [xy for _, s in series for xy in s] + [(x, y) for x, y, _ in marks]
-    if not pts:
-        return
-    W, H, L, R, T, B = 900, 560, 70, 30, 40, 60
-    img = np.full((H, W, 3), 255, np.uint8)
-    xmax = max(x for x, _ in pts) * 1.05
-    ylo = math.floor(min(min(y for _, y in pts), TARGETS["psnr_db"]) - 1)
-    yhi = math.ceil(max(max(y for _, y in pts), TARGETS["psnr_db"]) + 1)
+def curve_xy(c: dict) -> np.ndarray:
+    """A curve's (training seconds, PSNR dB) [N, 2]: its evaluations, then its final one (``final`` at
+    ``train_stats["seconds"]``) unless that is the last evaluation already."""
+    xy = [(p["seconds"], p["psnr"]) for p in c.get("points") or []]
+    end_s, end_psnr = (c.get("train_stats") or {}).get("seconds"), (c.get("final") or {}).get("psnr")
+    if end_s is not None and end_psnr is not None and (not xy or end_s > xy[-1][0] + 1e-3):
+        xy.append((end_s, end_psnr))
+    return np.array(xy, np.float64).reshape(-1, 2)
 
-    def px(x, y):
-        return int(L + x / xmax * (W - L - R)), int(H - B - (y - ylo) / (yhi - ylo) * (H - T - B))
 
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    for yv in range(ylo, yhi + 1, max(1, (yhi - ylo) // 8)):
-        cv2.line(img, px(0, yv), px(xmax, yv), (225, 225, 225), 1)
-        cv2.putText(img, f"{yv}", (8, px(0, yv)[1] + 5), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
-    step = 5 if xmax > 20 else 1
-    for xv in np.arange(0, xmax, step):
-        cv2.line(img, px(xv, ylo), px(xv, yhi), (235, 235, 235), 1)
-        cv2.putText(img, f"{xv:g}", (px(xv, ylo)[0] - 8, H - B + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
-    cv2.line(img, px(0, TARGETS["psnr_db"]), px(xmax, TARGETS["psnr_db"]), (200, 60, 60), 1, cv2.LINE_AA)
-    cv2.putText(img, "training seconds", (W // 2 - 70, H - 15), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "held-out masked PSNR (dB)", (L, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (214, 39, 40)]
-    for i, (name, s) in enumerate(series):
-        col = colours[i % len(colours)]
-        cv2.polylines(img, [np.array([px(x, y) for x, y in s], np.int32)], False, col, 2, cv2.LINE_AA)
-        for x, y in s:
-            cv2.circle(img, px(x, y), 4, col, -1, cv2.LINE_AA)
-        cv2.putText(img, name, (W - R - 260, H - B - 20 - 22 * (len(series) - i)), font, 0.55, col, 2, cv2.LINE_AA)
-    for x, y, _ in marks:
-        cx, cy = px(x, y)
-        cv2.drawMarker(img, (cx, cy), (0, 0, 0), cv2.MARKER_STAR, 14, 2)
-    if marks:
-        cv2.putText(img, "* onboarding runs (own budget)", (W - R - 260, H - B - 20), font, 0.5, (0, 0, 0), 1,
-                    cv2.LINE_AA)  # fmt: skip
-    write_png(path, img)
+def plot(path: Path, curves: dict, onboard: list[dict], title: str = "") -> bool:
+    """Held-out PSNR against training seconds -> PNG written atomically; False (nothing written) with nothing to draw.
+
+    A line per curve through its evaluations and its final one (``final`` at ``train_stats["seconds"]``), the PSNR
+    target as a dashed line, the onboarding runs as stars.
+    """
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from opformer_mf.files import atomic_write_bytes
+
+    series = [(name, xy) for name, xy in ((n, curve_xy(c)) for n, c in curves.items()) if len(xy)]
+    marks = np.array([(o["train_stats"]["seconds"], o["quality"]["psnr"]) for o in onboard], np.float64)
+    if not series and not len(marks):
+        return False
+    fig, ax = plt.subplots(figsize=(9.6, 6.0), dpi=100)
+    try:
+        for name, xy in series:
+            ax.plot(xy[:, 0], xy[:, 1], marker="o", ms=5, lw=2, label=f"{name} (final {xy[-1, 1]:.2f} dB)")
+        if len(marks):
+            presets = ", ".join(sorted({str(o["preset"]) for o in onboard}))
+            ax.scatter(marks[:, 0], marks[:, 1], marker="*", s=180, c="black", zorder=3,
+                       label=f"onboarding runs ({presets}, own budget)")  # fmt: skip
+        ax.axhline(TARGETS["psnr_db"], color="tab:red", ls="--", lw=1.2, label=f"target {TARGETS['psnr_db']:g} dB")
+        ax.set_xlim(left=0.0)
+        ax.set_xlabel("training time (s)")
+        ax.set_ylabel("held-out masked PSNR (dB)")
+        ax.set_title(title or "held-out PSNR against training time", fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize=9)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png")
+    finally:
+        plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return True
+
+
+def replot(src: Path, out: Path) -> int:
+    """``--replot``: draw OUT/psnr_vs_time.png from a saved bench_nerf.json, running nothing."""
+    from opformer_mf.files import read_json
+
+    try:
+        results = read_json(src, "bench_nerf JSON (--replot)")
+        if not isinstance(results, dict):
+            raise ValueError("not a JSON object")
+        out.mkdir(parents=True, exist_ok=True)
+        drawn = plot(out / "psnr_vs_time.png", results.get("curves") or {}, results.get("onboarding") or [],
+                     plot_title(results))  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"--replot {src}: {type(e).__name__}: {e}") from None
+    if not drawn:
+        raise SystemExit(f"--replot {src}: no curves or onboarding runs to plot")
+    say(f"wrote {out / 'psnr_vs_time.png'}")
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -942,7 +979,11 @@ def main() -> int:
     ap.add_argument("--no-hashgrid", action="store_true", help="skip the hash-grid throughput section")
     ap.add_argument("--deadline-s", type=float, default=400.0,
                     help="skip optional work (extra budget, nerfacc, profile) once the run has taken this long")
+    ap.add_argument("--replot", type=Path, default=None, metavar="JSON",
+                    help="only draw OUT/psnr_vs_time.png from a saved bench_nerf.json (runs nothing)")
     args = ap.parse_args()
+    if args.replot is not None:
+        return replot(args.replot, args.out)
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stdout)
     logging.getLogger("opformer_mf.nerf").setLevel(logging.INFO)
@@ -1078,7 +1119,7 @@ def main() -> int:
         if r is not None:
             curves[f"{ob_preset}+nerfacc"] = r[0]
 
-    section("plot", lambda: plot(out / "psnr_vs_time.png", curves, onboard))
+    section("plot", lambda: plot(out / "psnr_vs_time.png", curves, onboard, plot_title(results)))
     section("heldout_png", lambda: best_heldout_png(onboard, work, out / "heldout.png"))
     results["summary"] = summary = summarise(curves, onboard, results)
     save()
