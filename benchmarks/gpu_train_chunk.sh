@@ -87,7 +87,8 @@ PY
 }
 EVAL_SETS=${EVAL_SETS:-ev10 evh}
 if [ "$EVAL" = 1 ]; then
-  [ -d /tmp/ev10 ] && [ -d /tmp/evh ] || timeout $(( $(left) - 30 )) python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
+  if [ -d /tmp/ev10 ] && [ -d /tmp/evh ]; then :; elif [ $(left) -lt 90 ]; then echo "skip the test sets: $(left) s left" | tee -a $R
+  else timeout $(( $(left) - 30 )) python - <<'PY'  # the model card's test set (eval_bop.py --make-synth 10: seeds 3,000,000+) and the held-out family's
 import numpy as np
 from opformer_mf.synthetic.bop_synth import make_bop_synth, procedural_meshes
 from opformer_mf.synthetic.objects import HELD_OUT_FAMILY
@@ -99,6 +100,7 @@ meshes = [make_object(3_500_000 + i, HELD_OUT_FAMILY, size_mm=float(s)) for i, s
 print(make_bop_synth(meshes, "/tmp/evh", n_scenes=5, images_per_scene=10, objects_per_image=(3, 5), width=640,
                      height=480, seed=3500, progress=False))
 PY
+  fi
   [[ " $EVAL_SETS " == *" ev10 "* ]] && bop bop /tmp/ev10 $RUN/model.safetensors model
   [[ " $EVAL_SETS " == *" evh "* ]] && bop bop_heldout /tmp/evh $RUN/model.safetensors model
   # BASELINES: methods (model,retrieval,random) run with the model file SHIPPED (the repo's, or $SHIPPED)
