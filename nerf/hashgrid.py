@@ -301,11 +301,13 @@ class HashGridEncoding(nn.Module):
 
     def _self_check(self, device: torch.device, backend: str) -> str:
         """First use of an auto-picked accelerated backend: compile it and compare it with the torch reference on a
-        few points; on any failure log it and fall back to torch for this device type (never silently)."""
+        few points; on any failure log it and fall back to torch for this device type (never silently). It runs
+        under the caller's autocast, so it compiles the output type the caller goes on to use (fp16 under AMP)
+        rather than one more."""
         dev = device.type
         self._checked.add(dev)
         try:
-            with torch.no_grad(), torch.autocast(dev, enabled=False):
+            with torch.no_grad():
                 g = torch.Generator(device=device).manual_seed(0)
                 x = torch.rand(4096, 3, device=device, generator=g)
                 ref = self._forward_torch(x)

@@ -112,40 +112,45 @@ class NerfModel(nn.Module):
         chunk_rays: int | None = None,
         surface: str = "expected",
     ) -> dict[str, Tensor]:
-        """``render`` without the copies to the host: the same keys and shapes as tensors on the model's device
-        (callers that post-process many views, like the template writer, stay on the GPU)."""
+        """``render`` without the copies to the host: the same keys as tensors on the model's device (callers that
+        post-process many views, like the template writer, stay on the GPU).
+
+        K [3, 3] and T_cam_from_obj [4, 4] give [H, W, ...] outputs; stacks K [N, 3, 3] (or one K for all) and
+        T [N, 4, 4] give [N, H, W, ...]: the views' rays are marched together in chunks of ``chunk_rays``, so a
+        stack of small views costs fewer marching rounds (each a host sync) than one call per view."""
         from opformer_mf.geometry import check_K, check_pose  # noqa: PLC0415
 
         if surface not in ("expected", "median"):
             raise ValueError(f"NerfModel.render: surface must be 'expected' or 'median', got {surface!r}")
-
-        K = check_K(K, "NerfModel.render: K")
-        T = check_pose(T_cam_from_obj, "NerfModel.render: T_cam_from_obj")
+        single = np.ndim(T_cam_from_obj) == 2
+        Ts = np.asarray(T_cam_from_obj, dtype=np.float64).reshape(-1, 4, 4)
+        Ks = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(Ts), 3, 3)) if np.ndim(K) == 2 or len(K) == 1 \
+            else np.asarray(K, dtype=np.float64)  # fmt: skip
+        if Ks.shape != (len(Ts), 3, 3):
+            raise ValueError(f"NerfModel.render: {len(Ts)} poses but K of shape {np.shape(K)}")
+        Ks = np.stack([check_K(k, f"NerfModel.render: K[{i}]") for i, k in enumerate(Ks.reshape(-1, 3, 3))])
+        Ts = np.stack([check_pose(t, f"NerfModel.render: T_cam_from_obj[{i}]") for i, t in enumerate(Ts)])
         if width <= 0 or height <= 0:
             raise ValueError(f"NerfModel.render: bad image size {width}x{height}")
         was_training = self.training
         self.eval()
         dev = self.device
-        cams = Cameras.create(K[None], T[None], self.frame, dev)
-        vv, uu = torch.meshgrid(
-            torch.arange(height, device=dev, dtype=torch.float32),
-            torch.arange(width, device=dev, dtype=torch.float32),
-            indexing="ij",
-        )
-        u, v = uu.reshape(-1), vv.reshape(-1)
-        n = u.numel()
+        cams = Cameras.create(Ks, Ts, self.frame, dev)
+        N, H, W = len(Ts), height, width
+        n = N * H * W
         chunk = chunk_rays or self.config.render_chunk_rays
         keys = ("rgb", "opacity", "depth", "depth_median")
-        acc: dict[str, list[Tensor]] = {k: [] for k in keys + ("dir", "norm")}
+        acc: dict[str, list[Tensor]] = {k: [] for k in keys + ("origin", "dir", "norm")}
         rnd = self.renderer()
-        view0 = torch.zeros(min(chunk, n), dtype=torch.int64, device=dev)
         for s in range(0, n, chunk):
-            e = min(n, s + chunk)
-            o, d, norm = cams.rays(view0[: e - s], u[s:e], v[s:e])
+            i = torch.arange(s, min(n, s + chunk), device=dev)  # (view, row, column) order
+            u, v = (i % W).float(), ((i // W) % H).float()
+            o, d, norm = cams.rays(i // (H * W), u, v)
             with self.autocast():
                 out = rnd.render(o, d, first_round=self.config.render_first_round)
             for k in keys:
                 acc[k].append(out[k].float())
+            acc["origin"].append(o)
             acc["dir"].append(d)
             acc["norm"].append(norm)
         cat = {k: torch.cat(v) for k, v in acc.items()}
@@ -158,20 +163,20 @@ class NerfModel(nn.Module):
         z = r * t_surf / cat["norm"]
         z_med = r * cat["depth_median"] / cat["norm"]
         hit = t_surf > 0
-        p_n = cams.origin[0] + t_surf[:, None] * cat["dir"]
+        p_n = cat["origin"] + t_surf[:, None] * cat["dir"]
         xyz = torch.as_tensor(self.frame.center, dtype=torch.float32, device=dev) + r * p_n
         xyz = torch.where(hit[:, None], xyz, torch.zeros_like(xyz))
-        H, W = height, width
         if was_training:
             self.train()
+        shape = (H, W) if single else (N, H, W)
         return {
-            "rgb": (rgb_c * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).view(H, W, 3),
-            "rgb_float": rgb_f.view(H, W, 3),
-            "opacity": op.view(H, W),
-            "mask": (op > 0.5).view(H, W),
-            "depth": torch.where(hit, z, torch.zeros_like(z)).view(H, W),
-            "depth_median": z_med.view(H, W),
-            "xyz": xyz.view(H, W, 3),
+            "rgb": (rgb_c * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).view(*shape, 3),
+            "rgb_float": rgb_f.view(*shape, 3),
+            "opacity": op.view(shape),
+            "mask": (op > 0.5).view(shape),
+            "depth": torch.where(hit, z, torch.zeros_like(z)).view(shape),
+            "depth_median": z_med.view(shape),
+            "xyz": xyz.view(*shape, 3),
         }
 
     # ----------------------------------------------------------------------------------------------------------------

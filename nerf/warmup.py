@@ -1,8 +1,8 @@
 """Start-up work of NeRF training that can run while onboarding reads its views and sets up.
 
 ``Warmup(config)`` starts one background thread that, on CUDA, creates the context and runs a throw-away model of the
-config's architecture through everything a training step and a render launch: the Triton hash-grid kernels (fp16 and
-fp32 outputs, the backward with or without position gradients), the marching kernels, the occupancy update and the
+config's architecture through everything a training step and a render launch: the Triton hash-grid kernels (the
+forward, the backward with or without position gradients), the marching kernels, the occupancy update and the
 loss's kernels. Triton keeps what it compiled in its in-process cache, so when the trainer launches the same kernels
 (``train_nerf(..., warmup=w)`` waits for the thread first) its compile stage holds only what is left: the CUDA graph
 captures. The thread draws from its own generators only, so the training run is the one it would be without it.
@@ -101,8 +101,7 @@ class Warmup:
 
     def _kernels(self) -> None:
         """One occupancy update, a training batch (marching, field, compositing, losses, backward) and a render's
-        marching, under the config's autocast: the kernels and specialisations training and templates launch (the
-        hash grid's fp32 forward is its first-use check's)."""
+        marching, under the config's autocast: the kernels and specialisations training and templates launch."""
         from .rendering import distortion_loss  # noqa: PLC0415
         from .sampling import _use_triton  # noqa: PLC0415
 

@@ -43,18 +43,24 @@ def templates_from_nerf(model, obj_id: int = 1, level: int = 1, size: int = 420,
     rgb = np.empty((n, size, size, 3), np.uint8)
     depth = np.empty((n, size, size), np.float32)
     nocs = np.empty((n, size, size, 3), np.float32)
-    # NOCS, masking and the black background on the model's device, one template at a time: the host only receives
-    # the final arrays (on the host these passes cost seconds for 162 templates at 420 px, in float64 temporaries)
+    # NOCS, masking and the black background on the model's device, a stack of templates per render call (as many
+    # as fit in one chunk of the model's render_chunk_rays, at least one): the host only receives the final arrays
+    # (on the host these passes cost seconds for 162 templates at 420 px, in float64 temporaries)
+    per_call = max(1, model.config.render_chunk_rays // (size * size))
     centre, scale = None, 1.0 / (2.0 * frame.radius)
-    for i in tqdm(range(n), desc="templates", unit="view", disable=not progress):
-        r = model.render_tensors(K, poses[i], size, size, surface=SURFACE)
+    bar = tqdm(total=n, desc="templates", unit="view", disable=not progress)
+    for s in range(0, n, per_call):
+        e = min(n, s + per_call)
+        r = model.render_tensors(K, poses[s:e], size, size, surface=SURFACE)
         if centre is None:
             centre = r["xyz"].new_tensor(np.asarray(frame.center, np.float64))
         d = r["depth"]
         hit = (d > 0)[..., None]
-        depth[i] = d.cpu().numpy()
-        rgb[i] = (r["rgb"] * hit).cpu().numpy()  # black background, as CAD templates
-        nocs[i] = (((r["xyz"] - centre) * scale + 0.5).clamp(0.0, 1.0) * hit).cpu().numpy()
+        depth[s:e] = d.cpu().numpy()
+        rgb[s:e] = (r["rgb"] * hit).cpu().numpy()  # black background, as CAD templates
+        nocs[s:e] = (((r["xyz"] - centre) * scale + 0.5).clamp(0.0, 1.0) * hit).cpu().numpy()
+        bar.update(e - s)
+    bar.close()
     mask = depth > 0
     return TemplateSet(
         obj_id=obj_id, rgb=rgb, depth=depth, mask=mask, nocs=nocs, K=np.repeat(K[None], n, 0), poses=poses,

@@ -109,6 +109,27 @@ def test_save_load_roundtrip(tmp_path):
         NerfModel.load(tmp_path / "bad.pt", device="cpu")
 
 
+def test_render_tensors_of_a_stack_is_each_view_rendered_alone():
+    """Views marched together (rays of several views in one chunk, a K per view or one for all) give what each
+    view gives alone; K and poses that do not pair up are refused."""
+    model = make_model()
+    c_mm, _ = sphere_mm()
+    W, H = 20, 16
+    Ks = np.stack([make_K(30.0, 31.0, 9.5, 7.5), make_K(26.0, 26.0, 10.0, 8.0), make_K(33.0, 32.0, 9.0, 8.5)])
+    Ts = np.stack([look_at(c_mm + off, c_mm) for off in ([150.0, -90.0, 60.0], [-80, 140, 30], [20, 30, -170])])
+    stack = model.render_tensors(Ks, Ts, W, H, chunk_rays=700, surface="median")
+    assert stack["rgb"].shape == (3, H, W, 3) and stack["depth"].shape == (3, H, W)
+    for i in range(3):
+        one = model.render_tensors(Ks[i], Ts[i], W, H, surface="median")
+        assert one["depth"].shape == (H, W) and one["mask"].any()
+        for k in ("rgb", "mask", "depth", "xyz"):
+            torch.testing.assert_close(stack[k][i], one[k], atol=1e-4, rtol=1e-5, msg=k)
+    shared = model.render_tensors(Ks[1], Ts, W, H)
+    torch.testing.assert_close(shared["depth"][1], model.render_tensors(Ks[1], Ts[1], W, H)["depth"])
+    with pytest.raises(ValueError, match="3 poses but K"):
+        model.render_tensors(Ks[:2], Ts, W, H)
+
+
 def test_templates_from_nerf_match_per_view_renders():
     """The template writer's device-side NOCS / masking equals the definition on render()'s host arrays (of the
     templates' surface, the median termination depth)."""
