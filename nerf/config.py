@@ -124,7 +124,7 @@ class NerfConfig:
     keep_checkpoints: int = 2
 
     # inference
-    render_chunk_rays: int = 2**18
+    render_chunk_rays: int = 3 * 2**18  # rays marched per render call; small views are stacked up to it
     frame_resolution: int = 128  # density grid of estimate_object_frame
 
     extra: dict = field(default_factory=dict)  # free-form notes carried into checkpoints

@@ -17,7 +17,7 @@ from opformer_mf.nocs import ObjectFrame
 from opformer_mf.templates.template_set import TemplateSet
 from opformer_mf.templates.views import template_cameras
 
-__all__ = ["templates_from_nerf", "render_views"]
+__all__ = ["templates_from_nerf", "render_views", "views_per_call"]
 
 
 SURFACE = "median"  # which termination depth templates (and their quality report) hold; see the module notes
@@ -26,11 +26,21 @@ SURFACE = "median"  # which termination depth templates (and their quality repor
 def render_views(model, K: np.ndarray, poses: np.ndarray, width: int, height: int, progress: bool = False,
                  desc: str = "render") -> dict[str, np.ndarray]:
     """Render the NeRF at poses [N, 4, 4] (K [3, 3] or [N, 3, 3]): stacked rgb, mask, depth (mm), xyz (mm), with
-    the templates' surface (``SURFACE``)."""
+    the templates' surface (``SURFACE``), as many views per render call as fit in one chunk (``views_per_call``)."""
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(poses), 3, 3))
-    outs = [model.render(K[i], poses[i], width, height, surface=SURFACE)
-            for i in tqdm(range(len(poses)), desc=desc, unit="view", disable=not progress)]  # fmt: skip
-    return {k: np.stack([o[k] for o in outs]) for k in ("rgb", "mask", "depth", "xyz")}
+    per_call = views_per_call(model, width, height)
+    outs: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "mask", "depth", "xyz")}
+    for s in tqdm(range(0, len(poses), per_call), desc=desc, unit="call", disable=not progress):
+        r = model.render_tensors(K[s : s + per_call], poses[s : s + per_call], width, height, surface=SURFACE)
+        for k in outs:
+            outs[k].append(r[k].cpu().numpy())
+    return {k: np.concatenate(v) for k, v in outs.items()}
+
+
+def views_per_call(model, width: int, height: int) -> int:
+    """How many views of width x height one render call marches together: as many as fit in the model's
+    ``render_chunk_rays`` (at least one). Fewer, larger calls cost fewer marching rounds, each a host sync."""
+    return max(1, int(model.config.render_chunk_rays) // (width * height))
 
 
 def templates_from_nerf(model, obj_id: int = 1, level: int = 1, size: int = 420, frame: ObjectFrame | None = None,
@@ -43,10 +53,9 @@ def templates_from_nerf(model, obj_id: int = 1, level: int = 1, size: int = 420,
     rgb = np.empty((n, size, size, 3), np.uint8)
     depth = np.empty((n, size, size), np.float32)
     nocs = np.empty((n, size, size, 3), np.float32)
-    # NOCS, masking and the black background on the model's device, a stack of templates per render call (as many
-    # as fit in one chunk of the model's render_chunk_rays, at least one): the host only receives the final arrays
-    # (on the host these passes cost seconds for 162 templates at 420 px, in float64 temporaries)
-    per_call = max(1, model.config.render_chunk_rays // (size * size))
+    # NOCS, masking and the black background on the model's device, a stack of templates per render call: the host
+    # only receives the final arrays (on the host these passes cost seconds for 162 templates at 420 px)
+    per_call = views_per_call(model, size, size)
     centre, scale = None, 1.0 / (2.0 * frame.radius)
     bar = tqdm(total=n, desc="templates", unit="view", disable=not progress)
     for s in range(0, n, per_call):
