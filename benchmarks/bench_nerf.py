@@ -28,7 +28,8 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
    sampler on the same rays as ours) and, last, a curve with it.
 
 Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
-for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--curve-specs fast:on fast:off
+for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--pose-noise 0.3 2`` turns and moves
+every onboarding pose as an estimated camera is off; ``--curve-specs fast:on fast:off
 default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
 ``opformer-mf onboard`` from the shell to its last file (quality.json) on an empty Triton cache (``+opencv``: K
 restated first), first of all sections, and reports its stages: start (process start and imports, what the stages
@@ -161,6 +162,7 @@ def settings(args) -> dict:
     if args.views:
         s.update(n_up=(args.views + 1) // 2, n_down=args.views // 2)
     s["outside"] = bool(args.outside)
+    s["pose_noise"] = list(args.pose_noise) if args.pose_noise else None
     return s
 
 
@@ -202,6 +204,23 @@ def state_corner_convention(root: Path) -> None:
         cam_file.write_text(json.dumps(cams))
 
 
+def perturb_onboarding_poses(root: Path, deg: float, mm: float, seed: int = 1) -> None:
+    """Every onboarding view's pose (``onboarding_static/*/scene_gt.json``) turned by ``deg`` and moved by ``mm`` in
+    its camera frame (``geometry.perturb_poses``), as an estimated camera is off; the held-out truth stays exact."""
+    from opformer_mf.geometry import perturb_poses
+
+    rng = np.random.default_rng(seed)
+    for gt_file in sorted((root / "onboarding_static").rglob("scene_gt.json")):
+        gt = json.loads(gt_file.read_text())
+        for entries in gt.values():
+            for e in entries:
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = np.reshape(e["cam_R_m2c"], (3, 3)), e["cam_t_m2c"]
+                P = perturb_poses(T, deg, mm, rng)[0]
+                e["cam_R_m2c"], e["cam_t_m2c"] = P[:3, :3].reshape(-1).tolist(), P[:3, 3].tolist()
+        gt_file.write_text(json.dumps(gt))
+
+
 def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     """The project's own capture, or with ``s["outside"]`` one it did not make: headlight shading and K stated in
     the other pixel-centre convention (read as OpenCV's, as the CLI does for BOP folders)."""
@@ -222,6 +241,8 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
             renderer.close()
     if s.get("outside"):
         state_corner_convention(root)
+    if s.get("pose_noise"):
+        perturb_onboarding_poses(root, *s["pose_noise"])
     t1 = time.perf_counter()
     views = read_bop_onboarding(root / "onboarding_static", 1)
     held = HeldOut.from_synthetic_capture(root)
@@ -229,7 +250,7 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     info = {"views": len(views), "size": s["size"], "heldout": len(held.views), "diameter_mm": cap.diameter,
             "mesh_faces": int(len(mesh.faces)), "generate_s": t1 - t0, "read_s": t2 - t1,
             "fg_fraction": float(np.mean([m.mean() for m in views.masks])), "outside": bool(s.get("outside")),
-            "root": str(root)}  # fmt: skip
+            "pose_noise_deg_mm": s.get("pose_noise"), "root": str(root)}  # fmt: skip
     return views, held, info
 
 
@@ -857,13 +878,16 @@ def parse_variant(text: str) -> dict:
 
 
 def plot_title(results: dict) -> str:
-    """``"<GPU or device>: <views> views + <held-out> held-out at <size> px[, headlight, K half a pixel off]"``, from
-    a bench_nerf JSON's ``env`` and ``capture``."""
+    """``"<GPU or device>: <views> views + <held-out> held-out at <size> px[, headlight, K half a pixel off][, poses
+    off by ...]"``, from a bench_nerf JSON's ``env`` and ``capture``."""
     env, cap = results.get("env") or {}, results.get("capture") or {}
     title = str(env.get("gpu") or env.get("device") or "unknown device")
     if cap:
         title += f": capture of {cap.get('views')} views + {cap.get('heldout')} held-out at {cap.get('size')} px"
         title += ", headlight, K half a pixel off" if cap.get("outside") else ""
+        if cap.get("pose_noise_deg_mm"):
+            deg, mm = cap["pose_noise_deg_mm"]
+            title += f", poses off by {deg:g} deg / {mm:g} mm"
     return title
 
 
@@ -968,6 +992,9 @@ def main() -> int:
     ap.add_argument("--outside", action="store_true",
                     help="a capture the project's generator does not make as such: headlight shading and K stated "
                          "with pixel centres at (u + 0.5, v + 0.5), read as OpenCV's")  # fmt: skip
+    ap.add_argument("--pose-noise", type=float, nargs=2, default=None, metavar=("DEG", "MM"),
+                    help="turn every onboarding pose by DEG and move it by MM in its camera frame (an estimated "
+                         "camera's error, e.g. 0.3 2); the held-out truth stays exact")  # fmt: skip
     ap.add_argument("--views", type=int, default=None, help="onboarding views (half up, half down; default 100)")
     ap.add_argument("--curve-specs", nargs="+", default=None, metavar="PRESET[:on|off][@CAP]",
                     help="curves of presets at their own budget (steps), camera refinement on / off, e.g. fast:on "
@@ -1090,9 +1117,9 @@ def main() -> int:
         before = [q for q in c["points"] if q["seconds"] <= t * 1.05]
         return before[-1]["psnr"] if before else -1.0
 
-    ob_preset = args.onboard_preset or (max(curves, key=lambda k: psnr_at(curves[k], min(10.0, curve_s)))
-                                        if curves else presets[0])  # fmt: skip
-    t32 = curves.get(ob_preset, {}).get("time_to_target_s")
+    best = max(curves, key=lambda k: psnr_at(curves[k], min(10.0, curve_s))) if curves else None
+    ob_preset = args.onboard_preset or (curves[best]["preset"] if best else presets[0])  # a spec's preset
+    t32 = curves.get(args.onboard_preset or best, {}).get("time_to_target_s")
     todo = sorted(set(budgets))
     extra = [] if t32 is None or not todo else [float(math.ceil(t32))]  # its own schedule: likely >= 32 dB there
     todo += [b for b in extra if b not in todo]

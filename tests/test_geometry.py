@@ -107,3 +107,18 @@ def test_invert_pose_and_check_pose_errors():
     bad[1, 3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         check_pose(bad)
+
+
+def test_perturb_poses_turns_and_moves_each_camera_by_the_stated_amounts():
+    from opformer_mf.geometry import perturb_poses, rotation_angle_deg
+
+    rng = np.random.default_rng(0)
+    T = np.stack([look_at(rng.normal(size=3) * 300, np.zeros(3)) for _ in range(5)])
+    P = perturb_poses(T, 0.3, 2.0, np.random.default_rng(1))
+    assert P.shape == T.shape and not np.shares_memory(P, T)
+    for a, b in zip(T, P):
+        check_pose(b)
+        assert abs(rotation_angle_deg(a[:3, :3], b[:3, :3]) - 0.3) < 1e-9
+        dR = b[:3, :3] @ a[:3, :3].T
+        assert abs(np.linalg.norm(b[:3, 3] - dR @ a[:3, 3]) - 2.0) < 1e-9
+    np.testing.assert_array_equal(P, perturb_poses(T, 0.3, 2.0, np.random.default_rng(1)))

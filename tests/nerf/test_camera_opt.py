@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from nerf_synthetic import make_views
+from opformer_mf.geometry import perturb_poses
 from opformer_mf.nerf import NerfConfig, train_nerf
 from opformer_mf.nerf.camera_opt import CameraCorrection, exp_so3
 from opformer_mf.nerf.rays import Cameras
@@ -204,13 +205,7 @@ def test_noisy_poses_are_refined(capture, clean_psnr):
 
     root, held = capture
     views = read_bop_onboarding(root, 1)
-    rng = np.random.default_rng(1)
-    noisy = views.T_cam_from_obj.copy()
-    for T in noisy:  # 0.3 deg about a random axis and 2 mm in a random direction, in the camera frame
-        ax = rng.normal(size=3)
-        R = cv2.Rodrigues(ax / np.linalg.norm(ax) * np.deg2rad(0.3))[0]
-        d = rng.normal(size=3)
-        T[:3, :3], T[:3, 3] = R @ T[:3, :3], R @ T[:3, 3] + 2.0 * d / np.linalg.norm(d)
+    noisy = perturb_poses(views.T_cam_from_obj, 0.3, 2.0, np.random.default_rng(1))  # in the camera frame
     bad = copy.copy(views)
     bad.T_cam_from_obj = noisy
     bad.poses_estimated = True  # as an SfM reader says: refinement on by default ("auto")

@@ -1,4 +1,4 @@
-"""``benchmarks/bench_nerf.py --replot``: a saved bench_nerf.json drawn again as psnr_vs_time.png, nothing run."""
+"""`benchmarks/bench_nerf.py`: `--replot` (a saved bench_nerf.json drawn again, nothing run) and the capture's pose noise."""
 
 from __future__ import annotations
 
@@ -70,3 +70,20 @@ def test_replot_refuses_a_json_with_nothing_to_draw(tmp_path, monkeypatch):
     assert not (tmp_path / "out" / "psnr_vs_time.png").exists()
     with pytest.raises(SystemExit, match="missing.json"):
         _replot(mod, monkeypatch, tmp_path / "missing.json", tmp_path / "out")
+
+
+def test_pose_noise_turns_and_moves_the_onboarding_poses_only(tmp_path):
+    from opformer_mf.geometry import look_at, rotation_angle_deg
+
+    T = look_at(np.array([250.0, -100.0, 120.0]), np.zeros(3))
+    entry = [{"obj_id": 1, "cam_R_m2c": T[:3, :3].reshape(-1).tolist(), "cam_t_m2c": T[:3, 3].tolist()}]
+    for part in ("onboarding_static/obj_000001_up", "heldout"):
+        (tmp_path / part).mkdir(parents=True)
+        (tmp_path / part / "scene_gt.json").write_text(json.dumps({"0": entry, "1": entry}))
+    _bench_nerf().perturb_onboarding_poses(tmp_path, 0.3, 2.0)
+    moved = json.loads((tmp_path / "onboarding_static/obj_000001_up/scene_gt.json").read_text())
+    Rs = [np.reshape(moved[k][0]["cam_R_m2c"], (3, 3)) for k in ("0", "1")]
+    for R in Rs:
+        assert abs(rotation_angle_deg(R, T[:3, :3]) - 0.3) < 1e-6
+    assert rotation_angle_deg(Rs[0], Rs[1]) > 1e-3  # each view its own error
+    assert json.loads((tmp_path / "heldout" / "scene_gt.json").read_text()) == {"0": entry, "1": entry}
