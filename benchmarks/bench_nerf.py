@@ -29,7 +29,8 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
 
 Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
 for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--pose-noise 0.3 2`` turns and moves
-every onboarding pose as an estimated camera is off; ``--curve-specs fast:on fast:off
+every onboarding pose as an estimated camera is off; ``--object-span 0.2 0.3`` makes the object small in the frame;
+``--curve-specs fast:on fast:off
 default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
 ``opformer-mf onboard`` from the shell to its last file (quality.json) on an empty Triton cache (``+opencv``: K
 restated first), first of all sections, and reports its stages: start (process start and imports, what the stages
@@ -163,6 +164,7 @@ def settings(args) -> dict:
         s.update(n_up=(args.views + 1) // 2, n_down=args.views // 2)
     s["outside"] = bool(args.outside)
     s["pose_noise"] = list(args.pose_noise) if args.pose_noise else None
+    s["span"] = list(args.object_span) if args.object_span else None
     return s
 
 
@@ -235,7 +237,7 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     try:
         cap = make_synthetic_capture(mesh, root, obj_id=1, n_up=s["n_up"], n_down=s["n_down"], width=s["size"],
                                      height=s["size"], n_heldout=s["n_heldout"], seed=0, overwrite=True,
-                                     renderer=renderer)  # fmt: skip
+                                     renderer=renderer, span=s.get("span") or (0.5, 0.78))  # fmt: skip
     finally:
         if renderer is not None:
             renderer.close()
@@ -250,7 +252,7 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     info = {"views": len(views), "size": s["size"], "heldout": len(held.views), "diameter_mm": cap.diameter,
             "mesh_faces": int(len(mesh.faces)), "generate_s": t1 - t0, "read_s": t2 - t1,
             "fg_fraction": float(np.mean([m.mean() for m in views.masks])), "outside": bool(s.get("outside")),
-            "pose_noise_deg_mm": s.get("pose_noise"), "root": str(root)}  # fmt: skip
+            "pose_noise_deg_mm": s.get("pose_noise"), "span": s.get("span"), "root": str(root)}  # fmt: skip
     return views, held, info
 
 
@@ -885,6 +887,8 @@ def plot_title(results: dict) -> str:
     if cap:
         title += f": capture of {cap.get('views')} views + {cap.get('heldout')} held-out at {cap.get('size')} px"
         title += ", headlight, K half a pixel off" if cap.get("outside") else ""
+        if cap.get("span"):
+            title += f", object spanning {cap['span'][0]:g}-{cap['span'][1]:g} of the frame"
         if cap.get("pose_noise_deg_mm"):
             deg, mm = cap["pose_noise_deg_mm"]
             title += f", poses off by {deg:g} deg / {mm:g} mm"
@@ -995,6 +999,9 @@ def main() -> int:
     ap.add_argument("--pose-noise", type=float, nargs=2, default=None, metavar=("DEG", "MM"),
                     help="turn every onboarding pose by DEG and move it by MM in its camera frame (an estimated "
                          "camera's error, e.g. 0.3 2); the held-out truth stays exact")  # fmt: skip
+    ap.add_argument("--object-span", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="the object's bounding sphere spans LOW..HIGH of the image's smaller side (default 0.5 "
+                         "0.78; e.g. 0.2 0.3 for a small object in the frame)")  # fmt: skip
     ap.add_argument("--views", type=int, default=None, help="onboarding views (half up, half down; default 100)")
     ap.add_argument("--curve-specs", nargs="+", default=None, metavar="PRESET[:on|off][@CAP]",
                     help="curves of presets at their own budget (steps), camera refinement on / off, e.g. fast:on "

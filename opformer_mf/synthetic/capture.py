@@ -244,22 +244,27 @@ def _write_models(models_dir: Path, mesh: Mesh, obj_id: int) -> None:
 def make_synthetic_capture(mesh: Mesh, out_dir: str | os.PathLike, obj_id: int = 1, n_up: int = 50, n_down: int = 50,
                            width: int = 640, height: int = 480, n_heldout: int = 8, seed: int = 0,
                            background="random", hfov_deg: float = 60.0, overwrite: bool = False,
-                           renderer: Renderer | None = None) -> SyntheticCapture:
+                           renderer: Renderer | None = None, span: tuple[float, float] = (0.5, 0.78)
+                           ) -> SyntheticCapture:
     """Render ``mesh`` (mm) as a BOP model-free onboarding capture plus held-out ground truth under ``out_dir``.
 
     ``background``: "random" (a different clutter image per view), "black", "white", an RGB triple, or None (black).
-    The camera distance makes the object's bounding sphere span 50-78% of the image's smaller side, so the object
-    itself spans roughly 40-70% (less for elongated or boxy shapes, whose sphere is loose). Raises if a view does not
-    see the whole object; nothing is left under ``out_dir`` then.
+    The camera distance makes the object's bounding sphere span ``span`` (default 50-78%) of the image's smaller
+    side, so the object itself spans roughly 40-70% (less for elongated or boxy shapes, whose sphere is loose); a
+    smaller span gives a small object in the frame. Raises if a view does not see the whole object; nothing is left
+    under ``out_dir`` then.
     """
     if n_up < 1 or n_down < 0 or n_heldout < 0:
         raise ValueError(f"need n_up >= 1, n_down >= 0, n_heldout >= 0; got {n_up}, {n_down}, {n_heldout}")
+    span = (float(span[0]), float(span[1]))
+    if not 0.0 < span[0] <= span[1] < 1.0:
+        raise ValueError(f"span must satisfy 0 < low <= high < 1 (of the image's smaller side), got {span}")
     rng = np.random.default_rng(seed)
     frame = object_frame_from_points(mesh.vertices)
     K = phone_K(width, height, hfov_deg)
-    T_up = capture_cameras(rng, n_up, frame, K, width, height, hemisphere=1)
-    T_down = capture_cameras(rng, n_down, frame, K, width, height, hemisphere=-1)
-    T_held = _heldout_cameras(rng, n_heldout, frame, K, width, height)
+    T_up = capture_cameras(rng, n_up, frame, K, width, height, hemisphere=1, span=span)
+    T_down = capture_cameras(rng, n_down, frame, K, width, height, hemisphere=-1, span=span)
+    T_held = _heldout_cameras(rng, n_heldout, frame, K, width, height, span=span)
     lo, hi = mesh.bbox()
     # Table frames (world z up, table at z = 0): upright, and flipped about the object's x axis. Only written as
     # cam_R_w2c / cam_t_w2c, as BOP does; the object-frame poses are the ground truth.

@@ -127,3 +127,13 @@ def test_failures_leave_no_output(tmp_path, renderer, mesh, capture):
         make_synthetic_capture(mesh, out, n_up=2, n_down=0, width=W, height=H, n_heldout=0, background="plaid",
                                renderer=renderer)  # fmt: skip
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_a_smaller_span_puts_a_smaller_object_in_the_frame(tmp_path, renderer, mesh, capture):
+    small = make_synthetic_capture(mesh, tmp_path / "small", obj_id=OBJ, n_up=4, n_down=0, width=W, height=H,
+                                   n_heldout=0, seed=1, renderer=renderer, span=(0.25, 0.3))  # fmt: skip
+    area = read_bop_onboarding(small.root, OBJ).masks.mean()
+    assert 0 < area < 0.5 * read_bop_onboarding(capture.root, OBJ).masks.mean()
+    with pytest.raises(ValueError, match="span must satisfy"):
+        make_synthetic_capture(mesh, tmp_path / "bad", n_up=2, width=W, height=H, renderer=renderer, span=(0.8, 0.5))
+    assert not (tmp_path / "bad").exists()
