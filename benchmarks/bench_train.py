@@ -3,6 +3,7 @@
     python benchmarks/bench_train.py                      # small preset, 224 px, K = 8, batch 8, auto device
     python benchmarks/bench_train.py --preset tiny --size 112 --batch 4 --templates 4 --device cpu
     python benchmarks/bench_train.py --data DIR           # also time the real DataLoader on a data folder
+    python benchmarks/bench_train.py --skip gen train --data DIR --loader-workers 12 6   # the loader alone
     python benchmarks/bench_train.py --skip gen --profile 10 [--data DIR]   # per-stage times of 10 steps
 
 What is timed:
@@ -13,7 +14,9 @@ What is timed:
 * ``train``: full optimizer steps (backbone + adapter on B x (K + 1) images, batched encoder + decoder, batched loss
   on the output layers, backward, AdamW; no host sync inside the timed loop) on synthetic batches already on the
   device, after 2 warm-up steps; bf16 autocast on CUDA. Also the peak GPU memory.
-* ``loader`` (with ``--data``): items/s of ``ShardedTrainingSet`` through a DataLoader with ``--workers`` workers.
+* ``loader`` (with ``--data``): batches/s of the DataLoader ``train`` builds (``ShardedTrainingSet``, pinned, copied
+  to the device) alone, per worker count (``--loader-workers 12 6``), against which the training step rate tells
+  whether training waits on its data.
 * ``--profile N``: N more steps, each stage timed with a device sync at its end (so their sum exceeds the unprofiled
   step time, which overlaps them): data wait (``next`` on the DataLoader of ``--data``, pinned memory on CUDA; without
   ``--data`` a prepared CPU batch), h2d (non-blocking copies), forward (backbone + encoder + decoder + targets), loss,
@@ -116,13 +119,7 @@ def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: i
 
     pin = device.type == "cuda"
     if data_dir:
-        from torch.utils.data import DataLoader
-
-        from opformer_mf.estimator.training.datasets import ItemConfig, ShardedTrainingSet
-
-        ds = ShardedTrainingSet(data_dir, ItemConfig(templates_per_step=k))
-        kw = {"persistent_workers": True, "prefetch_factor": 4} if workers > 0 else {}
-        it = iter(DataLoader(ds, batch_size=batch, num_workers=workers, pin_memory=pin, **kw))
+        it = iter(training_loader(data_dir, batch, k, workers, device))
         next(it)  # worker start-up
         source = lambda: next(it)  # noqa: E731
     else:
@@ -213,20 +210,39 @@ def bench_gen(size: int, n_images: int, egl_device: int) -> dict[str, float]:
             "templates_162_s": t_tmpl, "gl": gl}  # fmt: skip
 
 
-def bench_loader(data: str, batch: int, k: int, workers: int, n_batches: int) -> dict[str, float]:
-    from torch.utils.data import DataLoader
+def training_loader(data: str, batch: int, k: int, workers: int, device: torch.device):
+    """The DataLoader ``train`` builds on a data folder (the same workers, prefetch and pinning)."""
+    from opformer_mf.estimator.training.config import TrainConfig
+    from opformer_mf.estimator.training.loop import _make_loader
 
-    from opformer_mf.estimator.training.datasets import ItemConfig, ShardedTrainingSet
+    cfg = TrainConfig(data=str(data), batch=batch, templates_per_step=k, workers=workers)
+    return _make_loader(cfg, seed=0, device=device)[0]
 
-    ds = ShardedTrainingSet(data, ItemConfig(templates_per_step=k))
-    dl = DataLoader(ds, batch_size=batch, num_workers=workers, persistent_workers=workers > 0)
-    it = iter(dl)
-    next(it)
-    t0 = time.perf_counter()
-    for _ in range(n_batches):
-        next(it)
-    dt = time.perf_counter() - t0
-    return {"loader_samples_per_s": n_batches * batch / dt}
+
+def bench_loader(data: str, batch: int, k: int, workers: list[int], device: torch.device, seconds: float = 10.0,
+                 warmup: int = 10) -> dict[str, object]:
+    """Batches per second of the training DataLoader alone, per worker count, copied to ``device`` as in training
+    (after ``warmup`` batches: workers start, shards enter the page cache). If training runs at this rate, it waits
+    on the loader and a larger network costs no training time."""
+    rows = []
+    for w in workers:
+        it = iter(training_loader(data, batch, k, w, device))
+        for _ in range(warmup):
+            next(it)
+        n, nbytes, t0 = 0, 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            b = {key: v.to(device, non_blocking=True) for key, v in next(it).items()}
+            nbytes += sum(v.numel() * v.element_size() for v in b.values())
+            n += 1
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        dt = time.perf_counter() - t0
+        del it
+        rows.append({"workers": w, "batches_per_s": n / dt, "samples_per_s": n * batch / dt,
+                     "MB_per_batch": nbytes / max(n, 1) / 2**20})  # fmt: skip
+        print(f"  loader, {w} workers: {n / dt:.1f} batches/s ({n * batch / dt:.0f} samples/s)", flush=True)
+    best = max(rows, key=lambda r: r["samples_per_s"])
+    return {"loader_samples_per_s": best["samples_per_s"], "loader": rows}
 
 
 def main() -> None:
@@ -244,7 +260,11 @@ def main() -> None:
     p.add_argument("--no-batched", action="store_true", help="per-sample encoder / decoder (reference path)")
     p.add_argument("--egl-device", type=int, default=0)
     p.add_argument("--data", default=None, help="data folder: also time the DataLoader")
-    p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1))
+    p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1),
+                   help="DataLoader workers of the --profile steps' loader")
+    p.add_argument("--loader-workers", type=int, nargs="+", default=None,
+                   help="with --data: time the training DataLoader alone at these worker counts (default --workers)")
+    p.add_argument("--loader-seconds", type=float, default=10.0, help="timed seconds per loader worker count")
     p.add_argument("--skip", nargs="*", default=[], choices=("gen", "train"))
     p.add_argument("--profile", type=int, default=0, metavar="N", help="time the stages of N more training steps "
                    "(data wait, h2d, forward, loss, backward, optimizer); with --data the data come from its loader")
@@ -269,7 +289,8 @@ def main() -> None:
         res.update(pad_heads=not args.no_pad_heads)
         res.update(loss_layers=args.loss_layers, batched=not args.no_batched)
     if args.data:
-        res.update(bench_loader(args.data, args.batch, args.templates, args.workers, 10))
+        res.update(bench_loader(args.data, args.batch, args.templates, args.loader_workers or [args.workers], dev,
+                                args.loader_seconds))  # fmt: skip
     print(f"device: {name}   preset {args.preset}, {args.size} px, batch {args.batch}, K {args.templates}, amp {amp}")
     for k_, v in res.items():
         if isinstance(v, float):
