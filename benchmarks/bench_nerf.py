@@ -28,7 +28,8 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
    sampler on the same rays as ours) and, last, a curve with it.
 
 Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
-for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off); ``--pose-noise 0.3 2`` turns and moves
+for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off; ``--k-convention opencv`` states it right,
+the clean reference); ``--pose-noise 0.3 2`` turns and moves
 every onboarding pose as an estimated camera is off; ``--object-span 0.2 0.3`` makes the object small in the frame;
 ``--curve-specs fast:on fast:off
 default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
@@ -163,6 +164,7 @@ def settings(args) -> dict:
     if args.views:
         s.update(n_up=(args.views + 1) // 2, n_down=args.views // 2)
     s["outside"] = bool(args.outside)
+    s["k_convention"] = args.k_convention
     s["pose_noise"] = list(args.pose_noise) if args.pose_noise else None
     s["span"] = list(args.object_span) if args.object_span else None
     return s
@@ -241,7 +243,7 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     finally:
         if renderer is not None:
             renderer.close()
-    if s.get("outside"):
+    if s.get("outside") and s.get("k_convention", "corner") == "corner":
         state_corner_convention(root)
     if s.get("pose_noise"):
         perturb_onboarding_poses(root, *s["pose_noise"])
@@ -252,6 +254,7 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
     info = {"views": len(views), "size": s["size"], "heldout": len(held.views), "diameter_mm": cap.diameter,
             "mesh_faces": int(len(mesh.faces)), "generate_s": t1 - t0, "read_s": t2 - t1,
             "fg_fraction": float(np.mean([m.mean() for m in views.masks])), "outside": bool(s.get("outside")),
+            "k_convention": s.get("k_convention", "corner") if s.get("outside") else "opencv",
             "pose_noise_deg_mm": s.get("pose_noise"), "span": s.get("span"), "root": str(root)}  # fmt: skip
     return views, held, info
 
@@ -438,8 +441,10 @@ def run_cli_onboard(root: Path, work: Path, preset: str, seconds: float, s: dict
                     warmup: bool = True) -> dict:
     """``opformer-mf onboard`` as a user runs it, timed from the shell to its exit (every file written): read the
     capture, set up, compile, train, templates, write. ``restate_opencv``: on a copy whose K is restated for
-    OpenCV's centres (what ``--pixel-center corner`` does). ``warmup=False``: without the warm-up thread."""
+    OpenCV's centres (what ``--pixel-center corner`` does; nothing to do where the K is stated right already).
+    ``warmup=False``: without the warm-up thread."""
     src = root
+    restate_opencv = restate_opencv and bool(s.get("outside")) and s.get("k_convention", "corner") == "corner"
     if restate_opencv:
         src = work / "capture_opencv"
         shutil.rmtree(src, ignore_errors=True)
@@ -886,7 +891,8 @@ def plot_title(results: dict) -> str:
     title = str(env.get("gpu") or env.get("device") or "unknown device")
     if cap:
         title += f": capture of {cap.get('views')} views + {cap.get('heldout')} held-out at {cap.get('size')} px"
-        title += ", headlight, K half a pixel off" if cap.get("outside") else ""
+        if cap.get("outside"):
+            title += ", headlight" + (", K half a pixel off" if cap.get("k_convention", "corner") == "corner" else "")
         if cap.get("span"):
             title += f", object spanning {cap['span'][0]:g}-{cap['span'][1]:g} of the frame"
         if cap.get("pose_noise_deg_mm"):
@@ -999,6 +1005,10 @@ def main() -> int:
     ap.add_argument("--pose-noise", type=float, nargs=2, default=None, metavar=("DEG", "MM"),
                     help="turn every onboarding pose by DEG and move it by MM in its camera frame (an estimated "
                          "camera's error, e.g. 0.3 2); the held-out truth stays exact")  # fmt: skip
+    ap.add_argument("--k-convention", choices=("corner", "opencv"), default="corner",
+                    help="with --outside: the pixel centres the capture's cam_K is stated for. corner (default): "
+                         "(u + 0.5, v + 0.5), read as OpenCV's, so half a pixel off; opencv: stated right, the "
+                         "clean reference for camera refinement's check")  # fmt: skip
     ap.add_argument("--object-span", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                     help="the object's bounding sphere spans LOW..HIGH of the image's smaller side (default 0.5 "
                          "0.78; e.g. 0.2 0.3 for a small object in the frame)")  # fmt: skip
