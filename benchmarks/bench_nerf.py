@@ -29,13 +29,12 @@ directory. Sections, in order (the JSON is rewritten after each, so a run cut sh
 
 Issue 24 (a capture the generator does not make as such): ``--outside`` renders it with a headlight and states its K
 for pixel centres at (u + 0.5, v + 0.5), read as OpenCV's (half a pixel off; ``--k-convention opencv`` states it right,
-the clean reference); ``--pose-noise 0.3 2`` turns and moves
-every onboarding pose as an estimated camera is off; ``--object-span 0.2 0.3`` makes the object small in the frame;
-``--curve-specs fast:on fast:off
-default:on@90`` trains presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times
-``opformer-mf onboard`` from the shell to its last file (quality.json) on an empty Triton cache (``+opencv``: K
-restated first), first of all sections, and reports its stages: start (process start and imports, what the stages
-do not hold), quality.json's stages, the set-up's parts, the warm-up thread's, and the exit after the last file.
+the clean reference); ``--pose-noise 0.3 2`` turns and moves every onboarding pose as an estimated camera is off;
+``--object-span 0.2 0.3`` makes the object small in the frame; ``--curve-specs fast:on fast:off default:on@90`` trains
+presets at their own budget with camera refinement on / off; ``--cli-onboard fast@20`` times ``opformer-mf onboard``
+from the shell to its last file (quality.json) on an empty Triton cache (``+opencv``: K restated first), first of all
+sections, and reports its stages: start (process start and imports, what the stages do not hold), quality.json's
+stages, the set-up's parts, the warm-up thread's, and the exit after the last file.
 
 Writes four files to OUT: bench_nerf.json, psnr_vs_time.png (held-out PSNR against training seconds, a line per
 curve, stars for the onboarding runs), heldout.png (the best onboarding run's held-out GT | NeRF | depths | error)
