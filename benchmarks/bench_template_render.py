@@ -29,6 +29,7 @@ def main() -> int:
     ap.add_argument("--device", default="auto")
     args = ap.parse_args()
 
+    from opformer_mf.files import atomic_write_json
     from opformer_mf.nerf import NerfModel
     from opformer_mf.templates.views import template_cameras
 
@@ -65,7 +66,7 @@ def main() -> int:
     env = {"device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu", "torch": torch.__version__}
     args.out.mkdir(parents=True, exist_ok=True)
     res = {"env": env, "templates": len(poses), "size": args.size, "rows": rows}
-    (args.out / "bench_template_render.json").write_text(json.dumps(res, indent=1))
+    atomic_write_json(args.out / "bench_template_render.json", res)
     best = min(rows, key=lambda r: r["seconds"])
     print(f"{len(poses)} templates at {args.size} px on {env['device']}: "
           + ", ".join(f"stack {r['stack']} {r['seconds']:.2f} s" for r in rows) + f"; fastest stack {best['stack']}")
