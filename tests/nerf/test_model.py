@@ -152,6 +152,32 @@ def test_templates_from_nerf_match_per_view_renders():
         assert ts.nocs[i][~m].max() == 0 and 0.0 < ts.nocs[i][m].min() and ts.nocs[i][m].max() < 1.0
 
 
+def test_templates_go_on_with_smaller_stacks_when_the_device_runs_out_of_memory(monkeypatch, caplog):
+    """A stack of views that does not fit is rendered again in halves (down to one view a call), with a warning;
+    the templates are the ones a run with enough memory writes."""
+    from opformer_mf.templates.from_nerf import templates_from_nerf, views_per_call
+
+    model = make_model()
+    c_mm, r_mm = sphere_mm()
+    frame = ObjectFrame(center=c_mm, radius=r_mm * 1.05)
+    want = templates_from_nerf(model, level=0, size=28, frame=frame, progress=False)
+    assert views_per_call(model, 28, 28) >= 4
+    real, calls = model.render_tensors, []
+
+    def small_device(K, T, *a, **kw):
+        calls.append(len(T))
+        if len(T) > 2:
+            raise torch.OutOfMemoryError("CUDA out of memory (simulated)")
+        return real(K, T, *a, **kw)
+
+    monkeypatch.setattr(model, "render_tensors", small_device)
+    got = templates_from_nerf(model, level=0, size=28, frame=frame, progress=False)
+    np.testing.assert_array_equal(got.depth, want.depth)
+    np.testing.assert_array_equal(got.rgb, want.rgb)
+    assert max(calls[-3:]) <= 2 and sum(c for c in calls if c <= 2) == 12
+    assert "out of device memory" in caplog.text
+
+
 def test_object_frame_check_warns_on_few_steps_and_a_radius_far_from_the_hull():
     from opformer_mf.nerf import NerfConfig, NerfModel
     from opformer_mf.nocs import ObjectFrame
