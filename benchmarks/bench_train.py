@@ -62,12 +62,12 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
                 compile_: bool, loss_layers: str = "each", batched: bool = True, profile: int = 0,
                 data_dir: str | None = None, workers: int = 0, profile_ops: bool = False, sync_debug: bool = False,
                 pad_heads: bool = True) -> dict[str, float]:  # fmt: skip
+    from opformer_mf.estimator import model as model_mod
     from opformer_mf.estimator.model import count_parameters
-    from opformer_mf.estimator.training import step as step_mod
     from opformer_mf.estimator.training.loop import TrainConfig, TrainStep, build_model
     from opformer_mf.estimator.training.state import make_optimizer
 
-    step_mod.PAD_HEADS_ON_CUDA = pad_heads
+    model_mod.PAD_HEADS_ON_CUDA = pad_heads
 
     cfg = TrainConfig(data="", model_preset=preset, batch=batch, templates_per_step=k, loss_layers=loss_layers)
     model = build_model(cfg, size).to(device).train()
@@ -272,7 +272,7 @@ def main() -> None:
     p.add_argument("--sync-debug", action="store_true", help="CUDA: warn at every host sync in the timed steps "
                    "(torch.cuda.set_sync_debug_mode); the step should print none")
     p.add_argument("--no-pad-heads", action="store_true", help="CUDA: do not zero-pad the 36-wide attention heads of "
-                   "the small preset to 40 (train.PAD_HEADS_ON_CUDA), i.e. let SDPA pick its kernel for 36")
+                   "the small preset to 40 (estimator.model.PAD_HEADS_ON_CUDA), i.e. let SDPA pick its kernel for 36")
     args = p.parse_args()
     dev = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                        ("cpu" if args.device == "auto" else args.device))  # fmt: skip

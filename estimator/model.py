@@ -41,6 +41,7 @@ from .backbone import LayerFn, ViTConfig, VisionTransformer, vit_large_reg4
 from .rope import RopeTable, apply_rope, grid_positions, grid_rope_frequencies, nocs_rope_frequencies, rope_table
 
 __all__ = [
+    "PAD_HEADS_ON_CUDA",
     "Descriptors",
     "MultiHeadAttention",
     "OPFormer",
@@ -48,8 +49,16 @@ __all__ = [
     "TemplateEmbedding",
     "count_parameters",
     "decoder_step",
+    "masked_attention",
     "patchify_template_nocs",
+    "per_sample_descriptors",
 ]
+
+# Zero-pad attention heads to a multiple of 8 on CUDA in :func:`masked_attention`: SDPA's fused kernels
+# (memory-efficient, flash) need it, and the small preset's heads are 36 wide (d = 144, 4 heads), which otherwise runs
+# the unfused math path ([B, H, L, S] scores in memory, 2048 x 2048 per sample in the encoder). Exact: zero q/k
+# columns add 0 to every dot product (the scale stays 1/sqrt(36)) and the zero v columns are sliced off.
+PAD_HEADS_ON_CUDA = True
 
 
 # ------------------------------------------------------------------------------------------------------ config
@@ -584,6 +593,61 @@ class OPFormer(nn.Module):
     def trainable_state_dict(self) -> dict[str, Tensor]:
         """State dict without the frozen backbone (what training changes)."""
         return {k: v for k, v in self.state_dict().items() if not k.startswith("backbone.")}
+
+
+# ---------------------------------------------------------------------------------------- per-sample templates
+def masked_attention(attn: MultiHeadAttention, x_q: Tensor, x_kv: Tensor, rope_q=None, rope_k=None,
+                     key_mask: Tensor | None = None, pad_heads: bool | None = None) -> Tensor:  # fmt: skip
+    """``MultiHeadAttention.forward`` with a per-sample boolean ``key_mask`` [B, S] and without its emptiness check,
+    which is a host sync per call; the callers guarantee a key per sample. Same ops otherwise: q/k/v projection +
+    RoPE (``_qkv``), SDPA, output projection. pad_heads: None = on CUDA when :data:`PAD_HEADS_ON_CUDA` (see there)."""
+    q, k, v = attn._qkv(x_q, x_kv, rope_q, rope_k, None)
+    mask = None if key_mask is None else key_mask.bool()[:, None, None, :]
+    hd = q.shape[-1]
+    if pad_heads is None:
+        pad_heads = PAD_HEADS_ON_CUDA and q.is_cuda
+    if pad_heads and hd % 8:
+        extra = 8 - hd % 8
+        q, k, v = (F.pad(t, (0, extra)) for t in (q, k, v))
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=hd**-0.5)[..., :hd]
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    return attn.out_proj(out.transpose(1, 2).flatten(2))
+
+
+def per_sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,
+                           fg: Tensor) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """Template encoder + decoder for B crops with B DIFFERENT template sets at once (training: each sample its K
+    templates; refinement: each crop its own render).
+
+    ``OPFormer.encode`` / ``decode`` take one template set shared by the batch (background keys dropped with
+    ``index_select``); here each sample masks its own background keys with a boolean SDPA mask (masked keys get
+    weight exactly 0, so the result is the same up to float rounding). The block structure mirrors
+    ``EncoderBlock.forward`` / ``DecoderLayer.forward``. No host sync: every sample needs a foreground template
+    patch, which the caller guarantees.
+
+    img_tok [B, P, d], tmpl_tok [B, M, d] (adapter outputs), nocs [B, M, 3], fg [B, M] bool
+    -> (image [B, L, P, d], templates [B, L, M, d]) L2-normalised float32 of the output layers.
+    """
+    rope3 = rope_table(nocs.float(), model.freqs3d)  # [B, 1, M, Dh/2]
+    x = tmpl_tok
+    for blk in model.encoder:
+        x = blk.norm1(x + masked_attention(blk.attn, x, x, rope_q=rope3, rope_k=rope3, key_mask=fg))
+        x = blk.norm2(x + blk.ffn(x))
+    rope2 = rope_table(grid_positions(grid[0], grid[1], device=img_tok.device), model.freqs2d)
+    img, tmpl = img_tok, x.to(img_tok.dtype)
+    outs_i, outs_t = [], []
+    for li, layer in enumerate(model.decoder, start=1):
+        img = layer.norm_self(img + masked_attention(layer.self_attn, img, img, rope_q=rope2, rope_k=rope2))
+        img = layer.norm_img_to_tmpl(img + masked_attention(layer.cross_img_to_tmpl, img, tmpl, key_mask=fg))
+        tmpl = layer.norm_tmpl_to_img(tmpl + masked_attention(layer.cross_tmpl_to_img, tmpl, img))
+        if layer.has_ffn:
+            img = layer.norm_ffn_img(img + layer.ffn_img(img))
+            tmpl = layer.norm_ffn_tmpl(tmpl + layer.ffn_tmpl(tmpl))
+        if li in model.config.output_layers:
+            outs_i.append(F.normalize(img.float(), dim=-1))
+            outs_t.append(F.normalize(tmpl.float(), dim=-1))
+    return torch.stack(outs_i, dim=1), torch.stack(outs_t, dim=1)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

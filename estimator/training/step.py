@@ -2,7 +2,7 @@
 
 The crops and their K templates go through the backbone + weight adapter in ONE pass; then the template encoder over
 each sample's K x P template tokens (3D RoPE from their patch NOCS, its own background keys masked) and the two-way
-decoder with its crop, for the whole batch at once (:func:`batched_descriptors`, verified against the per-sample
+decoder with its crop, for the whole batch at once (:func:`per_sample_descriptors`, verified against the per-sample
 ``OPFormer.encode`` / ``decode`` on the first batch). The loss (``loss.opformer_loss_batched``: L1 template->image +
 L2 image->template, tau = 0.01, gamma = 1, lambda = 1, 1) is the mean over the output decoder layers, with targets
 from :mod:`.supervision`. Only foreground template patches take part; every crop patch does (the crop's background
@@ -15,44 +15,16 @@ import logging
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from opformer_mf.estimator.model import OPFormer, TemplateEmbedding
+from opformer_mf.estimator.model import OPFormer, TemplateEmbedding, per_sample_descriptors
 from opformer_mf.estimator.training.config import TrainConfig
 from opformer_mf.estimator.training.loss import opformer_loss_batched
 from opformer_mf.estimator.training.supervision import correspondence_targets
 
-__all__ = ["PAD_HEADS_ON_CUDA", "TrainStep", "batched_descriptors", "check_template_masks", "sample_descriptors"]
+__all__ = ["TrainStep", "check_template_masks", "sample_descriptors"]
 
 log = logging.getLogger(__name__)
-
-# Zero-pad attention heads to a multiple of 8 on CUDA: SDPA's fused kernels (memory-efficient, flash) need it, and the
-# small preset's heads are 36 wide (d = 144, 4 heads), which otherwise runs the unfused math path ([B, H, L, S]
-# scores in memory, 2048 x 2048 per sample in the encoder). Exact: zero q/k columns add 0 to every dot product
-# (the scale stays 1/sqrt(36)) and the zero v columns are sliced off.
-PAD_HEADS_ON_CUDA = True
-
-
-def _attend(attn: nn.Module, x_q: Tensor, x_kv: Tensor, rope_q=None, rope_k=None, key_mask: Tensor | None = None,
-            pad_heads: bool | None = None) -> Tensor:  # fmt: skip
-    """``MultiHeadAttention.forward`` without its ``key_mask`` emptiness check, which is a host sync per call (8 per
-    step for the small preset); the training checks the template masks once per batch on the CPU instead
-    (:func:`check_template_masks`). Same ops otherwise: q/k/v projection + RoPE (``_qkv``), SDPA, output projection.
-    pad_heads: None = on CUDA when :data:`PAD_HEADS_ON_CUDA` (see there)."""
-    q, k, v = attn._qkv(x_q, x_kv, rope_q, rope_k, None)
-    mask = None if key_mask is None else key_mask.bool()[:, None, None, :]
-    hd = q.shape[-1]
-    if pad_heads is None:
-        pad_heads = PAD_HEADS_ON_CUDA and q.is_cuda
-    if pad_heads and hd % 8:
-        extra = 8 - hd % 8
-        q, k, v = (F.pad(t, (0, extra)) for t in (q, k, v))
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=hd**-0.5)[..., :hd]
-    else:
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    return attn.out_proj(out.transpose(1, 2).flatten(2))
-
 
 def check_template_masks(fg: Tensor) -> None:
     """Every sample needs a foreground template patch (an all-masked attention row is NaN). fg: [B, ...] bool.
@@ -62,43 +34,6 @@ def check_template_masks(fg: Tensor) -> None:
     if bool(empty.any()):
         raise ValueError(f"batch samples {empty.nonzero().squeeze(1).tolist()} have no foreground template patch "
                          "(all template masks empty)")  # fmt: skip
-
-
-def batched_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,
-                        fg: Tensor) -> tuple[Tensor, Tensor]:  # fmt: skip
-    """Template encoder + decoder for B samples with B DIFFERENT template sets at once.
-
-    ``OPFormer.encode`` / ``decode`` take one template set shared by the batch (background keys dropped with
-    ``index_select``); here each sample masks its own background keys with a boolean SDPA mask (masked keys get
-    weight exactly 0, so the result is the same up to float rounding). The block structure mirrors
-    ``EncoderBlock.forward`` / ``DecoderLayer.forward``; :class:`TrainStep` compares both paths on its first batch
-    and falls back to the per-sample one if they ever disagree. No host sync: the caller guarantees that every
-    sample has a foreground template patch (:func:`check_template_masks`).
-
-    img_tok [B, P, d], tmpl_tok [B, M, d] (adapter outputs), nocs [B, M, 3], fg [B, M] bool
-    -> (image [B, L, P, d], templates [B, L, M, d]) L2-normalised float32 of the output layers.
-    """
-    from opformer_mf.estimator.rope import grid_positions, rope_table
-
-    rope3 = rope_table(nocs.float(), model.freqs3d)  # [B, 1, M, Dh/2]
-    x = tmpl_tok
-    for blk in model.encoder:
-        x = blk.norm1(x + _attend(blk.attn, x, x, rope_q=rope3, rope_k=rope3, key_mask=fg))
-        x = blk.norm2(x + blk.ffn(x))
-    rope2 = rope_table(grid_positions(grid[0], grid[1], device=img_tok.device), model.freqs2d)
-    img, tmpl = img_tok, x.to(img_tok.dtype)
-    outs_i, outs_t = [], []
-    for li, layer in enumerate(model.decoder, start=1):
-        img = layer.norm_self(img + _attend(layer.self_attn, img, img, rope_q=rope2, rope_k=rope2))
-        img = layer.norm_img_to_tmpl(img + _attend(layer.cross_img_to_tmpl, img, tmpl, key_mask=fg))
-        tmpl = layer.norm_tmpl_to_img(tmpl + _attend(layer.cross_tmpl_to_img, tmpl, img))
-        if layer.has_ffn:
-            img = layer.norm_ffn_img(img + layer.ffn_img(img))
-            tmpl = layer.norm_ffn_tmpl(tmpl + layer.ffn_tmpl(tmpl))
-        if li in model.config.output_layers:
-            outs_i.append(F.normalize(img.float(), dim=-1))
-            outs_t.append(F.normalize(tmpl.float(), dim=-1))
-    return torch.stack(outs_i, dim=1), torch.stack(outs_t, dim=1)
 
 
 def sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,
@@ -115,7 +50,7 @@ class TrainStep(nn.Module):
     loss_layers: "each" = mean of the loss over every output decoder layer (default); "concat" = one loss on the
     layer-concatenated descriptors / sqrt(L), whose dot product is exactly the layer-averaged cosine that matching
     uses (fewer loss evaluations); "last" = the last output layer only.
-    batched: encoder + decoder for the whole batch at once (:func:`batched_descriptors`); False = per sample.
+    batched: encoder + decoder for the whole batch at once (:func:`per_sample_descriptors`); False = per sample.
     """
 
     def __init__(self, model: OPFormer, cfg: TrainConfig, batched: bool = True) -> None:
@@ -136,7 +71,8 @@ class TrainStep(nn.Module):
         """Max |batched - per-sample| descriptor difference on the first two samples, float32 (no autocast)."""
         n = min(2, img_tok.shape[0])
         with torch.autocast(img_tok.device.type, enabled=False):
-            bi, bt = batched_descriptors(self.model, img_tok[:n].float(), grid, tmpl_tok[:n].float(), nocs[:n], fg[:n])
+            bi, bt = per_sample_descriptors(self.model, img_tok[:n].float(), grid, tmpl_tok[:n].float(), nocs[:n],
+                                            fg[:n])  # fmt: skip
             err = 0.0
             for i in range(n):
                 si, st = sample_descriptors(self.model, img_tok[i : i + 1].float(), grid, tmpl_tok[i : i + 1].float(),
@@ -173,7 +109,7 @@ class TrainStep(nn.Module):
                             "per-sample path (slower)", err)  # fmt: skip
                 self.batched = False
         if self.batched:
-            img_d, tmpl_d = batched_descriptors(m, img_tok, grid, tmpl_tok, nocs, fg)
+            img_d, tmpl_d = per_sample_descriptors(m, img_tok, grid, tmpl_tok, nocs, fg)
         else:  # reference path: the model's own per-sample API (background template tokens are still outputs)
             per = [sample_descriptors(m, img_tok[i : i + 1], grid, tmpl_tok[i : i + 1], nocs[i], fg[i], k)
                    for i in range(b)]  # fmt: skip

@@ -16,8 +16,8 @@ S = 112  # the conftest data folder's crop size: 8 x 8 patches
 def test_batched_encoder_decoder_equals_the_per_sample_model_path():
     """The training's one-pass encoder/decoder (per-sample key masks) = OPFormer.encode/decode per sample, and the
     loss through both paths is the same."""
-    from opformer_mf.estimator.model import OPFormer
-    from opformer_mf.estimator.training.step import TrainStep, batched_descriptors, sample_descriptors
+    from opformer_mf.estimator.model import OPFormer, per_sample_descriptors
+    from opformer_mf.estimator.training.step import TrainStep, sample_descriptors
 
     torch.manual_seed(0)
     model = OPFormer(model_preset("tiny", S)).eval()
@@ -27,12 +27,12 @@ def test_batched_encoder_decoder_equals_the_per_sample_model_path():
     nocs = torch.rand(b, k * p, 3, generator=g)
     fg = torch.rand(b, k * p, generator=g) < torch.tensor([0.3, 0.6, 0.9])[:, None]  # different masks per sample
     with torch.no_grad():
-        bi, bt = batched_descriptors(model, img_tok, (8, 8), tmpl_tok, nocs, fg)
+        bi, bt = per_sample_descriptors(model, img_tok, (8, 8), tmpl_tok, nocs, fg)
         for i in range(b):
             si, st = sample_descriptors(model, img_tok[i : i + 1], (8, 8), tmpl_tok[i : i + 1], nocs[i], fg[i], k)
             assert torch.allclose(bi[i], si, atol=1e-5) and torch.allclose(bt[i][:, fg[i]], st[:, fg[i]], atol=1e-5)
         # Masks matter: sample 0 with sample 2's mask gives other descriptors.
-        oi, _ = batched_descriptors(model, img_tok[:1], (8, 8), tmpl_tok[:1], nocs[:1], fg[2:3])
+        oi, _ = per_sample_descriptors(model, img_tok[:1], (8, 8), tmpl_tok[:1], nocs[:1], fg[2:3])
         assert (oi[0] - bi[0]).abs().max() > 1e-3
     # Whole steps: batched and per-sample give the same loss on a real-shaped batch.
     batch = {
@@ -50,11 +50,11 @@ def test_batched_encoder_decoder_equals_the_per_sample_model_path():
 
 
 def test_sync_free_attention_equals_the_model_attention_and_head_padding_is_exact():
-    """train._attend (no emptiness check; heads zero-padded to a multiple of 8 for the CUDA fused kernels) = the
+    """model.masked_attention (no emptiness check; heads zero-padded to a multiple of 8 for the CUDA kernels) = the
     model's MultiHeadAttention, with and without padding, on the small preset's 36-wide heads."""
     from opformer_mf.estimator.model import MultiHeadAttention
+    from opformer_mf.estimator.model import masked_attention as _attend
     from opformer_mf.estimator.rope import nocs_rope_frequencies, rope_table
-    from opformer_mf.estimator.training.step import _attend
 
     torch.manual_seed(0)
     attn = MultiHeadAttention(144, 4).eval()
