@@ -69,7 +69,7 @@ from .classic_matching import ClassicConfig, ClassicTemplates, crop_features, de
 from .crops import image_to_tensor, resolve_crop_backend, warp_to_crops
 from .embedding_cache import EmbeddingCache
 from .matching import MatchConfig, match_descriptors_batched, neighbour_table
-from .model import Descriptors, TemplateEmbedding
+from .model import Descriptors
 from .pnp import (
     PnPConfig,
     PnPResult,
@@ -150,8 +150,8 @@ def _sync(device: torch.device) -> None:
 
 
 class DescriptorProvider(Protocol):
-    """What the estimator and refinement ask of descriptors. A provider may also have ``describe_and_encode``
-    (:meth:`ModelProvider.describe_and_encode`), which refinement uses when present."""
+    """What the estimator and refinement ask of descriptors. A provider may also have ``describe_own``
+    (:meth:`ModelProvider.describe_own`: each crop against its own template), which refinement uses when present."""
 
     patch_size: int
     device: torch.device
@@ -239,49 +239,72 @@ class ModelProvider:
     @torch.no_grad()
     def describe(self, crops: Tensor, views: Sequence[tuple[Detection, CropCamera]], emb: Any,
                  timings: dict[str, float]) -> Descriptors:  # fmt: skip
-        return self._describe(crops, emb, timings)[0]
+        tokens, grid = self._tokens(crops, timings)
+        t0 = time.perf_counter()
+        with self._amp():
+            desc = self.model.decode(tokens, grid, emb, layer_fn=self.layer_fns[1])
+        self._sync()
+        timings["decoder"] = timings.get("decoder", 0.0) + time.perf_counter() - t0
+        return desc
 
     @torch.no_grad()
-    def describe_and_encode(self, crops: Tensor, views: Sequence[tuple[Detection, CropCamera]], ts: TemplateSet,
-                            template_rows: Tensor, timings: dict[str, float]) -> tuple[Any, Descriptors]:  # fmt: skip
-        """``describe(crops, views, encode_templates(ts))`` with one backbone pass instead of two: template i's
-        image is crop row ``template_rows[i]`` (render-and-compare describes the renders as images too), so its
-        backbone and adapter tokens are taken from the crops' pass. Returns (embedding, descriptors)."""
+    def describe_own(self, crops: Tensor, ts: TemplateSet, template_rows: Tensor, own: Tensor,
+                     timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+        """Each crop row against ONE template of ``ts``, its own (render-and-compare: each crop, and each render
+        described as an image, against its instance's render), in one backbone pass and one batched encoder +
+        decoder (``model.per_sample_descriptors``): a row's descriptors do not depend on the other rows, so an
+        instance refines alike whatever else is in the image.
+
+        crops [R, 3, S, S]; template i's image is crop row ``template_rows[i]`` (its tokens come from the crops'
+        pass); own [R] long: each row's template. Returns (image [R, L, P, d], its template's descriptors
+        [R, L, P, d], zero at background patches, and their foreground [R, P])."""
+        from .model import patchify_template_nocs, per_sample_descriptors
+
+        tokens, grid = self._tokens(crops, timings)
+        t0 = time.perf_counter()
         nocs, mask = self._template_tensors(ts)
-
-        def encode(tokens: Tensor, grid: tuple[int, int]) -> TemplateEmbedding:
-            rows = tokens.index_select(0, template_rows.to(tokens.device))
-            return self.model.encode_template_tokens(rows, grid, nocs, mask)
-
-        desc, emb = self._describe(crops, encode, timings)
-        return emb, desc
-
-    def _describe(self, crops: Tensor, emb: Any, timings: dict[str, float]) -> tuple[Descriptors, Any]:
-        """Backbone, adapter and decoder of the crops against emb, a TemplateEmbedding or a function of the crops'
-        (tokens, grid) that makes one (:meth:`describe_and_encode`). Returns (descriptors, the embedding)."""
-        m = self.model
-        dev = self.device
-        sync = (lambda: _sync(dev)) if self.sync_timing else (lambda: None)
+        nocs, fg = patchify_template_nocs(nocs, mask != 0, self.patch_size)
+        p, d, dev = grid[0] * grid[1], tokens.shape[-1], tokens.device
+        own = own.to(dev)
+        nocs, fg = nocs.reshape(len(ts), p, 3)[own], fg.reshape(len(ts), p)[own]
+        # Only foreground template patches enter (as OPFormer.decode does): each row's, first and in patch order,
+        # padded to the largest count with masked keys whose outputs are dropped.
+        n_fg = fg.sum(1)
+        m = max(int(n_fg.max()), 1)
+        order = torch.argsort((~fg).to(torch.int8), dim=1, stable=True)[:, :m]  # [R, m]
+        valid = torch.arange(m, device=dev)[None] < n_fg[:, None]
+        keys = valid | (n_fg == 0)[:, None]  # a template without foreground (never in refinement) attends to all
+        tmpl = tokens.index_select(0, template_rows.to(dev)[own]).gather(1, order[..., None].expand(-1, -1, d))
+        nocs = nocs.gather(1, order[..., None].expand(-1, -1, 3))
         with self._amp():
-            sync()
+            image, t = per_sample_descriptors(self.model, tokens, grid, tmpl, nocs, keys)
+        templates = t.new_zeros(*t.shape[:2], p, t.shape[-1])
+        templates.scatter_(2, order[:, None, :, None].expand_as(t), t * valid[:, None, :, None])
+        self._sync()
+        timings["decoder"] = timings.get("decoder", 0.0) + time.perf_counter() - t0
+        return image, templates, fg
+
+    def _sync(self) -> None:
+        if self.sync_timing:
+            _sync(self.device)
+
+    def _tokens(self, crops: Tensor, timings: dict[str, float]) -> tuple[Tensor, tuple[int, int]]:
+        """Backbone + adapter of the crops: tokens [B, P, d] and the patch grid, timed per stage."""
+        m = self.model
+        with self._amp():
+            self._sync()
             t0 = time.perf_counter()
             feats = m.backbone_features(crops, layer_fn=self.layer_fns[0])
-            sync()
+            self._sync()
             t1 = time.perf_counter()
             grid = m.backbone.check_image_size(crops.shape[-2], crops.shape[-1])
             tokens = m.adapt(feats, grid)
             del feats
-            if callable(emb):
-                emb = emb(tokens, grid)
-            sync()
+            self._sync()
             t2 = time.perf_counter()
-            desc = m.decode(tokens, grid, emb, layer_fn=self.layer_fns[1])
-            sync()
-            t3 = time.perf_counter()
         timings["backbone"] = timings.get("backbone", 0.0) + t1 - t0
         timings["adapter"] = timings.get("adapter", 0.0) + t2 - t1
-        timings["decoder"] = timings.get("decoder", 0.0) + t3 - t2
-        return desc, emb
+        return tokens, grid
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -515,9 +515,13 @@ class _RgbObserver:
             rb, vs, Tc = RenderBatch(rb.rgb[sel], rb.depth[sel], rb.xyz[sel]), [vs[n] for n in sel], Tc[sel]
         return self._compare(vs, Tc, rb, obj, int(self.dets[i0].obj_id), score)
 
-    def _describe(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch, frame, obj_id: int):
+    def _describe(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch, frame, obj_id: int
+                  ) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
         """Descriptors of the B test crops (rows 0..B-1) and, for the sub-patch step, of the renders as images (rows
-        B..2B-1), against the renders as a B-view template set (view n = instance n)."""
+        B..2B-1), with the renders as a B-view template set (view n = instance n): (image [R, L, P, D], each row's
+        own render's template descriptors [R, L, Pt, D] (zero at background), that render's foreground [R, Pt]).
+        A provider with ``describe_own`` describes each row against its own render only (rows independent of the
+        batch); otherwise the rows are decoded against all B renders and each keeps its own render's part."""
         cfg, dev = self.cfg, self.dev
         B = len(views)
         # level 0 / vertex 0: the views have no icosphere meaning (nothing here asks for neighbours)
@@ -546,10 +550,12 @@ class _RgbObserver:
         if any(n is None for n in nocs):
             nocs = [None] * len(nocs)
         rows = [(Detection(obj_id, np.zeros(4), nocs=n), c) for n, c in zip(nocs, crops)]
-        both = getattr(self.provider, "describe_and_encode", None)
-        if cfg.subpatch and both is not None:  # the renders are rows B..2B-1: one backbone pass for both
-            return both(x, rows, ts, torch.arange(B, 2 * B, device=dev), {})[1]
-        return self.provider.describe(x, rows, self.provider.encode_templates(ts), {})
+        rows_of = torch.arange(B, device=dev).repeat(2 if cfg.subpatch else 1)  # each row's render
+        own_fn = getattr(self.provider, "describe_own", None)
+        if cfg.subpatch and own_fn is not None:  # the renders are rows B..2B-1: one backbone pass for both
+            return own_fn(x, ts, torch.arange(B, 2 * B, device=dev), rows_of, {})
+        desc = self.provider.describe(x, rows, self.provider.encode_templates(ts), {})
+        return (desc.image, *_own_render(desc, rows_of, B))
 
     def _compare(self, views: list[_View], Tc: np.ndarray, rb: RenderBatch, obj, obj_id: int, score: np.ndarray
                  ) -> list[tuple]:  # fmt: skip
@@ -558,24 +564,22 @@ class _RgbObserver:
         cfg, p, dev = self.cfg, self.patch, self.dev
         B, S = len(views), cfg.crop_size
         t0 = _clock(dev)
-        desc = self._describe(views, Tc, rb, obj.frame, obj_id)
+        image, own, vr = self._describe(views, Tc, rb, obj.frame, obj_id)
         t1 = _clock(dev)
         self.timings["describe"] += t1 - t0
         inside = np.stack([v.inside for v in views])
         test_fg = np.stack([v.test_fg for v in views])
-        rows = torch.arange(B, device=dev).repeat(2 if cfg.subpatch else 1)  # render of each row
-        own, vr = _own_render(desc, rows, B)
-        Pt = vr.shape[1]
-        L = list(cfg.match.layers) if cfg.match.layers is not None else list(range(desc.image.shape[1]))
-        a = desc.image.float()[:, L].transpose(1, 2).reshape(len(rows), desc.image.shape[2], -1) / len(L)
-        t = own[:, L].transpose(1, 2).reshape(len(rows), Pt, -1)
+        R, Pt = vr.shape
+        L = list(cfg.match.layers) if cfg.match.layers is not None else list(range(image.shape[1]))
+        a = image.float()[:, L].transpose(1, 2).reshape(R, image.shape[2], -1) / len(L)
+        t = own.float()[:, L].transpose(1, 2).reshape(R, Pt, -1)
         # Score: similarity of each crop patch to the render patch at the same place, over the render's foreground
         # (relative to the render's own, with the sub-patch rows), and the silhouette IoU with the detection mask.
         w = vr[:B] & torch.from_numpy(inside).to(dev)
         num = ((a[:B] * t[:B]).sum(-1).clamp_min(0) * w).sum(1)
         den = ((a[B:] * t[B:]).sum(-1).clamp_min(0) * w).sum(1) if cfg.subpatch else w.sum(1).float()
         aligned = (num / den.clamp_min(1e-9)).clamp(0, 1).cpu().numpy()
-        m = match_descriptors_batched(desc.image[:B], own[:B], torch.ones(Pt, dtype=torch.bool, device=dev), 1,
+        m = match_descriptors_batched(image[:B], own[:B], torch.ones(Pt, dtype=torch.bool, device=dev), 1,
                                       torch.zeros((1, 0), dtype=torch.long), torch.from_numpy(test_fg).to(dev),
                                       cfg.match)  # fmt: skip
         b, tp, q = m.instance, m.test_patch, m.template_patch

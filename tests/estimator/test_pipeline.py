@@ -377,9 +377,10 @@ def test_model_provider_end_to_end_with_a_tiny_opformer(renderer, objects, tmp_p
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])  # fmt: skip
-def test_describe_and_encode_is_describe_of_encode_templates(objects, device):
-    """Render-and-compare's one-pass call (the templates' images are rows of the crop batch) gives the embedding and
-    descriptors of encode_templates then describe (two backbone passes)."""
+def test_describe_own_is_each_row_against_its_own_template_alone(objects, device):
+    """Render-and-compare's one-pass call (templates' images are rows of the crop batch, each row against one
+    template) gives, for every row, what describe gives for that row alone against a one-template set: no row
+    depends on the others."""
     from opformer_mf.estimator.backbone import vit_tiny_reg4
     from opformer_mf.estimator.model import OPFormer, OPFormerConfig
 
@@ -392,14 +393,23 @@ def test_describe_and_encode_is_describe_of_encode_templates(objects, device):
                                                                          "view_vertex")})  # fmt: skip
     crops = torch.from_numpy(np.concatenate([ts.rgb[::-1][:2], ts.rgb])).to(device).permute(0, 3, 1, 2) / 255.0
     p = est.provider
-    ref_emb = p.encode_templates(ts)
-    ref = p.describe(crops.float(), None, ref_emb, {})
-    emb, got = p.describe_and_encode(crops.float(), None, ts, torch.arange(2, 5), {})
-    tol = {"atol": 2e-2, "rtol": 0} if device == "cuda" else {"atol": 1e-5, "rtol": 1e-5}  # bf16 on CUDA
-    torch.testing.assert_close(emb.tokens.float(), ref_emb.tokens.float(), **tol)
-    assert torch.equal(emb.fg, ref_emb.fg) and emb.n_templates == 3
-    torch.testing.assert_close(got.image.float(), ref.image.float(), **tol)
-    torch.testing.assert_close(got.templates.float(), ref.templates.float(), **tol)
+    own = torch.tensor([0, 2, 0, 1, 2])
+    image, tmpl, fg = p.describe_own(crops.float(), ts, torch.arange(2, 5), own, {})
+    assert image.shape[:2] == tmpl.shape[:2] == (5, len(cfg.output_layers)) and fg.shape == (5, 64)
+    tol = {"atol": 2e-2, "rtol": 0} if device == "cuda" else {"atol": 1e-4, "rtol": 1e-4}  # bf16 on CUDA
+    for r in range(5):
+        one = dataclasses.replace(ts, **{k: getattr(ts, k)[int(own[r]) : int(own[r]) + 1]
+                                         for k in ("rgb", "depth", "mask", "nocs", "K", "poses", "view_vertex")})
+        ref = p.describe(crops[r : r + 1].float(), None, p.encode_templates(one), {})
+        assert torch.equal(fg[r].cpu(), ref.template_fg.cpu())
+        torch.testing.assert_close(image[r].float(), ref.image[0].float(), **tol)
+        torch.testing.assert_close(tmpl[r].float(), ref.full_templates()[0].float(), **tol)
+    # with only its own template's image beside it in the batch, a row is described the same
+    one = dataclasses.replace(ts, **{k: getattr(ts, k)[2:3] for k in ("rgb", "depth", "mask", "nocs", "K", "poses",
+                                                                       "view_vertex")})  # fmt: skip
+    alone = p.describe_own(crops[[1, 4]].float(), one, torch.tensor([1]), torch.tensor([0, 0]), {})
+    torch.testing.assert_close(alone[0][0], image[1], **tol)
+    torch.testing.assert_close(alone[1][0], tmpl[1], **tol)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

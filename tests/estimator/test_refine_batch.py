@@ -1,6 +1,8 @@
 """Refinement of all instances of an image together (renders and descriptors per object, one PnP / one ICP for all)
 gives each instance what refining it alone gives; the CUDA path gives what the CPU path gives."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -70,6 +72,27 @@ def test_instances_of_several_objects_refine_together_as_alone(scene, mode, one_
         np.testing.assert_allclose(r.T[:3, 3], s.T[:3, 3], atol=1e-3, rtol=0)
         assert (r.steps, r.iterations) == (s.steps, s.iterations) and r.score == pytest.approx(s.score, abs=1e-5)
         assert r.changed and rotation_angle_deg(r.T[:3, :3], gt[:3, :3]) < 2.0  # refined, not merely equal
+
+
+WEIGHTS = Path(__file__).resolve().parents[2] / "estimator" / "weights" / "opformer_small.safetensors"
+
+
+@pytest.mark.skipif(not WEIGHTS.is_file(), reason="no shipped weights in this checkout")
+def test_rgb_refinement_with_the_model_does_not_depend_on_the_other_instances(scene, one_torch_thread):
+    """With the network's descriptors each crop (and each render as an image) is decoded against its own render
+    only (ModelProvider.describe_own), so an instance refines alike with or without the others of its image."""
+    from opformer_mf.estimator.checkpoint import load_model
+    from opformer_mf.estimator.pipeline import ModelProvider
+
+    image, _, dets, coarse, _, objs = scene
+    provider = ModelProvider(load_model(WEIGHTS)[0], device="cpu")
+    kw = {"config": RefineConfig(mode="rgb", device="cpu", iterations=1), "provider": provider}
+    together = refine(image, K_IMG, dets, coarse, objs, **kw).instances
+    alone = [refine(image, K_IMG, [d], [c], objs, **kw).instances[0] for d, c in zip(dets, coarse)]
+    for r, s in zip(together, alone):
+        np.testing.assert_allclose(r.T[:3, :3], s.T[:3, :3], atol=1e-5, rtol=0)
+        np.testing.assert_allclose(r.T[:3, 3], s.T[:3, 3], atol=1e-3, rtol=0)
+        assert (r.steps, r.iterations) == (s.steps, s.iterations) and r.score == pytest.approx(s.score, abs=1e-5)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA")
