@@ -10,8 +10,8 @@ descriptors in one call per object, PnP in one call for all):
    sphere's box); the image is cropped with it and the object rendered with it, so the render is a template at
    exactly the estimated view (no viewpoint or in-plane gap left for the descriptors to bridge).
 2. The crop is matched to its own render with the estimator's descriptors (the pipeline's ``DescriptorProvider``;
-   the renders are encoded as a template set, one view per instance) by the pipeline's dual-softmax mutual nearest
-   neighbours.
+   with the network, ``ModelProvider.describe_own`` decodes each crop against its own render alone, so an instance
+   refines alike whatever else is in its image) by the pipeline's dual-softmax mutual nearest neighbours.
 3. Patch matches are quantised to the patch grid, which leaves a dead zone: an error under half a patch matches every
    patch to its own place and PnP returns the pose it started from. So each match is moved to the sub-patch peak of
    its similarity over the 3 x 3 render patches around it (a quadratic fitted to the log similarity, ``_peak``),
