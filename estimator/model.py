@@ -500,16 +500,10 @@ class OPFormer(nn.Module):
         if tuple(template_mask.shape) != (n, *hw):
             raise ValueError(f"template_mask must be [{n}, {hw[0]}, {hw[1]}], got {tuple(template_mask.shape)}")
         tokens, grid = self.embed_images(template_rgb, chunk_size)  # [N, P, d]
-        return self.encode_template_tokens(tokens, grid, template_nocs, template_mask)
-
-    def encode_template_tokens(self, tokens: Tensor, grid: tuple[int, int], template_nocs: Tensor,
-                               template_mask: Tensor) -> TemplateEmbedding:  # fmt: skip
-        """The template encoder on N templates' adapter tokens [N, Hp * Wp, d] (:meth:`embed_images` of their
-        images, or rows of a batch that also holds test crops), with their NOCS [N, 3, H, W] and masks [N, H, W]."""
         nocs, fg = patchify_template_nocs(template_nocs.to(tokens.device), template_mask.to(tokens.device) != 0,
                                           self.patch_size)
-        flat = tokens.reshape(1, -1, tokens.shape[-1])
-        return TemplateEmbedding(self.encode(flat, nocs, fg), nocs, fg, tokens.shape[0], (grid[0], grid[1]))
+        tokens = tokens.reshape(1, -1, tokens.shape[-1])
+        return TemplateEmbedding(self.encode(tokens, nocs, fg), nocs, fg, n, (grid[0], grid[1]))
 
     def decode(self, image_tokens: Tensor, image_grid: tuple[int, int], templates: TemplateEmbedding,
                layer_fn: DecoderStepFn | None = None) -> Descriptors:  # fmt: skip
@@ -616,7 +610,7 @@ def masked_attention(attn: MultiHeadAttention, x_q: Tensor, x_kv: Tensor, rope_q
 
 
 def per_sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,
-                           fg: Tensor) -> tuple[Tensor, Tensor]:  # fmt: skip
+                           fg: Tensor, template_of: Tensor | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
     """Template encoder + decoder for B crops with B DIFFERENT template sets at once (training: each sample its K
     templates; refinement: each crop its own render).
 
@@ -628,12 +622,16 @@ def per_sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, in
 
     img_tok [B, P, d], tmpl_tok [B, M, d] (adapter outputs), nocs [B, M, 3], fg [B, M] bool
     -> (image [B, L, P, d], templates [B, L, M, d]) L2-normalised float32 of the output layers.
+    ``template_of`` [B] long: tmpl_tok, nocs and fg hold T template sets [T, M, ...] and crop b takes set
+    ``template_of[b]``; each set goes through the encoder once however many crops share it.
     """
-    rope3 = rope_table(nocs.float(), model.freqs3d)  # [B, 1, M, Dh/2]
+    rope3 = rope_table(nocs.float(), model.freqs3d)  # [T, 1, M, Dh/2]
     x = tmpl_tok
     for blk in model.encoder:
         x = blk.norm1(x + masked_attention(blk.attn, x, x, rope_q=rope3, rope_k=rope3, key_mask=fg))
         x = blk.norm2(x + blk.ffn(x))
+    if template_of is not None:
+        x, fg = x.index_select(0, template_of), fg.index_select(0, template_of)
     rope2 = rope_table(grid_positions(grid[0], grid[1], device=img_tok.device), model.freqs2d)
     img, tmpl = img_tok, x.to(img_tok.dtype)
     outs_i, outs_t = [], []

@@ -266,18 +266,20 @@ class ModelProvider:
         nocs, fg = patchify_template_nocs(nocs, mask != 0, self.patch_size)
         p, d, dev = grid[0] * grid[1], tokens.shape[-1], tokens.device
         own = own.to(dev)
-        nocs, fg = nocs.reshape(len(ts), p, 3)[own], fg.reshape(len(ts), p)[own]
-        # Only foreground template patches enter (as OPFormer.decode does): each row's, first and in patch order,
-        # padded to the largest count with masked keys whose outputs are dropped.
+        nocs, fg = nocs.reshape(len(ts), p, 3), fg.reshape(len(ts), p)
+        # Only foreground template patches enter (as OPFormer.decode does): each template's, first and in patch
+        # order, padded to the largest count with masked keys whose outputs are dropped. Each template is encoded
+        # once; the rows that share it (a crop and its render) take its tokens.
         n_fg = fg.sum(1)
         m = max(int(n_fg.max()), 1)
-        order = torch.argsort((~fg).to(torch.int8), dim=1, stable=True)[:, :m]  # [R, m]
+        order = torch.argsort((~fg).to(torch.int8), dim=1, stable=True)[:, :m]  # [T, m]
         valid = torch.arange(m, device=dev)[None] < n_fg[:, None]
         keys = valid | (n_fg == 0)[:, None]  # a template without foreground (never in refinement) attends to all
-        tmpl = tokens.index_select(0, template_rows.to(dev)[own]).gather(1, order[..., None].expand(-1, -1, d))
+        tmpl = tokens.index_select(0, template_rows.to(dev)).gather(1, order[..., None].expand(-1, -1, d))
         nocs = nocs.gather(1, order[..., None].expand(-1, -1, 3))
         with self._amp():
-            image, t = per_sample_descriptors(self.model, tokens, grid, tmpl, nocs, keys)
+            image, t = per_sample_descriptors(self.model, tokens, grid, tmpl, nocs, keys, template_of=own)
+        order, valid, fg = order[own], valid[own], fg[own]
         templates = t.new_zeros(*t.shape[:2], p, t.shape[-1])
         templates.scatter_(2, order[:, None, :, None].expand_as(t), t * valid[:, None, :, None])
         self._sync()
