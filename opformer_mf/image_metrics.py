@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["masked_psnr", "masked_ssim", "depth_errors", "nocs_error_mm", "mask_iou"]
+__all__ = ["masked_psnr", "aligned_masked_psnr", "masked_ssim", "depth_errors", "nocs_error_mm", "mask_iou"]
 
 
 def _over_black(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -24,6 +24,42 @@ def masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray, gt_mask
     d = (_over_black(pred, pred_mask) - _over_black(gt, gt_mask))[union]
     mse = float(np.mean(d**2))
     return float("inf") if mse == 0 else float(-10.0 * np.log10(mse))
+
+
+def aligned_masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray, gt_mask: np.ndarray,
+                        max_shift_px: float = 8.0) -> tuple[float, float, float]:
+    """(masked PSNR after moving ``pred`` onto ``gt`` by the in-plane rotation and shift that OpenCV's ECC finds
+    near the masks, the motion at the masks' centre in px, the rotation in degrees). A held-out view whose pose is estimated (as every
+    view of a phone or SfM capture is) is off by what the estimate is off; BARF aligns test poses before scoring
+    for that reason, and a 2D Euclidean motion is what a small pose error does to the image. Falls back to the
+    unaligned PSNR (and zeros) when ECC does not converge or moves more than ``max_shift_px``."""
+    import cv2
+
+    plain = (masked_psnr(pred, gt, pred_mask, gt_mask), 0.0, 0.0)
+
+    def grey(img: np.ndarray, m: np.ndarray) -> np.ndarray:
+        return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 * m
+
+    near = cv2.dilate((gt_mask | pred_mask).astype(np.uint8), np.ones((9, 9), np.uint8))
+    warp = np.eye(2, 3, dtype=np.float32)
+    try:
+        _, warp = cv2.findTransformECC(grey(gt, gt_mask), grey(pred, pred_mask), warp, cv2.MOTION_EUCLIDEAN,
+                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5), near, 5)  # fmt: skip
+    except cv2.error:
+        return plain
+    ys, xs = np.nonzero(gt_mask | pred_mask)
+    c = np.array([xs.mean(), ys.mean()], np.float64) if xs.size else np.zeros(2)
+    shift = float(np.linalg.norm(warp[:, :2].astype(np.float64) @ c + warp[:, 2] - c))  # at the masks' centre
+    if not np.isfinite(warp).all() or shift > max_shift_px:
+        return plain
+    h, w = gt_mask.shape
+    flags = cv2.INTER_LINEAR + cv2.WARP_INVERSE_MAP
+    moved = cv2.warpAffine(np.ascontiguousarray(pred), warp, (w, h), flags=flags)
+    moved_mask = cv2.warpAffine(pred_mask.astype(np.float32), warp, (w, h), flags=flags) > 0.5
+    if not (moved_mask | gt_mask).any():
+        return plain
+    rot = float(np.degrees(np.arctan2(warp[1, 0], warp[0, 0])))
+    return masked_psnr(moved, gt, moved_mask, gt_mask), shift, rot
 
 
 def masked_ssim(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray, gt_mask: np.ndarray) -> float:

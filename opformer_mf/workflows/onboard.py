@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from opformer_mf.files import atomic_write_json, write_png
-from opformer_mf.image_metrics import depth_errors, mask_iou, masked_psnr, masked_ssim, nocs_error_mm
+from opformer_mf.image_metrics import (aligned_masked_psnr, depth_errors, mask_iou, masked_psnr, masked_ssim,
+                                      nocs_error_mm)
 from opformer_mf.nocs import ObjectFrame
 from opformer_mf.posed_views import PosedViews
 from opformer_mf.templates.contact_sheet import (colorize_depth, colorize_error, colour_scale, save_contact_sheet,
@@ -221,8 +222,9 @@ def onboard_summary(res: OnboardResult) -> str:
     q = res.quality
     extra = ""
     if "psnr" in q:
-        extra = (f"; held-out PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}, depth MAE {q['depth_mae_mm']:.2f} mm "
-                 f"({q['depth_mae_pct_diameter']:.2f}% of diameter)")
+        aligned = f" ({q['psnr_aligned']:.2f} aligned)" if q.get("train", {}).get("cameras") else ""
+        extra = (f"; held-out PSNR {q['psnr']:.2f} dB{aligned}, SSIM {q['ssim']:.3f}, depth MAE "
+                 f"{q['depth_mae_mm']:.2f} mm ({q['depth_mae_pct_diameter']:.2f}% of diameter)")
     st = q.get("train", {})
     if st:
         extra = f"; {st['steps']} steps, {st['seconds']:.1f} s training (stopped by {st['stopped_by']})" + extra
@@ -237,7 +239,9 @@ def onboard_summary(res: OnboardResult) -> str:
 
 def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
     """Render the held-out poses and compare with the ground truth (definitions in opformer_mf.image_metrics).
-    With camera refinement the held-out K gets the shared intrinsics correction it found (same camera)."""
+    With camera refinement the held-out K gets the shared intrinsics correction it found (same camera).
+    ``psnr_aligned`` scores each view after the 2D motion that an error of its pose explains
+    (``aligned_masked_psnr``): the NeRF's quality apart from the held-out poses', which ``psnr`` holds too."""
     v = held.views
     H, W = v.images.shape[1:3]
     ref = getattr(model, "camera_refinement", None)
@@ -248,8 +252,11 @@ def quality_report(model, held: HeldOut, png_path: Path | None = None) -> dict:
     for i in range(len(v)):
         gm = held.depth[i] > 0
         pm = r["depth"][i] > 0
+        psnr_al, shift, _ = aligned_masked_psnr(r["rgb"][i], v.images[i], pm, gm)
         per.append({
             "psnr": masked_psnr(r["rgb"][i], v.images[i], pm, gm),
+            "psnr_aligned": psnr_al,
+            "aligned_shift_px": shift,
             "ssim": masked_ssim(r["rgb"][i], v.images[i], pm, gm),
             "mask_iou": mask_iou(pm, gm),
             "nocs_error_mm": nocs_error_mm(r["xyz"][i], gt_xyz[i], pm, gm),
