@@ -22,6 +22,11 @@ Two choices make the corrections identifiable:
 autocast), differentiable w.r.t. the corrections; the trainer calls it without grad for marching and with grad inside
 the loss, which the CUDA-graph step captures. ``CameraCorrection.refined`` gives the corrected cameras in mm / OpenCV
 and a report of what was found.
+
+Two things around it are the trainer's (``trainer.py``): the visual hull is carved from masks dilated by
+``camera_opt_hull_dilate`` of the image size, since a pose a few px off would otherwise carve away the object's
+rim before any correction is found, and the hash grid's fine levels fade in over the first ``camera_opt_c2f_end``
+of the run (BARF's coarse-to-fine), so the cameras are first fitted to a field too smooth to absorb their error.
 """
 
 from __future__ import annotations

@@ -114,9 +114,18 @@ class NerfConfig:
     # the field. "auto": on when the views' poses are estimated (PosedViews.poses_estimated: phone capture, COLMAP,
     # transforms.json), off for given poses (BOP onboarding); "on" / "off" force it.
     camera_opt: str = "auto"
-    camera_opt_lr: float = 5e-3  # Adam step, px of image motion (every correction is parametrised in px)
+    camera_opt_lr: float = 2e-2  # Adam step, px of image motion (every correction is parametrised in px)
     camera_opt_reg: float = 1e-4  # L2 on the corrections (px^2), next to the per-ray colour MSE
     camera_opt_intrinsics: bool = True  # also the shared principal point and focal length
+    # The visual hull is carved before the cameras are corrected: while refining them, each mask is dilated by this
+    # fraction of the image's larger side (at least hull_dilate_px), so a pose that is a few px off carves nothing
+    # of the object (BENCHMARKS.md: 0.3 deg / 2 mm of pose noise at 512 px)
+    camera_opt_hull_dilate: float = 0.012
+    # BARF's coarse-to-fine while refining cameras: the hash grid's levels above the first camera_opt_c2f_levels
+    # fade in one after another until this fraction of the run (0: all levels from the start). With pose noise it
+    # gave the best geometry (BENCHMARKS.md), for 8-18 % more training time per step budget.
+    camera_opt_c2f_levels: int = 4
+    camera_opt_c2f_end: float = 0.5
 
     # logging / checkpoints
     log_every: int = 100
@@ -147,6 +156,8 @@ class NerfConfig:
             raise ValueError(f"NerfConfig.sampler must be auto|torch|nerfacc, got {self.sampler!r}")
         if self.march_kernel not in ("auto", "torch", "triton"):
             raise ValueError(f"NerfConfig.march_kernel must be auto|torch|triton, got {self.march_kernel!r}")
+        if not 0.0 <= self.camera_opt_c2f_end <= 1.0:
+            raise ValueError(f"NerfConfig.camera_opt_c2f_end must be in [0, 1], got {self.camera_opt_c2f_end}")
         if self.camera_opt not in ("auto", "on", "off"):
             raise ValueError(f"NerfConfig.camera_opt must be auto|on|off, got {self.camera_opt!r}")
         if self.hashgrid_backend not in ("auto", "torch", "triton", "tcnn"):
@@ -184,7 +195,8 @@ _TINY = dict(
     steps=400, march_first_round=16, render_first_round=16, n_levels=6, log2_hashmap_size=14, max_resolution=128.0,
     occ_resolution=64, render_steps=128, target_samples=4096, init_rays=1024, min_rays=128, max_rays=4096,
     occ_warmup_steps=64, lr=2e-2, lr_warmup_steps=20, lr_final_factor=0.3, lr_decay_start=0.0, log_every=25,
-    checkpoint_every=0, camera_opt_lr=1e-2, min_steps=100, render_chunk_rays=2**13, frame_resolution=64,
+    checkpoint_every=0, camera_opt_lr=3e-2, camera_opt_c2f_levels=2, min_steps=100, render_chunk_rays=2**13,
+    frame_resolution=64,
 )  # fmt: skip
 
 PRESETS: dict[str, dict] = {
@@ -204,6 +216,7 @@ RETIRED_FIELDS = frozenset({"bg_n_levels", "bg_log2_hashmap_size", "bg_max_resol
 ARCH_FIELDS = (
     "n_levels", "n_features_per_level", "log2_hashmap_size", "base_resolution", "max_resolution", "hidden_dim",
     "geo_feat_dim", "sh_degree", "occ_resolution", "hull_dilate_px", "hull_tolerance", "hull_pad",
+    "camera_opt_hull_dilate",
 )  # fmt: skip
 
 

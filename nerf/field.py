@@ -67,6 +67,22 @@ class NerfField(nn.Module):
         # Where density may be non-zero (normalised frame); not in the state dict: NerfModel keeps the box.
         self.register_buffer("bound_lo", torch.full((3,), -1.0), persistent=False)
         self.register_buffer("bound_hi", torch.full((3,), 1.0), persistent=False)
+        # Coarse-to-fine weights of the hash-grid levels (camera refinement: ``set_level_weights``); None: all 1.
+        self.level_weights: Tensor | None = None
+
+    @torch.no_grad()
+    def set_level_weights(self, weights: Tensor | None) -> None:
+        """Per-level weights [n_levels] in [0, 1] on the encoding's features (BARF's coarse-to-fine), updated in
+        place so that captured CUDA graphs see them; None returns to the plain field."""
+        if weights is None:
+            self.level_weights = None
+            return
+        f = self.encoding.n_output_dims // weights.numel()
+        w = weights.to(self.bound_lo.device, torch.float32)[:, None].expand(-1, f).reshape(-1)  # no host sync
+        if self.level_weights is None:
+            self.level_weights = w.clone()
+        else:
+            self.level_weights.copy_(w)
 
     @torch.no_grad()
     def set_bounds(self, lo, hi) -> None:
@@ -80,7 +96,10 @@ class NerfField(nn.Module):
     def _geo(self, x: Tensor) -> tuple[Tensor, Tensor]:
         # x: [N, 3] normalised frame. Returns (sigma [N] float32, geo features [N, G]).
         inside = ((x >= self.bound_lo) & (x <= self.bound_hi)).all(dim=-1)
-        h = self.density_net(self.encoding((x + 1.0) * 0.5))
+        enc = self.encoding((x + 1.0) * 0.5)
+        if self.level_weights is not None:
+            enc = enc * self.level_weights.to(enc.dtype)
+        h = self.density_net(enc)
         sigma = trunc_exp(h[:, 0].float()) * inside
         return sigma, h
 

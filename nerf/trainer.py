@@ -17,7 +17,8 @@ settled by the images (except where an RGBA background's alpha is 0: nothing beh
 under the object, and the mask is trusted). Adam (eps 1e-15), warm-up then exponential lr decay, fp16 autocast and
 grad scaling on CUDA. The batch adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). With
 camera refinement (``camera_opt.py``) the rays come from the corrected cameras and the corrections train with the
-field (their own lr, an L2 regulariser). On CUDA, everything after marching (field, rendering, losses, the corrected
+field (their own lr, an L2 regulariser); the visual hull is carved from masks dilated for the cameras' error, and the
+hash grid's fine levels fade in over the first part of the run (BARF's coarse-to-fine). On CUDA, everything after marching (field, rendering, losses, the corrected
 rays, backward) replays as a CUDA graph per padded batch size (``step_graph.py``, ``config.cuda_graphs``): the same
 math as the eager step, which the CPU runs. The hot path has no ``.item()``: the loss/PSNR are read every
 ``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the
@@ -210,6 +211,20 @@ def _lr_lambda(config: NerfConfig, clock: dict | None = None):
     return f
 
 
+C2F_STEPS = 256  # points of the coarse-to-fine schedule
+
+
+def coarse_to_fine_weights(n_levels: int, first: int, t: float) -> Tensor:
+    """BARF's coarse-to-fine weights [n_levels] of hash-grid levels at t (0: start, >= 1: all levels): the
+    ``first`` levels at 1, the others fading in one after another with a cosine ramp. Early on the cameras are
+    fitted to a smooth field, which a pose error of a few pixels does not blur away as the fine levels would."""
+    k = min(max(first, 1), n_levels)
+    alpha = (n_levels - k) * min(max(t, 0.0), 1.0)
+    lvl = torch.arange(n_levels, dtype=torch.float32)
+    ramp = (alpha - (lvl - k)).clamp(0.0, 1.0)
+    return torch.where(lvl < k, torch.ones(n_levels), 0.5 * (1.0 - torch.cos(math.pi * ramp)))
+
+
 def check_box(box, where: str = "train_nerf") -> np.ndarray:
     """[2, 3] float64 min/max corners (mm), or ValueError."""
     b = np.asarray(box, dtype=np.float64)
@@ -323,7 +338,7 @@ class _Run:
         self.stages: dict[str, float] = {}
         self.hull_views: HullViews | None = None
         self.lap("views")
-        ckpt = self._model(resume, box)
+        ckpt = self._model(views, resume, box)
         self.lap("hull_and_model")
         self.start = int(ckpt["step"]) if ckpt is not None else 0
         self.cams = Cameras.create(self.K, self.T, self.model.frame, dev)
@@ -362,7 +377,7 @@ class _Run:
         self.t_lap = t
 
     # ---------------------------------------------------------------------------------------------------------------
-    def _model(self, resume: bool, box) -> dict | None:
+    def _model(self, views, resume: bool, box) -> dict | None:
         """Load the latest checkpoint of out_dir into ``self.model`` (returned), or build a new model (None)."""
         c, dev, out = self.config, self.dev, self.out
         ckpt, ckpt_path = None, latest_checkpoint(out) if (out is not None and resume) else None
@@ -383,8 +398,11 @@ class _Run:
             frame, hull = box_frame_and_hull(box, c.occ_resolution, dev)
         else:
             self.hull_views = HullViews.from_masks(self.masks, self.K, self.T, dev)  # the pixel pool's distances too
+            dilate = c.hull_dilate_px
+            if camera_opt_enabled(c, views):  # the cameras may be off by a few px: carve none of the object
+                dilate = max(dilate, c.camera_opt_hull_dilate * max(max(m.shape) for m in self.masks))
             frame, hull = work_frame_and_hull(
-                self.masks, self.K, self.T, self.names, c.occ_resolution, dev, dilate_px=c.hull_dilate_px,
+                self.masks, self.K, self.T, self.names, c.occ_resolution, dev, dilate_px=dilate,
                 tolerance=c.hull_tolerance, pad=c.hull_pad, hull_views=self.hull_views,
             )  # fmt: skip
         with torch.random.fork_rng(devices=[]):  # seeded init without touching the caller's global RNG
@@ -484,6 +502,14 @@ class _Run:
             log.info("NeRF: distortion loss off (edge band of %.3g px on derived masks)", c.edge_band_px)
             self.loss_cfg = dataclasses.replace(c, distortion_loss_weight=0.0)
         self.cameras = None if self.corr is None else (self.corr, self.cams)
+        # Coarse-to-fine: the weights of C2F_STEPS + 1 points of the schedule, on the device, so that a step's update
+        # is a device copy (a host tensor would be a sync per step); set before the graphs capture their multiply.
+        self.c2f_table, self.c2f_at = None, -1
+        if self.corr is not None and c.camera_opt_c2f_end > 0.0:
+            t = torch.linspace(0.0, 1.0, C2F_STEPS + 1).tolist()
+            self.c2f_table = torch.stack([coarse_to_fine_weights(c.n_levels, c.camera_opt_c2f_levels, x)
+                                          for x in t]).to(dev)  # fmt: skip
+            self.set_level_weights(self.start)
         # The field + loss + backward half of a step as CUDA graphs (step_graph.py), where it is the plain step: our
         # sampler's compositing.
         self.graphs = None
@@ -602,6 +628,8 @@ class _Run:
                     step, model.field.density, c.step_size, threshold=c.occ_threshold, decay=c.occ_decay,
                     warmup_steps=c.occ_warmup_steps, generator=self.gen,
                 )  # fmt: skip
+        if self.c2f_table is not None:
+            self.set_level_weights(step)
         b = self.batch(self.n_rays, self.gen)
         self.opt.zero_grad(set_to_none=True)
         _, mse = self.forward_backward(b)
@@ -616,6 +644,16 @@ class _Run:
         self.spr = s if self.spr is None else 0.8 * self.spr + 0.2 * s
         self.n_rays = max(int(min(c.max_rays, max(c.min_rays, c.target_samples / self.spr)) // 64 * 64), 64)
         return mse, n
+
+    def set_level_weights(self, step: int) -> None:
+        """The hash grid's coarse-to-fine weights at ``step`` (:func:`coarse_to_fine_weights`, the schedule's point
+        nearest to the run's progress: the step fraction or, with a budget, the clock's when that is further)."""
+        c = self.config
+        progress = max(min(step / max(c.steps, 1), 1.0), min(self.clock["frac"], 1.0))
+        i = min(round(C2F_STEPS * progress / c.camera_opt_c2f_end), C2F_STEPS)
+        if i != self.c2f_at:
+            self.model.field.set_level_weights(self.c2f_table[i])
+            self.c2f_at = i
 
     def loop(self, progress: bool, eval_at: Sequence[float], on_eval) -> None:
         """Steps until ``steps``, or until the budget is spent once ``min_steps`` are done."""
@@ -692,6 +730,7 @@ class _Run:
         model = self.model
         model.train_stats = {"steps": self.done, "seconds": self.elapsed(), "samples": self.n_samples,
                              "stopped_by": self.stopped_by}  # fmt: skip
+        model.field.set_level_weights(None)
         if self.graphs is not None:
             model.train_stats.update(graph_captures=self.graphs.captures, graph_replays=self.graphs.replays,
                                      graph_failed=self.graphs.failed)  # fmt: skip

@@ -5,12 +5,14 @@ The trainings are the issue's check at CPU size: a synthetic capture (the projec
 field of view so that the pose noise is about a pixel) whose K is read with the other pixel-centre convention (+0.5
 px), and the same capture with 0.3 deg / 2 mm of noise on every pose. With refinement (tiny preset, 200 steps of 2048
 samples) the held-out PSNR is within 1 dB of the clean capture's, the principal-point shift found is -0.5 +- 0.1 px,
-and the noisy poses' reprojection error drops by more than half. GPU figures at 512 px are in BENCHMARKS.md.
+and the noisy poses' reprojection error drops by more than half. GPU figures at 512 px are in BENCHMARKS.md. Last,
+the coarse-to-fine weights of the hash-grid levels that the trainings use while refining cameras.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 
 import cv2
@@ -224,3 +226,48 @@ def test_noisy_poses_are_refined(capture, clean_psnr):
     after = np.linalg.norm(reproject(ref.K, ref.T_cam_from_obj) - truth, axis=-1).mean()
     assert before > 0.4 and after < 0.5 * before, (before, after)
     assert _psnr(model, held) > clean_psnr - 1.0
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Coarse-to-fine (BARF) while refining cameras
+# --------------------------------------------------------------------------------------------------------------------
+def test_coarse_to_fine_weights_open_the_levels_in_order():
+    from opformer_mf.nerf.trainer import coarse_to_fine_weights
+
+    np.testing.assert_array_equal(coarse_to_fine_weights(6, 2, 0.0).numpy(), [1, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(coarse_to_fine_weights(6, 2, 1.0).numpy(), np.ones(6))
+    np.testing.assert_array_equal(coarse_to_fine_weights(6, 2, 7.0).numpy(), np.ones(6))
+    ws = torch.stack([coarse_to_fine_weights(16, 4, t) for t in np.linspace(0.0, 1.0, 41)])
+    assert (ws.diff(dim=0) >= 0).all() and (ws.diff(dim=1) <= 0).all()  # in time and from coarse to fine
+    assert ((ws > 0) & (ws < 1)).any()  # a smooth ramp, not a switch
+
+
+def test_level_weights_silence_the_fine_levels():
+    from opformer_mf.nerf.field import NerfField
+
+    torch.manual_seed(0)
+    field = NerfField(n_levels=4, log2_hashmap_size=10, max_resolution=64.0, backend="torch")
+    x = torch.rand(256, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(256, 3), dim=-1)
+    sigma0, rgb0 = field(x, d)
+    field.set_level_weights(torch.ones(4))
+    sigma1, rgb1 = field(x, d)
+    torch.testing.assert_close(sigma1, sigma0)
+    torch.testing.assert_close(rgb1, rgb0)
+    field.set_level_weights(torch.tensor([1.0, 1.0, 0.0, 0.0]))
+    sigma, rgb = field(x, d)
+    (sigma.sum() + rgb.sum()).backward()
+    g = field.encoding.params.grad.view(field.encoding.n_entries, -1)
+    start = field.encoding.levels[2].offset  # the tables of levels 2 and 3 get no gradient, the others do
+    assert g[:start].abs().sum() > 0 and g[start:].abs().sum() == 0
+    field.set_level_weights(None)
+    torch.testing.assert_close(field(x, d)[0], sigma0)
+
+
+def test_training_with_coarse_to_fine_ends_with_the_plain_field(capture):
+    from opformer_mf.readers import read_bop_onboarding
+
+    root, _ = capture
+    views = read_bop_onboarding(root, 1)
+    model = train_nerf(views, dataclasses.replace(_config(camera_opt="on", camera_opt_c2f_end=0.5), steps=40, min_steps=0), progress=False)
+    assert model.field.level_weights is None and model.camera_refinement is not None

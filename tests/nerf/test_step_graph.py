@@ -86,13 +86,17 @@ def test_step_graphs_replay_the_eager_step():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_step_graphs_replay_the_eager_step_with_camera_refinement():
     """The corrected rays are recomputed inside the graph from the batch's pixels: the corrections' gradients of a
-    replay match the eager step's."""
+    replay match the eager step's; the coarse-to-fine level weights, updated in place between steps, are read by
+    the replays as by the eager step."""
     from nerf_synthetic import make_views
 
     from opformer_mf.nerf.camera_opt import CameraCorrection
     from opformer_mf.nerf.rays import Cameras
+    from opformer_mf.nerf.trainer import coarse_to_fine_weights
 
     model = _model("cuda")
+    n_levels = model.field.encoding.n_levels
+    model.field.set_level_weights(coarse_to_fine_weights(n_levels, 2, 0.0).cuda())  # before the first capture
     v = make_views(6, 32, distance=120.0)
     cams = Cameras.create(v.K, v.T_cam_from_obj, FRAME, "cuda")
     corr = CameraCorrection(cams, v.K).cuda()
@@ -104,6 +108,7 @@ def test_step_graphs_replay_the_eager_step_with_camera_refinement():
     graphs = StepGraphs(lambda b: _batch_loss(model.renderer(), model.config, b, (corr, cams))[:2], params, scaler,
                         autocast=model.autocast)  # fmt: skip
     for i, n in enumerate([3000, 3000, 5000, 3000]):
+        model.field.set_level_weights(coarse_to_fine_weights(n_levels, 2, 0.3 * i).cuda())
         g = torch.Generator(device="cuda").manual_seed(20 + i)
         view = torch.randint(6, (n,), device="cuda", generator=g)
         u, w = torch.rand(n, device="cuda", generator=g) * 31, torch.rand(n, device="cuda", generator=g) * 31
