@@ -1,0 +1,109 @@
+"""Camera refinement on captures whose cameras are off (issue 24's checks): which settings recover the clean
+capture's held-out quality, and how much of what is left is the evaluation's alignment rather than the NeRF.
+
+    python benchmarks/bench_camera_opt.py --out OUT --work WORK --captures opencv noise \
+        --variants "" camera_opt_c2f_end=0.5 "camera_opt_lr=0.005,camera_opt_hull_dilate=0"   # GPU, 512 px, fast
+    python benchmarks/bench_camera_opt.py --smoke --out OUT --work WORK --captures noise   # CPU, 64 px, `tiny`
+
+Per capture kind (``bench_nerf.py``'s outside capture: ``opencv`` K stated right, ``corner`` half a pixel off,
+``noise`` K right and every pose off by --noise DEG MM, ``small`` half a pixel off with a small object) and per
+variant (NerfConfig overrides, camera refinement on unless the variant says ``camera_opt=off``), the preset trains at
+its own budget and the held-out views are scored as ``quality.json`` scores them: ``psnr`` (held-out K with the shared
+intrinsics correction that refinement found) and ``psnr_aligned`` (each view after the 2D motion that an error of its
+pose explains: the shared principal-point shift also takes up the common part of the training poses' noise, which
+exact held-out poses do not have), and the depth MAE.
+
+Writes OUT/bench_camera_opt.json after each run and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_nerf as bn  # noqa: E402  (the capture and the training runs are bench_nerf's)
+
+KINDS = {
+    "opencv": dict(k_convention="opencv"),
+    "corner": dict(k_convention="corner"),
+    "noise": dict(k_convention="opencv", pose_noise=True),
+    "small": dict(k_convention="corner", span=[0.25, 0.35]),
+}
+
+
+def score(model, held) -> dict:
+    """quality.json's held-out figures (``workflows.onboard.quality_report``): psnr, psnr_aligned, depth MAE."""
+    from opformer_mf.workflows.onboard import quality_report
+
+    q = quality_report(model, held)
+    return {k: q[k] for k in ("psnr", "psnr_aligned", "aligned_shift_px", "ssim", "depth_mae_pct_diameter")}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--work", type=Path, required=True, help="scratch: the captures")
+    ap.add_argument("--captures", nargs="+", choices=sorted(KINDS), default=["opencv", "noise"])
+    ap.add_argument("--variants", nargs="+", default=[""], metavar="K=V,K=V",
+                    help="NerfConfig overrides per run (\"\" = the preset as is, camera refinement on)")
+    ap.add_argument("--preset", default=None, help="default: fast (GPU), tiny (--smoke)")
+    ap.add_argument("--noise", type=float, nargs=2, default=(0.3, 2.0), metavar=("DEG", "MM"))
+    ap.add_argument("--views", type=int, default=None, help="onboarding views (default 120; smoke 32)")
+    ap.add_argument("--smoke", action="store_true", help="CPU sizes (64 px)")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--deadline-s", type=float, default=560.0, help="start no run after this many seconds")
+    args = ap.parse_args()
+
+    from opformer_mf.devices import resolve_device
+    from opformer_mf.files import atomic_write_text
+    from opformer_mf.nerf.config import NerfConfig
+
+    dev = resolve_device(args.device)
+    preset = args.preset or ("tiny" if args.smoke else "fast")
+    steps = NerfConfig.preset(preset).steps
+    t0 = time.perf_counter()
+    results: dict = {"env": bn.env_info(dev), "preset": preset, "noise_deg_mm": list(args.noise), "runs": []}
+    args.out.mkdir(parents=True, exist_ok=True)
+    for kind in args.captures:
+        ns = argparse.Namespace(smoke=args.smoke, views=args.views or (32 if args.smoke else 120), outside=True,
+                                k_convention=KINDS[kind]["k_convention"],
+                                pose_noise=list(args.noise) if KINDS[kind].get("pose_noise") else None,
+                                object_span=KINDS[kind].get("span"))  # fmt: skip
+        s = bn.settings(ns)
+        views, held, info = bn.make_capture(args.work / kind, s)
+        for text in args.variants:
+            if time.perf_counter() - t0 > args.deadline_s:
+                bn.say(f"deadline: skipped {kind} {text!r}")
+                continue
+            over = {"camera_opt": "on", **bn.parse_variant(text)}
+            res, model = bn.run_curve(views, held, preset, dev, 600.0, [], steps=steps, **over)
+            q = score(model, held)
+            cams = model.train_stats.get("cameras") or {}
+            row = {"capture": kind, "variant": text, "overrides": over, **q, "train_s": res["train_stats"]["seconds"],
+                   "steps": res["train_stats"]["steps"], "principal_point_shift_px": cams.get("principal_point_shift_px"),
+                   "focal_change_pct": cams.get("focal_change_pct"),
+                   "rotation_deg": cams.get("rotation_deg"), "translation_mm": cams.get("translation_mm"),
+                   "capture_info": info}  # fmt: skip
+            results["runs"].append(row)
+            atomic_write_text(args.out / "bench_camera_opt.json", json.dumps(results, indent=1, default=bn._jsonable))
+            pp = row["principal_point_shift_px"]
+            bn.say(f"{kind:7s} {text or '(preset)':40s} psnr {q['psnr']:.2f}  aligned {q['psnr_aligned']:.2f} "
+                   f"(shift {q['aligned_shift_px']:.2f} px)  depth MAE {q['depth_mae_pct_diameter']:.2f}%  pp "
+                   f"{pp and [round(x, 2) for x in pp]}  focal {cams.get('focal_change_pct')}  rot "
+                   f"{cams.get('rotation_deg')}  trans {cams.get('translation_mm')}")  # fmt: skip
+            del model
+            if dev.type == "cuda":
+                torch.cuda.empty_cache()
+    print(json.dumps({"runs": [{k: r[k] for k in ("capture", "variant", "psnr", "psnr_aligned")}
+                               for r in results["runs"]]}))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
