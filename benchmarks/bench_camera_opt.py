@@ -85,8 +85,9 @@ def main() -> int:
             res, model = bn.run_curve(views, held, preset, dev, 600.0, [], steps=steps, **over)
             q = score(model, held)
             cams = model.train_stats.get("cameras") or {}
-            row = {"capture": kind, "variant": text, "overrides": over, **q, "train_s": res["train_stats"]["seconds"],
-                   "steps": res["train_stats"]["steps"], "principal_point_shift_px": cams.get("principal_point_shift_px"),
+            st = res["train_stats"]
+            row = {"capture": kind, "variant": text, "overrides": over, **q, "train_s": st["seconds"],
+                   "steps": st["steps"], "principal_point_shift_px": cams.get("principal_point_shift_px"),
                    "focal_change_pct": cams.get("focal_change_pct"),
                    "rotation_deg": cams.get("rotation_deg"), "translation_mm": cams.get("translation_mm"),
                    "capture_info": info}  # fmt: skip

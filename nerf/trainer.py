@@ -18,11 +18,12 @@ under the object, and the mask is trusted). Adam (eps 1e-15), warm-up then expon
 grad scaling on CUDA. The batch adapts its ray count to hold about ``target_samples`` samples (Instant-NGP). With
 camera refinement (``camera_opt.py``) the rays come from the corrected cameras and the corrections train with the
 field (their own lr, an L2 regulariser); the visual hull is carved from masks dilated for the cameras' error, and the
-hash grid's fine levels fade in over the first part of the run (BARF's coarse-to-fine). On CUDA, everything after marching (field, rendering, losses, the corrected
-rays, backward) replays as a CUDA graph per padded batch size (``step_graph.py``, ``config.cuda_graphs``): the same
-math as the eager step, which the CPU runs. The hot path has no ``.item()``: the loss/PSNR are read every
-``log_every`` steps; the marching's ``nonzero`` calls are its only syncs (plus one per occupancy update, for the
-occupied region's bounds, and one at each eval callback and at the time budget's end).
+hash grid's fine levels fade in over the first part of the run (BARF's coarse-to-fine). On CUDA, everything after
+marching (field, rendering, losses, the corrected rays, backward) replays as a CUDA graph per padded batch size
+(``step_graph.py``, ``config.cuda_graphs``): the same math as the eager step, which the CPU runs. The hot path has no
+``.item()``: the loss/PSNR are read every ``log_every`` steps; the marching's ``nonzero`` calls are its only syncs
+(plus one per occupancy update, for the occupied region's bounds, and one at each eval callback and at the time
+budget's end).
 
 Checkpoints (``out_dir/checkpoints/step_XXXXXXX.pt``, every ``checkpoint_every`` steps and at the end, written
 atomically, loaded with ``weights_only=True``) hold the model, optimiser, scaler, RNG, batch-size and camera-correction
@@ -622,14 +623,14 @@ class _Run:
     def step(self, step: int) -> tuple[Tensor, int]:
         """One optimisation step: (mse [] tensor, samples in the batch)."""
         c, model = self.config, self.model
+        if self.c2f_table is not None:  # before the occupancy update, which reads the field too
+            self.set_level_weights(step)
         if step % c.occ_update_every == 0:
             with model.autocast():
                 model.grid.update(
                     step, model.field.density, c.step_size, threshold=c.occ_threshold, decay=c.occ_decay,
                     warmup_steps=c.occ_warmup_steps, generator=self.gen,
                 )  # fmt: skip
-        if self.c2f_table is not None:
-            self.set_level_weights(step)
         b = self.batch(self.n_rays, self.gen)
         self.opt.zero_grad(set_to_none=True)
         _, mse = self.forward_backward(b)

@@ -29,10 +29,10 @@ def masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray, gt_mask
 def aligned_masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray, gt_mask: np.ndarray,
                         max_shift_px: float = 8.0) -> tuple[float, float, float]:
     """(masked PSNR after moving ``pred`` onto ``gt`` by the in-plane rotation and shift that OpenCV's ECC finds
-    near the masks, the motion at the masks' centre in px, the rotation in degrees). A held-out view whose pose is estimated (as every
-    view of a phone or SfM capture is) is off by what the estimate is off; BARF aligns test poses before scoring
-    for that reason, and a 2D Euclidean motion is what a small pose error does to the image. Falls back to the
-    unaligned PSNR (and zeros) when ECC does not converge or moves more than ``max_shift_px``."""
+    near the masks, the motion at the masks' centre in px, the rotation in degrees). A held-out view whose pose is
+    estimated (as every view of a phone or SfM capture is) is off by what the estimate is off; BARF aligns test
+    poses before scoring for that reason, and a 2D Euclidean motion is what a small pose error does to the image.
+    Falls back to the unaligned PSNR (and zeros) when ECC does not converge or moves more than ``max_shift_px``."""
     import cv2
 
     plain = (masked_psnr(pred, gt, pred_mask, gt_mask), 0.0, 0.0)
@@ -42,9 +42,10 @@ def aligned_masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray,
 
     near = cv2.dilate((gt_mask | pred_mask).astype(np.uint8), np.ones((9, 9), np.uint8))
     warp = np.eye(2, 3, dtype=np.float32)
+    stop = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
     try:
-        _, warp = cv2.findTransformECC(grey(gt, gt_mask), grey(pred, pred_mask), warp, cv2.MOTION_EUCLIDEAN,
-                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5), near, 5)  # fmt: skip
+        _, warp = cv2.findTransformECC(grey(gt, gt_mask), grey(pred, pred_mask), warp, cv2.MOTION_EUCLIDEAN, stop,
+                                       near, 5)  # fmt: skip
     except cv2.error:
         return plain
     ys, xs = np.nonzero(gt_mask | pred_mask)

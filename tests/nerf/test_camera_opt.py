@@ -269,5 +269,6 @@ def test_training_with_coarse_to_fine_ends_with_the_plain_field(capture):
 
     root, _ = capture
     views = read_bop_onboarding(root, 1)
-    model = train_nerf(views, dataclasses.replace(_config(camera_opt="on", camera_opt_c2f_end=0.5), steps=40, min_steps=0), progress=False)
+    cfg = dataclasses.replace(_config(camera_opt="on", camera_opt_c2f_end=0.5), steps=40, min_steps=0)
+    model = train_nerf(views, cfg, progress=False)
     assert model.field.level_weights is None and model.camera_refinement is not None
