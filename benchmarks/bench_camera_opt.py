@@ -11,7 +11,9 @@ variant (NerfConfig overrides, camera refinement on unless the variant says ``ca
 its own budget and the held-out views are scored as ``quality.json`` scores them: ``psnr`` (held-out K with the shared
 intrinsics correction that refinement found) and ``psnr_aligned`` (each view after the 2D motion that an error of its
 pose explains: the shared principal-point shift also takes up the common part of the training poses' noise, which
-exact held-out poses do not have), and the depth MAE.
+exact held-out poses do not have), the depth MAE, and ``size_error_pct``: the object's size as its templates will
+have it (they are rendered with their own K, not the refined one), from the held-out silhouettes rendered with the
+K as given against the true ones.
 
 Writes OUT/bench_camera_opt.json after each run and prints a table.
 """
@@ -24,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -38,11 +41,20 @@ KINDS = {
 
 
 def score(model, held) -> dict:
-    """quality.json's held-out figures (``workflows.onboard.quality_report``): psnr, psnr_aligned, depth MAE."""
+    """quality.json's held-out figures (``workflows.onboard.quality_report``: psnr, psnr_aligned, depth MAE) and the
+    object's size error (%) as its templates will have it."""
+    from opformer_mf.templates.from_nerf import render_views
     from opformer_mf.workflows.onboard import quality_report
 
     q = quality_report(model, held)
-    return {k: q[k] for k in ("psnr", "psnr_aligned", "aligned_shift_px", "ssim", "depth_mae_pct_diameter")}
+    out = {k: q[k] for k in ("psnr", "psnr_aligned", "aligned_shift_px", "ssim", "depth_mae_pct_diameter")}
+    # The object's size as templates see it: they are rendered with their own K, not with the refined one, so the
+    # held-out silhouettes rendered with the K as given against the true ones (linear scale from the area ratio).
+    v = held.views
+    r = render_views(model, v.K, v.T_cam_from_obj, v.images.shape[2], v.images.shape[1])
+    ratio = (r["depth"] > 0).sum() / max((held.depth > 0).sum(), 1)
+    out["size_error_pct"] = float(100.0 * (np.sqrt(ratio) - 1.0))
+    return out
 
 
 def main() -> int:
@@ -95,7 +107,8 @@ def main() -> int:
             atomic_write_text(args.out / "bench_camera_opt.json", json.dumps(results, indent=1, default=bn._jsonable))
             pp = row["principal_point_shift_px"]
             bn.say(f"{kind:7s} {text or '(preset)':40s} psnr {q['psnr']:.2f}  aligned {q['psnr_aligned']:.2f} "
-                   f"(shift {q['aligned_shift_px']:.2f} px)  depth MAE {q['depth_mae_pct_diameter']:.2f}%  pp "
+                   f"(shift {q['aligned_shift_px']:.2f} px)  depth MAE {q['depth_mae_pct_diameter']:.2f}%  size "
+                   f"{q['size_error_pct']:+.2f}%  pp "
                    f"{pp and [round(x, 2) for x in pp]}  focal {cams.get('focal_change_pct')}  rot "
                    f"{cams.get('rotation_deg')}  trans {cams.get('translation_mm')}")  # fmt: skip
             del model

@@ -152,12 +152,16 @@ class CameraCorrection(nn.Module):
             d = (M[view] * d_cam[:, None, :]).sum(-1) / norm[:, None]
             return origin[view], d, norm
 
-    def regulariser(self, weight: float) -> Tensor:
+    def regulariser(self, weight: float, focal_hold: float = 1.0) -> Tensor:
         """weight * (mean over views of the centred per-view corrections' squared norm, px^2, plus 1/N of that of
-        the shared intrinsics): the intrinsics are one set for all views, so they are held as loosely as one view."""
+        the shared principal point, plus ``focal_hold`` times the focal correction's): the principal point is one
+        for all views, so it is held as loosely as one view. Around an object the focal length trades against the
+        object's size, which the images hardly tell apart, so it is held firmly: a drift of it is a scale error of
+        every template."""
         p = self.pose - self.pose.mean(0, keepdim=True)
         n = self.pose.shape[0]
-        return weight * ((p * p).sum(-1).mean() + (self.intrinsics * self.intrinsics).sum() / n)
+        pp, f = self.intrinsics[:2], self.intrinsics[2]
+        return weight * ((p * p).sum(-1).mean() + (pp * pp).sum() / n + focal_hold * f * f)
 
     @torch.no_grad()
     def refined(self, K: np.ndarray, T: np.ndarray, frame: ObjectFrame) -> CameraRefinement:

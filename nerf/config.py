@@ -117,6 +117,9 @@ class NerfConfig:
     camera_opt_lr: float = 2e-2  # Adam step, px of image motion (every correction is parametrised in px)
     camera_opt_reg: float = 1e-4  # L2 on the corrections (px^2), next to the per-ray colour MSE
     camera_opt_intrinsics: bool = True  # also the shared principal point and focal length
+    # L2 weight of the focal correction (px^2), times camera_opt_reg: firm, since a focal drift is a scale error of
+    # every template (held as loosely as the principal point, it made objects 1.6-2.7 % too large, BENCHMARKS.md)
+    camera_opt_focal_hold: float = 100.0
     # The visual hull is carved before the cameras are corrected: while refining them, each mask is dilated by this
     # fraction of the image's larger side (at least hull_dilate_px), so a pose that is a few px off carves nothing
     # of the object (BENCHMARKS.md: 0.3 deg / 2 mm of pose noise at 512 px)

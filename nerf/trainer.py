@@ -794,7 +794,7 @@ def _batch_loss(renderer, config: NerfConfig, b: StepBatch,
         dist = distortion_loss(r["samples"], r["weights"]) * b.samples.n_rays
         loss = loss + config.distortion_loss_weight * dist * b.inv_rays
     if cameras is not None:
-        loss = loss + cameras[0].regulariser(config.camera_opt_reg)
+        loss = loss + cameras[0].regulariser(config.camera_opt_reg, config.camera_opt_focal_hold)
     return loss, mse, r
 
 

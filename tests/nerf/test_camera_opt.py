@@ -198,6 +198,8 @@ def test_a_capture_read_with_the_other_pixel_centre_convention_is_corrected(capt
     model = train_nerf(views, _config(camera_opt="on"), progress=False)
     shift = model.camera_refinement.principal_point_shift_px
     assert np.all(np.abs(shift + 0.5) < 0.1), shift
+    # the focal length is exact: held firmly, it does not drift (a drift would scale every template)
+    assert abs(model.train_stats["cameras"]["focal_change_pct"]) < 0.3, model.train_stats["cameras"]
     assert any("pixel-centre convention" in w for w in model.train_stats["cameras"]["warnings"])
     assert _psnr(model, held_off) > clean_psnr - 1.0  # the report corrects the held-out K the same way
 
