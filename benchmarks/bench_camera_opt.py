@@ -1,8 +1,8 @@
 """Camera refinement on captures whose cameras are off (issue 24's checks): which settings recover the clean
 capture's held-out quality, and how much of what is left is the evaluation's alignment rather than the NeRF.
 
-    python benchmarks/bench_camera_opt.py --out OUT --work WORK --captures opencv noise \
-        --variants "" camera_opt_c2f_end=0.5 "camera_opt_lr=0.005,camera_opt_hull_dilate=0"   # GPU, 512 px, fast
+    python benchmarks/bench_camera_opt.py --out OUT --work WORK --captures opencv corner noise \
+        --variants "" camera_opt_c2f_end=0 camera_opt_focal_hold=0.01                   # GPU, 512 px, `fast`
     python benchmarks/bench_camera_opt.py --smoke --out OUT --work WORK --captures noise   # CPU, 64 px, `tiny`
 
 Per capture kind (``bench_nerf.py``'s outside capture: ``opencv`` K stated right, ``corner`` half a pixel off,
