@@ -118,15 +118,15 @@ class NerfConfig:
     camera_opt_reg: float = 1e-4  # L2 on the corrections (px^2), next to the per-ray colour MSE
     camera_opt_intrinsics: bool = True  # also the shared principal point and focal length
     # L2 weight of the focal correction (px^2), times camera_opt_reg: firm, since a focal drift is a scale error of
-    # every template (held as loosely as the principal point, it made objects 1.6-2.7 % too large, BENCHMARKS.md)
+    # every template (held as loosely as the principal point, it made objects too large: BENCHMARKS.md)
     camera_opt_focal_hold: float = 100.0
     # The visual hull is carved before the cameras are corrected: while refining them, each mask is dilated by this
     # fraction of the image's larger side (at least hull_dilate_px), so a pose that is a few px off carves nothing
-    # of the object (BENCHMARKS.md: 0.3 deg / 2 mm of pose noise at 512 px)
+    # of the object (BENCHMARKS.md, pose noise at 512 px)
     camera_opt_hull_dilate: float = 0.012
     # BARF's coarse-to-fine while refining cameras: the hash grid's levels above the first camera_opt_c2f_levels
-    # fade in one after another until this fraction of the run (0: all levels from the start). With pose noise it
-    # gave the best geometry (BENCHMARKS.md), for 8-18 % more training time per step budget.
+    # fade in one after another until this fraction of the run (0: all levels from the start); with pose noise it
+    # gave the best geometry, at some training time (BENCHMARKS.md)
     camera_opt_c2f_levels: int = 4
     camera_opt_c2f_end: float = 0.5
 
