@@ -171,13 +171,12 @@ def perturb_poses(T_cam_from_obj: np.ndarray, deg: float, mm: float, rng: np.ran
     """Poses [N, 4, 4] with the error of an estimated camera: each turned by exactly ``deg`` degrees about a random
     axis and moved by exactly ``mm`` in a random direction, both in the camera frame (T' = [R | t] T). Test captures
     with known pose noise (camera refinement's check) are made with it."""
+    import cv2
+
     out = np.array(T_cam_from_obj, dtype=np.float64).reshape(-1, 4, 4)
     for T in out:
         ax = rng.normal(size=3)
-        ax *= np.deg2rad(deg) / np.linalg.norm(ax)
-        th = np.linalg.norm(ax)
-        k = np.array([[0.0, -ax[2], ax[1]], [ax[2], 0.0, -ax[0]], [-ax[1], ax[0], 0.0]]) / max(th, 1e-300)
-        R = np.eye(3) + np.sin(th) * k + (1.0 - np.cos(th)) * (k @ k)  # Rodrigues
+        R = cv2.Rodrigues(ax * (np.deg2rad(deg) / np.linalg.norm(ax)))[0]
         d = rng.normal(size=3)
         T[:3, :3], T[:3, 3] = R @ T[:3, :3], R @ T[:3, 3] + mm * d / np.linalg.norm(d)
     return out
