@@ -144,13 +144,13 @@ class CameraCorrection(nn.Module):
             M = cams.R_obj_from_cam @ R_c.transpose(1, 2)  # [N, 3, 3]
             origin = cams.origin - (M * tau[:, None, :]).sum(-1)
             uv1 = torch.stack([u - dc[0], v - dc[1], torch.ones_like(u)], dim=-1)
-            Ki = cams.Kinv[view]
+            Ki = cams.Kinv.index_select(0, view)  # index_select throughout: see ``render_samples``
             d_cam = (Ki * uv1[:, None, :]).sum(-1)  # K^-1 [u - dcx, v - dcy, 1]
             inv_s = torch.exp(-log_s)
             d_cam = torch.cat([d_cam[:, :2] * inv_s, d_cam[:, 2:]], dim=-1)
             norm = torch.linalg.norm(d_cam, dim=-1)
-            d = (M[view] * d_cam[:, None, :]).sum(-1) / norm[:, None]
-            return origin[view], d, norm
+            d = (M.index_select(0, view) * d_cam[:, None, :]).sum(-1) / norm[:, None]
+            return origin.index_select(0, view), d, norm
 
     def regulariser(self, weight: float, focal_hold: float = 1.0) -> Tensor:
         """weight * (mean over views of the centred per-view corrections' squared norm, px^2, plus 1/N of that of

@@ -190,9 +190,12 @@ class RayRenderer:
     ) -> dict[str, Tensor]:
         """The field and compositing over given samples of rays ``origins``/``dirs`` [N, 3]: ``render`` after its
         sampling (no host syncs, so a CUDA graph can hold it)."""
+        # index_select, not origins[ri]: with camera refinement the rays carry gradients, and advanced indexing's
+        # backward (index_put_ with accumulate: a sort) cannot be captured in a CUDA graph; index_add_'s can.
         ri = samples.ray_indices
-        x = origins[ri] + samples.t_mid[:, None] * dirs[ri]
-        sigmas, rgbs = (field_fn or self.field)(x, dirs[ri])
+        d = dirs.index_select(0, ri)
+        x = origins.index_select(0, ri) + samples.t_mid[:, None] * d
+        sigmas, rgbs = (field_fn or self.field)(x, d)
         out = composite(samples, sigmas, rgbs, backend=self.resolved_sampler())
         out["n_samples"] = samples.n_samples  # type: ignore[assignment]
         out["samples"] = samples  # type: ignore[assignment]

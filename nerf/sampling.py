@@ -80,7 +80,7 @@ def segment_exclusive_cumsum(values: Tensor, ray_indices: Tensor, n_rays: int) -
     counts = torch.zeros(n_rays, dtype=torch.int64, device=values.device)
     counts.index_add_(0, ray_indices, torch.ones_like(ray_indices))
     starts = torch.cumsum(counts, dim=0) - counts  # [n_rays]
-    return (excl - excl[starts[ray_indices]]).to(values.dtype)
+    return (excl - excl.index_select(0, starts.index_select(0, ray_indices))).to(values.dtype)  # see render_samples
 
 
 def _segment_sum(values: Tensor, ray_indices: Tensor, n_rays: int) -> Tensor:
