@@ -69,6 +69,8 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=None, help="onboarding views (default 120; smoke 32)")
     ap.add_argument("--smoke", action="store_true", help="CPU sizes (64 px)")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--seconds", type=float, default=600.0,
+                    help="cap on each run's training seconds (default 600: the preset's own steps decide)")
     ap.add_argument("--deadline-s", type=float, default=560.0, help="start no run after this many seconds")
     args = ap.parse_args()
 
@@ -94,7 +96,7 @@ def main() -> int:
                 bn.say(f"deadline: skipped {kind} {text!r}")
                 continue
             over = {"camera_opt": "on", **bn.parse_variant(text)}
-            res, model = bn.run_curve(views, held, preset, dev, 600.0, [], steps=steps, **over)
+            res, model = bn.run_curve(views, held, preset, dev, args.seconds, [], steps=steps, **over)
             q = score(model, held)
             cams = model.train_stats.get("cameras") or {}
             st = res["train_stats"]
@@ -102,6 +104,7 @@ def main() -> int:
                    "steps": st["steps"], "principal_point_shift_px": cams.get("principal_point_shift_px"),
                    "focal_change_pct": cams.get("focal_change_pct"),
                    "rotation_deg": cams.get("rotation_deg"), "translation_mm": cams.get("translation_mm"),
+                   **{k: st.get(k) for k in ("graph_captures", "graph_replays", "graph_failed")},
                    "capture_info": info}  # fmt: skip
             results["runs"].append(row)
             atomic_write_text(args.out / "bench_camera_opt.json", json.dumps(results, indent=1, default=bn._jsonable))
@@ -111,6 +114,8 @@ def main() -> int:
                    f"{q['size_error_pct']:+.2f}%  pp "
                    f"{pp and [round(x, 2) for x in pp]}  focal {cams.get('focal_change_pct')}  rot "
                    f"{cams.get('rotation_deg')}  trans {cams.get('translation_mm')}")  # fmt: skip
+            if st.get("graph_failed"):
+                bn.say(f"  CUDA graphs: {st['graph_failed'][:300]}")
             del model
             if dev.type == "cuda":
                 torch.cuda.empty_cache()

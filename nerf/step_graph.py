@@ -91,7 +91,7 @@ class StepGraphs:
     ``max_graphs``, one shared memory pool). ``__call__`` leaves the gradients in the parameters' ``.grad`` for an
     eager optimizer step and returns (loss, mse). A size seen for the first time runs eagerly on the padded buffers
     (the warm-up capture needs; its gradients serve that step), then is captured. If a capture fails, every later
-    call runs eagerly (logged once)."""
+    call runs eagerly (logged once) and nothing captured is replayed or released before this object goes."""
 
     def __init__(self, loss_fn: LossFn, params: list[Tensor], scaler: torch.amp.GradScaler, max_graphs: int = 24,
                  autocast: Callable | None = None) -> None:  # fmt: skip
@@ -103,6 +103,7 @@ class StepGraphs:
         self.graphs: OrderedDict[tuple[int, int], _Graph] = OrderedDict()
         self.pool = None
         self.failed: str | None = None
+        self._kept: torch.cuda.CUDAGraph | None = None  # a failed capture's graph (see __call__)
         self.captures = 0
         self.replays = 0
         self.capture_seconds = 0.0  # host time of the captures (not of the eager warm-up step before each)
@@ -138,6 +139,7 @@ class StepGraphs:
         loss, mse = self._forward_backward(static)
         warm = [p.grad for p in self.params]
         t0 = time.perf_counter()
+        graph = None
         try:
             for p in self.params:
                 p.grad = None
@@ -151,9 +153,13 @@ class StepGraphs:
             while len(self.graphs) > self.max_graphs:
                 self.graphs.popitem(last=False)
         except Exception as e:  # noqa: BLE001  (an op that cannot be captured: the eager step is the same math)
-            self.failed = f"{type(e).__name__}: {e}"
+            self.failed = f"{type(e).__name__} capturing (rays, samples) {key} after {self.captures} captures: {e}"
             log.warning("training step CUDA graph capture failed (%s); training eagerly", self.failed)
-            self.graphs.clear()
+            # No replay and no release from here on: torch <= 2.12 can leave the allocator allocating into the
+            # graphs' pool after a failed capture (pytorch#180395, #190308), so a replay would overwrite eager
+            # tensors placed in the graphs' scratch memory, and releasing the pool could hand out memory they hold.
+            # The graphs, the failed one included, and their pool are kept until this object goes.
+            self._kept = graph
         self.capture_seconds += time.perf_counter() - t0
         for p, gr in zip(self.params, warm):
             p.grad = gr

@@ -84,6 +84,43 @@ def test_step_graphs_replay_the_eager_step():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_failed_capture_leaves_the_steps_eager_and_right():
+    """A capture that fails (here: a sync inside it, as any op a graph cannot hold) is logged, and every later step,
+    sizes captured before included, is the eager step: the same gradients, and tensors made after the failure keep
+    their values (torch <= 2.12 may leave the allocator in the graphs' pool, where a replay would overwrite them)."""
+    model = _model("cuda")
+    params = list(model.field.parameters())
+    scaler = torch.amp.GradScaler("cuda", enabled=False)
+    fail = {"now": False}
+
+    def loss_fn(b):
+        if fail["now"] and torch.cuda.is_current_stream_capturing():
+            torch.cuda.synchronize()  # not allowed while capturing: this capture fails
+        return _batch_loss(model.renderer(), model.config, b)[:2]
+
+    graphs = StepGraphs(loss_fn, params, scaler, autocast=model.autocast)
+    kept, replays = [], None
+    for i, n in enumerate([4000, 4000, 7000, 4000, 9000, 7000, 4000]):  # 7000's capture fails; 4000 had a graph
+        fail["now"] = n == 7000 and graphs.failed is None
+        b = _batch(model, n, seed=30 + i)
+        loss, _, grads = _loss_and_grads(model, b)
+        model.zero_grad(set_to_none=True)
+        g_loss, _ = graphs(b)
+        torch.testing.assert_close(g_loss, loss, rtol=1e-4, atol=1e-6)
+        for g, p in zip(grads, params):
+            assert (p.grad - g).norm() <= 1e-2 * g.norm() + 1e-8, (i, (p.grad - g).norm(), g.norm())
+        kept.append((torch.full((n,), float(i), device="cuda"), float(i)))
+        for t, v in kept:
+            assert bool((t == v).all()), (i, v)
+        if graphs.failed is not None:
+            replays = graphs.replays if replays is None else replays
+            assert graphs.replays == replays, "a graph was replayed after the failed capture"
+    assert graphs.failed is not None and "capturing (rays, samples)" in graphs.failed, graphs.failed
+    assert graphs.captures >= 1 and replays >= 1, (graphs.captures, replays)
+    assert not torch.equal(torch.rand(16, device="cuda"), torch.rand(16, device="cuda"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_step_graphs_replay_the_eager_step_with_camera_refinement():
     """The corrected rays are recomputed inside the graph from the batch's pixels: the corrections' gradients of a
     replay match the eager step's; the coarse-to-fine level weights, updated in place between steps, are read by
