@@ -57,6 +57,38 @@ def score(model, held) -> dict:
     return out
 
 
+def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_true: np.ndarray,
+                   radius: float) -> dict:
+    """How far cameras ``T_est`` [N, 4, 4] mm (with ``K_est`` [N, 3, 3]) are from the truth, after the one rigid
+    change of object frame that best maps all of them onto it: images alone cannot tell a common motion of every
+    camera from a motion of the object (the gauge BARF removes by Procrustes before it scores poses). Per view:
+    rotation (deg), camera-centre distance (mm) and the RMS image distance (px) of points on the object's bounding
+    sphere (``radius`` mm) projected both ways; median and max of each."""
+    from opformer_mf.geometry import rotation_angle_deg
+
+    G = np.linalg.inv(T_true) @ T_est  # per view: true object frame <- estimated one, if that view alone decided
+    U, _, Vt = np.linalg.svd(G[:, :3, :3].sum(0))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    gauge = np.eye(4)
+    gauge[:3, :3], gauge[:3, 3] = R, G[:, :3, 3].mean(0)
+    T = T_est @ np.linalg.inv(gauge)  # the estimated cameras in the true object frame
+    rot = np.array([rotation_angle_deg(a[:3, :3], b[:3, :3]) for a, b in zip(T, T_true)])
+    centre = lambda M: -np.einsum("nji,nj->ni", M[:, :3, :3], M[:, :3, 3])  # noqa: E731
+    dist = np.linalg.norm(centre(T) - centre(T_true), axis=-1)
+    k = np.arange(64) + 0.5  # a Fibonacci sphere of 64 points
+    z, phi = 1.0 - 2.0 * k / 64, np.pi * (1.0 + 5.0**0.5) * k
+    pts = radius * np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
+
+    def project(K, M):  # [N, 64, 2]
+        c = np.einsum("nij,pj->npi", M[:, :3, :3], pts) + M[:, None, :3, 3]
+        uv = np.einsum("nij,npj->npi", K, c)
+        return uv[..., :2] / uv[..., 2:]
+
+    px = np.sqrt(((project(K_est, T) - project(K_true, T_true)) ** 2).sum(-1).mean(-1))
+    stat = lambda x: {"median": float(np.median(x)), "max": float(x.max())}  # noqa: E731
+    return {"rotation_deg": stat(rot), "centre_mm": stat(dist), "reprojection_px": stat(px)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
@@ -90,21 +122,31 @@ def main() -> int:
                                 pose_noise=list(args.noise) if KINDS[kind].get("pose_noise") else None,
                                 object_span=KINDS[kind].get("span"))  # fmt: skip
         s = bn.settings(ns)
-        views, held, info = bn.make_capture(args.work / kind, s)
+        views, held, info = bn.make_capture(args.work / kind, s, keep_exact=True)
+        exact = info.pop("exact_T_cam_from_obj", None)  # the training views' poses before the noise (noise only)
+        if exact is not None:
+            info["pose_error_given"] = pose_residuals(views.T_cam_from_obj, views.K, exact, views.K,
+                                                      0.5 * info["diameter_mm"])  # fmt: skip
         for text in args.variants:
             if time.perf_counter() - t0 > args.deadline_s:
                 bn.say(f"deadline: skipped {kind} {text!r}")
                 continue
             over = {"camera_opt": "on", **bn.parse_variant(text)}
-            res, model = bn.run_curve(views, held, preset, dev, args.seconds, [], steps=steps, **over)
+            res, model = bn.run_curve(views, held, preset, dev, args.seconds, [], **{"steps": steps, **over})
             q = score(model, held)
             cams = model.train_stats.get("cameras") or {}
             st = res["train_stats"]
+            ref = model.camera_refinement
+            err = None
+            if exact is not None:  # the cameras training ended with (the given ones without refinement)
+                T_end, K_end = (views.T_cam_from_obj, views.K) if ref is None else (ref.T_cam_from_obj, ref.K)
+                err = pose_residuals(T_end, K_end, exact, views.K, 0.5 * info["diameter_mm"])
             row = {"capture": kind, "variant": text, "overrides": over, **q, "train_s": st["seconds"],
                    "steps": st["steps"], "principal_point_shift_px": cams.get("principal_point_shift_px"),
                    "focal_change_pct": cams.get("focal_change_pct"),
                    "rotation_deg": cams.get("rotation_deg"), "translation_mm": cams.get("translation_mm"),
                    **{k: st.get(k) for k in ("graph_captures", "graph_replays", "graph_failed")},
+                   "pose_error": err,
                    "capture_info": info}  # fmt: skip
             results["runs"].append(row)
             atomic_write_text(args.out / "bench_camera_opt.json", json.dumps(results, indent=1, default=bn._jsonable))
@@ -114,6 +156,13 @@ def main() -> int:
                    f"{q['size_error_pct']:+.2f}%  pp "
                    f"{pp and [round(x, 2) for x in pp]}  focal {cams.get('focal_change_pct')}  rot "
                    f"{cams.get('rotation_deg')}  trans {cams.get('translation_mm')}")  # fmt: skip
+            if err is not None:
+                g = info["pose_error_given"]
+                bn.say(f"  pose error, given -> trained (median / max): rotation {g['rotation_deg']['median']:.3f} "
+                       f"-> {err['rotation_deg']['median']:.3f} / {err['rotation_deg']['max']:.3f} deg, centre "
+                       f"{g['centre_mm']['median']:.2f} -> {err['centre_mm']['median']:.2f} mm, reprojection "
+                       f"{g['reprojection_px']['median']:.2f} -> {err['reprojection_px']['median']:.2f} / "
+                       f"{err['reprojection_px']['max']:.2f} px")  # fmt: skip
             if st.get("graph_failed"):
                 bn.say(f"  CUDA graphs: {st['graph_failed'][:300]}")
             del model

@@ -224,9 +224,10 @@ def perturb_onboarding_poses(root: Path, deg: float, mm: float, seed: int = 1) -
         gt_file.write_text(json.dumps(gt))
 
 
-def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
+def make_capture(root: Path, s: dict, keep_exact: bool = False) -> tuple[object, object, dict]:
     """The project's own capture, or with ``s["outside"]`` one it did not make: headlight shading and K stated in
-    the other pixel-centre convention (read as OpenCV's, as the CLI does for BOP folders)."""
+    the other pixel-centre convention (read as OpenCV's, as the CLI does for BOP folders). ``keep_exact``: with pose
+    noise, ``info["exact_T_cam_from_obj"]`` [N, 4, 4] holds the training views' poses before the noise."""
     from opformer_mf.readers import read_bop_onboarding
     from opformer_mf.workflows.onboard import HeldOut
     from opformer_mf.synthetic.procedural import make_textured_object
@@ -244,7 +245,10 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
             renderer.close()
     if s.get("outside") and s.get("k_convention", "corner") == "corner":
         state_corner_convention(root)
+    exact = None
     if s.get("pose_noise"):
+        if keep_exact:
+            exact = read_bop_onboarding(root / "onboarding_static", 1).T_cam_from_obj
         perturb_onboarding_poses(root, *s["pose_noise"])
     t1 = time.perf_counter()
     views = read_bop_onboarding(root / "onboarding_static", 1)
@@ -255,6 +259,8 @@ def make_capture(root: Path, s: dict) -> tuple[object, object, dict]:
             "fg_fraction": float(np.mean([m.mean() for m in views.masks])), "outside": bool(s.get("outside")),
             "k_convention": s.get("k_convention", "corner") if s.get("outside") else "opencv",
             "pose_noise_deg_mm": s.get("pose_noise"), "span": s.get("span"), "root": str(root)}  # fmt: skip
+    if exact is not None:
+        info["exact_T_cam_from_obj"] = exact
     return views, held, info
 
 
