@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# One device call (<= 600 s, carry .gl and .whl): what is left of issue 24 after the fifth session of 2026-12-25.
+#   1. the CUDA tests of the graph step (the forced failed capture among them) and of camera refinement;
+#   2. the 512 px pose-noise capture with the pose residuals (bench_camera_opt.py): the defaults, more steps, a larger
+#      camera lr, and the clean capture for reference;
+#   3. `default` with the curve's held-out evaluations between steps (the run whose capture failed 30 captures in),
+#      to see whether it fails again and, with the failure message, at which size.
+# Leaves under $OUT: env.txt, pytest.txt, log_noise.txt, log_default.txt, noise/bench_camera_opt.json,
+# default/bench_nerf.json, graphs.txt.
+source benchmarks/device_setup.sh
+R=$PWD; cd /tmp/pkg; mkdir -p $OUT; T0=$(date +%s)
+left() { echo $(( ${BUDGET_S:-575} - $(date +%s) + T0 )); }
+{ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+  python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"; } > $OUT/env.txt
+timeout 150 python -m pytest $R/tests/nerf/test_step_graph.py $R/tests/nerf/test_camera_opt.py -p no:cacheprovider \
+  -q -rfs 2>&1 | tail -8 > $OUT/pytest.txt
+echo "tests done at +$(( $(date +%s) - T0 )) s" >> $OUT/env.txt
+timeout $(( $(left) - 150 )) python $R/benchmarks/bench_camera_opt.py --out $OUT/noise --work /tmp/bco \
+  --captures noise opencv --variants "" steps=4000 camera_opt_lr=0.04 --deadline-s $(( $(left) - 250 )) 2>&1 |
+  grep -E "psnr |pose error|CUDA graphs|Error" > $OUT/log_noise.txt
+echo "noise done at +$(( $(date +%s) - T0 )) s" >> $OUT/env.txt
+timeout $(( $(left) - 10 )) python $R/benchmarks/bench_nerf.py --out $OUT/default --work /tmp/bn_d --outside \
+  --views 120 --only-onboarding --budgets --no-hashgrid --no-profile --curve-specs default:on@90 --k-convention corner \
+  --deadline-s $(( $(left) - 40 )) 2>&1 | grep -v -E "Warning|it/s\]|s/it\]" | tail -8 > $OUT/log_default.txt
+python - $OUT/default/bench_nerf.json > $OUT/graphs.txt 2>&1 <<'PY'
+import json, sys
+for k, c in json.load(open(sys.argv[1]))["curves"].items():
+    s = c["train_stats"]
+    print(k, s["steps"], round(s["seconds"], 1), s.get("graph_captures"), s.get("graph_replays"),
+          str(s.get("graph_failed"))[:500], round(c["final"]["psnr"], 2),
+          [(round(p["seconds"], 1), round(p["psnr"], 2)) for p in c["points"]])
+PY
+echo "all done at +$(( $(date +%s) - T0 )) s" >> $OUT/env.txt
