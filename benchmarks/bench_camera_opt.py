@@ -63,7 +63,8 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
     change of object frame that best maps all of them onto it: images alone cannot tell a common motion of every
     camera from a motion of the object (the gauge BARF removes by Procrustes before it scores poses). Per view:
     rotation (deg), camera-centre distance (mm) and the RMS image distance (px) of points on the object's bounding
-    sphere (``radius`` mm) projected both ways; median and max of each."""
+    sphere (``radius`` mm) projected both ways, and the translation error along the view's optical axis (mm: a
+    scale error of that view); median and max of each."""
     from opformer_mf.geometry import rotation_angle_deg
 
     G = np.linalg.inv(T_true) @ T_est  # per view: true object frame <- estimated one, if that view alone decided
@@ -75,6 +76,7 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
     rot = np.array([rotation_angle_deg(a[:3, :3], b[:3, :3]) for a, b in zip(T, T_true)])
     centre = lambda M: -np.einsum("nji,nj->ni", M[:, :3, :3], M[:, :3, 3])  # noqa: E731
     dist = np.linalg.norm(centre(T) - centre(T_true), axis=-1)
+    along = np.abs((T @ np.linalg.inv(T_true))[:, 2, 3])  # the part along each camera's optical axis (a scale error)
     k = np.arange(64) + 0.5  # a Fibonacci sphere of 64 points
     z, phi = 1.0 - 2.0 * k / 64, np.pi * (1.0 + 5.0**0.5) * k
     pts = radius * np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
@@ -86,7 +88,8 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
 
     px = np.sqrt(((project(K_est, T) - project(K_true, T_true)) ** 2).sum(-1).mean(-1))
     stat = lambda x: {"median": float(np.median(x)), "max": float(x.max())}  # noqa: E731
-    return {"rotation_deg": stat(rot), "centre_mm": stat(dist), "reprojection_px": stat(px)}
+    return {"rotation_deg": stat(rot), "centre_mm": stat(dist), "along_axis_mm": stat(along),
+            "reprojection_px": stat(px)}
 
 
 def main() -> int:
@@ -162,7 +165,8 @@ def main() -> int:
                        f"-> {err['rotation_deg']['median']:.3f} / {err['rotation_deg']['max']:.3f} deg, centre "
                        f"{g['centre_mm']['median']:.2f} -> {err['centre_mm']['median']:.2f} mm, reprojection "
                        f"{g['reprojection_px']['median']:.2f} -> {err['reprojection_px']['median']:.2f} / "
-                       f"{err['reprojection_px']['max']:.2f} px")  # fmt: skip
+                       f"{err['reprojection_px']['max']:.2f} px; along the optical axis "
+                       f"{g['along_axis_mm']['median']:.2f} -> {err['along_axis_mm']['median']:.2f} mm")  # fmt: skip
             if st.get("graph_failed"):
                 bn.say(f"  CUDA graphs: {st['graph_failed'][:300]}")
             del model
