@@ -156,7 +156,7 @@ class StepGraphs:
             self.failed = f"{type(e).__name__} capturing (rays, samples) {key} after {self.captures} captures: {e}"
             log.warning("training step CUDA graph capture failed (%s); training eagerly", self.failed)
             # No replay and no release from here on: torch <= 2.12 can leave the allocator allocating into the
-            # graphs' pool after a failed capture (pytorch#180395, #190308), so a replay would overwrite eager
+            # graphs' pool after a failed capture (pytorch#180395, #190308), so a replay could overwrite eager
             # tensors placed in the graphs' scratch memory, and releasing the pool could hand out memory they hold.
             # The graphs, the failed one included, and their pool are kept until this object goes.
             self._kept = graph
