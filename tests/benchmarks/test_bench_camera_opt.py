@@ -2,21 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
+from bench_scripts import load_script
+
 from opformer_mf.geometry import perturb_poses
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_camera_opt.py"
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_camera_opt_under_test", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _ring(n: int = 12, distance: float = 300.0) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +24,7 @@ def _ring(n: int = 12, distance: float = 300.0) -> tuple[np.ndarray, np.ndarray]
 
 
 def test_pose_residuals_ignore_a_common_motion_and_see_one_view_off():
-    pose_residuals = _bench().pose_residuals
+    pose_residuals = load_script("bench_camera_opt").pose_residuals
     T, K = _ring()
     same = pose_residuals(T, K, T, K, radius=50.0)
     assert same["reprojection_px"]["max"] < 1e-6 and same["rotation_deg"]["max"] < 1e-6

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -10,16 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from opformer_mf.files import read_image
+from bench_scripts import load_script
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_nerf.py"
+from opformer_mf.files import read_image
 
 
 def _bench_nerf():
-    spec = importlib.util.spec_from_file_location("bench_nerf_under_test", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("bench_nerf")
 
 
 def _results() -> dict:
