@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # One device call (<= 600 s, carry .gl and .whl): what is left of issue 24 after the fifth session of 2026-12-25.
 #   1. the CUDA tests of the graph step (the forced failed capture among them) and of camera refinement;
-#   2. the 512 px pose-noise capture with the pose residuals (bench_camera_opt.py): the defaults, the hull dilated
-#      2x and 3x as much (at 64 px the hull was what the residual stopped at), more steps; the clean capture with the
-#      defaults and the 2x hull for reference;
+#   2. the 512 px pose-noise capture with the pose residuals (bench_camera_opt.py): the defaults, the first hull
+#      dilated 2x and 3x as much (at 64 px the hull was what the residual stopped at), no second carving; the clean
+#      capture with the defaults, the 2x hull and no second carving for reference;
 #   3. `default` with the curve's held-out evaluations between steps (the run whose capture failed 30 captures in),
 #      to see whether it fails again and, with the failure message, at which size.
 # Leaves under $OUT: env.txt, pytest.txt, log_noise.txt, log_default.txt, noise/ and clean/bench_camera_opt.json,
@@ -17,10 +17,10 @@ timeout 150 python -m pytest $R/tests/nerf/test_step_graph.py $R/tests/nerf/test
   -q -rfs 2>&1 | tail -8 > $OUT/pytest.txt
 echo "tests done at +$(( $(date +%s) - T0 )) s" >> $OUT/env.txt
 timeout $(( $(left) - 150 )) python $R/benchmarks/bench_camera_opt.py --out $OUT/noise --work /tmp/bco \
-  --captures noise --variants "" camera_opt_hull_dilate=0.024 camera_opt_hull_dilate=0.036 steps=4000 \
+  --captures noise --variants "" camera_opt_hull_dilate=0.024 camera_opt_hull_dilate=0.036 camera_opt_recarve=0 \
   --deadline-s $(( $(left) - 250 )) 2>&1 | grep -E "psnr |pose error|CUDA graphs|Error" > $OUT/log_noise.txt
 timeout $(( $(left) - 130 )) python $R/benchmarks/bench_camera_opt.py --out $OUT/clean --work /tmp/bco \
-  --captures opencv --variants "" camera_opt_hull_dilate=0.024 --deadline-s $(( $(left) - 200 )) 2>&1 |
+  --captures opencv --variants "" camera_opt_hull_dilate=0.024 camera_opt_recarve=0 --deadline-s $(( $(left) - 200 )) 2>&1 |
   grep -E "psnr |CUDA graphs|Error" >> $OUT/log_noise.txt
 echo "noise done at +$(( $(date +%s) - T0 )) s" >> $OUT/env.txt
 timeout $(( $(left) - 10 )) python $R/benchmarks/bench_nerf.py --out $OUT/default --work /tmp/bn_d --outside \

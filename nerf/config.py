@@ -124,6 +124,9 @@ class NerfConfig:
     # fraction of the image's larger side (at least hull_dilate_px), so a pose that is a few px off carves nothing
     # of the object (BENCHMARKS.md, pose noise at 512 px)
     camera_opt_hull_dilate: float = 0.012
+    # ... and at this fraction of the run, once the cameras have settled, the hull is carved again from the refined
+    # cameras with hull_dilate_px, so the loose first hull leaves no floaters (0: never)
+    camera_opt_recarve: float = 0.5
     # BARF's coarse-to-fine while refining cameras: the hash grid's levels above the first camera_opt_c2f_levels
     # fade in one after another until this fraction of the run (0: all levels from the start); with pose noise it
     # gave the best geometry, at some training time (BENCHMARKS.md)
@@ -159,6 +162,8 @@ class NerfConfig:
             raise ValueError(f"NerfConfig.sampler must be auto|torch|nerfacc, got {self.sampler!r}")
         if self.march_kernel not in ("auto", "torch", "triton"):
             raise ValueError(f"NerfConfig.march_kernel must be auto|torch|triton, got {self.march_kernel!r}")
+        if not 0.0 <= self.camera_opt_recarve < 1.0:
+            raise ValueError(f"NerfConfig.camera_opt_recarve must be in [0, 1), got {self.camera_opt_recarve}")
         if not 0.0 <= self.camera_opt_c2f_end <= 1.0:
             raise ValueError(f"NerfConfig.camera_opt_c2f_end must be in [0, 1], got {self.camera_opt_c2f_end}")
         if self.camera_opt not in ("auto", "on", "off"):

@@ -73,7 +73,7 @@ from .model import MODEL_FORMAT, NerfModel
 from .rays import Cameras, PixelPool
 from .rendering import distortion_loss
 from .step_graph import StepBatch, StepGraphs
-from .visual_hull import HullViews, work_frame_and_hull
+from .visual_hull import HullViews, carve, work_frame_and_hull
 from .warmup import Warmup
 
 __all__ = ["NerfConfig", "PRESETS", "train_nerf", "validate_views", "ViewsError", "BudgetError", "latest_checkpoint",
@@ -491,6 +491,13 @@ class _Run:
         self.pool = PixelPool.build(self.images, self.masks, dev, band_rel=c.band_rel, band_min_px=c.band_min_px,
                                     backgrounds=self.backgrounds, edge_px=c.edge_band_px,
                                     outside=None if hv is None else hv.dist)  # fmt: skip
+        # Carving the hull again from the refined cameras (camera_opt_recarve): not with a box, and not when a
+        # resumed run is past that point already (the checkpoint's grid holds the second hull).
+        self.recarve_at, self.recarve_hv = None, None
+        if self.corr is not None and c.camera_opt_recarve > 0.0 and self.model.box is None \
+                and self.progress(self.start) < c.camera_opt_recarve:  # fmt: skip
+            self.recarve_at = c.camera_opt_recarve
+            self.recarve_hv = hv if hv is not None else HullViews.from_masks(self.masks, self.K, self.T, dev)
         del hv
         self.lap("pixels")
         self.renderer = self.model.renderer()
@@ -625,6 +632,8 @@ class _Run:
         c, model = self.config, self.model
         if self.c2f_table is not None:  # before the occupancy update, which reads the field too
             self.set_level_weights(step)
+        if self.recarve_at is not None and self.progress(step) >= self.recarve_at:
+            self.recarve_hull(step)
         if step % c.occ_update_every == 0:
             with model.autocast():
                 model.grid.update(
@@ -646,11 +655,34 @@ class _Run:
         self.n_rays = max(int(min(c.max_rays, max(c.min_rays, c.target_samples / self.spr)) // 64 * 64), 64)
         return mse, n
 
+    def progress(self, step: int) -> float:
+        """The run's progress in [0, 1] at ``step``: the step fraction or, with a budget, the clock's when that is
+        further."""
+        c = self.config
+        return max(min(step / max(c.steps, 1), 1.0), min(self.clock["frac"], 1.0))
+
+    def recarve_hull(self, step: int) -> None:
+        """The visual hull carved again from the refined cameras with the plain dilation (``hull_dilate_px``), in
+        the work frame, and intersected with the loose first one: the first was dilated for cameras a few px off,
+        which leaves room for floaters once they are corrected."""
+        c, grid, f = self.config, self.model.grid, self.model.frame
+        ref = self.corr.refined(self.K, self.T, f)
+        hv = self.recarve_hv
+        f64 = dict(dtype=torch.float64, device=hv.dist.device)
+        hv = dataclasses.replace(hv, K=torch.as_tensor(ref.K, **f64), T=torch.as_tensor(ref.T_cam_from_obj, **f64))
+        new = carve(hv, f.center - f.radius, f.center + f.radius, c.occ_resolution, c.hull_dilate_px,
+                    c.hull_tolerance).to(grid.hull.device)  # fmt: skip
+        before = int(grid.hull.sum())
+        grid.set_hull(grid.hull & new)
+        log.info("camera refinement: hull carved again from the refined cameras at step %d: %d of %d cells kept",
+                 step, int(grid.hull.sum()), before)  # fmt: skip
+        self.recarve_at, self.recarve_hv = None, None
+
     def set_level_weights(self, step: int) -> None:
         """The hash grid's coarse-to-fine weights at ``step`` (:func:`coarse_to_fine_weights`, the schedule's point
-        nearest to the run's progress: the step fraction or, with a budget, the clock's when that is further)."""
+        nearest to the run's progress, :meth:`progress`)."""
         c = self.config
-        progress = max(min(step / max(c.steps, 1), 1.0), min(self.clock["frac"], 1.0))
+        progress = self.progress(step)
         i = min(round(C2F_STEPS * progress / c.camera_opt_c2f_end), C2F_STEPS)
         if i != self.c2f_at:
             self.model.field.set_level_weights(self.c2f_table[i])

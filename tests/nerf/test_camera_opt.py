@@ -274,3 +274,20 @@ def test_training_with_coarse_to_fine_ends_with_the_plain_field(capture):
     cfg = dataclasses.replace(_config(camera_opt="on", camera_opt_c2f_end=0.5), steps=40, min_steps=0)
     model = train_nerf(views, cfg, progress=False)
     assert model.field.level_weights is None and model.camera_refinement is not None
+
+
+def test_the_loose_first_hull_is_carved_again_from_the_refined_cameras(capture, caplog):
+    """While refining, the first hull is dilated for cameras a few px off; at ``camera_opt_recarve`` of the run it
+    is carved again from the refined cameras with the plain dilation: a subset of the first, and smaller."""
+    import logging
+
+    from opformer_mf.readers import read_bop_onboarding
+
+    root, _ = capture
+    views = read_bop_onboarding(root, 1)
+    cfg = dataclasses.replace(_config(camera_opt="on", camera_opt_hull_dilate=0.08), steps=40, min_steps=0)
+    loose = train_nerf(views, dataclasses.replace(cfg, camera_opt_recarve=0.0), progress=False).grid.hull
+    with caplog.at_level(logging.INFO, logger="opformer_mf.nerf"):
+        tight = train_nerf(views, cfg, progress=False).grid.hull
+    assert any("hull carved again" in r.getMessage() for r in caplog.records)
+    assert bool((tight <= loose).all()) and int(tight.sum()) < 0.9 * int(loose.sum()), (tight.sum(), loose.sum())
