@@ -213,6 +213,7 @@ def _lr_lambda(config: NerfConfig, clock: dict | None = None):
 
 
 C2F_STEPS = 256  # points of the coarse-to-fine schedule
+RECARVE_MIN_KEPT = 0.5  # a second hull that keeps less of the first than this is a sign of cameras gone wrong
 
 
 def coarse_to_fine_weights(n_levels: int, first: int, t: float) -> Tensor:
@@ -672,11 +673,16 @@ class _Run:
         hv = dataclasses.replace(hv, K=torch.as_tensor(ref.K, **f64), T=torch.as_tensor(ref.T_cam_from_obj, **f64))
         new = carve(hv, f.center - f.radius, f.center + f.radius, c.occ_resolution, c.hull_dilate_px,
                     c.hull_tolerance).to(grid.hull.device)  # fmt: skip
-        before = int(grid.hull.sum())
-        grid.set_hull(grid.hull & new)
-        log.info("camera refinement: hull carved again from the refined cameras at step %d: %d of %d cells kept",
-                 step, int(grid.hull.sum()), before)  # fmt: skip
+        both = grid.hull & new
+        before, kept = int(grid.hull.sum()), int(both.sum())
         self.recarve_at, self.recarve_hv = None, None
+        if kept < RECARVE_MIN_KEPT * before:  # the refined cameras disagree with the masks: keep the first hull
+            log.warning("camera refinement: carving the hull again from the refined cameras would keep %d of its %d "
+                        "cells; the first hull is kept", kept, before)  # fmt: skip
+            return
+        grid.set_hull(both)
+        log.info("camera refinement: hull carved again from the refined cameras at step %d: %d of %d cells kept",
+                 step, kept, before)  # fmt: skip
 
     def set_level_weights(self, step: int) -> None:
         """The hash grid's coarse-to-fine weights at ``step`` (:func:`coarse_to_fine_weights`, the schedule's point

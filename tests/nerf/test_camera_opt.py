@@ -291,3 +291,20 @@ def test_the_loose_first_hull_is_carved_again_from_the_refined_cameras(capture, 
         tight = train_nerf(views, cfg, progress=False).grid.hull
     assert any("hull carved again" in r.getMessage() for r in caplog.records)
     assert bool((tight <= loose).all()) and int(tight.sum()) < 0.9 * int(loose.sum()), (tight.sum(), loose.sum())
+
+
+def test_a_second_hull_that_would_cut_too_much_is_not_used(capture, caplog, monkeypatch):
+    import logging
+
+    import opformer_mf.nerf.trainer as trainer
+    from opformer_mf.readers import read_bop_onboarding
+
+    root, _ = capture
+    views = read_bop_onboarding(root, 1)
+    cfg = dataclasses.replace(_config(camera_opt="on", camera_opt_hull_dilate=0.08), steps=40, min_steps=0)
+    loose = train_nerf(views, dataclasses.replace(cfg, camera_opt_recarve=0.0), progress=False).grid.hull
+    monkeypatch.setattr(trainer, "RECARVE_MIN_KEPT", 1.01)  # any cut is too much
+    with caplog.at_level(logging.WARNING, logger="opformer_mf.nerf"):
+        kept = train_nerf(views, cfg, progress=False).grid.hull
+    assert any("the first hull is kept" in r.getMessage() for r in caplog.records)
+    assert torch.equal(kept, loose)
