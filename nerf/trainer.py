@@ -367,6 +367,7 @@ class _Run:
         self.t_loop = _clock()
         self.done, self.n_samples, self.stopped_by = self.start, 0, "steps"
         self.compile_s, self.capture_s, self.checkpoint_s, self.warmup_waited = 0.0, 0.0, 0.0, 0.0
+        self.hull_recarved = False  # camera_opt_recarve done (or given up), carried by the checkpoints
         if ckpt is not None:
             self._restore(ckpt)
         self.opt.set_lr_factor(self.lr_at(self.start))
@@ -444,6 +445,7 @@ class _Run:
             log.warning("checkpoint RNG is from a %s run; reseeding the %s generator", tr["device"], dev.type)
             self.gen.manual_seed(c.seed + self.start)
         self.n_rays = int(tr["n_rays"])
+        self.hull_recarved = bool(tr.get("hull_recarved", False))
         spr = tr["samples_per_ray"]
         self.spr = None if spr is None or spr < 0 else float(spr)
 
@@ -460,7 +462,7 @@ class _Run:
             format=CKPT_FORMAT, step=step, optimizer=self.opt.state_dict(), scaler=self.scaler.state_dict(),
             rng=self.gen.get_state(), views_fingerprint=self.fp,
             trainer={"n_rays": self.n_rays, "samples_per_ray": -1.0 if self.spr is None else self.spr,
-                     "device": self.dev.type, "elapsed_s": seconds},
+                     "device": self.dev.type, "elapsed_s": seconds, "hull_recarved": self.hull_recarved},
         )  # fmt: skip
         if self.corr is not None:
             payload["camera_opt"] = self.corr.state_dict()
@@ -493,10 +495,10 @@ class _Run:
                                     backgrounds=self.backgrounds, edge_px=c.edge_band_px,
                                     outside=None if hv is None else hv.dist)  # fmt: skip
         # Carving the hull again from the refined cameras (camera_opt_recarve): not with a box, and not when a
-        # resumed run is past that point already (the checkpoint's grid holds the second hull).
+        # resumed run did it already (the checkpoint's grid holds the second hull).
         self.recarve_at, self.recarve_hv = None, None
         if self.corr is not None and c.camera_opt_recarve > 0.0 and self.model.box is None \
-                and self.progress(self.start) < c.camera_opt_recarve:  # fmt: skip
+                and not self.hull_recarved:  # fmt: skip
             self.recarve_at = c.camera_opt_recarve
             self.recarve_hv = hv if hv is not None else HullViews.from_masks(self.masks, self.K, self.T, dev)
         del hv
@@ -675,7 +677,7 @@ class _Run:
                     c.hull_tolerance).to(grid.hull.device)  # fmt: skip
         both = grid.hull & new
         before, kept = int(grid.hull.sum()), int(both.sum())
-        self.recarve_at, self.recarve_hv = None, None
+        self.recarve_at, self.recarve_hv, self.hull_recarved = None, None, True
         if kept < RECARVE_MIN_KEPT * before:  # the refined cameras disagree with the masks: keep the first hull
             log.warning("camera refinement: carving the hull again from the refined cameras would keep %d of its %d "
                         "cells; the first hull is kept", kept, before)  # fmt: skip
