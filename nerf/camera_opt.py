@@ -23,10 +23,12 @@ autocast), differentiable w.r.t. the corrections; the trainer calls it without g
 the loss, which the CUDA-graph step captures. ``CameraCorrection.refined`` gives the corrected cameras in mm / OpenCV
 and a report of what was found.
 
-Two things around it are the trainer's (``trainer.py``): the visual hull is carved from masks dilated by
+Three things around it are the trainer's (``trainer.py``): the visual hull is carved from masks dilated by
 ``camera_opt_hull_dilate`` of the image size, since a pose a few px off would otherwise carve away the object's
-rim before any correction is found, and the hash grid's fine levels fade in over the first ``camera_opt_c2f_end``
-of the run (BARF's coarse-to-fine), so the cameras are first fitted to a field too smooth to absorb their error.
+rim before any correction is found, and carved again from the refined cameras at ``camera_opt_recarve`` of the run,
+so that the loose first hull leaves no room for floaters; and the hash grid's fine levels fade in over the first
+``camera_opt_c2f_end`` of the run (BARF's coarse-to-fine), so the cameras are first fitted to a field too smooth to
+absorb their error.
 """
 
 from __future__ import annotations
