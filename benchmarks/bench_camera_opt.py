@@ -65,7 +65,7 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
     rotation (deg), camera-centre distance (mm) and the RMS image distance (px) of points on the object's bounding
     sphere (``radius`` mm) projected both ways, and the translation error along the view's optical axis (mm: a
     scale error of that view); median and max of each."""
-    from opformer_mf.geometry import rotation_angle_deg
+    from opformer_mf.geometry import camera_centers, fibonacci_sphere, project, rotation_angle_deg, transform_points
 
     G = np.linalg.inv(T_true) @ T_est  # per view: true object frame <- estimated one, if that view alone decided
     U, _, Vt = np.linalg.svd(G[:, :3, :3].sum(0))
@@ -74,19 +74,11 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
     gauge[:3, :3], gauge[:3, 3] = R, G[:, :3, 3].mean(0)
     T = T_est @ np.linalg.inv(gauge)  # the estimated cameras in the true object frame
     rot = np.array([rotation_angle_deg(a[:3, :3], b[:3, :3]) for a, b in zip(T, T_true)])
-    centre = lambda M: -np.einsum("nji,nj->ni", M[:, :3, :3], M[:, :3, 3])  # noqa: E731
-    dist = np.linalg.norm(centre(T) - centre(T_true), axis=-1)
+    dist = np.linalg.norm(camera_centers(T) - camera_centers(T_true), axis=-1)
     along = np.abs((T @ np.linalg.inv(T_true))[:, 2, 3])  # the part along each camera's optical axis (a scale error)
-    k = np.arange(64) + 0.5  # a Fibonacci sphere of 64 points
-    z, phi = 1.0 - 2.0 * k / 64, np.pi * (1.0 + 5.0**0.5) * k
-    pts = radius * np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
-
-    def project(K, M):  # [N, 64, 2]
-        c = np.einsum("nij,pj->npi", M[:, :3, :3], pts) + M[:, None, :3, 3]
-        uv = np.einsum("nij,npj->npi", K, c)
-        return uv[..., :2] / uv[..., 2:]
-
-    px = np.sqrt(((project(K_est, T) - project(K_true, T_true)) ** 2).sum(-1).mean(-1))
+    pts = radius * fibonacci_sphere(64)
+    px = np.array([np.sqrt(((project(transform_points(a, pts), ka) - project(transform_points(b, pts), kb)) ** 2)
+                           .sum(-1).mean()) for a, ka, b, kb in zip(T, K_est, T_true, K_true)])  # fmt: skip
     stat = lambda x: {"median": float(np.median(x)), "max": float(x.max())}  # noqa: E731
     return {"rotation_deg": stat(rot), "centre_mm": stat(dist), "along_axis_mm": stat(along),
             "reprojection_px": stat(px)}

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from opformer_mf.geometry import camera_centers
 from opformer_mf.nocs import ObjectFrame
 
 from .visual_hull import mask_distances
@@ -31,7 +32,7 @@ class Cameras:
         K = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
         T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
         R = T[:, :3, :3]
-        c = -np.einsum("nji,nj->ni", R, T[:, :3, 3])  # camera centres, mm, object frame
+        c = camera_centers(T)  # mm, object frame
         f32 = dict(dtype=torch.float32, device=device)
         return cls(
             Kinv=torch.as_tensor(np.linalg.inv(K), **f32),

@@ -20,10 +20,12 @@ __all__ = [
     "check_K",
     "check_pose",
     "invert_pose",
+    "camera_centers",
     "transform_points",
     "project",
     "backproject",
     "backproject_depth",
+    "fibonacci_sphere",
     "look_at",
     "Icosphere",
     "icosphere",
@@ -101,6 +103,20 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3:] = -Rt @ t
     out[..., 3, 3] = 1.0
     return out
+
+
+def camera_centers(T_cam_from_x: np.ndarray) -> np.ndarray:
+    """Poses [N, 4, 4] -> the cameras' centres [N, 3] in the frame x they map from (-R^T t)."""
+    T = np.asarray(T_cam_from_x, dtype=np.float64)
+    return -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """[n, 3] quasi-uniform unit vectors (the Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z, phi = 1.0 - 2.0 * k / n, np.pi * (1.0 + 5.0**0.5) * k
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:

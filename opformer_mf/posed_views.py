@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from opformer_mf.files import DataError
-from opformer_mf.geometry import check_K, check_pose
+from opformer_mf.geometry import camera_centers, check_K, check_pose
 
 __all__ = ["PosedViews", "PosedViewsError"]
 
@@ -55,9 +55,7 @@ class PosedViews:
     @property
     def camera_centers(self) -> np.ndarray:
         """[N, 3] camera centres in the object frame, mm."""
-        R = self.T_cam_from_obj[:, :3, :3]
-        t = self.T_cam_from_obj[:, :3, 3]
-        return -np.einsum("nji,nj->ni", R, t)
+        return camera_centers(self.T_cam_from_obj)
 
     def validate(self, min_fg_fraction: float = 1e-4, max_fg_fraction: float = 0.98, min_views: int = 1,
                  check_masks: bool = True) -> None:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from opformer_mf.files import DataError
+from opformer_mf.geometry import fibonacci_sphere
 
 log = logging.getLogger(__name__)
 
@@ -165,11 +166,7 @@ def mesh_diameter(vertices: np.ndarray, exact_limit: int = 2048, leaf: int = 16)
         return float(np.sqrt(_max_pair_dist2(v, v)[0]))
 
     # Lower bound from extremes along quasi-uniform directions (Fibonacci sphere).
-    n_dir = 128
-    k = np.arange(n_dir) + 0.5
-    phi, theta = np.arccos(1 - 2 * k / n_dir), np.pi * (1 + 5**0.5) * k
-    dirs = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
-    proj = v @ dirs.T
+    proj = v @ fibonacci_sphere(128).T
     ext = np.unique(np.concatenate([proj.argmax(0), proj.argmin(0)]))
     best2 = _max_pair_dist2(v[ext], v[ext])[0]
 

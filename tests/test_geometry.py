@@ -122,3 +122,21 @@ def test_perturb_poses_turns_and_moves_each_camera_by_the_stated_amounts():
         dR = b[:3, :3] @ a[:3, :3].T
         assert abs(np.linalg.norm(b[:3, 3] - dR @ a[:3, 3]) - 2.0) < 1e-9
     np.testing.assert_array_equal(P, perturb_poses(T, 0.3, 2.0, np.random.default_rng(1)))
+
+
+def test_camera_centers_are_where_the_inverse_pose_puts_the_camera():
+    from opformer_mf.geometry import camera_centers, invert_pose, random_rotation
+
+    rng = np.random.default_rng(0)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    for P in T:
+        P[:3, :3], P[:3, 3] = random_rotation(rng), rng.normal(size=3) * 100.0
+    np.testing.assert_allclose(camera_centers(T), [invert_pose(P)[:3, 3] for P in T], atol=1e-9)
+
+
+def test_fibonacci_sphere_is_unit_and_balanced():
+    from opformer_mf.geometry import fibonacci_sphere
+
+    d = fibonacci_sphere(200)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    assert np.abs(d.mean(0)).max() < 0.02 and len(np.unique(d.round(6), axis=0)) == 200

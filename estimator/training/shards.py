@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from opformer_mf.files import atomic_write_bytes, read_json, read_safetensors_header
-from opformer_mf.geometry import icosphere
+from opformer_mf.geometry import camera_centers, icosphere
 from opformer_mf.synthetic.objects import ObjectEntry, SyntheticDataError
 from opformer_mf.synthetic.scenes import PATCH, DataConfig
 
@@ -50,9 +50,7 @@ class TrainDataError(SyntheticDataError):
 
 def _view_dirs(poses: np.ndarray, center: np.ndarray) -> np.ndarray:
     """Unit directions from the object centre to each camera centre, in the object frame.  # [N, 3]"""
-    R, t = poses[:, :3, :3], poses[:, :3, 3]
-    cam = -np.einsum("nji,nj->ni", R, t)  # -R^T t
-    d = cam - center[None]
+    d = camera_centers(poses) - center[None]
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 

@@ -24,6 +24,7 @@ import torch
 
 from opformer_mf.estimator.model import OPFormer
 from opformer_mf.estimator.training.config import TrainConfig
+from opformer_mf.geometry import camera_centers
 from opformer_mf.synthetic.objects import HELDOUT_OBJECT_SEED, VAL_OBJECT_SEED
 
 __all__ = ["HELDOUT_OBJECT_SEED", "VAL_OBJECT_SEED", "Validator", "make_validators"]
@@ -114,7 +115,7 @@ class Validator:
             fp_t = patch_footprint_mm(ts.K[0], ts.poses[0], ts.frame.center)
             n_views = len(ts)
             p_t = tp.shape[0] // n_views
-            view_dirs = -np.einsum("nji,nj->ni", ts.poses[:, :3, :3], ts.poses[:, :3, 3]) - ts.frame.center
+            view_dirs = camera_centers(ts.poses) - ts.frame.center
             for i in sel:
                 img = torch.from_numpy(self.samples["rgb"][i]).to(dev).permute(2, 0, 1)[None].float() / 255.0
                 with self._amp():

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from opformer_mf.geometry import camera_centers
+
 __all__ = ["PlaneMaskConfig", "refine_masks_on_plane"]
 
 
@@ -119,8 +121,7 @@ def refine_masks_on_plane(images: np.ndarray, masks: np.ndarray, K: np.ndarray, 
     # [N, H, W] the local colour std that texture_min bounds
     texture = np.stack([np.sqrt(np.clip(cv2.blur(b * b, (7, 7)) - cv2.blur(b, (7, 7)) ** 2, 0, None)).mean(-1)
                         for b in blurred])  # fmt: skip
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    centres = -np.einsum("nji,nj->ni", R, t)  # camera centres, object frame
+    centres = camera_centers(T)  # object frame
     dirs = centres / np.linalg.norm(centres, axis=1, keepdims=True)
     angle = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0)))  # [N, N]
     nearby = [[j for j in np.argsort(angle[i]) if j != i and cfg.min_angle_deg < angle[i, j] < cfg.max_angle_deg]

@@ -21,7 +21,7 @@ import numpy as np
 
 from opformer_mf.capture.frames import CaptureInputError
 from opformer_mf.files import read_image
-from opformer_mf.geometry import make_K
+from opformer_mf.geometry import camera_centers, make_K
 
 __all__ = ["SfmConfig", "SfmResult", "SfmError", "run_sfm"]
 
@@ -80,8 +80,7 @@ class SfmResult:
     @property
     def camera_centers(self) -> np.ndarray:
         """[N, 3] in the world (SfM) frame."""
-        R, t = self.T_cam_from_world[:, :3, :3], self.T_cam_from_world[:, :3, 3]
-        return -np.einsum("nji,nj->ni", R, t)
+        return camera_centers(self.T_cam_from_world)
 
     @property
     def n_registered(self) -> int:

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from opformer_mf.files import atomic_dir, write_png
-from opformer_mf.geometry import look_at, make_K
+from opformer_mf.geometry import camera_centers, look_at, make_K
 
 from opformer_mf.templates.mesh import Mesh
 from opformer_mf.synthetic.procedural import make_textured_object
@@ -219,7 +219,7 @@ def make_phone_orbit(out_dir: str | os.PathLike | None, n_frames: int = 80, loop
     finally:
         if own:
             r.close()
-    dist = np.linalg.norm(-np.einsum("nji,nj->ni", T_cw[:, :3, :3], T_cw[:, :3, 3]) - target, axis=1)
+    dist = np.linalg.norm(camera_centers(T_cw) - target, axis=1)
     orbit = PhoneOrbit(images=images, masks=masks, K=K, T_cam_from_world=T_cw, T_world_from_obj=T_obj, mesh=obj,
                        bbox_min=bmin, bbox_max=bmax, radius_mm=float(dist.mean()))  # fmt: skip
     if out_dir is None:
