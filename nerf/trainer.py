@@ -194,20 +194,24 @@ def _check_resumable(ckpt: dict, path: Path, config: NerfConfig, fingerprint: st
 _clock = time.perf_counter  # the trainer's clock (tests drive a fake one)
 
 
+def _progress(step: int, steps: int, clock: dict | None) -> float:
+    """The run's progress in [0, 1] at ``step`` of ``steps``: the step fraction or, with a time budget, the elapsed
+    fraction ``clock["frac"]`` when that is further. The lr schedule, coarse-to-fine and the hull's second carving
+    follow it."""
+    frac = min(clock["frac"], 1.0) if clock is not None else 0.0
+    return max(min(step, steps) / max(steps, 1), frac)
+
+
 def _lr_lambda(config: NerfConfig, clock: dict | None = None):
-    """Warm-up, then constant until ``lr_decay_start`` of the run's progress and exponential decay to
-    ``lr_final_factor`` after it. Progress: the step fraction or, with a time budget, the elapsed fraction
-    ``clock["frac"]`` when that is further."""
+    """Warm-up, then constant until ``lr_decay_start`` of the run's progress (:func:`_progress`) and exponential
+    decay to ``lr_final_factor`` after it."""
     warm = max(config.lr_warmup_steps, 0)
-    steps = max(config.steps, 1)
     log_final = math.log(max(config.lr_final_factor, 1e-8))
     start = float(config.lr_decay_start)
 
     def f(step: int) -> float:
         w = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
-        frac = min(clock["frac"], 1.0) if clock is not None else 0.0
-        progress = max(min(step, steps) / steps, frac)
-        return w * math.exp(log_final * max(progress - start, 0.0) / (1.0 - start))
+        return w * math.exp(log_final * max(_progress(step, config.steps, clock) - start, 0.0) / (1.0 - start))
 
     return f
 
@@ -635,7 +639,7 @@ class _Run:
         c, model = self.config, self.model
         if self.c2f_table is not None:  # before the occupancy update, which reads the field too
             self.set_level_weights(step)
-        if self.recarve_at is not None and self.progress(step) >= self.recarve_at:
+        if self.recarve_at is not None and _progress(step, c.steps, self.clock) >= self.recarve_at:
             self.recarve_hull(step)
         if step % c.occ_update_every == 0:
             with model.autocast():
@@ -657,12 +661,6 @@ class _Run:
         self.spr = s if self.spr is None else 0.8 * self.spr + 0.2 * s
         self.n_rays = max(int(min(c.max_rays, max(c.min_rays, c.target_samples / self.spr)) // 64 * 64), 64)
         return mse, n
-
-    def progress(self, step: int) -> float:
-        """The run's progress in [0, 1] at ``step``: the step fraction or, with a budget, the clock's when that is
-        further."""
-        c = self.config
-        return max(min(step / max(c.steps, 1), 1.0), min(self.clock["frac"], 1.0))
 
     def recarve_hull(self, step: int) -> None:
         """The visual hull carved again from the refined cameras with the plain dilation (``hull_dilate_px``), in
@@ -688,10 +686,9 @@ class _Run:
 
     def set_level_weights(self, step: int) -> None:
         """The hash grid's coarse-to-fine weights at ``step`` (:func:`coarse_to_fine_weights`, the schedule's point
-        nearest to the run's progress, :meth:`progress`)."""
+        nearest to the run's progress, :func:`_progress`)."""
         c = self.config
-        progress = self.progress(step)
-        i = min(round(C2F_STEPS * progress / c.camera_opt_c2f_end), C2F_STEPS)
+        i = min(round(C2F_STEPS * _progress(step, c.steps, self.clock) / c.camera_opt_c2f_end), C2F_STEPS)
         if i != self.c2f_at:
             self.model.field.set_level_weights(self.c2f_table[i])
             self.c2f_at = i

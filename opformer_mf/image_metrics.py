@@ -35,7 +35,8 @@ def aligned_masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray,
     Falls back to the unaligned PSNR (and zeros) when ECC does not converge or moves more than ``max_shift_px``."""
     import cv2
 
-    plain = (masked_psnr(pred, gt, pred_mask, gt_mask), 0.0, 0.0)
+    def plain() -> tuple[float, float, float]:
+        return masked_psnr(pred, gt, pred_mask, gt_mask), 0.0, 0.0
 
     def grey(img: np.ndarray, m: np.ndarray) -> np.ndarray:
         return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 * m
@@ -47,18 +48,18 @@ def aligned_masked_psnr(pred: np.ndarray, gt: np.ndarray, pred_mask: np.ndarray,
         _, warp = cv2.findTransformECC(grey(gt, gt_mask), grey(pred, pred_mask), warp, cv2.MOTION_EUCLIDEAN, stop,
                                        near, 5)  # fmt: skip
     except cv2.error:
-        return plain
+        return plain()
     ys, xs = np.nonzero(gt_mask | pred_mask)
     c = np.array([xs.mean(), ys.mean()], np.float64) if xs.size else np.zeros(2)
     shift = float(np.linalg.norm(warp[:, :2].astype(np.float64) @ c + warp[:, 2] - c))  # at the masks' centre
     if not np.isfinite(warp).all() or shift > max_shift_px:
-        return plain
+        return plain()
     h, w = gt_mask.shape
     flags = cv2.INTER_LINEAR + cv2.WARP_INVERSE_MAP
     moved = cv2.warpAffine(np.ascontiguousarray(pred), warp, (w, h), flags=flags)
     moved_mask = cv2.warpAffine(pred_mask.astype(np.float32), warp, (w, h), flags=flags) > 0.5
     if not (moved_mask | gt_mask).any():
-        return plain
+        return plain()
     rot = float(np.degrees(np.arctan2(warp[1, 0], warp[0, 0])))
     return masked_psnr(moved, gt, moved_mask, gt_mask), shift, rot
 
