@@ -207,21 +207,25 @@ def state_corner_convention(root: Path) -> None:
         cam_file.write_text(json.dumps(cams))
 
 
-def perturb_onboarding_poses(root: Path, deg: float, mm: float, seed: int = 1) -> None:
+def perturb_onboarding_poses(root: Path, deg: float, mm: float, seed: int = 1) -> dict:
     """Every onboarding view's pose (``onboarding_static/*/scene_gt.json``) turned by ``deg`` and moved by ``mm`` in
-    its camera frame (``geometry.perturb_poses``), as an estimated camera is off; the held-out truth stays exact."""
+    its camera frame (``geometry.perturb_poses``), as an estimated camera is off; the held-out truth stays exact.
+    Returns the poses before the noise, {(scene folder name, image id): T [4, 4]}."""
     from opformer_mf.geometry import perturb_poses
 
     rng = np.random.default_rng(seed)
+    exact = {}
     for gt_file in sorted((root / "onboarding_static").rglob("scene_gt.json")):
         gt = json.loads(gt_file.read_text())
-        for entries in gt.values():
+        for im_id, entries in gt.items():
             for e in entries:
                 T = np.eye(4)
                 T[:3, :3], T[:3, 3] = np.reshape(e["cam_R_m2c"], (3, 3)), e["cam_t_m2c"]
+                exact.setdefault((gt_file.parent.name, int(im_id)), T)
                 P = perturb_poses(T, deg, mm, rng)[0]
                 e["cam_R_m2c"], e["cam_t_m2c"] = P[:3, :3].reshape(-1).tolist(), P[:3, 3].tolist()
         gt_file.write_text(json.dumps(gt))
+    return exact
 
 
 def make_capture(root: Path, s: dict, keep_exact: bool = False) -> tuple[object, object, dict]:
@@ -245,11 +249,7 @@ def make_capture(root: Path, s: dict, keep_exact: bool = False) -> tuple[object,
             renderer.close()
     if s.get("outside") and s.get("k_convention", "corner") == "corner":
         state_corner_convention(root)
-    exact = None
-    if s.get("pose_noise"):
-        if keep_exact:
-            exact = read_bop_onboarding(root / "onboarding_static", 1).T_cam_from_obj
-        perturb_onboarding_poses(root, *s["pose_noise"])
+    exact = perturb_onboarding_poses(root, *s["pose_noise"]) if s.get("pose_noise") else None
     t1 = time.perf_counter()
     views = read_bop_onboarding(root / "onboarding_static", 1)
     held = HeldOut.from_synthetic_capture(root)
@@ -259,8 +259,9 @@ def make_capture(root: Path, s: dict, keep_exact: bool = False) -> tuple[object,
             "fg_fraction": float(np.mean([m.mean() for m in views.masks])), "outside": bool(s.get("outside")),
             "k_convention": s.get("k_convention", "corner") if s.get("outside") else "opencv",
             "pose_noise_deg_mm": s.get("pose_noise"), "span": s.get("span"), "root": str(root)}  # fmt: skip
-    if exact is not None:
-        info["exact_T_cam_from_obj"] = exact
+    if exact is not None and keep_exact:  # in the reader's order of views (each named by its image file)
+        info["exact_T_cam_from_obj"] = np.stack([exact[(Path(n).parent.parent.name, int(Path(n).stem))]
+                                                 for n in views.names])  # fmt: skip
     return views, held, info
 
 
