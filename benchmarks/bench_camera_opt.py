@@ -13,7 +13,10 @@ intrinsics correction that refinement found) and ``psnr_aligned`` (each view aft
 pose explains: the shared principal-point shift also takes up the common part of the training poses' noise, which
 exact held-out poses do not have), the depth MAE, and ``size_error_pct``: the object's size as its templates will
 have it (they are rendered with their own K, not the refined one), from the held-out silhouettes rendered with the
-K as given against the true ones.
+K as given against the true ones. The cameras training ended with are scored against the exact ones
+(``pose_residuals``), and the held-out views again in the frame those cameras define (``psnr_gauge``: BARF's
+Procrustes alignment before novel-view scoring). A variant's ``passes=N`` trains N times, each afresh from the cameras
+the pass before ended with.
 
 Writes OUT/bench_camera_opt.json after each run and prints a table.
 """
@@ -21,6 +24,7 @@ Writes OUT/bench_camera_opt.json after each run and prints a table.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -81,7 +85,21 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
                            .sum(-1).mean()) for a, ka, b, kb in zip(T, K_est, T_true, K_true)])  # fmt: skip
     stat = lambda x: {"median": float(np.median(x)), "max": float(x.max())}  # noqa: E731
     return {"rotation_deg": stat(rot), "centre_mm": stat(dist), "along_axis_mm": stat(along),
-            "reprojection_px": stat(px)}
+            "reprojection_px": stat(px), "gauge": gauge}
+
+
+def gauge_score(model, held, gauge: np.ndarray) -> dict:
+    """The held-out views scored in the frame the NeRF was trained in: their exact poses moved by ``gauge`` [4, 4]
+    (``pose_residuals``' common change of frame; T_est = T_true @ gauge), as BARF aligns the trajectory by Procrustes
+    before it scores novel views. ``psnr_gauge`` and ``psnr_gauge_aligned`` (with the 2D motion on top) then hold
+    what the NeRF learnt, without the common motion that exact held-out poses cannot share."""
+    from dataclasses import replace
+
+    from opformer_mf.workflows.onboard import quality_report
+
+    views = replace(held.views, T_cam_from_obj=held.views.T_cam_from_obj @ gauge)
+    q = quality_report(model, replace(held, views=views))
+    return {"psnr_gauge": q["psnr"], "psnr_gauge_aligned": q["psnr_aligned"]}
 
 
 def main() -> int:
@@ -119,23 +137,31 @@ def main() -> int:
         s = bn.settings(ns)
         views, held, info = bn.make_capture(args.work / kind, s, keep_exact=True)
         exact = info.pop("exact_T_cam_from_obj", None)  # the training views' poses before the noise (noise only)
-        if exact is not None:
+        if exact is None:  # the given poses are exact: the trained cameras' drift from them is scored all the same
+            exact = views.T_cam_from_obj.copy()
+        else:
             info["pose_error_given"] = pose_residuals(views.T_cam_from_obj, views.K, exact, views.K,
                                                       0.5 * info["diameter_mm"])  # fmt: skip
+            info["pose_error_given"].pop("gauge")
         for text in args.variants:
             if time.perf_counter() - t0 > args.deadline_s:
                 bn.say(f"deadline: skipped {kind} {text!r}")
                 continue
             over = {"camera_opt": "on", **bn.parse_variant(text)}
+            passes = int(over.pop("passes", 1))
             res, model = bn.run_curve(views, held, preset, dev, args.seconds, [], **{"steps": steps, **over})
+            for _ in range(passes - 1):  # train afresh from the cameras the last pass ended with
+                ref = model.camera_refinement
+                again = dataclasses.replace(views, T_cam_from_obj=ref.T_cam_from_obj, K=ref.K)
+                res, model = bn.run_curve(again, held, preset, dev, args.seconds, [], **{"steps": steps, **over})
             q = score(model, held)
             cams = model.train_stats.get("cameras") or {}
             st = res["train_stats"]
             ref = model.camera_refinement
-            err = None
-            if exact is not None:  # the cameras training ended with (the given ones without refinement)
-                T_end, K_end = (views.T_cam_from_obj, views.K) if ref is None else (ref.T_cam_from_obj, ref.K)
-                err = pose_residuals(T_end, K_end, exact, views.K, 0.5 * info["diameter_mm"])
+            # the cameras training ended with (the given ones without refinement)
+            T_end, K_end = (views.T_cam_from_obj, views.K) if ref is None else (ref.T_cam_from_obj, ref.K)
+            err = pose_residuals(T_end, K_end, exact, views.K, 0.5 * info["diameter_mm"])
+            q.update(gauge_score(model, held, err.pop("gauge")))
             row = {"capture": kind, "variant": text, "overrides": over, **q, "train_s": st["seconds"],
                    "steps": st["steps"], "principal_point_shift_px": cams.get("principal_point_shift_px"),
                    "focal_change_pct": cams.get("focal_change_pct"),
@@ -151,8 +177,10 @@ def main() -> int:
                    f"{q['size_error_pct']:+.2f}%  pp "
                    f"{pp and [round(x, 2) for x in pp]}  focal {cams.get('focal_change_pct')}  rot "
                    f"{cams.get('rotation_deg')}  trans {cams.get('translation_mm')}")  # fmt: skip
-            if err is not None:
-                g = info["pose_error_given"]
+            bn.say(f"  held-out in the trained frame: psnr {q['psnr_gauge']:.2f}  aligned "
+                   f"{q['psnr_gauge_aligned']:.2f}")
+            g = info.get("pose_error_given")
+            if g is not None:
                 bn.say(f"  pose error, given -> trained (median / max): rotation {g['rotation_deg']['median']:.3f} "
                        f"-> {err['rotation_deg']['median']:.3f} / {err['rotation_deg']['max']:.3f} deg, centre "
                        f"{g['centre_mm']['median']:.2f} -> {err['centre_mm']['median']:.2f} mm, reprojection "

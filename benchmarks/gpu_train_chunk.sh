@@ -22,7 +22,10 @@
 #   REUSE_DATA=1: keep the training data and test sets a previous run of this script left in /tmp (two runs on the
 #               same data in one call, e.g. the architecture comparison of issue 21 item 3)
 #   SAVE (all: state/, model, metrics.jsonl; metrics: only metrics-$RUN_NAME.jsonl, so a second run keeps the first's)
-#   PROFILE=1: before training, bench_train.py on this chunk's data (the loader alone, and 20 steps' stage times)
+#   BATCH (32: samples a step; with another, scale LR with it)
+#   PROFILE=1: before training, bench_train.py on synthetic batches of each PROFILE_BATCHES ("32 128": does a
+#               larger batch give more samples a second?) and on this chunk's data at BATCH (the loader alone, and
+#               20 steps' stage times)
 REPO=$PWD; T0=$(date +%s); BUDGET_S=${BUDGET_S:-560}
 source benchmarks/device_setup.sh
 cd /tmp/pkg  # the repo root would shadow the package shim (device_setup.sh)
@@ -56,11 +59,18 @@ timeout $(( ${DATA_MIN%.*} * 60 + 90 )) python -m opformer_mf.estimator.train_da
   --workers 14 --shard-images 128 --max-minutes $DATA_MIN --seed $(( ${SEED0:-0} + CHUNK )) --object-seed $(( ${SEED0:-0} + CHUNK * OBJECTS )) \
   --no-progress 2>&1 | grep -v iCCP | tail -3 | tee -a $R
 echo "data done at +$(( $(date +%s) - T0 )) s" | tee -a $R
-[ "$PROFILE" = 1 ] && timeout 150 python $REPO/benchmarks/bench_train.py --skip gen --data /tmp/d224 --batch 32 \
-  --templates 8 --workers 12 --steps 20 --profile 20 --loader-workers 12 --loader-seconds 10 2>&1 | grep -v Warning |
-  tail -30 | tee -a $R  # what sets the pace: the loader alone on this data, and a training step's stages
+BATCH=${BATCH:-32}
+if [ "$PROFILE" = 1 ]; then  # what sets the pace: the step alone per batch size, the loader alone, the step's stages
+  for b in ${PROFILE_BATCHES:-32 128}; do
+    timeout 90 python $REPO/benchmarks/bench_train.py --skip gen --batch $b --templates 8 --steps 20 2>&1 |
+      grep -v Warning | tail -4 | tee -a $R
+  done
+  timeout 150 python $REPO/benchmarks/bench_train.py --skip gen --data /tmp/d224 --batch $BATCH --templates 8 \
+    --workers 12 --steps 20 --profile 20 --loader-workers 12 --loader-seconds 10 2>&1 | grep -v Warning |
+    tail -30 | tee -a $R
+fi
 timeout $(( $(left) - 20 )) python -m opformer_mf.estimator.train --data /tmp/d224 --out $RUN --model-preset $PRESET \
-  --batch 32 --templates-per-step 8 --lr ${LR:-5e-4} --warmup ${WARMUP:-200} --steps 1000000 --max-minutes $TOTAL_MIN \
+  --batch $BATCH --templates-per-step 8 --lr ${LR:-5e-4} --warmup ${WARMUP:-200} --steps 1000000 --max-minutes $TOTAL_MIN \
   --job-minutes $CHUNK_MIN --time-schedule --workers 12 --val-every 1500 --ckpt-every 100000 --log-every 50 \
   --val-objects ${VAL_OBJECTS:-8} --val-heldout-objects ${VAL_OBJECTS:-8} --val-images ${VAL_IMAGES:-48} --val-workers 8 --state-precision compact \
   --no-progress $EXTRA 2>&1 | grep -v Warning | grep "train:\|step .*val/\|resumed\|Error\|error" | tail -12 | tee -a $R

@@ -35,6 +35,7 @@ def test_pose_residuals_ignore_a_common_motion_and_see_one_view_off():
     G[:3, 3] = [20.0, -5.0, 7.0]
     moved = pose_residuals(T @ G, K, T, K, radius=50.0)
     assert moved["reprojection_px"]["max"] < 1e-6 and moved["centre_mm"]["max"] < 1e-6
+    assert np.allclose(moved["gauge"], G, atol=1e-9)  # what moves exact held-out poses into the trained frame
 
     # one view off by 1 deg: its error shows (the gauge fit spreads a twelfth of it over the others)
     off = T.copy()
