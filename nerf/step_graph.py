@@ -103,7 +103,7 @@ class StepGraphs:
         self.graphs: OrderedDict[tuple[int, int], _Graph] = OrderedDict()
         self.pool = None
         self.failed: str | None = None
-        self._kept: torch.cuda.CUDAGraph | None = None  # a failed capture's graph (see __call__)
+        self._kept: tuple | None = None  # a failed capture's graph and the one that ended it (see __call__)
         self.captures = 0
         self.replays = 0
         self.capture_seconds = 0.0  # host time of the captures (not of the eager warm-up step before each)
@@ -159,11 +159,28 @@ class StepGraphs:
             # graphs' pool after a failed capture (pytorch#180395, #190308), so a replay could overwrite eager
             # tensors placed in the graphs' scratch memory, and releasing the pool could hand out memory they hold.
             # The graphs, the failed one included, and their pool are kept until this object goes.
-            self._kept = graph
+            self._kept = (graph, _end_generator_capture(static.origins.device))
         self.capture_seconds += time.perf_counter() - t0
         for p, gr in zip(self.params, warm):
             p.grad = gr
         return loss, mse
+
+
+def _end_generator_capture(device: torch.device) -> torch.cuda.CUDAGraph | None:
+    """A capture that fails skips the CUDA generator's capture epilogue: the default generator stays in capture mode
+    and every later draw from it outside a graph raises ("Offset increment outside graph capture encountered
+    unexpectedly"). A one-op capture that succeeds runs its prologue and epilogue again. Returns that graph (kept with
+    the failed one), or None if it failed too (logged)."""
+    try:
+        x = torch.zeros(1, device=device)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            x.add_(1.0)
+        return graph
+    except Exception as e:  # noqa: BLE001
+        log.warning("after the failed capture, the CUDA generator could not be reset (%s: %s); random draws on the "
+                    "default CUDA generator may fail", type(e).__name__, e)
+        return None
 
 
 def _copy_batch(dst: StepBatch, src: StepBatch) -> None:
