@@ -4,6 +4,7 @@ capture's held-out quality, and how much of what is left is the evaluation's ali
     python benchmarks/bench_camera_opt.py --out OUT --work WORK --captures opencv corner noise \
         --variants "" camera_opt_c2f_end=0 camera_opt_focal_hold=0.01                   # GPU, 512 px, `fast`
     python benchmarks/bench_camera_opt.py --smoke --out OUT --work WORK --captures noise   # CPU, 64 px, `tiny`
+    python benchmarks/bench_camera_opt.py --smoke --size 128 --views 120 --variants steps=2000 ...  # CPU, 128 px
 
 Per capture kind (``bench_nerf.py``'s outside capture: ``opencv`` K stated right, ``corner`` half a pixel off,
 ``noise`` K right and every pose off by --noise DEG MM, ``small`` half a pixel off with a small object) and per
@@ -93,12 +94,10 @@ def gauge_score(model, held, gauge: np.ndarray) -> dict:
     (``pose_residuals``' common change of frame; T_est = T_true @ gauge), as BARF aligns the trajectory by Procrustes
     before it scores novel views. ``psnr_gauge`` and ``psnr_gauge_aligned`` (with the 2D motion on top) then hold
     what the NeRF learnt, without the common motion that exact held-out poses cannot share."""
-    from dataclasses import replace
-
     from opformer_mf.workflows.onboard import quality_report
 
-    views = replace(held.views, T_cam_from_obj=held.views.T_cam_from_obj @ gauge)
-    q = quality_report(model, replace(held, views=views))
+    views = dataclasses.replace(held.views, T_cam_from_obj=held.views.T_cam_from_obj @ gauge)
+    q = quality_report(model, dataclasses.replace(held, views=views))
     return {"psnr_gauge": q["psnr"], "psnr_gauge_aligned": q["psnr_aligned"]}
 
 
@@ -113,6 +112,7 @@ def main() -> int:
     ap.add_argument("--noise", type=float, nargs=2, default=(0.3, 2.0), metavar=("DEG", "MM"))
     ap.add_argument("--views", type=int, default=None, help="onboarding views (default 120; smoke 32)")
     ap.add_argument("--smoke", action="store_true", help="CPU sizes (64 px)")
+    ap.add_argument("--size", type=int, default=None, help="image side, px (default 512; smoke 64)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--seconds", type=float, default=600.0,
                     help="cap on each run's training seconds (default 600: the preset's own steps decide)")
@@ -135,6 +135,8 @@ def main() -> int:
                                 pose_noise=list(args.noise) if KINDS[kind].get("pose_noise") else None,
                                 object_span=KINDS[kind].get("span"))  # fmt: skip
         s = bn.settings(ns)
+        if args.size:
+            s["size"] = args.size
         views, held, info = bn.make_capture(args.work / kind, s, keep_exact=True)
         exact = info.pop("exact_T_cam_from_obj", None)  # the training views' poses before the noise (noise only)
         if exact is None:  # the given poses are exact: the trained cameras' drift from them is scored all the same
@@ -150,7 +152,9 @@ def main() -> int:
             over = {"camera_opt": "on", **bn.parse_variant(text)}
             passes = int(over.pop("passes", 1))
             res, model = bn.run_curve(views, held, preset, dev, args.seconds, [], **{"steps": steps, **over})
-            for _ in range(passes - 1):  # train afresh from the cameras the last pass ended with
+            # train afresh from the cameras the last pass ended with (``psnr`` then applies only the last pass's
+            # intrinsics correction to the held-out K; ``psnr_aligned`` does not depend on it)
+            for _ in range(passes - 1):
                 ref = model.camera_refinement
                 again = dataclasses.replace(views, T_cam_from_obj=ref.T_cam_from_obj, K=ref.K)
                 res, model = bn.run_curve(again, held, preset, dev, args.seconds, [], **{"steps": steps, **over})

@@ -153,7 +153,7 @@ class StepGraphs:
             while len(self.graphs) > self.max_graphs:
                 self.graphs.popitem(last=False)
         except Exception as e:  # noqa: BLE001  (an op that cannot be captured: the eager step is the same math)
-            self.failed = f"{type(e).__name__} capturing (rays, samples) {key} after {self.captures} captures: {e}"
+            self.failed = capture_failure(e, key, self.captures)
             log.warning("training step CUDA graph capture failed (%s); training eagerly", self.failed)
             # No replay and no release from here on: torch <= 2.12 can leave the allocator allocating into the
             # graphs' pool after a failed capture (pytorch#180395, #190308), so a replay could overwrite eager
@@ -164,6 +164,17 @@ class StepGraphs:
         for p, gr in zip(self.params, warm):
             p.grad = gr
         return loss, mse
+
+
+def capture_failure(e: BaseException, key: tuple[int, int], captures: int) -> str:
+    """One line for a failed capture of the padded size ``key``: when an op inside the capture raised, ending the
+    capture raises too ("operation failed due to a previous error during capture"), and the first error, which
+    names the cause, is the one reported."""
+    first = e.__context__ if e.__context__ is not None else e
+    where = "inside the capture of" if first is not e else "capturing"
+    text = str(first).strip()
+    return (f"{type(first).__name__} {where} (rays, samples) {key} after {captures} captures: "
+            f"{text.splitlines()[0] if text else ''}")
 
 
 def _end_generator_capture(device: torch.device) -> torch.cuda.CUDAGraph | None:

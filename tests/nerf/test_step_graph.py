@@ -8,7 +8,7 @@ import torch
 
 from opformer_mf.nerf.config import NerfConfig
 from opformer_mf.nerf.model import NerfModel
-from opformer_mf.nerf.step_graph import StepBatch, StepGraphs, pad_batch
+from opformer_mf.nerf.step_graph import StepBatch, StepGraphs, capture_failure, pad_batch
 from opformer_mf.nerf.trainer import _batch_loss
 from opformer_mf.nocs import ObjectFrame
 
@@ -60,6 +60,21 @@ def test_padded_batch_gives_the_same_loss_and_gradients(distortion):
         torch.testing.assert_close(gp, g, rtol=1e-4, atol=1e-7)
     with pytest.raises(ValueError, match="cannot pad"):
         pad_batch(b, 299, b.samples.n_samples)
+
+
+def test_a_failed_capture_is_reported_by_its_first_error():
+    """Ending a capture after an op inside it raised fails too; the op's error is what the message names."""
+    try:
+        try:
+            raise RuntimeError("operation not permitted when stream is capturing\nmore detail")
+        except RuntimeError:
+            raise RuntimeError("CUDA error: operation failed due to a previous error during capture")
+    except RuntimeError as e:
+        msg = capture_failure(e, (4096, 65536), 30)
+    assert msg == ("RuntimeError inside the capture of (rays, samples) (4096, 65536) after 30 captures: operation "
+                   "not permitted when stream is capturing"), msg
+    alone = capture_failure(ValueError("no"), (1, 2), 0)
+    assert alone == "ValueError capturing (rays, samples) (1, 2) after 0 captures: no", alone
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -115,7 +130,7 @@ def test_a_failed_capture_leaves_the_steps_eager_and_right():
         if graphs.failed is not None:
             replays = graphs.replays if replays is None else replays
             assert graphs.replays == replays, "a graph was replayed after the failed capture"
-    assert graphs.failed is not None and "capturing (rays, samples)" in graphs.failed, graphs.failed
+    assert graphs.failed is not None and "(rays, samples) (" in graphs.failed, graphs.failed
     assert graphs.captures >= 1 and replays >= 1, (graphs.captures, replays)
     assert not torch.equal(torch.rand(16, device="cuda"), torch.rand(16, device="cuda"))
 
