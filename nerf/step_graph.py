@@ -29,7 +29,7 @@ from torch import Tensor
 from .field import padded_size
 from .sampling import RaySamples
 
-__all__ = ["StepBatch", "pad_batch", "StepGraphs"]
+__all__ = ["StepBatch", "pad_batch", "StepGraphs", "capture_failure"]
 
 log = logging.getLogger("opformer_mf.nerf")
 
