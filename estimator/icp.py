@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from opformer_mf.cuda_graphs import end_failed_capture, first_capture_error, one_line
+
 log = logging.getLogger(__name__)
 
 __all__ = ["ICPConfig", "ICPResult", "depth_fit_score", "icp_point_to_plane", "surface_points"]
@@ -254,7 +256,8 @@ def _graphed(args: tuple[Tensor, ...], cfg: ICPConfig) -> ICPResult | None:
             try:
                 _GRAPHS[key] = _Graph(padded, cfg)
             except RuntimeError as e:  # an op that cannot be captured on this build: eager from now on
-                log.warning("ICP: CUDA graph capture failed (%s); running eagerly", e)
+                log.warning("ICP: CUDA graph capture failed (%s); running eagerly", one_line(first_capture_error(e)))
+                end_failed_capture(args[0].device)
                 _GRAPHS[key] = None
             while len(_GRAPHS) > _MAX_GRAPHS:
                 _GRAPHS.popitem(last=False)

@@ -61,6 +61,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from opformer_mf.cuda_graphs import end_failed_capture, first_capture_error, one_line
+
 from .pnp import PnPConfig, PnPResult, _fail, solve_pnp_ransac
 from .pnp_minimal import _adj3, _det3, p3p4_poses
 
@@ -738,10 +740,11 @@ def _graph_solve(pts_t: Tensor, Kt: Tensor, hypotheses: int, seed: int | None, o
         try:
             _GRAPHS[key] = _Graph(pts_t, Kt, uniforms, hypotheses, o)
         except Exception as e:  # noqa: BLE001 - any capture problem means: run eagerly
-            _log.warning("PnP: CUDA graph capture failed for shape %s (%s: %s); running eagerly",
-                         tuple(pts_t.shape), type(e).__name__, e)  # fmt: skip
+            _log.warning("PnP: CUDA graph capture failed for shape %s (%s); running eagerly",
+                         tuple(pts_t.shape), one_line(first_capture_error(e)))  # fmt: skip
             _GRAPHS[key] = None
             torch.cuda.synchronize(dev)
+            end_failed_capture(dev)  # the eager solve draws its hypotheses from the default generator
         while len(_GRAPHS) > _GRAPHS_MAX:
             _GRAPHS.popitem(last=False)
     _GRAPHS.move_to_end(key)

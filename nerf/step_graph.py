@@ -26,6 +26,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from opformer_mf.cuda_graphs import end_failed_capture, first_capture_error, first_line
+
 from .field import padded_size
 from .sampling import RaySamples
 
@@ -103,7 +105,7 @@ class StepGraphs:
         self.graphs: OrderedDict[tuple[int, int], _Graph] = OrderedDict()
         self.pool = None
         self.failed: str | None = None
-        self._kept: tuple | None = None  # a failed capture's graph and the one that ended it (see __call__)
+        self._kept: torch.cuda.CUDAGraph | None = None  # a failed capture's graph (see __call__)
         self.captures = 0
         self.replays = 0
         self.capture_seconds = 0.0  # host time of the captures (not of the eager warm-up step before each)
@@ -159,7 +161,8 @@ class StepGraphs:
             # graphs' pool after a failed capture (pytorch#180395, #190308), so a replay could overwrite eager
             # tensors placed in the graphs' scratch memory, and releasing the pool could hand out memory they hold.
             # The graphs, the failed one included, and their pool are kept until this object goes.
-            self._kept = (graph, _end_generator_capture(static.origins.device))
+            self._kept = graph
+            end_failed_capture(static.origins.device)
         self.capture_seconds += time.perf_counter() - t0
         for p, gr in zip(self.params, warm):
             p.grad = gr
@@ -167,31 +170,11 @@ class StepGraphs:
 
 
 def capture_failure(e: BaseException, key: tuple[int, int], captures: int) -> str:
-    """One line for a failed capture of the padded size ``key``: when an op inside the capture raised, ending the
-    capture raises too ("operation failed due to a previous error during capture"), and the first error, which
-    names the cause, is the one reported."""
-    first = e.__context__ if e.__context__ is not None else e
+    """One line for a failed capture of the padded size ``key``, naming its first error
+    (``cuda_graphs.first_capture_error``)."""
+    first = first_capture_error(e)
     where = "inside the capture of" if first is not e else "capturing"
-    text = str(first).strip()
-    return (f"{type(first).__name__} {where} (rays, samples) {key} after {captures} captures: "
-            f"{text.splitlines()[0] if text else ''}")
-
-
-def _end_generator_capture(device: torch.device) -> torch.cuda.CUDAGraph | None:
-    """A capture that fails skips the CUDA generator's capture epilogue: the default generator stays in capture mode
-    and every later draw from it outside a graph raises ("Offset increment outside graph capture encountered
-    unexpectedly"). A one-op capture that succeeds runs its prologue and epilogue again. Returns that graph (kept with
-    the failed one), or None if it failed too (logged)."""
-    try:
-        x = torch.zeros(1, device=device)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            x.add_(1.0)
-        return graph
-    except Exception as e:  # noqa: BLE001
-        log.warning("after the failed capture, the CUDA generator could not be reset (%s: %s); random draws on the "
-                    "default CUDA generator may fail", type(e).__name__, e)
-        return None
+    return f"{type(first).__name__} {where} (rays, samples) {key} after {captures} captures: {first_line(first)}"
 
 
 def _copy_batch(dst: StepBatch, src: StepBatch) -> None:
