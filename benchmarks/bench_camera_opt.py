@@ -80,13 +80,20 @@ def pose_residuals(T_est: np.ndarray, K_est: np.ndarray, T_true: np.ndarray, K_t
     T = T_est @ np.linalg.inv(gauge)  # the estimated cameras in the true object frame
     rot = np.array([rotation_angle_deg(a[:3, :3], b[:3, :3]) for a, b in zip(T, T_true)])
     dist = np.linalg.norm(camera_centers(T) - camera_centers(T_true), axis=-1)
-    along = np.abs((T @ np.linalg.inv(T_true))[:, 2, 3])  # the part along each camera's optical axis (a scale error)
+    D = T @ np.linalg.inv(T_true)  # per view: the error in the true camera's frame (x right, y down, z forward)
+    along = np.abs(D[:, 2, 3])  # the part along each camera's optical axis (a scale error)
+    # The rotation error split into roll (about the optical axis) and pan / tilt: a pan is told from a sideways move
+    # only by the object's depth extent, a roll moves the object's rim by only (its radius in px) x angle.
+    from scipy.spatial.transform import Rotation
+
+    w = np.rad2deg(Rotation.from_matrix(D[:, :3, :3]).as_rotvec())  # [N, 3] deg
     pts = radius * fibonacci_sphere(64)
     px = np.array([np.sqrt(((project(transform_points(a, pts), ka) - project(transform_points(b, pts), kb)) ** 2)
                            .sum(-1).mean()) for a, ka, b, kb in zip(T, K_est, T_true, K_true)])  # fmt: skip
     stat = lambda x: {"median": float(np.median(x)), "max": float(x.max())}  # noqa: E731
-    return {"rotation_deg": stat(rot), "centre_mm": stat(dist), "along_axis_mm": stat(along),
-            "reprojection_px": stat(px), "gauge": gauge}
+    return {"rotation_deg": stat(rot), "roll_deg": stat(np.abs(w[:, 2])),
+            "pan_tilt_deg": stat(np.linalg.norm(w[:, :2], axis=-1)), "centre_mm": stat(dist),
+            "along_axis_mm": stat(along), "reprojection_px": stat(px), "gauge": gauge}
 
 
 def gauge_score(model, held, gauge: np.ndarray) -> dict:
@@ -190,7 +197,9 @@ def main() -> int:
                        f"{g['centre_mm']['median']:.2f} -> {err['centre_mm']['median']:.2f} mm, reprojection "
                        f"{g['reprojection_px']['median']:.2f} -> {err['reprojection_px']['median']:.2f} / "
                        f"{err['reprojection_px']['max']:.2f} px; along the optical axis "
-                       f"{g['along_axis_mm']['median']:.2f} -> {err['along_axis_mm']['median']:.2f} mm")  # fmt: skip
+                       f"{g['along_axis_mm']['median']:.2f} -> {err['along_axis_mm']['median']:.2f} mm; roll "
+                       f"{g['roll_deg']['median']:.3f} -> {err['roll_deg']['median']:.3f} deg, pan / tilt "
+                       f"{g['pan_tilt_deg']['median']:.3f} -> {err['pan_tilt_deg']['median']:.3f} deg")  # fmt: skip
             if st.get("graph_failed"):
                 bn.say(f"  CUDA graphs: {st['graph_failed'][:300]}")
             del model

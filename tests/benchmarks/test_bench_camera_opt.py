@@ -43,3 +43,10 @@ def test_pose_residuals_ignore_a_common_motion_and_see_one_view_off():
     r = pose_residuals(off, K, T, K, radius=50.0)
     assert 0.8 < r["rotation_deg"]["max"] < 1.0 and r["rotation_deg"]["median"] < 0.15
     assert r["reprojection_px"]["max"] > 5.0  # ~600 px * 1 deg
+
+    # a pure roll of one view (about its optical axis) is told apart from a pan
+    roll = T.copy()
+    Rz = np.array([[np.cos(0.02), -np.sin(0.02), 0.0], [np.sin(0.02), np.cos(0.02), 0.0], [0.0, 0.0, 1.0]])
+    roll[5, :3, :] = Rz @ roll[5, :3, :]
+    r = pose_residuals(roll, K, T, K, radius=50.0)
+    assert 1.0 < r["roll_deg"]["max"] < 1.2 and r["pan_tilt_deg"]["max"] < 0.2  # 0.02 rad = 1.15 deg
