@@ -11,8 +11,8 @@ What is timed:
 * ``gen``: ``SceneGenerator.samples`` (scene render for visibility + one crop render per sample, NOCS, background)
   over ``--gen-images`` scenes of procedural objects, after a warm-up scene; and ``templates_from_mesh`` of one object
   at icosphere level 2 (162 views). EGL: llvmpipe on a CPU machine, the NVIDIA driver on a GPU one.
-* ``train``: full optimizer steps (backbone + adapter on B x (K + 1) images, batched encoder + decoder, batched loss
-  on the output layers, backward, AdamW; no host sync inside the timed loop) on synthetic batches already on the
+* ``train``: full optimizer steps (backbone + adapter on B x (K + 1) images, batched encoder + decoder on the
+  foreground template patches (``--no-pack``: on all of them), batched loss on the output layers, backward, AdamW; no host sync inside the timed loop) on synthetic batches already on the
   device, after 2 warm-up steps; bf16 autocast on CUDA. Also the peak GPU memory.
 * ``loader`` (with ``--data``): batches/s of the DataLoader ``train`` builds (``ShardedTrainingSet``, pinned, copied
   to the device) alone, per worker count (``--loader-workers 12 6``), against which the training step rate tells
@@ -42,6 +42,8 @@ def _sync(device: torch.device) -> None:
 
 def synthetic_batch(b: int, k: int, size: int, device: torch.device, seed: int = 0) -> dict[str, torch.Tensor]:
     """A batch shaped like ShardedTrainingSet's: points in a 100 mm cube, 60% foreground, tol 8 mm."""
+    from opformer_mf.estimator.training.step import pack_template_patches
+
     g = torch.Generator().manual_seed(seed)
     p = (size // 14) ** 2
     batch = {
@@ -55,13 +57,14 @@ def synthetic_batch(b: int, k: int, size: int, device: torch.device, seed: int =
         "tol": torch.full((b,), 8.0),
     }
     batch["tmpl_valid"] = batch["tmpl_fg"] & (torch.rand(b, k, p, generator=g) < 0.9)
+    batch["tmpl_pack"] = pack_template_patches(batch["tmpl_fg"])  # as the training loop adds it
     return {key: v.to(device) for key, v in batch.items()}
 
 
 def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: torch.device, amp: bool,
                 compile_: bool, loss_layers: str = "each", batched: bool = True, profile: int = 0,
                 data_dir: str | None = None, workers: int = 0, profile_ops: bool = False, sync_debug: bool = False,
-                pad_heads: bool = True) -> dict[str, float]:  # fmt: skip
+                pad_heads: bool = True, pack: bool = True) -> dict[str, float]:  # fmt: skip
     from opformer_mf.estimator import model as model_mod
     from opformer_mf.estimator.model import count_parameters
     from opformer_mf.estimator.training.loop import TrainConfig, TrainStep, build_model
@@ -76,6 +79,9 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
         step.embed = torch.compile(step.embed)
     opt = make_optimizer(model, cfg.lr, cfg.weight_decay, cfg.betas)
     data = synthetic_batch(batch, k, size, device)
+    if not pack:  # every template patch through the encoder, decoder and loss, as before the packing
+        m = data["tmpl_fg"][0].numel()
+        data["tmpl_pack"] = torch.arange(m, device=device).expand(batch, m)
     from contextlib import nullcontext
 
     ctx = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if amp else nullcontext
@@ -115,7 +121,7 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
 def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: int, k: int, size: int,
                    data_dir: str | None, workers: int, profile_ops: bool) -> dict[str, float]:  # fmt: skip
     """Mean seconds per stage over n steps (device-synchronised stage boundaries); prints a table."""
-    from opformer_mf.estimator.training.step import check_template_masks
+    from opformer_mf.estimator.training.step import check_template_masks, pack_template_patches
 
     pin = device.type == "cuda"
     if data_dir:
@@ -140,6 +146,7 @@ def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: i
 
         b = source()
         check_template_masks(b["tmpl_fg"])
+        b["tmpl_pack"] = pack_template_patches(b["tmpl_fg"])
         mark()
         b = {key: v.to(device, non_blocking=True) for key, v in b.items()}
         mark()
@@ -271,6 +278,8 @@ def main() -> None:
     p.add_argument("--profile-ops", action="store_true", help="with --profile: torch.profiler table of one step")
     p.add_argument("--sync-debug", action="store_true", help="CUDA: warn at every host sync in the timed steps "
                    "(torch.cuda.set_sync_debug_mode); the step should print none")
+    p.add_argument("--no-pack", action="store_true", help="the step on every template patch, not only on the "
+                   "foreground ones (the synthetic batches' timing only)")
     p.add_argument("--no-pad-heads", action="store_true", help="CUDA: do not zero-pad the 36-wide attention heads of "
                    "the small preset to 40 (estimator.model.PAD_HEADS_ON_CUDA), i.e. let SDPA pick its kernel for 36")
     args = p.parse_args()
@@ -285,8 +294,8 @@ def main() -> None:
     if "train" not in args.skip:
         res.update(bench_train(args.preset, args.size, args.batch, args.templates, args.steps, dev, amp, args.compile,
                                args.loss_layers, not args.no_batched, args.profile, args.data, args.workers,
-                               args.profile_ops, args.sync_debug, not args.no_pad_heads))  # fmt: skip
-        res.update(pad_heads=not args.no_pad_heads)
+                               args.profile_ops, args.sync_debug, not args.no_pad_heads, not args.no_pack))  # fmt: skip
+        res.update(pad_heads=not args.no_pad_heads, pack=not args.no_pack)
         res.update(loss_layers=args.loss_layers, batched=not args.no_batched)
     if args.data:
         res.update(bench_loader(args.data, args.batch, args.templates, args.loader_workers or [args.workers], dev,

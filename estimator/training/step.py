@@ -6,7 +6,10 @@ decoder with its crop, for the whole batch at once (:func:`per_sample_descriptor
 ``OPFormer.encode`` / ``decode`` on the first batch). The loss (``loss.opformer_loss_batched``: L1 template->image +
 L2 image->template, tau = 0.01, gamma = 1, lambda = 1, 1) is the mean over the output decoder layers, with targets
 from :mod:`.supervision`. Only foreground template patches take part; every crop patch does (the crop's background
-is a negative to learn). No host sync per step: the template-mask check runs on the CPU batch.
+is a negative to learn). The encoder, the decoder and the loss run on each sample's foreground template patches
+only, gathered after the backbone (:func:`pack_template_patches`): background ones are masked keys and padding in
+the loss, so this changes the work and not the result. No host sync per step: the template-mask check and the
+packing index are made on the CPU batch.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from opformer_mf.estimator.training.config import TrainConfig
 from opformer_mf.estimator.training.loss import opformer_loss_batched
 from opformer_mf.estimator.training.supervision import correspondence_targets
 
-__all__ = ["TrainStep", "check_template_masks", "sample_descriptors"]
+__all__ = ["TrainStep", "check_template_masks", "pack_template_patches", "sample_descriptors"]
 
 log = logging.getLogger(__name__)
 
@@ -36,12 +39,32 @@ def check_template_masks(fg: Tensor) -> None:
                          "(all template masks empty)")  # fmt: skip
 
 
+def pack_template_patches(fg: Tensor, multiple: int = 64) -> Tensor:
+    """Where each sample's foreground template patches are: fg [B, M] bool -> index [B, Mp] long, each row its
+    foreground patches first (in order), then background ones as padding; Mp = the batch's largest foreground count
+    rounded up to ``multiple`` (few distinct shapes), at most M.
+
+    The step runs the template encoder, the decoder and the loss on these Mp patches only: background patches are
+    masked keys and padding in the loss, so dropping them changes nothing but the work (about half of it: 40-55 % of
+    a template's patches are foreground). Call it on the CPU copy of the batch; on a GPU tensor it is a host sync."""
+    fg = fg.reshape(fg.shape[0], -1).bool()
+    m = fg.shape[1]
+    n = int(fg.sum(1).max()) if fg.numel() else 0
+    mp = min(-(-max(n, 1) // multiple) * multiple, m)
+    return torch.argsort((~fg).to(torch.uint8), dim=1, stable=True)[:, :mp]
+
+
 def sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,
                        fg: Tensor, n_templates: int) -> tuple[Tensor, Tensor]:  # fmt: skip
     """One sample through the model's own API: img_tok [1, P, d], tmpl_tok [1, M, d] -> ([L, P, d], [L, M, d])."""
     enc = model.encode(tmpl_tok, nocs, fg)
     desc = model.decode(img_tok, grid, TemplateEmbedding(enc, nocs, fg, n_templates, grid))
     return desc.image[0], desc.full_templates()[0]
+
+
+def _gather(x: Tensor, index: Tensor) -> Tensor:
+    """x [B, M, C] -> [B, Mp, C] at index [B, Mp] long."""
+    return x.gather(1, index[..., None].expand(-1, -1, x.shape[-1]))
 
 
 class TrainStep(nn.Module):
@@ -67,23 +90,29 @@ class TrainStep(nn.Module):
         return self.model.embed_images(images)
 
     @torch.no_grad()
-    def check_batched(self, img_tok: Tensor, grid, tmpl_tok: Tensor, nocs: Tensor, fg: Tensor, k: int) -> float:
-        """Max |batched - per-sample| descriptor difference on the first two samples, float32 (no autocast)."""
+    def check_batched(self, img_tok: Tensor, grid, tmpl_tok: Tensor, nocs: Tensor, fg: Tensor, k: int,
+                      pack: Tensor) -> float:  # fmt: skip
+        """Max |batched - per-sample| descriptor difference on the first two samples, float32 (no autocast): the
+        batched path on the packed foreground patches against ``OPFormer.encode`` / ``decode`` on all of them."""
         n = min(2, img_tok.shape[0])
+        pack = pack[:n]
         with torch.autocast(img_tok.device.type, enabled=False):
-            bi, bt = per_sample_descriptors(self.model, img_tok[:n].float(), grid, tmpl_tok[:n].float(), nocs[:n],
-                                            fg[:n])  # fmt: skip
+            bi, bt = per_sample_descriptors(self.model, img_tok[:n].float(), grid, _gather(tmpl_tok[:n].float(), pack),
+                                            _gather(nocs[:n], pack), fg[:n].gather(1, pack))  # fmt: skip
             err = 0.0
             for i in range(n):
                 si, st = sample_descriptors(self.model, img_tok[i : i + 1].float(), grid, tmpl_tok[i : i + 1].float(),
                                             nocs[i], fg[i], k)  # fmt: skip
-                keep = fg[i]
-                err = max(err, float((bi[i] - si).abs().max()), float((bt[i][:, keep] - st[:, keep]).abs().max()))
+                keep = fg[i].gather(0, pack[i])
+                ref = st[:, pack[i]]
+                err = max(err, float((bi[i] - si).abs().max()), float((bt[i][:, keep] - ref[:, keep]).abs().max()))
         return err
 
     def describe(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Forward through the model + the targets: descriptors of the output layers (image [B, L, P, d],
-        templates [B, L, M, d], float32), fg [B, M], t2i [B, M], i2t [B, P, M]."""
+        templates [B, L, Mp, d], float32), fg [B, Mp], t2i [B, Mp], i2t [B, P, Mp], on the template patches that
+        ``batch["tmpl_pack"]`` [B, Mp] names (:func:`pack_template_patches`; made here if absent, a host sync on a
+        GPU batch). The per-sample reference path keeps all M = K P patches."""
         m = self.model
         img = batch["image"]  # [B, S, S, 3] uint8
         tm = batch["tmpl_rgb"]  # [B, K, S, S, 3] uint8
@@ -91,25 +120,33 @@ class TrainStep(nn.Module):
         fg = batch["tmpl_fg"].reshape(b, -1).bool()
         if fg.device.type == "cpu":
             check_template_masks(fg)  # free here; the training loop checks its batches before the transfer
+        pack = batch.get("tmpl_pack")
+        if pack is None:
+            pack = pack_template_patches(fg)
+        pack = pack.to(fg.device)
         x = torch.cat([img, tm.flatten(0, 1)]).permute(0, 3, 1, 2).float().div_(255.0)
         tokens, grid = self.embed(x)  # [B + B K, P, d]
         p = grid[0] * grid[1]
         img_tok = tokens[:b]
         tmpl_tok = tokens[b:].reshape(b, k * p, -1)
         nocs = batch["tmpl_nocs"].reshape(b, k * p, 3).float()
+        points, valid = batch["tmpl_points"].reshape(b, k * p, 3), batch["tmpl_valid"].reshape(b, k * p)
+        if self.batched:
+            points, valid = _gather(points, pack), valid.gather(1, pack)
         with torch.no_grad():
-            t2i, i2t = correspondence_targets(batch["img_points"], batch["img_valid"],
-                                              batch["tmpl_points"].reshape(b, k * p, 3),
-                                              batch["tmpl_valid"].reshape(b, k * p), batch["tol"])  # fmt: skip
+            t2i, i2t = correspondence_targets(batch["img_points"], batch["img_valid"], points, valid,
+                                              batch["tol"])  # fmt: skip
         if not self.checked:
-            err = self.check_batched(img_tok.detach(), grid, tmpl_tok.detach(), nocs, fg, k)
+            err = self.check_batched(img_tok.detach(), grid, tmpl_tok.detach(), nocs, fg, k, pack)
             self.checked = True
             if not err < 1e-3:
                 log.warning("batched encoder/decoder differs from OPFormer.encode/decode by %.3g: using the "
                             "per-sample path (slower)", err)  # fmt: skip
                 self.batched = False
+                return self.describe(batch)
         if self.batched:
-            img_d, tmpl_d = per_sample_descriptors(m, img_tok, grid, tmpl_tok, nocs, fg)
+            fg = fg.gather(1, pack)
+            img_d, tmpl_d = per_sample_descriptors(m, img_tok, grid, _gather(tmpl_tok, pack), _gather(nocs, pack), fg)
         else:  # reference path: the model's own per-sample API (background template tokens are still outputs)
             per = [sample_descriptors(m, img_tok[i : i + 1], grid, tmpl_tok[i : i + 1], nocs[i], fg[i], k)
                    for i in range(b)]  # fmt: skip

@@ -49,6 +49,38 @@ def test_batched_encoder_decoder_equals_the_per_sample_model_path():
     assert parts["n_i2t"] > 0 and torch.allclose(l1, l2, atol=1e-4, rtol=1e-4)
 
 
+def test_the_step_works_on_the_foreground_template_patches_only_and_gets_the_same_loss():
+    """pack_template_patches puts each sample's foreground patches first and pads to the batch's largest count
+    (rounded up); the step on those patches gives the loss and gradients of the step on all K P of them."""
+    from opformer_mf.estimator.model import OPFormer
+    from opformer_mf.estimator.training.step import TrainStep, pack_template_patches
+
+    fg = torch.tensor([[1, 0, 0, 1, 0, 1], [0, 0, 1, 0, 0, 0]], dtype=torch.bool)
+    pack = pack_template_patches(fg, multiple=2)
+    assert pack.tolist() == [[0, 3, 5, 1], [2, 0, 1, 3]]  # 3 foreground patches at most -> 4 columns
+    assert pack_template_patches(fg, multiple=64).shape == (2, 6)  # never more than M
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "benchmarks"))
+    from bench_train import synthetic_batch
+
+    torch.manual_seed(0)
+    model = OPFormer(model_preset("tiny", S))
+    batch = synthetic_batch(3, 4, S, torch.device("cpu"), seed=3)
+    m = batch["tmpl_fg"][0].numel()
+    step = TrainStep(model, TrainConfig(data="", model_preset="tiny"))
+    grads = []
+    for pk in (batch["tmpl_pack"], torch.arange(m).expand(3, m)):  # the packed patches, then all of them
+        desc = step.describe({**batch, "tmpl_pack": pk})
+        assert desc["templates"].shape[2] == pk.shape[1] and desc["fg"].shape == pk.shape
+        loss, parts = step.loss(desc)
+        model.zero_grad()
+        loss.backward()
+        grads.append((loss.detach(), parts["n_i2t"], model.encoder[0].attn.q_proj.weight.grad.clone()))
+    assert batch["tmpl_pack"].shape[1] < m  # 60 % foreground: the packed step does less work
+    (l1, n1, g1), (l2, n2, g2) = grads
+    assert n1 == n2 > 0 and torch.allclose(l1, l2, atol=1e-5) and torch.allclose(g1, g2, atol=1e-5)
+
+
 def test_sync_free_attention_equals_the_model_attention_and_head_padding_is_exact():
     """model.masked_attention (no emptiness check; heads zero-padded to a multiple of 8 for the CUDA kernels) = the
     model's MultiHeadAttention, with and without padding, on the small preset's 36-wide heads."""
