@@ -12,8 +12,9 @@ What is timed:
   over ``--gen-images`` scenes of procedural objects, after a warm-up scene; and ``templates_from_mesh`` of one object
   at icosphere level 2 (162 views). EGL: llvmpipe on a CPU machine, the NVIDIA driver on a GPU one.
 * ``train``: full optimizer steps (backbone + adapter on B x (K + 1) images, batched encoder + decoder on the
-  foreground template patches (``--no-pack``: on all of them), batched loss on the output layers, backward, AdamW; no host sync inside the timed loop) on synthetic batches already on the
-  device, after 2 warm-up steps; bf16 autocast on CUDA. Also the peak GPU memory.
+  foreground template patches (``--no-pack``: on all of them), batched loss on the output layers, backward, AdamW;
+  no host sync inside the timed loop) on synthetic batches already on the device, after 2 warm-up steps; bf16
+  autocast on CUDA. Also the peak GPU memory.
 * ``loader`` (with ``--data``): batches/s of the DataLoader ``train`` builds (``ShardedTrainingSet``, pinned, copied
   to the device) alone, per worker count (``--loader-workers 12 6``), against which the training step rate tells
   whether training waits on its data.

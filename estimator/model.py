@@ -50,6 +50,7 @@ __all__ = [
     "count_parameters",
     "decoder_step",
     "masked_attention",
+    "pack_template_patches",
     "patchify_template_nocs",
     "per_sample_descriptors",
 ]
@@ -607,6 +608,22 @@ def masked_attention(attn: MultiHeadAttention, x_q: Tensor, x_kv: Tensor, rope_q
     else:
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
     return attn.out_proj(out.transpose(1, 2).flatten(2))
+
+
+def pack_template_patches(fg: Tensor, multiple: int = 64) -> Tensor:
+    """Where each sample's foreground template patches are: fg [B, M] bool -> index [B, Mp] long, each row its
+    foreground patches first (in order), then background ones as padding; Mp = the batch's largest foreground count
+    rounded up to ``multiple`` (few distinct shapes), at most M.
+
+    :func:`per_sample_descriptors` on these Mp patches (their tokens, NOCS and ``fg.gather(1, index)`` as the key
+    mask) gives the foreground patches' descriptors of a run on all M: background patches are masked keys, and
+    dropping them changes only the work (about half of it: 40-55 % of a template's patches are foreground). A host
+    sync on a GPU tensor: training makes it on the CPU batch."""
+    fg = fg.reshape(fg.shape[0], -1).bool()
+    m = fg.shape[1]
+    n = int(fg.sum(1).max()) if fg.numel() else 0
+    mp = min(-(-max(n, 1) // multiple) * multiple, m)
+    return torch.argsort((~fg).to(torch.uint8), dim=1, stable=True)[:, :mp]
 
 
 def per_sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,

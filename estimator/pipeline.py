@@ -258,7 +258,7 @@ class ModelProvider:
         crops [R, 3, S, S]; template i's image is crop row ``template_rows[i]`` (its tokens come from the crops'
         pass); own [R] long: each row's template. Returns (image [R, L, P, d], its template's descriptors
         [R, L, P, d], zero at background patches, and their foreground [R, P])."""
-        from .model import patchify_template_nocs, per_sample_descriptors
+        from .model import pack_template_patches, patchify_template_nocs, per_sample_descriptors
 
         tokens, grid = self._tokens(crops, timings)
         t0 = time.perf_counter()
@@ -271,9 +271,8 @@ class ModelProvider:
         # order, padded to the largest count with masked keys whose outputs are dropped. Each template is encoded
         # once; the rows that share it (a crop and its render) take its tokens.
         n_fg = fg.sum(1)
-        m = max(int(n_fg.max()), 1)
-        order = torch.argsort((~fg).to(torch.int8), dim=1, stable=True)[:, :m]  # [T, m]
-        valid = torch.arange(m, device=dev)[None] < n_fg[:, None]
+        order = pack_template_patches(fg, multiple=1)  # [T, m]
+        valid = fg.gather(1, order)
         keys = valid | (n_fg == 0)[:, None]  # a template without foreground (never in refinement) attends to all
         tmpl = tokens.index_select(0, template_rows.to(dev)).gather(1, order[..., None].expand(-1, -1, d))
         nocs = nocs.gather(1, order[..., None].expand(-1, -1, 3))

@@ -38,7 +38,7 @@ class TrainConfig:
     lambdas: tuple[float, float] = (1.0, 1.0)
     tol_factor: float = DEFAULT_TOL_FACTOR
     loss_layers: str = "each"  # each | concat | last (see TrainStep)
-    batched: bool = True  # encoder + decoder of the whole batch in one pass (see estimator.model.per_sample_descriptors)
+    batched: bool = True  # encoder + decoder of the whole batch in one pass (estimator.model.per_sample_descriptors)
     augment: float = 1.0  # augmentation strength (0 = off)
     amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
     device: str = "auto"  # auto | cpu | cuda | cuda:N

@@ -20,7 +20,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from opformer_mf.estimator.model import OPFormer, TemplateEmbedding, per_sample_descriptors
+from opformer_mf.estimator.model import OPFormer, TemplateEmbedding, pack_template_patches, per_sample_descriptors
 from opformer_mf.estimator.training.config import TrainConfig
 from opformer_mf.estimator.training.loss import opformer_loss_batched
 from opformer_mf.estimator.training.supervision import correspondence_targets
@@ -37,21 +37,6 @@ def check_template_masks(fg: Tensor) -> None:
     if bool(empty.any()):
         raise ValueError(f"batch samples {empty.nonzero().squeeze(1).tolist()} have no foreground template patch "
                          "(all template masks empty)")  # fmt: skip
-
-
-def pack_template_patches(fg: Tensor, multiple: int = 64) -> Tensor:
-    """Where each sample's foreground template patches are: fg [B, M] bool -> index [B, Mp] long, each row its
-    foreground patches first (in order), then background ones as padding; Mp = the batch's largest foreground count
-    rounded up to ``multiple`` (few distinct shapes), at most M.
-
-    The step runs the template encoder, the decoder and the loss on these Mp patches only: background patches are
-    masked keys and padding in the loss, so dropping them changes nothing but the work (about half of it: 40-55 % of
-    a template's patches are foreground). Call it on the CPU copy of the batch; on a GPU tensor it is a host sync."""
-    fg = fg.reshape(fg.shape[0], -1).bool()
-    m = fg.shape[1]
-    n = int(fg.sum(1).max()) if fg.numel() else 0
-    mp = min(-(-max(n, 1) // multiple) * multiple, m)
-    return torch.argsort((~fg).to(torch.uint8), dim=1, stable=True)[:, :mp]
 
 
 def sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,
