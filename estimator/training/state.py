@@ -61,7 +61,8 @@ def lr_factor(step: int, warmup: int, total: int, min_ratio: float, time_fractio
 
 def make_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: tuple[float, float]
                    ) -> torch.optim.Optimizer:  # fmt: skip
-    """AdamW; no weight decay on biases, norms, LayerScale, tokens and position embeddings."""
+    """AdamW; no weight decay on biases, norms, LayerScale, tokens and position embeddings. On CUDA the fused
+    kernel: one launch for all parameters instead of the multi-tensor default's several per group."""
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         if not p.requires_grad:
@@ -71,7 +72,8 @@ def make_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: tupl
         else:
             decay.append(p)
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=lr, betas=betas)
+    fused = bool(decay + no_decay) and all(p.is_cuda for p in decay + no_decay)
+    return torch.optim.AdamW(groups, lr=lr, betas=betas, fused=fused or None)
 
 
 def model_state(model: nn.Module) -> tuple[dict[str, Tensor], bool]:
