@@ -617,8 +617,8 @@ def pack_template_patches(fg: Tensor, multiple: int = 64) -> Tensor:
 
     :func:`per_sample_descriptors` on these Mp patches (their tokens, NOCS and ``fg.gather(1, index)`` as the key
     mask) gives the foreground patches' descriptors of a run on all M: background patches are masked keys, and
-    dropping them changes only the work (about half of it: 40-55 % of a template's patches are foreground). A host
-    sync on a GPU tensor: training makes it on the CPU batch."""
+    dropping them changes only the work (about half of a template's patches are background). A host sync on a GPU
+    tensor: training makes it on the CPU batch."""
     fg = fg.reshape(fg.shape[0], -1).bool()
     m = fg.shape[1]
     n = int(fg.sum(1).max()) if fg.numel() else 0
