@@ -43,7 +43,7 @@ def _sync(device: torch.device) -> None:
 
 def synthetic_batch(b: int, k: int, size: int, device: torch.device, seed: int = 0) -> dict[str, torch.Tensor]:
     """A batch shaped like ShardedTrainingSet's: points in a 100 mm cube, 60% foreground, tol 8 mm."""
-    from opformer_mf.estimator.training.step import pack_template_patches
+    from opformer_mf.estimator.model import pack_template_patches
 
     g = torch.Generator().manual_seed(seed)
     p = (size // 14) ** 2
@@ -122,7 +122,8 @@ def bench_train(preset: str, size: int, batch: int, k: int, steps: int, device: 
 def profile_stages(step, model, opt, ctx, n: int, device: torch.device, batch: int, k: int, size: int,
                    data_dir: str | None, workers: int, profile_ops: bool) -> dict[str, float]:  # fmt: skip
     """Mean seconds per stage over n steps (device-synchronised stage boundaries); prints a table."""
-    from opformer_mf.estimator.training.step import check_template_masks, pack_template_patches
+    from opformer_mf.estimator.model import pack_template_patches
+    from opformer_mf.estimator.training.step import check_template_masks
 
     pin = device.type == "cuda"
     if data_dir:

@@ -50,6 +50,7 @@ __all__ = [
     "count_parameters",
     "decoder_step",
     "masked_attention",
+    "gather_patches",
     "pack_template_patches",
     "patchify_template_nocs",
     "per_sample_descriptors",
@@ -624,6 +625,11 @@ def pack_template_patches(fg: Tensor, multiple: int = 64) -> Tensor:
     n = int(fg.sum(1).max()) if fg.numel() else 0
     mp = min(-(-max(n, 1) // multiple) * multiple, m)
     return torch.argsort((~fg).to(torch.uint8), dim=1, stable=True)[:, :mp]
+
+
+def gather_patches(x: Tensor, index: Tensor) -> Tensor:
+    """x [B, M, C] -> [B, Mp, C]: the patches ``index`` [B, Mp] long names (:func:`pack_template_patches`)."""
+    return x.gather(1, index[..., None].expand(-1, -1, x.shape[-1]))
 
 
 def per_sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], tmpl_tok: Tensor, nocs: Tensor,

@@ -258,13 +258,13 @@ class ModelProvider:
         crops [R, 3, S, S]; template i's image is crop row ``template_rows[i]`` (its tokens come from the crops'
         pass); own [R] long: each row's template. Returns (image [R, L, P, d], its template's descriptors
         [R, L, P, d], zero at background patches, and their foreground [R, P])."""
-        from .model import pack_template_patches, patchify_template_nocs, per_sample_descriptors
+        from .model import gather_patches, pack_template_patches, patchify_template_nocs, per_sample_descriptors
 
         tokens, grid = self._tokens(crops, timings)
         t0 = time.perf_counter()
         nocs, mask = self._template_tensors(ts)
         nocs, fg = patchify_template_nocs(nocs, mask != 0, self.patch_size)
-        p, d, dev = grid[0] * grid[1], tokens.shape[-1], tokens.device
+        p, dev = grid[0] * grid[1], tokens.device
         own = own.to(dev)
         nocs, fg = nocs.reshape(len(ts), p, 3), fg.reshape(len(ts), p)
         # Only foreground template patches enter (as OPFormer.decode does): each template's, first and in patch
@@ -274,8 +274,8 @@ class ModelProvider:
         order = pack_template_patches(fg, multiple=1)  # [T, m]
         valid = fg.gather(1, order)
         keys = valid | (n_fg == 0)[:, None]  # a template without foreground (never in refinement) attends to all
-        tmpl = tokens.index_select(0, template_rows.to(dev)).gather(1, order[..., None].expand(-1, -1, d))
-        nocs = nocs.gather(1, order[..., None].expand(-1, -1, 3))
+        tmpl = gather_patches(tokens.index_select(0, template_rows.to(dev)), order)
+        nocs = gather_patches(nocs, order)
         with self._amp():
             image, t = per_sample_descriptors(self.model, tokens, grid, tmpl, nocs, keys, template_of=own)
         order, valid, fg = order[own], valid[own], fg[own]

@@ -47,7 +47,8 @@ from opformer_mf.distributed import Ranks, init_ranks, rank_device
 from opformer_mf.estimator.training.plots import draw_plot
 from opformer_mf.estimator.training.state import (get_rng_state, load_state, lr_factor, make_optimizer, save_state,
                                                   set_rng_state)  # fmt: skip
-from opformer_mf.estimator.training.step import TrainStep, check_template_masks, pack_template_patches
+from opformer_mf.estimator.model import pack_template_patches
+from opformer_mf.estimator.training.step import TrainStep, check_template_masks
 from opformer_mf.estimator.training.validation import Validator, make_validators
 
 __all__ = ["TrainConfig", "TrainStep", "Validator", "build_model", "build_parser",

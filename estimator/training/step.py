@@ -20,12 +20,13 @@ import math
 import torch
 from torch import Tensor, nn
 
-from opformer_mf.estimator.model import OPFormer, TemplateEmbedding, pack_template_patches, per_sample_descriptors
+from opformer_mf.estimator.model import (OPFormer, TemplateEmbedding, gather_patches, pack_template_patches,
+                                         per_sample_descriptors)
 from opformer_mf.estimator.training.config import TrainConfig
 from opformer_mf.estimator.training.loss import opformer_loss_batched
 from opformer_mf.estimator.training.supervision import correspondence_targets
 
-__all__ = ["TrainStep", "check_template_masks", "pack_template_patches", "sample_descriptors"]
+__all__ = ["TrainStep", "check_template_masks", "sample_descriptors"]
 
 log = logging.getLogger(__name__)
 
@@ -45,11 +46,6 @@ def sample_descriptors(model: OPFormer, img_tok: Tensor, grid: tuple[int, int], 
     enc = model.encode(tmpl_tok, nocs, fg)
     desc = model.decode(img_tok, grid, TemplateEmbedding(enc, nocs, fg, n_templates, grid))
     return desc.image[0], desc.full_templates()[0]
-
-
-def _gather(x: Tensor, index: Tensor) -> Tensor:
-    """x [B, M, C] -> [B, Mp, C] at index [B, Mp] long."""
-    return x.gather(1, index[..., None].expand(-1, -1, x.shape[-1]))
 
 
 class TrainStep(nn.Module):
@@ -82,8 +78,9 @@ class TrainStep(nn.Module):
         n = min(2, img_tok.shape[0])
         pack = pack[:n]
         with torch.autocast(img_tok.device.type, enabled=False):
-            bi, bt = per_sample_descriptors(self.model, img_tok[:n].float(), grid, _gather(tmpl_tok[:n].float(), pack),
-                                            _gather(nocs[:n], pack), fg[:n].gather(1, pack))  # fmt: skip
+            tmpl, tmpl_nocs = gather_patches(tmpl_tok[:n].float(), pack), gather_patches(nocs[:n], pack)
+            bi, bt = per_sample_descriptors(self.model, img_tok[:n].float(), grid, tmpl, tmpl_nocs,
+                                            fg[:n].gather(1, pack))  # fmt: skip
             err = 0.0
             for i in range(n):
                 si, st = sample_descriptors(self.model, img_tok[i : i + 1].float(), grid, tmpl_tok[i : i + 1].float(),
@@ -117,7 +114,7 @@ class TrainStep(nn.Module):
         nocs = batch["tmpl_nocs"].reshape(b, k * p, 3).float()
         points, valid = batch["tmpl_points"].reshape(b, k * p, 3), batch["tmpl_valid"].reshape(b, k * p)
         if self.batched:
-            points, valid = _gather(points, pack), valid.gather(1, pack)
+            points, valid = gather_patches(points, pack), valid.gather(1, pack)
         with torch.no_grad():
             t2i, i2t = correspondence_targets(batch["img_points"], batch["img_valid"], points, valid,
                                               batch["tol"])  # fmt: skip
@@ -131,7 +128,8 @@ class TrainStep(nn.Module):
                 return self.describe(batch)
         if self.batched:
             fg = fg.gather(1, pack)
-            img_d, tmpl_d = per_sample_descriptors(m, img_tok, grid, _gather(tmpl_tok, pack), _gather(nocs, pack), fg)
+            tmpl, tmpl_nocs = gather_patches(tmpl_tok, pack), gather_patches(nocs, pack)
+            img_d, tmpl_d = per_sample_descriptors(m, img_tok, grid, tmpl, tmpl_nocs, fg)
         else:  # reference path: the model's own per-sample API (background template tokens are still outputs)
             per = [sample_descriptors(m, img_tok[i : i + 1], grid, tmpl_tok[i : i + 1], nocs[i], fg[i], k)
                    for i in range(b)]  # fmt: skip

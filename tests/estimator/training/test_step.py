@@ -52,8 +52,8 @@ def test_batched_encoder_decoder_equals_the_per_sample_model_path():
 def test_the_step_works_on_the_foreground_template_patches_only_and_gets_the_same_loss():
     """pack_template_patches puts each sample's foreground patches first and pads to the batch's largest count
     (rounded up); the step on those patches gives the loss and gradients of the step on all K P of them."""
-    from opformer_mf.estimator.model import OPFormer
-    from opformer_mf.estimator.training.step import TrainStep, pack_template_patches
+    from opformer_mf.estimator.model import OPFormer, pack_template_patches
+    from opformer_mf.estimator.training.step import TrainStep
 
     fg = torch.tensor([[1, 0, 0, 1, 0, 1], [0, 0, 1, 0, 0, 0]], dtype=torch.bool)
     pack = pack_template_patches(fg, multiple=2)
