@@ -125,8 +125,12 @@ def correspondence_targets(
     # patch_footprint_mm, which raises on a non-positive depth or focal, and a non-positive tol only gives no pairs).
     if tol.device.type == "cpu" and not bool((tol > 0).all()):
         raise ValueError(f"correspondence_targets: tol_mm must be > 0, one per batch element; got {tol.tolist()}")
-    # Direct differences, not the |a|^2 - 2ab + |b|^2 matmul form: no cancellation for points ~ 1e3 mm from 0.
-    d = torch.cdist(img_points.float(), tmpl_points.float(), compute_mode="donot_use_mm_for_euclid_dist")  # [B, P, Q]
+    # Distances about each sample's centre (the mean of its valid template points), so that the matmul form
+    # |a|^2 - 2ab + |b|^2 (one batched matmul; the direct-difference kernel was a fifth of a GPU training step) loses
+    # no precision to points far from 0: float32 keeps ~0.05 mm for points within 400 mm of the centre.
+    tv = tmpl_valid.bool()[:, :, None]
+    c = torch.where(tv, tmpl_points.float(), 0.0).sum(1, keepdim=True) / tv.sum(1, keepdim=True).clamp(min=1)  # [B,1,3]
+    d = torch.cdist(img_points.float() - c, tmpl_points.float() - c, compute_mode="use_mm_for_euclid_dist")
     ok = img_valid.bool()[:, :, None] & tmpl_valid.bool()[:, None, :]
     i2t = ok & (d < tol[:, None, None])
     d_masked = torch.where(i2t, d, torch.full_like(d, float("inf")))

@@ -53,6 +53,26 @@ def test_targets_nearest_within_tolerance_and_validity():
         correspondence_targets(img, img_valid, tmpl, tmpl_valid, tol_mm=0.0)
 
 
+def test_targets_match_a_float64_reference_for_points_far_from_the_origin():
+    """The distances are formed in float32 by a matmul: points 1.5 m from the origin, 1 mm apart, and NaN in invalid
+    slots must give the float64 brute force's pairs."""
+    g = torch.Generator().manual_seed(0)
+    b, p, q = 3, 40, 120
+    img = 1500.0 + 200.0 * torch.rand(b, p, 3, generator=g, dtype=torch.float64)
+    tmpl = img[:, torch.randint(0, p, (q,), generator=g)] + torch.randn(b, q, 3, generator=g, dtype=torch.float64)
+    iv, tv = torch.rand(b, p, generator=g) > 0.2, torch.rand(b, q, generator=g) > 0.2
+    tmpl = torch.where(tv[..., None], tmpl, torch.full_like(tmpl, float("nan")))
+    tol = torch.tensor([1.0, 2.0, 3.0])
+    t2i, i2t = correspondence_targets(img.float(), iv, tmpl.float(), tv, tol)
+    d = (img[:, :, None] - tmpl[:, None]).norm(dim=-1)  # [B, P, Q] float64
+    ok = iv[:, :, None] & tv[:, None, :] & (d < tol.double()[:, None, None])
+    near = (d - tol.double()[:, None, None]).abs() < 1e-3  # a pair within float32's reach of the tolerance
+    assert ok.sum() > 50 and torch.equal(i2t | near, ok | near)
+    best = torch.where(ok, d, torch.inf).min(1)
+    ref = torch.where(torch.isfinite(best.values), best.indices, -1)
+    assert torch.equal(t2i, ref)
+
+
 # ------------------------------------------------------------------------------------------------- rendered pair
 @pytest.fixture(scope="module")
 def rendered_pair():
