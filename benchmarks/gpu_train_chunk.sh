@@ -22,7 +22,8 @@
 #   REUSE_DATA=1: keep the training data and test sets a previous run of this script left in /tmp (two runs on the
 #               same data in one call, e.g. the architecture comparison of issue 21 item 3)
 #   SAVE (all: state/, model, metrics.jsonl; metrics: only metrics-$RUN_NAME.jsonl, so a second run keeps the first's)
-#   BATCH (32: samples a step; with another, scale LR with it)
+#   BATCH (32: samples a step; with another, scale LR with it)   COMPILE=1: `train --compile` (the backbone under
+#               torch.compile; BENCHMARKS.md, "The step on one NVIDIA H200")
 #   PROFILE=1: before training, bench_train.py on synthetic batches of each PROFILE_BATCHES ("32 128": does a
 #               larger batch give more samples a second?) and on this chunk's data at BATCH (the loader alone, and
 #               20 steps' stage times)
@@ -50,6 +51,7 @@ if [ -z "$EXTRA" ] && [ "$CONTINUE" = 1 ] && [ -n "$INIT" ] && [ -f "$REPO/$LOG"
   EXTRA="--continue-run"
 fi
 [ -n "$VIT_DEPTH" ] && EXTRA="$EXTRA --vit-depth $VIT_DEPTH"
+[ "$COMPILE" = 1 ] && EXTRA="$EXTRA --compile"
 [ -n "$INIT" ] && EXTRA="$EXTRA --init-weights $REPO/$INIT"  # a new run starting from a model file (ignored on resume)
 { echo "chunk $CHUNK  preset $PRESET ${VIT_DEPTH:+vit_depth $VIT_DEPTH}  $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
