@@ -126,8 +126,8 @@ def correspondence_targets(
     if tol.device.type == "cpu" and not bool((tol > 0).all()):
         raise ValueError(f"correspondence_targets: tol_mm must be > 0, one per batch element; got {tol.tolist()}")
     # Distances about each sample's centre (the mean of its valid template points), so that the matmul form
-    # |a|^2 - 2ab + |b|^2 (one batched matmul; the direct-difference kernel was a fifth of a GPU training step) loses
-    # no precision to points far from 0: float32 keeps ~0.05 mm for points within 400 mm of the centre.
+    # |a|^2 - 2ab + |b|^2 (one batched matmul, much cheaper on a GPU than the direct-difference kernel) loses no
+    # precision to points far from 0: float32 keeps ~0.05 mm for points within 400 mm of the centre.
     tv = tmpl_valid.bool()[:, :, None]
     c = torch.where(tv, tmpl_points.float(), 0.0).sum(1, keepdim=True) / tv.sum(1, keepdim=True).clamp(min=1)  # [B,1,3]
     d = torch.cdist(img_points.float() - c, tmpl_points.float() - c, compute_mode="use_mm_for_euclid_dist")
